@@ -1,0 +1,4 @@
+"""Environment registry, wrappers and the tiny test tasks."""
+from envs.registry import REGISTRY, EnvSpec, UnknownEnvError, get_spec, list_envs, make
+
+__all__ = ["REGISTRY", "EnvSpec", "UnknownEnvError", "get_spec", "list_envs", "make"]

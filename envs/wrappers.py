@@ -1,0 +1,127 @@
+"""Vectorized training env: episode limit and auto-reset that keep the true final observation.
+
+Brax's ``AutoResetWrapper`` overwrites ``obs`` with the reset observation, so a learner that
+reads ``next_obs`` after a time-limit truncation bootstraps from the wrong state. Here every step
+returns a ``Transition`` whose ``next_obs`` is the observation the env really reached, and
+separate ``terminated`` (no bootstrap) and ``truncated`` (bootstrap) flags.
+"""
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.quiet import quiet_imports
+
+with quiet_imports():
+    from brax.envs.base import Env, State
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array  # the true final observation at the end of an episode
+    terminated: jax.Array  # 1.0: the episode ended in a terminal state, the target does not bootstrap
+    truncated: jax.Array  # 1.0: the time limit ended the episode, the target bootstraps
+
+
+@struct.dataclass
+class VecEnvState:
+    core: State  # the current state of every env (already reset where an episode ended)
+    first: State  # each env's reset state, reused at auto-reset as Brax does
+    steps: jax.Array  # env steps into the current episode, int32 [num_envs]
+    episode_return: jax.Array  # undiscounted return of the running episode [num_envs]
+
+
+def _with_structure(reset_state: State, stepped_state: State) -> State:
+    """``reset_state``'s values in ``stepped_state``'s tree structure.
+
+    Some envs add keys to ``info`` or ``metrics`` on their first step; a loop carrying the reset
+    state would then change its pytree structure and retrace. Entries that exist only after a
+    step start as zeros.
+    """
+    known = {jax.tree_util.keystr(path): leaf
+             for path, leaf in jax.tree_util.tree_flatten_with_path(reset_state)[0]}
+
+    def pick(path, leaf):
+        old = known.get(jax.tree_util.keystr(path))
+        if old is not None and old.shape == leaf.shape and old.dtype == leaf.dtype:
+            return old
+        return jnp.zeros_like(leaf)
+
+    merged = jax.tree_util.tree_map_with_path(pick, stepped_state)
+    return merged.replace(reward=jnp.zeros_like(stepped_state.reward),
+                          done=jnp.zeros_like(stepped_state.done))
+
+
+def _select(mask: jax.Array, on_true, on_false):
+    def one(a, b):
+        m = jnp.reshape(mask, mask.shape + (1,) * (a.ndim - mask.ndim))
+        return jnp.where(m, a, b)
+    return jax.tree_util.tree_map(one, on_true, on_false)
+
+
+class VecEnv:
+    """``num_envs`` copies of a Brax env, stepped in lockstep on the device."""
+
+    def __init__(self, env: Env, num_envs: int, episode_length: int):
+        self.env = env
+        self.num_envs = num_envs
+        self.episode_length = episode_length
+        self.action_size = env.action_size
+
+    def reset(self, key: jax.Array) -> VecEnvState:
+        keys = jax.random.split(key, self.num_envs)
+        state = jax.vmap(self.env.reset)(keys)
+        probe = jax.vmap(self.env.step)(state, jnp.zeros((self.num_envs, self.action_size)))
+        state = _with_structure(state, probe)
+        zeros = jnp.zeros((self.num_envs,))
+        return VecEnvState(core=state, first=state, steps=jnp.zeros((self.num_envs,), jnp.int32),
+                           episode_return=zeros)
+
+    def step(self, state: VecEnvState, action: jax.Array
+             ) -> Tuple[VecEnvState, Transition, jax.Array, jax.Array]:
+        """Returns the new state, the transition, and per env (done, return of the finished episode)."""
+        nxt = jax.vmap(self.env.step)(state.core, action)
+        steps = state.steps + 1
+        terminated = (nxt.done > 0).astype(jnp.float32)
+        truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
+        done = (terminated + truncated) > 0
+        transition = Transition(obs=state.core.obs, action=action, reward=nxt.reward,
+                                next_obs=nxt.obs, terminated=terminated, truncated=truncated)
+        episode_return = state.episode_return + nxt.reward
+        core = _select(done, state.first, nxt.replace(done=jnp.zeros_like(nxt.done)))
+        new_state = VecEnvState(core=core, first=state.first,
+                                steps=jnp.where(done, 0, steps),
+                                episode_return=jnp.where(done, 0.0, episode_return))
+        return new_state, transition, done, episode_return
+
+
+def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int):
+    """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
+
+    Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
+    ``policy(obs) -> action``. Returns per-episode (returns, lengths).
+    """
+    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    probe = jax.vmap(env.step)(state, jnp.zeros((num_envs, env.action_size)))
+    state = _with_structure(state, probe)
+
+    def cond(carry):
+        t, _, _, alive, _ = carry
+        return (t < episode_length) & jnp.any(alive > 0)
+
+    def body(carry):
+        t, s, ret, alive, length = carry
+        s = jax.vmap(env.step)(s, policy(s.obs))
+        ret = ret + alive * s.reward
+        length = length + alive
+        alive = alive * (1.0 - (s.done > 0))
+        return t + 1, s, ret, alive, length
+
+    zeros = jnp.zeros((num_envs,))
+    init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros)
+    _, _, returns, _, lengths = jax.lax.while_loop(cond, body, init)
+    return returns, lengths

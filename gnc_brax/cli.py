@@ -1,0 +1,122 @@
+"""Command-line parsing: flags from the config dataclasses, per-env defaults, one-line errors."""
+import argparse
+import dataclasses
+import math
+import typing
+from datetime import datetime
+from typing import List, Optional, Tuple
+
+from gnc_brax.config import (HYPER_DEFAULTS, HYPER_HELP, ConfigError, TrainConfig,
+                             validate_config, validate_hyper)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, with its errors as one line and exit code 2 (no usage dump)."""
+
+    def error(self, message):
+        raise ConfigError(message)
+
+
+def parse_int(text: str) -> int:
+    """Integers, also written as 1e6 or 1_000_000."""
+    try:
+        return int(text.replace("_", ""))
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not math.isfinite(value) or value != int(value):
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}")
+    return int(value)
+
+
+def parse_float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def parse_bool(text: str) -> bool:
+    lowered = text.lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"not a boolean: {text!r}")
+
+
+def _base_type(annotation):
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    return args[0] if args else annotation
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False)
+    defaults = TrainConfig()
+    for f in dataclasses.fields(TrainConfig):
+        kind = _base_type(f.type if not isinstance(f.type, str) else eval(f.type, vars(typing)))
+        help_text = f.metadata["help"] + f" [default: {getattr(defaults, f.name)}]"
+        kwargs = dict(default=None, help=help_text, dest=f.name)
+        if kind is bool:
+            parser.add_argument(f"--{f.name}", type=parse_bool, metavar="BOOL", **kwargs)
+        elif kind is int:
+            parser.add_argument(f"--{f.name}", type=parse_int, metavar="N", **kwargs)
+        else:
+            parser.add_argument(f"--{f.name}", choices=f.metadata.get("choices"), **kwargs)
+    for name, default in HYPER_DEFAULTS.items():
+        parser.add_argument(f"--{name}", type=parse_float, default=None, metavar="X",
+                            help=f"{HYPER_HELP[name]} [default: {default}]")
+    parser.add_argument("--out", default=None,
+                        help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace what --out holds")
+    parser.add_argument("--list_envs", action="store_true",
+                        help="print the available envs and exit")
+    parser.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
+                        help="persistent XLA compilation cache folder; '' turns it off")
+    parser.argument_default = None
+    return parser
+
+
+def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
+    """Flags over the env's registry defaults over the global defaults; then validated."""
+    from envs import UnknownEnvError, get_spec
+    env_name = args.env or TrainConfig().env
+    try:
+        spec = get_spec(env_name)
+    except UnknownEnvError as e:
+        raise ConfigError(str(e)) from None
+    values = {}
+    for f in dataclasses.fields(TrainConfig):
+        given = getattr(args, f.name)
+        if given is not None:
+            values[f.name] = given
+        elif f.name in spec.train_defaults:
+            values[f.name] = spec.train_defaults[f.name]
+    config = TrainConfig(**values)
+    hyper = {name: getattr(args, name) for name in HYPER_DEFAULTS if getattr(args, name) is not None}
+    hyper = {**HYPER_DEFAULTS, **{k: v for k, v in spec.train_defaults.items()
+                                  if k in HYPER_DEFAULTS}, **hyper}
+    validate_config(config)
+    validate_hyper(hyper)
+    if config.learn_alpha and hyper["alpha"] <= 0:
+        raise ConfigError("--learn_alpha needs an initial --alpha > 0")
+    return config, hyper
+
+
+def default_out(config: TrainConfig) -> str:
+    return f"runs/{config.env}-{config.algo}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def parse(argv: Optional[List[str]] = None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.list_envs:
+        return args, None, None
+    config, hyper = resolve(args)
+    return args, config, hyper

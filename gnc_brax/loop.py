@@ -1,0 +1,207 @@
+"""``make_train(config)``: the whole rollout-plus-update loop as pure, jittable functions.
+
+``init(key, hyper)`` builds a ``TrainingState``; ``prefill(state)`` collects random-action
+transitions; ``epoch(state) -> (state, metrics)`` runs ``steps_per_epoch`` vectorized env steps,
+each followed by ``grad_updates_per_step`` gradient updates (a ``lax.scan`` inside a ``lax.scan``),
+then a deterministic evaluation. The host loops only over epochs. ``hyper`` lives in the state
+as traced arrays, so every function can be vmapped over runs for sweeps.
+"""
+import dataclasses
+from typing import Any, Dict
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs import make as make_env
+from envs.wrappers import VecEnv, VecEnvState, evaluate
+from gnc_brax import gnc, normalizer, replay
+from gnc_brax.config import (Hyper, Schedule, TrainConfig, resolve_action_cube,
+                             resolve_episode_length, schedule)
+from gnc_brax.losses import make_losses
+from gnc_brax.networks import Networks, make_networks
+
+
+@struct.dataclass
+class TrainingState:
+    policy_params: Any
+    policy_opt_state: Any
+    critic_params: Any  # leading axis: the critics
+    target_critic_params: Any
+    critic_opt_state: Any
+    log_alpha: jax.Array
+    alpha_opt_state: Any
+    normalizer: normalizer.NormalizerState
+    replay: replay.ReplayState
+    env_state: VecEnvState
+    key: jax.Array
+    env_steps: jax.Array  # int32, all envs together
+    grad_steps: jax.Array  # int32
+    hyper: Hyper
+
+
+def _adam_with_lr(lr):
+    return optax.inject_hyperparams(optax.adam)(learning_rate=lr)
+
+
+# The update rule is static; the learning rate is read from the optimizer state, where init puts
+# the traced value of ``hyper``.
+_ADAM = _adam_with_lr(0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    config: TrainConfig
+    schedule: Schedule
+    networks: Networks
+    env: Any
+    venv: VecEnv
+    episode_length: int
+    obs_size: int
+    init: Any
+    prefill: Any
+    epoch: Any
+    policy_fn: Any  # (state, obs) -> deterministic action
+    trace_counts: Dict[str, int]
+
+
+def make_train(config: TrainConfig, env=None) -> Trainer:
+    sched = schedule(config)
+    env = env if env is not None else make_env(config.env)
+    episode_length = resolve_episode_length(config)
+    venv = VecEnv(env, config.num_envs, episode_length)
+    obs_size = int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+    action_size = env.action_size
+    networks = make_networks(
+        obs_size, action_size, hidden_size=config.hidden_size,
+        critic_layers=config.critic_layers, policy_layers=config.policy_layers,
+        num_critics=config.num_critics, action_cube=resolve_action_cube(config),
+        q_relu=config.q_relu, layer_norm=config.layer_norm, squash=config.policy == "tanh")
+    critic_loss, actor_loss, alpha_loss = make_losses(config, networks)
+    norm_on = config.normalize_obs
+    trace_counts = {"epoch": 0, "prefill": 0, "init": 0}
+
+    def init(key, hyper: Hyper) -> TrainingState:
+        trace_counts["init"] += 1
+        k_policy, k_critic, k_env, key = jax.random.split(key, 4)
+        policy_params = networks.policy_init(k_policy)
+        critic_params = networks.critic_init(k_critic)
+        log_alpha = jnp.log(hyper.alpha)
+
+        def opt_init(params, lr):
+            return _adam_with_lr(lr).init(params)
+
+        return TrainingState(
+            policy_params=policy_params,
+            policy_opt_state=opt_init(policy_params, hyper.lr_actor),
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            critic_opt_state=opt_init(critic_params, hyper.lr_critic),
+            log_alpha=log_alpha,
+            alpha_opt_state=opt_init(log_alpha, hyper.lr_alpha),
+            normalizer=normalizer.init(obs_size),
+            replay=replay.init(sched.buffer_capacity, obs_size, action_size),
+            env_state=venv.reset(k_env),
+            key=key,
+            env_steps=jnp.zeros((), jnp.int32),
+            grad_steps=jnp.zeros((), jnp.int32),
+            hyper=hyper)
+
+    def collect(state: TrainingState, action, env_key=None):
+        env_state, tr, done, ep_return = venv.step(state.env_state, action)
+        norm = normalizer.update(state.normalizer, tr.obs) if norm_on else state.normalizer
+        state = state.replace(env_state=env_state, replay=replay.insert(state.replay, tr),
+                              normalizer=norm, env_steps=state.env_steps + config.num_envs)
+        finished = (jnp.sum(jnp.where(done, ep_return, 0.0)), jnp.sum(done.astype(jnp.float32)))
+        return state, finished
+
+    def prefill(state: TrainingState) -> TrainingState:
+        trace_counts["prefill"] += 1
+
+        def one(state, _):
+            key, k = jax.random.split(state.key)
+            action = jax.random.uniform(k, (config.num_envs, action_size), minval=-1, maxval=1)
+            state, _ = collect(state.replace(key=key), action)
+            return state, None
+
+        return jax.lax.scan(one, state, None, length=sched.prefill_steps)[0]
+
+    def alpha_of(state):
+        return jnp.exp(state.log_alpha) if config.learn_alpha else state.hyper.alpha
+
+    def sgd_step(state: TrainingState, key):
+        k_sample, k_critic, k_actor = jax.random.split(key, 3)
+        batch = replay.sample(state.replay, k_sample, config.batch_size)
+        batch = batch.replace(obs=normalizer.apply(state.normalizer, batch.obs, norm_on),
+                              next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
+        hyper = state.hyper
+        alpha = alpha_of(state)
+        c_loss, c_grads = jax.value_and_grad(critic_loss)(
+            state.critic_params, state.target_critic_params, state.policy_params, alpha, hyper,
+            batch, k_critic)
+        # The actor reads the critic from before this step's critic update (as Brax's SAC does),
+        # so the two gradients can be computed side by side.
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.policy_params, state.critic_params, alpha, hyper, batch.obs, k_actor)
+        c_updates, critic_opt_state = _ADAM.update(c_grads, state.critic_opt_state)
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+        a_updates, policy_opt_state = _ADAM.update(a_grads, state.policy_opt_state)
+        policy_params = optax.apply_updates(state.policy_params, a_updates)
+        log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
+        if config.learn_alpha:
+            al_grad = jax.grad(alpha_loss)(state.log_alpha, log_prob)
+            al_updates, alpha_opt_state = _ADAM.update(al_grad, state.alpha_opt_state)
+            log_alpha = optax.apply_updates(state.log_alpha, al_updates)
+        target = jax.tree_util.tree_map(lambda t, p: t + hyper.tau * (p - t),
+                                        state.target_critic_params, critic_params)
+        state = state.replace(policy_params=policy_params, policy_opt_state=policy_opt_state,
+                              critic_params=critic_params, target_critic_params=target,
+                              critic_opt_state=critic_opt_state, log_alpha=log_alpha,
+                              alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob)}
+        return state, metrics
+
+    def train_step(state: TrainingState, _):
+        key, k_act, k_sgd = jax.random.split(state.key, 3)
+        obs = normalizer.apply(state.normalizer, state.env_state.core.obs, norm_on)
+        action, _ = networks.sample(state.policy_params, obs, k_act)
+        state, finished = collect(state.replace(key=key), action)
+        state, metrics = jax.lax.scan(sgd_step, state,
+                                      jax.random.split(k_sgd, config.grad_updates_per_step))
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        return state, (metrics, finished)
+
+    def policy_fn(state: TrainingState, obs):
+        return networks.deterministic(state.policy_params,
+                                      normalizer.apply(state.normalizer, obs, norm_on))
+
+    def diagnostics(state: TrainingState, key):
+        """Mean Q and mean ‖∇_a Q‖ of the first critic on a replay batch."""
+        batch = replay.sample(state.replay, key, config.batch_size)
+        obs = normalizer.apply(state.normalizer, batch.obs, norm_on)
+        first = jax.tree_util.tree_map(lambda x: x[0], state.critic_params)
+        q, grad = gnc.action_gradient(networks.critic_apply_one, first, obs, batch.action)
+        return {"q_mean": jnp.mean(q), "grad_a_q_norm": jnp.mean(gnc.safe_norm(grad))}
+
+    def epoch(state: TrainingState):
+        trace_counts["epoch"] += 1
+        state, (metrics, finished) = jax.lax.scan(train_step, state, None,
+                                                  length=sched.steps_per_epoch)
+        out = jax.tree_util.tree_map(jnp.mean, metrics)
+        count = jnp.sum(finished[1])
+        out["train_episodes"] = count
+        out["train_return"] = jnp.where(count > 0, jnp.sum(finished[0]) / jnp.maximum(count, 1),
+                                        jnp.nan)
+        key, k_eval, k_diag = jax.random.split(state.key, 3)
+        returns, lengths = evaluate(env, lambda o: policy_fn(state, o), k_eval,
+                                    config.num_eval_envs, episode_length)
+        out.update(eval_return=jnp.mean(returns), eval_return_std=jnp.std(returns),
+                   eval_length=jnp.mean(lengths), alpha=alpha_of(state),
+                   env_steps=state.env_steps, grad_steps=state.grad_steps)
+        out.update(diagnostics(state, k_diag))
+        return state.replace(key=key), out
+
+    return Trainer(config=config, schedule=sched, networks=networks, env=env, venv=venv,
+                   episode_length=episode_length, obs_size=obs_size, init=init, prefill=prefill,
+                   epoch=epoch, policy_fn=policy_fn, trace_counts=trace_counts)

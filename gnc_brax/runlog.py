@@ -1,0 +1,101 @@
+"""The run folder: config.json, metrics.jsonl, params.msgpack, status.json. Every file is
+written atomically (a temporary file, then a rename) or appended line by line with fsync."""
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Dict
+
+import numpy as np
+
+STATUS = "status.json"
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+PARAMS = "params.msgpack"
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _plain(value):
+    """JSON-ready: numpy scalars to Python numbers, NaN/inf to null."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.generic, np.ndarray)):
+        value = value.item() if np.ndim(value) == 0 else value.tolist()
+        return _plain(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_json(path: Path, obj: Dict[str, Any]) -> None:
+    atomic_write(path, (json.dumps(_plain(obj), indent=2, sort_keys=True) + "\n").encode())
+
+
+def read_json(path: Path) -> Dict[str, Any]:
+    return json.loads(Path(path).read_text())
+
+
+def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
+    with open(Path(run_dir) / METRICS, "a") as f:
+        f.write(json.dumps(_plain(record), sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_metrics(run_dir: Path):
+    path = Path(run_dir) / METRICS
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def is_finished(run_dir: Path) -> bool:
+    path = Path(run_dir) / STATUS
+    try:
+        return bool(read_json(path).get("finished"))
+    except (OSError, ValueError):
+        return False
+
+
+def format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+
+
+def format_count(n: float) -> str:
+    for unit, size in (("G", 1e9), ("M", 1e6), ("K", 1e3)):
+        if abs(n) >= size:
+            return f"{n / size:.2f}{unit}"
+    return f"{n:.0f}"
+
+
+def progress_line(epoch: int, num_epochs: int, record: Dict[str, Any], total_steps: int,
+                  seconds_left: float) -> str:
+    return (f"[{epoch:>{len(str(num_epochs))}}/{num_epochs}] "
+            f"steps {format_count(record['env_steps'])}/{format_count(total_steps)}  "
+            f"sps {format_count(record['sps'])}  "
+            f"eval {record['eval_return']:.1f} ± {record['eval_return_std']:.1f}  "
+            f"wall {format_duration(record['wall_s'])}  left ~{format_duration(seconds_left)}")

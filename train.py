@@ -1,0 +1,36 @@
+#!/usr/bin/env python
+"""Train GNC or a baseline on a Brax/MJX env: ``python train.py --env humanoid --num_envs 1024``.
+
+Bad input gets one line on stderr and exit code 2 before anything is compiled.
+"""
+import os
+import sys
+
+
+def main(argv=None) -> int:
+    from gnc_brax.cli import default_out, parse
+    from gnc_brax.config import ConfigError
+    try:
+        args, config, hyper = parse(argv)
+        if args.list_envs:
+            from envs import list_envs
+            print(list_envs())
+            return 0
+        if args.compile_cache:
+            import jax
+            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        from gnc_brax.runner import train_run
+        train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
+                  print_fn=lambda line: print(line, flush=True))
+        return 0
+    except ConfigError as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("train.py: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
