@@ -21,8 +21,8 @@ if not hasattr(jax, 'device_put_replicated'):
     devices = list(devices)
     if hasattr(jax, 'device_put_sharded'):
       return jax.device_put_sharded([x] * len(devices), devices)
-    mesh = jax.sharding.Mesh(np.array(devices), ('d',))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('d'))
+    mesh = jax.sharding.Mesh(np.array(devices), ('i',))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('i'))
     return jax.tree_util.tree_map(
         lambda v: jax.device_put(jnp.stack([jnp.asarray(v)] * len(devices)), sharding), x)
 
@@ -50,7 +50,9 @@ def raw_env_sps(env_name: str, num_envs: int, num_steps: int, seed: int = 0) -> 
       return (step(state, act), key), None
 
     (state, _), _ = jax.lax.scan(body, (state, key), None, length=num_steps)
-    return state.reward  # small output; still depends on the whole scan
+    # Return the whole state: returning only e.g. reward lets XLA dead-code the
+    # physics when the reward is constant (inverted_pendulum's is 1.0).
+    return state
 
   t0 = time.perf_counter()
   jax.block_until_ready(rollout(jax.random.PRNGKey(seed)))  # compile + run

@@ -1,0 +1,109 @@
+"""Throughput and start-up, side by side in one call: raw MJX stepping, our trainers, Brax's SAC.
+
+    python bench/bench.py --env humanoid --num_envs 1024 --batch_size 512 \
+        --grad_updates_per_step 8 --num_timesteps 3000000 --json $OUT/bench.json
+
+Every number is measured in this process on this device; the table prints the ratios
+ours/Brax and ours/raw-env.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def time_ours(algo: str, args) -> dict:
+    import jax
+    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.loop import make_train
+
+    config = TrainConfig(env=args.env, algo=algo, num_envs=args.num_envs,
+                         num_timesteps=args.num_timesteps, batch_size=args.batch_size,
+                         grad_updates_per_step=args.grad_updates_per_step,
+                         num_evals=args.num_evals, num_eval_envs=args.num_eval_envs,
+                         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+                         num_critics=2, normalize_obs=True, **json.loads(args.ours_config))
+    start = time.perf_counter()
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), make_hyper())
+    state = jax.jit(trainer.prefill, donate_argnums=0)(state)
+    epoch = jax.jit(trainer.epoch, donate_argnums=0).lower(state).compile()
+    jax.block_until_ready(state)
+    startup = time.perf_counter() - start
+    steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
+    curve, times = [], []
+    for _ in range(config.num_evals):
+        t = time.perf_counter()
+        state, m = epoch(state)
+        m = jax.device_get(m)
+        times.append(time.perf_counter() - t)
+        curve.append({"env_steps": int(m["env_steps"]), "wall_s": time.perf_counter() - start,
+                      "eval_return": float(m["eval_return"])})
+    steady = times[1:] if len(times) > 1 else times
+    return {"name": f"ours-{algo}", "startup_s": startup, "curve": curve,
+            "steady_sps": steps_per_epoch * len(steady) / sum(steady),
+            "time_to_first_eval_s": curve[0]["wall_s"], "total_s": time.perf_counter() - start}
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="humanoid")
+    p.add_argument("--num_envs", type=int, default=1024)
+    p.add_argument("--batch_size", type=int, default=512)
+    p.add_argument("--grad_updates_per_step", type=int, default=8)
+    p.add_argument("--num_timesteps", type=int, default=3_000_000)
+    p.add_argument("--num_evals", type=int, default=6)
+    p.add_argument("--num_eval_envs", type=int, default=128)
+    p.add_argument("--buffer_size", type=int, default=1_000_000)
+    p.add_argument("--learning_starts", type=int, default=8192)
+    p.add_argument("--algos", default="sac,gnc")
+    p.add_argument("--ours_config", default="{}", help="JSON of extra TrainConfig fields")
+    p.add_argument("--brax_timesteps", type=int, default=None,
+                   help="Brax SAC's budget (default: --num_timesteps); 0 skips it")
+    p.add_argument("--raw_steps", type=int, default=1000)
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+
+    import jax
+    from peers import brax_sac, raw_env_sps
+    device = jax.devices()[0].device_kind
+    results = {"device": device, "settings": vars(args), "runs": []}
+    raw = raw_env_sps(args.env, args.num_envs, args.raw_steps)
+    results["raw"] = raw
+    print(f"raw MJX {args.env} x{args.num_envs}: {raw['steps_per_s']:.0f} steps/s", flush=True)
+    for algo in args.algos.split(","):
+        r = time_ours(algo, args)
+        results["runs"].append(r)
+        print(f"{r['name']}: {r['steady_sps']:.0f} steps/s, start-up {r['startup_s']:.1f}s, "
+              f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in r['curve']]}",
+              flush=True)
+    brax_steps = args.num_timesteps if args.brax_timesteps is None else args.brax_timesteps
+    if brax_steps:
+        b = brax_sac(args.env, args.num_envs, args.batch_size, args.grad_updates_per_step,
+                     brax_steps, args.num_evals, max_replay_size=args.buffer_size,
+                     min_replay_size=args.learning_starts, num_eval_envs=args.num_eval_envs)
+        b["name"] = "brax-sac"
+        results["runs"].append(b)
+        print(f"brax-sac: {b['steady_sps']:.0f} steps/s, first eval {b['time_to_first_eval_s']:.1f}s, "
+              f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in b['curve']]}",
+              flush=True)
+    brax = next((r for r in results["runs"] if r["name"] == "brax-sac"), None)
+    print(f"\n{device}, {args.env}, {args.num_envs} envs, batch {args.batch_size}, "
+          f"{args.grad_updates_per_step} updates/env step")
+    print(f"{'run':<12} {'steps/s':>10} {'x brax':>7} {'x raw':>6} {'first eval s':>13}")
+    print(f"{'raw-mjx':<12} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
+    for r in results["runs"]:
+        vs_brax = r["steady_sps"] / brax["steady_sps"] if brax else float("nan")
+        print(f"{r['name']:<12} {r['steady_sps']:>10.0f} {vs_brax:>7.2f} "
+              f"{r['steady_sps'] / raw['steps_per_s']:>6.2f} {r['time_to_first_eval_s']:>13.1f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

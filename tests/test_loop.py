@@ -1,0 +1,108 @@
+"""The compiled loop on the tiny env: it learns, repeats, compiles once, and β = 0 is SAC."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.wrappers import evaluate
+from gnc_brax.config import TrainConfig, make_hyper
+from gnc_brax.loop import make_train
+
+TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
+            hidden_size=64, num_eval_envs=32, buffer_size=20000, learning_starts=400,
+            normalize_obs=False)
+
+
+def run(trainer, seed=0, epochs=None, **hyper):
+    init = jax.jit(trainer.init)
+    prefill = jax.jit(trainer.prefill)
+    epoch = jax.jit(trainer.epoch)
+    state = prefill(init(jax.random.PRNGKey(seed), make_hyper(**hyper)))
+    history = []
+    for _ in range(epochs or trainer.config.num_evals):
+        state, metrics = epoch(state)
+        history.append(jax.device_get(metrics))
+    return state, history, epoch
+
+
+@pytest.fixture(scope="module")
+def random_return():
+    """Mean return of uniform random actions on the tiny env, the floor to beat."""
+    trainer = make_train(TrainConfig(**TINY, num_timesteps=8000, num_evals=4))
+    key = jax.random.PRNGKey(123)
+
+    def policy(obs):
+        return jax.random.uniform(jax.random.fold_in(key, jnp.sum(obs * 1e3).astype(jnp.int32)),
+                                  (obs.shape[0], 2), minval=-1, maxval=1)
+
+    returns, _ = jax.jit(lambda k: evaluate(trainer.env, policy, k, 64, 100))(key)
+    return float(jnp.mean(returns))
+
+
+@pytest.fixture(scope="module")
+def gnc_trainer():
+    return make_train(TrainConfig(**TINY, algo="gnc", num_timesteps=8000, num_evals=4))
+
+
+@pytest.fixture(scope="module")
+def sac_trainer():
+    return make_train(TrainConfig(**TINY, algo="sac", num_timesteps=8000, num_evals=4))
+
+
+@pytest.mark.parametrize("algo", ["gnc", "sac"])
+def test_learns_the_tiny_env(algo, random_return, gnc_trainer, sac_trainer):
+    _, history, _ = run(gnc_trainer if algo == "gnc" else sac_trainer)
+    final = float(history[-1]["eval_return"])
+    # The best possible is 100 (the mass at the origin from the first step).
+    assert random_return < 60, random_return
+    assert final > 80 and final > random_return + 25, (final, random_return)
+
+
+def test_compiles_once_and_keeps_its_structure(gnc_trainer):
+    state, _, epoch = run(gnc_trainer, epochs=3)
+    # Traced once in this module, whichever test ran it first and however many epochs ran.
+    assert gnc_trainer.trace_counts["epoch"] == 1
+    assert epoch._cache_size() == 1
+    fresh = jax.eval_shape(gnc_trainer.init, jax.random.PRNGKey(0), make_hyper())
+    assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(state)
+
+
+def test_a_new_beta_reuses_the_program(gnc_trainer):
+    epoch = jax.jit(gnc_trainer.epoch)
+    init = jax.jit(gnc_trainer.init)
+    for beta in (0.0, 0.2):
+        state = init(jax.random.PRNGKey(0), make_hyper(beta=beta))
+        epoch.lower(state)  # tracing only, no run
+    assert epoch._cache_size() <= 1
+    lowered = [epoch.lower(init(jax.random.PRNGKey(0), make_hyper(beta=b))).as_text()
+               for b in (0.0, 0.2)]
+    assert lowered[0] == lowered[1]
+
+
+def test_same_seed_same_result_other_seed_differs(gnc_trainer):
+    a_state, a_hist, _ = run(gnc_trainer, seed=3, epochs=2)
+    b_state, b_hist, _ = run(gnc_trainer, seed=3, epochs=2)
+    c_state, c_hist, _ = run(gnc_trainer, seed=4, epochs=2)
+    for x, y in zip(jax.tree_util.tree_leaves(a_state.policy_params),
+                    jax.tree_util.tree_leaves(b_state.policy_params)):
+        np.testing.assert_array_equal(x, y)
+    assert [float(h["eval_return"]) for h in a_hist] == [float(h["eval_return"]) for h in b_hist]
+    first_a = jax.tree_util.tree_leaves(a_state.policy_params)[0]
+    first_c = jax.tree_util.tree_leaves(c_state.policy_params)[0]
+    assert not np.allclose(first_a, first_c)
+    assert float(a_hist[-1]["eval_return"]) != float(c_hist[-1]["eval_return"])
+
+
+def test_gnc_with_zero_beta_is_sac(gnc_trainer, sac_trainer):
+    """β = 0 zeroes both GNC terms; the rest of the update is SAC's with the same fixed α."""
+    gnc_state, gnc_hist, _ = run(gnc_trainer, epochs=1, beta=0.0)
+    sac_state, sac_hist, _ = run(sac_trainer, epochs=1, beta=0.0)
+    for x, y in zip(jax.tree_util.tree_leaves((gnc_state.policy_params, gnc_state.critic_params)),
+                    jax.tree_util.tree_leaves((sac_state.policy_params, sac_state.critic_params))):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(gnc_hist[-1]["eval_return"], sac_hist[-1]["eval_return"],
+                               rtol=1e-4)
+    # and a positive β changes the run
+    beta_state, _, _ = run(gnc_trainer, epochs=1, beta=0.5)
+    assert not np.allclose(jax.tree_util.tree_leaves(beta_state.policy_params)[0],
+                           jax.tree_util.tree_leaves(sac_state.policy_params)[0])
