@@ -11,7 +11,7 @@ def main(argv=None) -> int:
     from gnc_brax.cli import default_out, parse
     from gnc_brax.config import ConfigError
     try:
-        args, config, hyper = parse(argv)
+        args, config, hyper, axes = parse(argv)
         if args.list_envs:
             from envs import list_envs
             print(list_envs())
@@ -20,9 +20,16 @@ def main(argv=None) -> int:
             import jax
             jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        print_fn = lambda line: print(line, flush=True)
+        if axes is not None:
+            from gnc_brax.sweep import run_sweep
+            run_sweep(config, hyper, axes, args.seeds, args.out or default_out(config, True),
+                      runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
+                      print_fn=print_fn)
+            return 0
         from gnc_brax.runner import train_run
         train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
-                  print_fn=lambda line: print(line, flush=True))
+                  print_fn=print_fn)
         return 0
     except ConfigError as e:
         print(f"train.py: error: {e}", file=sys.stderr)

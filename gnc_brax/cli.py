@@ -71,6 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
     for name, default in HYPER_DEFAULTS.items():
         parser.add_argument(f"--{name}", type=parse_float, default=None, metavar="X",
                             help=f"{HYPER_HELP[name]} [default: {default}]")
+    parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                        help="sweep a traced hyperparameter (beta, alpha, lr_actor, lr_critic, "
+                             "lr_alpha, tau, gamma, reward_scale) in one compiled program; "
+                             "repeat for a grid")
+    parser.add_argument("--seeds", type=parse_int, default=1, metavar="N",
+                        help="seeds per setting (seed, seed+1, ...), vmapped with the sweep")
+    parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",
+                        help="split a sweep into sequential batches of K runs "
+                             "[default: all at once if memory allows]")
     parser.add_argument("--out", default=None,
                         help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
     parser.add_argument("--overwrite", action="store_true",
@@ -109,14 +118,23 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     return config, hyper
 
 
-def default_out(config: TrainConfig) -> str:
-    return f"runs/{config.env}-{config.algo}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+def default_out(config: TrainConfig, sweep: bool = False) -> str:
+    stamp = datetime.now().strftime('%Y%m%d-%H%M%S')
+    return f"runs/{'sweep-' if sweep else ''}{config.env}-{config.algo}-{stamp}"
 
 
 def parse(argv: Optional[List[str]] = None):
+    """-> (args, config, hyper, sweep axes or None)."""
+    from gnc_brax.sweep import parse_axes
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.list_envs:
-        return args, None, None
+        return args, None, None, None
     config, hyper = resolve(args)
-    return args, config, hyper
+    if args.seeds <= 0:
+        raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
+    if args.runs_per_batch is not None and args.runs_per_batch <= 0:
+        raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
+    axes = parse_axes(args.sweep)
+    is_sweep = bool(axes) or args.seeds > 1
+    return args, config, hyper, (axes if is_sweep else None)

@@ -1,0 +1,234 @@
+"""Many runs as one program: seeds and traced hyperparameters are a vmapped (and, with several
+devices, sharded) run axis of the same jitted loop.
+
+    python train.py --env hopper --algo gnc --sweep beta=0,0.01,0.05,0.1,0.2 --seeds 5
+"""
+import csv
+import dataclasses
+import itertools
+import math
+import time
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gnc_brax import runlog, stats
+from gnc_brax.config import (HYPER_DEFAULTS, ConfigError, Hyper, TrainConfig, make_hyper,
+                             validate_hyper)
+from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
+                             final_params, prepare_run_dir, resolved_config)
+
+SWEEPABLE = tuple(HYPER_DEFAULTS)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    name: str
+    seed: int
+    hyper: Dict[str, float]  # every traced value of this run
+    swept: Dict[str, float]  # the swept ones only
+
+
+def parse_axes(items: Sequence[str]) -> List[Tuple[str, List[float]]]:
+    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``."""
+    static = {f.name for f in dataclasses.fields(TrainConfig)}
+    axes, seen = [], set()
+    for item in items:
+        name, sep, values = item.partition("=")
+        name = name.strip().lstrip("-")
+        if not sep or not values.strip():
+            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
+        if name in static:
+            raise ConfigError(
+                f"--sweep {name}: can't be swept, it is static (it fixes array shapes or the "
+                f"program, which all runs of a sweep share); sweepable: {', '.join(SWEEPABLE)}")
+        if name not in SWEEPABLE:
+            raise ConfigError(f"--sweep {name}: unknown hyperparameter; sweepable: "
+                              f"{', '.join(SWEEPABLE)}")
+        if name in seen:
+            raise ConfigError(f"--sweep {name} given twice")
+        seen.add(name)
+        parsed = []
+        for text in values.split(","):
+            try:
+                value = float(text)
+            except ValueError:
+                raise ConfigError(f"--sweep {name}: not a number: {text!r}") from None
+            validate_hyper({name: value})
+            parsed.append(value)
+        axes.append((name, parsed))
+    return axes
+
+
+def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) -> List[RunSpec]:
+    names = [name for name, _ in axes]
+    runs = []
+    for values in itertools.product(*[v for _, v in axes]):
+        swept = dict(zip(names, values))
+        for seed in range(first_seed, first_seed + num_seeds):
+            label = "_".join(f"{k}={v:g}" for k, v in swept.items())
+            name = f"{label}_seed={seed}" if label else f"seed={seed}"
+            runs.append(RunSpec(name, seed, {**base_hyper, **swept}, swept))
+    return runs
+
+
+def stack_hypers(runs: Sequence[RunSpec]) -> Hyper:
+    return make_hyper(**{k: np.array([r.hyper[k] for r in runs], np.float32)
+                         for k in HYPER_DEFAULTS})
+
+
+def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int],
+               num_devices: int) -> int:
+    """Runs per compiled batch: all of them if memory allows; a multiple of the devices."""
+    per_run = estimate_buffer_bytes(config)
+    free = device_memory_bytes()
+    budget = None if free is None else MEMORY_FRACTION * free * num_devices
+    fits = num_runs if budget is None else int(budget // max(per_run, 1))
+    fits = (fits // num_devices) * num_devices
+    batch = runs_per_batch or num_runs
+    batch = -(-batch // num_devices) * num_devices
+    if budget is not None and per_run * batch > budget:
+        hint = (f"--runs_per_batch {fits} fits" if fits >= 1 else
+                "not even one run fits per device; lower --buffer_size")
+        raise ConfigError(
+            f"{batch} runs need {per_run * batch / 2**30:.2f} GiB of replay buffers but the "
+            f"device{'s have' if num_devices > 1 else ' has'} {budget / MEMORY_FRACTION / 2**30:.2f} GiB "
+            f"free; {hint}")
+    return batch
+
+
+def _run_sharding(num_devices: int):
+    if num_devices <= 1:
+        return None
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("runs",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+
+
+def make_sweep_fns(trainer):
+    """jit(vmap(...)) of init, prefill and epoch: one program for any values of ``Hyper``."""
+    init = jax.jit(jax.vmap(trainer.init))
+    prefill = jax.jit(jax.vmap(trainer.prefill), donate_argnums=0)
+    epoch = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0)
+    return init, prefill, epoch
+
+
+def run_index(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
+              out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
+              print_fn: Callable[[str], None] = print, trainer=None, fns=None) -> dict:
+    from gnc_brax.loop import make_train
+
+    start = time.perf_counter()
+    runs = expand(axes, num_seeds, config.seed, base_hyper)
+    num_devices = jax.local_device_count()
+    batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
+    sweep_dir = prepare_run_dir(out, overwrite)
+    trainer = trainer or make_train(config)
+    init, prefill, epoch = fns or make_sweep_fns(trainer)
+    sharding = _run_sharding(num_devices)
+    info = resolved_config(config, base_hyper, trainer)
+    info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes], "seeds": num_seeds,
+                     "runs": [r.name for r in runs], "runs_per_batch": batch,
+                     "devices": num_devices}
+    runlog.write_json(sweep_dir / runlog.CONFIG, info)
+    runlog.write_json(sweep_dir / runlog.STATUS, {"finished": False})
+    print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
+             f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
+             f"{config.num_envs} envs per run; folder {sweep_dir}")
+
+    chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
+    steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
+    for c, chunk in enumerate(chunks, 1):
+        padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))  # same shape: no recompile
+        keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
+        hypers = stack_hypers(padded)
+        if sharding is not None:
+            keys, hypers = jax.device_put((keys, hypers), sharding)
+        for r in chunk:
+            run_dir = prepare_run_dir(sweep_dir / "runs" / r.name, overwrite=True)
+            run_info = resolved_config(config, r.hyper, trainer)
+            run_info["config"]["seed"] = r.seed
+            run_info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
+            runlog.write_json(run_dir / runlog.CONFIG, run_info)
+        t0 = time.perf_counter()
+        state = prefill(init(keys, hypers))
+        jax.block_until_ready(state)
+        print_fn(f"[batch {c}/{len(chunks)}] compiled and prefilled in "
+                 f"{time.perf_counter() - t0:.1f}s")
+        for e in range(1, config.num_evals + 1):
+            t = time.perf_counter()
+            state, metrics = epoch(state)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t
+            for j, r in enumerate(chunk):
+                record = {k: float(v[j]) for k, v in metrics.items()}
+                record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
+                              grad_steps=int(metrics["grad_steps"][j]),
+                              wall_s=time.perf_counter() - start, epoch_s=dt,
+                              sps=steps_per_epoch * len(padded) / dt)
+                runlog.append_metrics(sweep_dir / "runs" / r.name, record)
+            returns = np.asarray(metrics["eval_return"][:len(chunk)])
+            print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
+                     f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
+                     f"{runlog.format_count(steps_per_epoch * len(padded) / dt)} steps/s in all, "
+                     f"eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
+        for j, r in enumerate(chunk):
+            run_dir = sweep_dir / "runs" / r.name
+            runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))
+            runlog.write_json(run_dir / runlog.STATUS, {"finished": True})
+    table = summarize(sweep_dir, runs, axes, config, print_fn)
+    runlog.write_json(sweep_dir / runlog.STATUS,
+                      {"finished": True, "wall_s": time.perf_counter() - start,
+                       "runs": len(runs)})
+    return {"sweep_dir": str(sweep_dir), "table": table, "state": state}
+
+
+def summarize(sweep_dir: Path, runs: Sequence[RunSpec], axes, config: TrainConfig,
+              print_fn=print) -> List[dict]:
+    """summary.csv, a printed table, return-vs-parameter and learning-curve plots."""
+    names = [n for n, _ in axes]
+    groups: Dict[Tuple, List[RunSpec]] = {}
+    for r in runs:
+        groups.setdefault(tuple(r.swept[n] for n in names), []).append(r)
+    rows, curves = [], {}
+    for values, members in groups.items():
+        metrics = [runlog.read_metrics(Path(sweep_dir) / "runs" / r.name) for r in members]
+        finals = [m[-1]["eval_return"] for m in metrics]
+        s = stats.mean_ci(finals)
+        row = dict(zip(names, values))
+        row.update(seeds=s["n"], mean=s["mean"], std=s["std"], ci95_low=s["mean"] - s["ci95"],
+                   ci95_high=s["mean"] + s["ci95"])
+        rows.append(row)
+        label = ", ".join(f"{n}={v:g}" for n, v in zip(names, values)) or config.algo
+        curves[label] = {"x": [line["env_steps"] for line in metrics[0]],
+                         "runs": [[line["eval_return"] for line in m] for m in metrics]}
+    fields = names + ["seeds", "mean", "std", "ci95_low", "ci95_high"]
+    with open(Path(sweep_dir) / "summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    header = " ".join(f"{n:>10}" for n in names) + f" {'seeds':>5} {'mean':>10} {'std':>9} {'95% CI':>21}"
+    print_fn(f"final eval return, {config.algo} on {config.env}:")
+    print_fn(header)
+    for row in rows:
+        print_fn(" ".join(f"{row[n]:>10g}" for n in names)
+                 + f" {row['seeds']:>5} {row['mean']:>10.2f} {row['std']:>9.2f} "
+                 f"[{row['ci95_low']:>9.2f}, {row['ci95_high']:>9.2f}]")
+    title = f"{config.algo} on {config.env}"
+    stats.plot_curves(Path(sweep_dir) / "curves.png", curves, title)
+    if names:
+        first, rest = names[0], names[1:]
+        by_rest: Dict[str, Dict[float, dict]] = {}
+        for row in rows:
+            label = ", ".join(f"{n}={row[n]:g}" for n in rest)
+            by_rest.setdefault(label, {})[row[first]] = {"mean": row["mean"],
+                                                         "ci95": row["mean"] - row["ci95_low"]}
+        stats.plot_final_vs_param(Path(sweep_dir) / f"return_vs_{first}.png", first, by_rest,
+                                  title)
+    return rows

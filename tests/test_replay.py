@@ -1,0 +1,53 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.wrappers import Transition
+from gnc_brax import normalizer, replay
+from gnc_brax.config import TrainConfig
+from gnc_brax.runner import estimate_buffer_bytes
+
+
+def _batch(n, start):
+    v = jnp.arange(start, start + n, dtype=jnp.float32)
+    return Transition(obs=v[:, None] * jnp.ones((1, 3)), action=v[:, None] * jnp.ones((1, 2)),
+                      reward=v, next_obs=v[:, None] * jnp.ones((1, 3)) + 0.5,
+                      terminated=jnp.zeros(n), truncated=jnp.ones(n))
+
+
+def test_ring_insert_wraps_and_sample_reads_only_written_rows():
+    state = replay.init(8, 3, 2)
+    state = replay.insert(state, _batch(4, 0))
+    assert int(state.size) == 4 and int(state.position) == 4
+    drawn = replay.sample(state, jax.random.PRNGKey(0), 256)
+    assert set(np.asarray(drawn.reward).tolist()) <= {0.0, 1.0, 2.0, 3.0}
+    np.testing.assert_array_equal(drawn.next_obs[:, 0], drawn.obs[:, 0] + 0.5)
+    state = replay.insert(state, _batch(4, 4))
+    state = replay.insert(state, _batch(4, 8))  # overwrites the oldest rows
+    assert int(state.size) == 8 and int(state.position) == 4
+    np.testing.assert_array_equal(state.data.reward, [8, 9, 10, 11, 4, 5, 6, 7])
+    np.testing.assert_array_equal(state.data.truncated, np.ones(8))
+
+
+def test_buffer_estimate_is_what_gets_allocated():
+    config = TrainConfig(env="point_mass", num_envs=16, buffer_size=1000, batch_size=16,
+                         learning_starts=16, num_timesteps=10_000, num_evals=2)
+    state = replay.init(992, 4, 2)
+    allocated = sum(x.nbytes for x in jax.tree_util.tree_leaves(state.data))
+    assert estimate_buffer_bytes(config) == allocated
+    # humanoid at 1e6 transitions: about 2 GB, as the brief says
+    big = TrainConfig(env="humanoid", num_envs=1000, buffer_size=1_000_000)
+    assert 1.9e9 < estimate_buffer_bytes(big) < 2.1e9
+
+
+def test_running_normalizer_matches_numpy():
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (5, 17, 64)]
+    state = normalizer.init(4)
+    for c in chunks:
+        state = normalizer.update(state, jnp.asarray(c, jnp.float32))
+    everything = np.concatenate(chunks)
+    np.testing.assert_allclose(state.mean, everything.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(state.var, everything.var(0), rtol=1e-4)
+    out = normalizer.apply(state, jnp.asarray(everything, jnp.float32), True)
+    np.testing.assert_allclose(np.mean(out, 0), 0.0, atol=1e-4)

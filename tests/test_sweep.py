@@ -1,0 +1,141 @@
+"""A sweep is one vmapped program: its runs equal single runs, and new values never recompile."""
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from gnc_brax import runlog
+from gnc_brax.config import ConfigError, TrainConfig, make_hyper
+from gnc_brax.loop import make_train
+from gnc_brax.sweep import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=128, grad_updates_per_step=8,
+            hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,
+            normalize_obs=False, num_timesteps=400 + 2 * 3 * 16, num_evals=2)
+BASE = {k: float(v) for k, v in dict(beta=0.05, alpha=0.1, lr_actor=3e-4, lr_critic=3e-4,
+                                     lr_alpha=3e-4, tau=0.005, gamma=0.99,
+                                     reward_scale=1.0).items()}
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_train(TrainConfig(**TINY))
+
+
+@pytest.fixture(scope="module")
+def fns(trainer):
+    return make_sweep_fns(trainer)
+
+
+@pytest.fixture(scope="module")
+def sweep(trainer, fns, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"]), 2, out,
+                       trainer=trainer, fns=fns, print_fn=lambda _: None)
+    return out, result
+
+
+def test_run_k_equals_the_single_run(trainer, sweep):
+    """Over these 48 updates the sweep's run and the single run agree to float rounding. Over
+    thousands of updates the rounding differences of batched and unbatched matrix products
+    grow (Adam turns them into steps of learning-rate size), so longer runs differ by more."""
+    out, _ = sweep
+    init, prefill, epoch = (jax.jit(trainer.init), jax.jit(trainer.prefill),
+                            jax.jit(trainer.epoch))
+    state = prefill(init(jax.random.PRNGKey(1), make_hyper(**{**BASE, "beta": 0.2})))
+    single = []
+    for _ in range(TINY["num_evals"]):
+        state, m = epoch(state)
+        single.append(jax.device_get(m))
+    swept = runlog.read_metrics(out / "runs" / "beta=0.2_seed=1")
+    for a, b in zip(single, swept):
+        for key in ("eval_return", "critic_loss", "actor_loss", "q_mean"):
+            np.testing.assert_allclose(float(a[key]), b[key], rtol=1e-5, atol=1e-6)
+        assert int(a["env_steps"]) == b["env_steps"]
+
+
+def test_seeds_differ_and_the_summary_holds_the_runs(sweep):
+    out, result = sweep
+    finals = {}
+    for name in ("beta=0_seed=0", "beta=0_seed=1", "beta=0.2_seed=0", "beta=0.2_seed=1"):
+        finals[name] = runlog.read_metrics(out / "runs" / name)[-1]["eval_return"]
+    assert finals["beta=0_seed=0"] != finals["beta=0_seed=1"]
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["beta"]) for r in rows] == [0.0, 0.2]
+    for row, beta in zip(rows, ("0", "0.2")):
+        seeds = [finals[f"beta={beta}_seed={s}"] for s in (0, 1)]
+        assert int(row["seeds"]) == 2
+        np.testing.assert_allclose(float(row["mean"]), np.mean(seeds), rtol=1e-6)
+        np.testing.assert_allclose(float(row["std"]), np.std(seeds, ddof=1), rtol=1e-6)
+        half = 12.706 * np.std(seeds, ddof=1) / np.sqrt(2)
+        np.testing.assert_allclose(float(row["ci95_high"]) - float(row["mean"]), half, rtol=1e-4)
+    for png in ("curves.png", "return_vs_beta.png"):
+        data = (out / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    assert runlog.is_finished(out)
+
+
+def test_other_values_of_the_same_shape_do_not_recompile(trainer, fns, sweep, tmp_path):
+    _, _, epoch = fns
+    before = epoch._cache_size()
+    traces = trainer.trace_counts["epoch"]
+    run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0.07,0.3", "alpha=0.05"]), 2,
+              tmp_path / "again", trainer=trainer, fns=fns, print_fn=lambda _: None)
+    assert epoch._cache_size() == before == 1
+    assert trainer.trace_counts["epoch"] == traces
+
+
+def test_grid_of_two_parameters():
+    axes = parse_axes(["beta=0,0.1", "alpha=0.1,0.2,0.3"])
+    runs = expand(axes, 2, 5, BASE)
+    assert len(runs) == 12
+    assert runs[0].swept == {"beta": 0.0, "alpha": 0.1} and runs[0].seed == 5
+    assert runs[-1].swept == {"beta": 0.1, "alpha": 0.3} and runs[-1].seed == 6
+    assert runs[-1].hyper["lr_actor"] == BASE["lr_actor"]
+
+
+@pytest.mark.parametrize("item, message", [
+    ("num_envs=16,32", "can't be swept, it is static"),
+    ("hidden_size=64", "can't be swept, it is static"),
+    ("nonsense=1", "unknown hyperparameter"),
+    ("beta", "write NAME=V1,V2"),
+    ("beta=0,x", "not a number"),
+    ("beta=-1", "--beta must be >= 0"),
+    ("gamma=nan", "finite"),
+])
+def test_bad_sweeps_are_refused(item, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_axes([item])
+
+
+def test_memory_plan_suggests_a_batch_that_fits(monkeypatch):
+    import gnc_brax.sweep as sweep_mod
+    config = TrainConfig(**{**TINY, "buffer_size": 16000})
+    per_run = sweep_mod.estimate_buffer_bytes(config)
+    monkeypatch.setattr(sweep_mod, "device_memory_bytes", lambda: int(per_run * 5 / 0.8))
+    assert plan_batch(config, 4, None, 1) == 4
+    with pytest.raises(ConfigError, match="--runs_per_batch 5 fits"):
+        plan_batch(config, 25, None, 1)
+    assert plan_batch(config, 25, 5, 1) == 5
+
+
+def test_sweep_sharded_over_four_cpu_devices(tmp_path):
+    """The run axis spread over 4 (forced) host devices, through the CLI."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = tmp_path / "sharded"
+    proc = subprocess.run(
+        [sys.executable, "train.py", "--env", "point_mass", "--sweep", "beta=0,0.1",
+         "--seeds", "2", "--num_timesteps", "3000", "--num_evals", "2", "--out", str(out),
+         "--compile_cache", ""], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "on 4 devices" in proc.stdout
+    assert len(list((out / "runs").iterdir())) == 4
+    finals = [runlog.read_metrics(d)[-1]["eval_return"] for d in (out / "runs").iterdir()]
+    assert all(np.isfinite(finals)) and len(set(finals)) == 4
