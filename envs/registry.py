@@ -54,7 +54,7 @@ _SPECS = [
             **_MUJOCO),
     EnvSpec("point_mass", _point_mass, episode_length=100, action_cube=True, obs_size=4,
             action_size=2, description="tiny: push a point mass to the origin (tests, CI)",
-            train_defaults=dict(num_envs=16, num_timesteps=8000, batch_size=128,
+            train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
                                 grad_updates_per_step=8, hidden_size=64, num_evals=4,
                                 num_eval_envs=16, buffer_size=20000, learning_starts=400,
                                 normalize_obs=False)),

@@ -56,7 +56,7 @@ def _base_type(annotation):
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False)
+        allow_abbrev=False)
     defaults = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
         kind = _base_type(f.type if not isinstance(f.type, str) else eval(f.type, vars(typing)))
@@ -95,7 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
 def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     """Flags over the env's registry defaults over the global defaults; then validated."""
     from envs import UnknownEnvError, get_spec
+    from gnc_brax.config import ALGO_DEFAULTS
     env_name = args.env or TrainConfig().env
+    algo_defaults = ALGO_DEFAULTS.get(args.algo or TrainConfig().algo, {})
     try:
         spec = get_spec(env_name)
     except UnknownEnvError as e:
@@ -107,10 +109,13 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
             values[f.name] = given
         elif f.name in spec.train_defaults:
             values[f.name] = spec.train_defaults[f.name]
+        elif f.name in algo_defaults:
+            values[f.name] = algo_defaults[f.name]
     config = TrainConfig(**values)
     hyper = {name: getattr(args, name) for name in HYPER_DEFAULTS if getattr(args, name) is not None}
-    hyper = {**HYPER_DEFAULTS, **{k: v for k, v in spec.train_defaults.items()
-                                  if k in HYPER_DEFAULTS}, **hyper}
+    hyper = {**HYPER_DEFAULTS,
+             **{k: v for k, v in algo_defaults.items() if k in HYPER_DEFAULTS},
+             **{k: v for k, v in spec.train_defaults.items() if k in HYPER_DEFAULTS}, **hyper}
     validate_config(config)
     validate_hyper(hyper)
     if config.learn_alpha and hyper["alpha"] <= 0:

@@ -12,7 +12,12 @@ from typing import Optional
 import jax.numpy as jnp
 from flax import struct
 
-ALGOS = ("gnc", "gnc-vp", "gnc-pr", "sac")
+ALGOS = ("gnc", "gnc-vp", "gnc-pr", "sac", "td3", "ddpg")
+DETERMINISTIC_ALGOS = ("td3", "ddpg")
+# Per-algorithm defaults, under the env's and the command line's. Table 1 lists τ_a = 1 for
+# every algorithm; the SAC family has no target actor, and TD3/DDPG keep their papers' 0.005
+# (on point_mass, CPU, 2 seeds, 20k steps: td3 60 vs 24 with τ_a = 1, ddpg 35 vs 17).
+ALGO_DEFAULTS = {"ddpg": {"num_critics": 1, "tau_actor": 0.005}, "td3": {"tau_actor": 0.005}}
 
 
 class ConfigError(ValueError):
@@ -27,7 +32,8 @@ def _f(default, help: str, **kw):
 class TrainConfig:
     env: str = _f("humanoid", "environment name (see --list_envs)")
     algo: str = _f("gnc", "gnc (value penalty + policy regularization), gnc-vp (penalty only), "
-                          "gnc-pr (regularization only), sac", choices=ALGOS)
+                          "gnc-pr (regularization only), sac (the same base, no GNC terms), "
+                          "td3, ddpg (deterministic actors)", choices=ALGOS)
     num_envs: int = _f(1024, "parallel training envs")
     num_timesteps: int = _f(5_000_000, "total env steps (all envs together, prefill included)")
     batch_size: int = _f(256, "transitions per gradient update (Table 1: 256)")
@@ -42,8 +48,9 @@ class TrainConfig:
     hidden_size: int = _f(256, "units per hidden layer (Table 1: 256)")
     critic_layers: int = _f(3, "hidden layers of the critic (eq. 25: 3)")
     policy_layers: int = _f(2, "hidden layers of the mean and the std networks (App. E: 2)")
-    num_critics: int = _f(2, "critics; the target and the actor use their minimum. 1 is the "
-                             "paper's single critic")
+    num_critics: int = _f(2, "critics; the target and the actor use their minimum (td3: the "
+                             "actor uses the first). 1 is the paper's single critic "
+                             "[ddpg: 1]")
     action_cube: Optional[bool] = _f(None, "critic input [s, a, a^3] (default: the env's; "
                                            "off on humanoid as in the paper)")
     q_relu: bool = _f(False, "ReLU on the critic's output as in eq. (25)")
@@ -58,6 +65,7 @@ class TrainConfig:
     normalize_obs: bool = _f(True, "normalize observations by running statistics")
     learn_alpha: bool = _f(False, "learn the temperature (SAC's automatic entropy tuning) "
                                   "instead of the paper's fixed alpha")
+    policy_delay: int = _f(2, "td3: actor and target updates every this many critic updates")
     seed: int = _f(0, "random seed")
 
     @property
@@ -67,6 +75,10 @@ class TrainConfig:
     @property
     def use_policy_regularization(self) -> bool:
         return self.algo in ("gnc", "gnc-pr")
+
+    @property
+    def deterministic(self) -> bool:
+        return self.algo in DETERMINISTIC_ALGOS
 
 
 @struct.dataclass
@@ -80,10 +92,15 @@ class Hyper:
     tau: jnp.ndarray
     gamma: jnp.ndarray
     reward_scale: jnp.ndarray
+    tau_actor: jnp.ndarray
+    expl_noise: jnp.ndarray
+    target_noise: jnp.ndarray
+    target_noise_clip: jnp.ndarray
 
 
 HYPER_DEFAULTS = dict(beta=0.05, alpha=0.1, lr_actor=3e-4, lr_critic=3e-4, lr_alpha=3e-4,
-                      tau=0.005, gamma=0.99, reward_scale=1.0)
+                      tau=0.005, gamma=0.99, reward_scale=1.0, tau_actor=1.0, expl_noise=0.2,
+                      target_noise=0.2, target_noise_clip=0.5)
 HYPER_HELP = dict(
     beta="GNC weight β of eqs. (12) and (14) (Table 1: 0.05)",
     alpha="temperature α, fixed unless --learn_alpha (Table 1: 0.1); the initial value if learned",
@@ -93,6 +110,11 @@ HYPER_HELP = dict(
     tau="soft update rate of the target critic τ_c (Table 1: 0.005)",
     gamma="discount γ (Table 1: 0.99)",
     reward_scale="multiplies rewards before learning",
+    tau_actor="td3/ddpg: soft update rate of the target actor τ_a (Table 1: 1, an immediate copy)",
+    expl_noise="td3/ddpg: std of the Gaussian exploration noise (Table 1's 'var 0.2', read as "
+               "the noise scale as in TD3's code)",
+    target_noise="td3: std of the target policy smoothing noise (TD3: 0.2)",
+    target_noise_clip="td3: clip of the target policy smoothing noise (TD3: 0.5)",
 )
 
 
@@ -112,6 +134,11 @@ def validate_hyper(values: dict) -> None:
         raise ConfigError(f"--beta must be >= 0, got {v['beta']}")
     if v["alpha"] < 0:
         raise ConfigError(f"--alpha must be >= 0, got {v['alpha']}")
+    for name in ("expl_noise", "target_noise", "target_noise_clip"):
+        if v[name] < 0:
+            raise ConfigError(f"--{name} must be >= 0, got {v[name]}")
+    if not 0 < v["tau_actor"] <= 1:
+        raise ConfigError(f"--tau_actor must be in (0, 1], got {v['tau_actor']}")
     for name in ("lr_actor", "lr_critic", "lr_alpha", "reward_scale"):
         if v[name] <= 0:
             raise ConfigError(f"--{name} must be > 0, got {v[name]}")
@@ -123,7 +150,7 @@ def validate_hyper(values: dict) -> None:
 
 POSITIVE_INTS = ("num_envs", "num_timesteps", "batch_size", "grad_updates_per_step", "num_evals",
                  "num_eval_envs", "buffer_size", "hidden_size", "critic_layers",
-                 "policy_layers", "num_critics")
+                 "policy_layers", "num_critics", "policy_delay")
 
 
 def validate_config(config: TrainConfig) -> None:
@@ -142,6 +169,8 @@ def validate_config(config: TrainConfig) -> None:
         raise ConfigError(f"--episode_length must be positive, got {config.episode_length}")
     if config.learning_starts < 0:
         raise ConfigError(f"--learning_starts must be >= 0, got {config.learning_starts}")
+    if config.learn_alpha and config.deterministic:
+        raise ConfigError(f"--learn_alpha has no temperature to learn in {config.algo}")
     if config.buffer_size < config.num_envs:
         raise ConfigError(f"--buffer_size {config.buffer_size} is smaller than --num_envs "
                           f"{config.num_envs}")

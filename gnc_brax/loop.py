@@ -19,7 +19,7 @@ from envs.wrappers import VecEnv, VecEnvState, evaluate
 from gnc_brax import gnc, normalizer, replay
 from gnc_brax.config import (Hyper, Schedule, TrainConfig, resolve_action_cube,
                              resolve_episode_length, schedule)
-from gnc_brax.losses import make_losses
+from gnc_brax.losses import exploration_action, make_losses
 from gnc_brax.networks import Networks, make_networks
 
 
@@ -27,6 +27,7 @@ from gnc_brax.networks import Networks, make_networks
 class TrainingState:
     policy_params: Any
     policy_opt_state: Any
+    target_policy_params: Any  # td3/ddpg's target actor; SAC-family algos sample from the actor
     critic_params: Any  # leading axis: the critics
     target_critic_params: Any
     critic_opt_state: Any
@@ -38,7 +39,22 @@ class TrainingState:
     key: jax.Array
     env_steps: jax.Array  # int32, all envs together
     grad_steps: jax.Array  # int32
+    epochs: jax.Array  # int32, finished epochs (= evaluations)
     hyper: Hyper
+    seed_key: jax.Array  # PRNGKey(seed): evaluation keys derive from it (see eval_key)
+
+
+EVAL_STREAM = 0xE7A1
+
+
+def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
+    """The key of the evaluation after ``epoch`` epochs (1-based): a run's evaluations can be
+    replayed from its seed alone, e.g. by ``train.py --eval``."""
+    return jax.random.fold_in(jax.random.fold_in(seed_key, EVAL_STREAM), epoch)
+
+
+def soft_update(target, params, tau):
+    return jax.tree_util.tree_map(lambda t, p: t + tau * (p - t), target, params)
 
 
 def _adam_with_lr(lr):
@@ -63,6 +79,7 @@ class Trainer:
     prefill: Any
     epoch: Any
     policy_fn: Any  # (state, obs) -> deterministic action
+    sgd_step: Any  # (state, key) -> (state, metrics): one gradient update, for tests
     trace_counts: Dict[str, int]
 
 
@@ -83,7 +100,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     trace_counts = {"epoch": 0, "prefill": 0, "init": 0}
 
     def init(key, hyper: Hyper) -> TrainingState:
+        """``key`` is ``PRNGKey(seed)``."""
         trace_counts["init"] += 1
+        seed_key = key
         k_policy, k_critic, k_env, key = jax.random.split(key, 4)
         policy_params = networks.policy_init(k_policy)
         critic_params = networks.critic_init(k_critic)
@@ -95,6 +114,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return TrainingState(
             policy_params=policy_params,
             policy_opt_state=opt_init(policy_params, hyper.lr_actor),
+            target_policy_params=policy_params,
             critic_params=critic_params,
             target_critic_params=critic_params,
             critic_opt_state=opt_init(critic_params, hyper.lr_critic),
@@ -106,7 +126,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
             grad_steps=jnp.zeros((), jnp.int32),
-            hyper=hyper)
+            epochs=jnp.zeros((), jnp.int32),
+            hyper=hyper,
+            seed_key=seed_key)
 
     def collect(state: TrainingState, action, env_key=None):
         env_state, tr, done, ep_return = venv.step(state.env_state, action)
@@ -137,8 +159,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                               next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
         hyper = state.hyper
         alpha = alpha_of(state)
+        next_policy = state.target_policy_params if config.deterministic else state.policy_params
         c_loss, c_grads = jax.value_and_grad(critic_loss)(
-            state.critic_params, state.target_critic_params, state.policy_params, alpha, hyper,
+            state.critic_params, state.target_critic_params, next_policy, alpha, hyper,
             batch, k_critic)
         # The actor reads the critic from before this step's critic update (as Brax's SAC does),
         # so the two gradients can be computed side by side.
@@ -153,9 +176,21 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             al_grad = jax.grad(alpha_loss)(state.log_alpha, log_prob)
             al_updates, alpha_opt_state = _ADAM.update(al_grad, state.alpha_opt_state)
             log_alpha = optax.apply_updates(state.log_alpha, al_updates)
-        target = jax.tree_util.tree_map(lambda t, p: t + hyper.tau * (p - t),
-                                        state.target_critic_params, critic_params)
+        target = soft_update(state.target_critic_params, critic_params, hyper.tau)
+        target_policy = state.target_policy_params
+        if config.deterministic:
+            target_policy = soft_update(target_policy, policy_params, hyper.tau_actor)
+        if config.algo == "td3":
+            # Delayed updates: the actor and both targets move every policy_delay-th step.
+            now = (state.grad_steps + 1) % config.policy_delay == 0
+            keep = lambda new, old: jax.tree_util.tree_map(
+                lambda n, o: jnp.where(now, n, o), new, old)
+            policy_params = keep(policy_params, state.policy_params)
+            policy_opt_state = keep(policy_opt_state, state.policy_opt_state)
+            target = keep(target, state.target_critic_params)
+            target_policy = keep(target_policy, state.target_policy_params)
         state = state.replace(policy_params=policy_params, policy_opt_state=policy_opt_state,
+                              target_policy_params=target_policy,
                               critic_params=critic_params, target_critic_params=target,
                               critic_opt_state=critic_opt_state, log_alpha=log_alpha,
                               alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
@@ -165,7 +200,11 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def train_step(state: TrainingState, _):
         key, k_act, k_sgd = jax.random.split(state.key, 3)
         obs = normalizer.apply(state.normalizer, state.env_state.core.obs, norm_on)
-        action, _ = networks.sample(state.policy_params, obs, k_act)
+        if config.deterministic:
+            action = exploration_action(networks.deterministic(state.policy_params, obs), k_act,
+                                        state.hyper.expl_noise)
+        else:
+            action, _ = networks.sample(state.policy_params, obs, k_act)
         state, finished = collect(state.replace(key=key), action)
         state, metrics = jax.lax.scan(sgd_step, state,
                                       jax.random.split(k_sgd, config.grad_updates_per_step))
@@ -193,15 +232,19 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         out["train_episodes"] = count
         out["train_return"] = jnp.where(count > 0, jnp.sum(finished[0]) / jnp.maximum(count, 1),
                                         jnp.nan)
-        key, k_eval, k_diag = jax.random.split(state.key, 3)
-        returns, lengths = evaluate(env, lambda o: policy_fn(state, o), k_eval,
-                                    config.num_eval_envs, episode_length)
+        key, k_diag = jax.random.split(state.key)
+        epochs = state.epochs + 1
+        returns, lengths = evaluate(env, lambda o: policy_fn(state, o),
+                                    eval_key(state.seed_key, epochs), config.num_eval_envs,
+                                    episode_length)
         out.update(eval_return=jnp.mean(returns), eval_return_std=jnp.std(returns),
                    eval_length=jnp.mean(lengths), alpha=alpha_of(state),
                    env_steps=state.env_steps, grad_steps=state.grad_steps)
         out.update(diagnostics(state, k_diag))
-        return state.replace(key=key), out
+        out["epoch"] = epochs
+        return state.replace(key=key, epochs=epochs), out
 
     return Trainer(config=config, schedule=sched, networks=networks, env=env, venv=venv,
                    episode_length=episode_length, obs_size=obs_size, init=init, prefill=prefill,
-                   epoch=epoch, policy_fn=policy_fn, trace_counts=trace_counts)
+                   epoch=epoch, policy_fn=policy_fn, sgd_step=sgd_step,
+                   trace_counts=trace_counts)

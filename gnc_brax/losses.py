@@ -4,6 +4,10 @@ One code path serves every algorithm of the SAC family: ``gnc`` uses both GNC te
 only the value penalty (eq. 12), ``gnc-pr`` only the policy regularization (eq. 14), ``sac``
 neither. With several critics, each critic's (penalized) value is formed first and the minimum
 taken after, in the target and in the actor objective alike.
+
+``td3`` and ``ddpg`` have deterministic actors (the policy network's tanh mean, Appendix E) and
+a target actor; TD3 adds target policy smoothing, its clipped double Q is the minimum over the
+critics, and its actor ascends the first critic.
 """
 import jax
 import jax.numpy as jnp
@@ -20,8 +24,17 @@ def make_losses(config: TrainConfig, networks: Networks):
     target_entropy = -float(networks.action_size)
 
     def critic_loss(critic_params, target_critic_params, policy_params, alpha, hyper, batch, key):
-        """Eq. (11) with the target of eq. (12) and SAC's entropy term; ``batch`` is normalized."""
-        next_action, next_log_prob = networks.sample(policy_params, batch.next_obs, key)
+        """Eq. (11) with the target of eq. (12) and SAC's entropy term; ``batch`` is normalized.
+        For td3/ddpg, ``policy_params`` are the target actor's."""
+        if config.deterministic:
+            next_action = networks.deterministic(policy_params, batch.next_obs)
+            if config.algo == "td3":
+                next_action = smoothed_target_action(next_action, key, hyper.target_noise,
+                                                     hyper.target_noise_clip)
+            next_log_prob = jnp.zeros(next_action.shape[:-1])
+            alpha = 0.0
+        else:
+            next_action, next_log_prob = networks.sample(policy_params, batch.next_obs, key)
         if use_vp:
             next_q, _ = jax.vmap(gnc.penalized_target, in_axes=(None, 0, None, None, None))(
                 q_fn, target_critic_params, batch.next_obs, next_action, hyper.beta)
@@ -37,6 +50,11 @@ def make_losses(config: TrainConfig, networks: Networks):
 
     def actor_loss(policy_params, critic_params, alpha, hyper, obs, key):
         """Minus eq. (14) with SAC's entropy term, ``a`` reparameterized. Aux: log pi [B]."""
+        if config.deterministic:
+            action = networks.deterministic(policy_params, obs)
+            first = jax.tree_util.tree_map(lambda x: x[0], critic_params)
+            q = networks.critic_apply_one(first, obs, action)
+            return -jnp.mean(q), jnp.zeros(q.shape)
         action, log_prob = networks.sample(policy_params, obs, key)
         if use_pr:
             value, _ = jax.vmap(gnc.regularized_value, in_axes=(None, 0, None, None, None, None))(
@@ -50,3 +68,14 @@ def make_losses(config: TrainConfig, networks: Networks):
         return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-log_prob - target_entropy))
 
     return critic_loss, actor_loss, alpha_loss
+
+
+def smoothed_target_action(action, key, noise_std, noise_clip):
+    """TD3's target policy smoothing: clipped Gaussian noise on the target action."""
+    noise = jnp.clip(noise_std * jax.random.normal(key, action.shape), -noise_clip, noise_clip)
+    return jnp.clip(action + noise, -1.0, 1.0)
+
+
+def exploration_action(action, key, noise_std):
+    """A deterministic actor's behaviour action: Gaussian noise, clipped to the bounds."""
+    return jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)

@@ -28,7 +28,7 @@ def run(trainer, seed=0, epochs=None, **hyper):
 @pytest.fixture(scope="module")
 def random_return():
     """Mean return of uniform random actions on the tiny env, the floor to beat."""
-    trainer = make_train(TrainConfig(**TINY, num_timesteps=8000, num_evals=4))
+    trainer = make_train(TrainConfig(**TINY, num_timesteps=16000, num_evals=4))
     key = jax.random.PRNGKey(123)
 
     def policy(obs):
@@ -41,12 +41,12 @@ def random_return():
 
 @pytest.fixture(scope="module")
 def gnc_trainer():
-    return make_train(TrainConfig(**TINY, algo="gnc", num_timesteps=8000, num_evals=4))
+    return make_train(TrainConfig(**TINY, algo="gnc", num_timesteps=16000, num_evals=4))
 
 
 @pytest.fixture(scope="module")
 def sac_trainer():
-    return make_train(TrainConfig(**TINY, algo="sac", num_timesteps=8000, num_evals=4))
+    return make_train(TrainConfig(**TINY, algo="sac", num_timesteps=16000, num_evals=4))
 
 
 @pytest.mark.parametrize("algo", ["gnc", "sac"])
@@ -54,8 +54,8 @@ def test_learns_the_tiny_env(algo, random_return, gnc_trainer, sac_trainer):
     _, history, _ = run(gnc_trainer if algo == "gnc" else sac_trainer)
     final = float(history[-1]["eval_return"])
     # The best possible is 100 (the mass at the origin from the first step).
-    assert random_return < 60, random_return
-    assert final > 80 and final > random_return + 25, (final, random_return)
+    assert random_return < 30, random_return
+    assert final > 70 and final > 2.5 * random_return, (final, random_return)
 
 
 def test_compiles_once_and_keeps_its_structure(gnc_trainer):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gnc_brax import runlog
-from gnc_brax.config import ConfigError, TrainConfig, make_hyper
+from gnc_brax.config import HYPER_DEFAULTS, ConfigError, TrainConfig, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.sweep import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
 
@@ -18,9 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,
             normalize_obs=False, num_timesteps=400 + 2 * 3 * 16, num_evals=2)
-BASE = {k: float(v) for k, v in dict(beta=0.05, alpha=0.1, lr_actor=3e-4, lr_critic=3e-4,
-                                     lr_alpha=3e-4, tau=0.005, gamma=0.99,
-                                     reward_scale=1.0).items()}
+BASE = {k: float(v) for k, v in HYPER_DEFAULTS.items()}
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,7 @@ def test_critic_target_on_hand_made_transitions(algo):
 
 
 def test_vec_env_keeps_the_true_final_observation():
-    env = PointMass(start_range=0.1)
+    env = PointMass(start_radius=(0.1, 0.2))
     venv = VecEnv(env, num_envs=2, episode_length=5)
     state = jax.jit(venv.reset)(jax.random.PRNGKey(0))
     first_obs = np.asarray(state.first.obs)
@@ -72,7 +72,7 @@ def test_vec_env_keeps_the_true_final_observation():
 
 
 def test_vec_env_flags_a_termination():
-    env = PointMass(bound=0.3, start_range=0.01)
+    env = PointMass(bound=0.3, start_radius=(0.01, 0.02))
     venv = VecEnv(env, num_envs=1, episode_length=1000)
     state = jax.jit(venv.reset)(jax.random.PRNGKey(0))
     step = jax.jit(venv.step)

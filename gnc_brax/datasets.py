@@ -1,0 +1,341 @@
+"""Offline datasets: D4RL's HDF5 layout on disk, Minari folders read too, and our own ones made.
+
+    python -m gnc_brax.datasets make --env hopper --kind medium --size 1e6 --out datasets
+    python -m gnc_brax.datasets info datasets/hopper-medium.hdf5
+
+A D4RL file holds flat arrays of N transitions: ``observations`` [N, S], ``actions`` [N, A],
+``rewards`` [N], ``next_observations`` [N, S], ``terminals`` [N] (true terminations: no
+bootstrap) and ``timeouts`` [N] (time limits: bootstrap from ``next_observations``). Ours add
+their metadata as HDF5 attributes of the root: the env and its version, the policy and its
+return, and the reference returns of a random and of an expert policy for normalized scores.
+
+A Minari dataset is a folder with ``data/main_data.hdf5`` holding one group ``episode_N`` per
+episode (``observations`` [T+1, S], ``actions`` [T, A], ``rewards``, ``terminations``,
+``truncations`` [T]) and ``data/metadata.json``; ``load`` flattens it to the same arrays.
+"""
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from gnc_brax.config import ConfigError
+
+FLOAT_FIELDS = ("observations", "actions", "rewards", "next_observations")
+FLAG_FIELDS = ("terminals", "timeouts")
+REQUIRED = ("observations", "actions", "rewards", "terminals")  # older D4RL files lack the rest
+KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
+
+
+class DatasetError(ConfigError):
+    """A dataset that can't be used: reported in one line, exit code 2."""
+
+
+@dataclasses.dataclass
+class Dataset:
+    observations: np.ndarray  # float32 [N, S]
+    actions: np.ndarray  # float32 [N, A]
+    rewards: np.ndarray  # float32 [N]
+    next_observations: np.ndarray  # float32 [N, S], the true next state, also at time limits
+    terminals: np.ndarray  # bool [N]: the episode ended in a terminal state
+    timeouts: np.ndarray  # bool [N]: a time limit (or the end of a stream) ended the episode
+    metadata: Dict[str, object] = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def obs_size(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def action_size(self) -> int:
+        return self.actions.shape[1]
+
+
+def normalized_score(ret, random_return: float, expert_return: float):
+    """D4RL's ``100 (R - R_random) / (R_expert - R_random)``; NaN without a usable reference."""
+    if random_return is None or expert_return is None or expert_return == random_return:
+        return float("nan")
+    return 100.0 * (np.asarray(ret, np.float64) - random_return) / (expert_return - random_return)
+
+
+def episode_returns(data: Dataset) -> np.ndarray:
+    """Undiscounted returns of the episodes that end inside the data (rows in order)."""
+    ends = np.flatnonzero(data.terminals | data.timeouts)
+    sums = np.cumsum(data.rewards, dtype=np.float64)
+    totals = sums[ends]
+    return np.diff(np.concatenate([[0.0], totals]))
+
+
+def concatenate(parts: List[Dataset], metadata: Dict[str, object]) -> Dataset:
+    fields = FLOAT_FIELDS + FLAG_FIELDS
+    return Dataset(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields},
+                   metadata=metadata)
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+def save(path, data: Dataset) -> Path:
+    """D4RL layout, gzip-compressed, metadata as root attributes; written to a temporary file
+    and renamed, so a reader never sees half a dataset."""
+    import h5py
+    validate(data, str(path))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with h5py.File(tmp, "w") as f:
+        for name in FLOAT_FIELDS + FLAG_FIELDS:
+            f.create_dataset(name, data=getattr(data, name), compression="gzip",
+                             compression_opts=4, chunks=True)
+        for key, value in data.metadata.items():
+            f.attrs[key] = "" if value is None else value
+    tmp.replace(path)
+    return path
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+def load(path, obs_size: Optional[int] = None, action_size: Optional[int] = None,
+         env: Optional[str] = None) -> Dataset:
+    """A D4RL-layout HDF5 file, or a Minari folder (or its ``main_data.hdf5``), validated.
+
+    With ``obs_size`` / ``action_size`` given, a dataset of another env is refused.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"dataset {path}: no such file or folder")
+    if path.is_dir():
+        main = path / "data" / "main_data.hdf5"
+        if not main.is_file():
+            raise DatasetError(f"dataset {path}: a folder, but not a Minari dataset (no "
+                               f"data/main_data.hdf5)")
+        data = _read_minari(main)
+    else:
+        data = _read_hdf5(path)
+    validate(data, str(path))
+    check_env(data, str(path), obs_size, action_size, env)
+    return data
+
+
+def _open(path: Path):
+    import h5py
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"dataset {path}: not a readable HDF5 file ({_first_line(e)})") from None
+
+
+def _first_line(e: Exception) -> str:
+    text = str(e).strip().splitlines()
+    return text[0] if text else type(e).__name__
+
+
+def _read_array(f, name: str, where: str) -> np.ndarray:
+    import h5py
+    item = f[name]
+    if not isinstance(item, h5py.Dataset):
+        raise DatasetError(f"{where}: '{name}' is a group, not an array (dict observation or "
+                           f"action spaces are not supported)")
+    return np.asarray(item[()])
+
+
+def _read_hdf5(path: Path) -> Dataset:
+    with _open(path) as f:
+        if any(k.startswith("episode_") for k in f.keys()) and "observations" not in f:
+            return _read_minari(path, f)
+        missing = [k for k in REQUIRED if k not in f]
+        if missing:
+            raise DatasetError(f"dataset {path}: missing key{'s' if len(missing) > 1 else ''} "
+                               f"{', '.join(missing)} (a D4RL file holds "
+                               f"{', '.join(FLOAT_FIELDS + FLAG_FIELDS)})")
+        arrays = {k: _read_array(f, k, f"dataset {path}") for k in FLOAT_FIELDS + FLAG_FIELDS
+                  if k in f}
+        metadata = {k: _plain(v) for k, v in f.attrs.items()}
+        if "metadata" in f and hasattr(f["metadata"], "visititems"):  # D4RL's metadata group
+            f["metadata"].visititems(lambda name, item: metadata.setdefault(
+                f"metadata/{name}", _plain(item[()])) if hasattr(item, "shape")
+                and item.shape == () else None)
+    n = len(arrays["rewards"])
+    if "timeouts" not in arrays:
+        arrays["timeouts"] = np.zeros(n, bool)
+    if "next_observations" not in arrays:
+        arrays = _next_from_successors(arrays, str(path))
+    return Dataset(**arrays, metadata=metadata)
+
+
+def _next_from_successors(arrays: dict, where: str) -> dict:
+    """Older D4RL files have no next_observations: take the next row's observation, and drop
+    the rows whose successor starts a new episode after a time limit, and the last row (as
+    d4rl.qlearning_dataset does). At a termination the next state is never bootstrapped."""
+    obs = arrays["observations"]
+    if obs.ndim != 2 or len(obs) < 2:
+        raise DatasetError(f"dataset {where}: observations must be [N, S] with N >= 2")
+    keep = np.ones(len(obs), bool)
+    keep[-1] = False
+    keep &= ~np.asarray(arrays["timeouts"], bool).reshape(-1)[:len(obs)]
+    nxt = np.concatenate([obs[1:], obs[-1:]])
+    out = {k: v[keep] if len(v) == len(obs) else v for k, v in arrays.items()}
+    out["next_observations"] = nxt[keep]
+    return out
+
+
+def _read_minari(main: Path, f=None) -> Dataset:
+    where = f"dataset {main}"
+    if f is None:
+        with _open(main) as f:
+            return _read_minari(main, f)
+    names = sorted((k for k in f.keys() if re.fullmatch(r"episode_\d+", k)),
+                   key=lambda k: int(k.split("_")[1]))
+    if not names:
+        raise DatasetError(f"{where}: no episode_N groups")
+    parts = {k: [] for k in FLOAT_FIELDS + FLAG_FIELDS}
+    for name in names:
+        ep = f[name]
+        missing = [k for k in ("observations", "actions", "rewards", "terminations",
+                               "truncations") if k not in ep]
+        if missing:
+            raise DatasetError(f"{where}: {name} is missing {', '.join(missing)}")
+        obs = _read_array(ep, "observations", f"{where}: {name}")
+        arrays = {k: _read_array(ep, k, f"{where}: {name}")
+                  for k in ("actions", "rewards", "terminations", "truncations")}
+        steps = len(arrays["rewards"])
+        if obs.ndim != 2 or len(obs) != steps + 1:
+            raise DatasetError(f"{where}: {name} has observations of shape {obs.shape}; it "
+                               f"needs [T+1, S] with T = {steps} steps")
+        for key in ("actions", "terminations", "truncations"):
+            if len(arrays[key]) != steps:
+                raise DatasetError(f"{where}: {name} has {len(arrays[key])} {key} for "
+                                   f"{steps} rewards")
+        parts["observations"].append(obs[:-1])
+        parts["next_observations"].append(obs[1:])
+        parts["actions"].append(arrays["actions"])
+        parts["rewards"].append(arrays["rewards"])
+        parts["terminals"].append(arrays["terminations"])
+        parts["timeouts"].append(arrays["truncations"])
+    metadata = {k: _plain(v) for k, v in f.attrs.items()}
+    meta_json = Path(main).parent / "metadata.json"
+    if meta_json.is_file():
+        try:
+            metadata.update(json.loads(meta_json.read_text()))
+        except ValueError as e:
+            raise DatasetError(f"dataset {meta_json}: not valid JSON ({e})") from None
+    # Minari's reference scores are D4RL's random and expert returns.
+    for ours, theirs in (("ref_random_return", "ref_min_score"),
+                         ("ref_expert_return", "ref_max_score")):
+        if metadata.get(theirs) is not None:
+            metadata.setdefault(ours, metadata[theirs])
+    metadata.setdefault("env", _minari_env_name(metadata))
+    try:
+        arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    except ValueError as e:
+        raise DatasetError(f"{where}: episodes disagree in shape ({_first_line(e)})") from None
+    return Dataset(**arrays, metadata=metadata)
+
+
+def _minari_env_name(metadata: dict) -> Optional[str]:
+    """'Hopper-v5' (from env_spec's id) -> 'hopper', for matching our registry's names."""
+    spec = metadata.get("env_spec")
+    try:
+        spec = json.loads(spec) if isinstance(spec, str) else spec
+        env_id = spec.get("id") if isinstance(spec, dict) else None
+    except ValueError:
+        env_id = None
+    return re.sub(r"-v\d+$", "", env_id.split("/")[-1]).lower() if env_id else None
+
+
+def _plain(value):
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+# --- checks ----------------------------------------------------------------------------------
+
+def validate(data: Dataset, where: str) -> None:
+    """Shapes, dtypes and finiteness, each failure one line; flags become bool in place."""
+    where = f"dataset {where}"
+    for name in FLOAT_FIELDS + FLAG_FIELDS:
+        value = getattr(data, name)
+        if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+            kind = getattr(getattr(value, "dtype", None), "name", type(value).__name__)
+            raise DatasetError(f"{where}: {name} must hold numbers, not {kind}")
+    n = len(data.rewards) if data.rewards.ndim else 0
+    if n == 0:
+        raise DatasetError(f"{where}: no transitions")
+    want = {"observations": 2, "actions": 2, "next_observations": 2, "rewards": 1,
+            "terminals": 1, "timeouts": 1}
+    for name, ndim in want.items():
+        shape = getattr(data, name).shape
+        if len(shape) != ndim or shape[0] != n:
+            need = f"[{n}, size]" if ndim == 2 else f"[{n}]"
+            raise DatasetError(f"{where}: {name} has shape {list(shape)}; expected {need} "
+                               f"({n} rewards)")
+    if data.next_observations.shape != data.observations.shape:
+        raise DatasetError(f"{where}: next_observations has shape "
+                           f"{list(data.next_observations.shape)} but observations "
+                           f"{list(data.observations.shape)}")
+    for name in FLOAT_FIELDS:
+        value = getattr(data, name)
+        bad = ~np.isfinite(value.reshape(n, -1)).all(axis=1)
+        if bad.any():
+            raise DatasetError(f"{where}: {name} holds NaN or inf ({int(bad.sum())} rows, the "
+                               f"first is row {int(np.argmax(bad))})")
+        setattr(data, name, value.astype(np.float32, copy=False))
+    for name in FLAG_FIELDS:
+        value = getattr(data, name)
+        if value.dtype != bool:
+            if not np.isin(value, (0, 1)).all():
+                raise DatasetError(f"{where}: {name} must be 0 or 1 (or bool)")
+            setattr(data, name, value.astype(bool))
+
+
+def check_env(data: Dataset, where: str, obs_size: Optional[int], action_size: Optional[int],
+              env: Optional[str] = None) -> None:
+    label = f"env {env}" if env else "the env"
+    for what, have, want in (("observation", data.obs_size, obs_size),
+                             ("action", data.action_size, action_size)):
+        if want is not None and have != want:
+            raise DatasetError(f"dataset {where}: {what} size {have} does not match {label}'s "
+                               f"{want}; pass --env with the dataset's env")
+
+
+def summary(data: Dataset) -> str:
+    returns = episode_returns(data)
+    lines = [f"{len(data)} transitions, obs {data.obs_size}, action {data.action_size}, "
+             f"{int(data.terminals.sum())} terminals, {int(data.timeouts.sum())} timeouts, "
+             f"{len(returns)} episodes"
+             + (f" (return {returns.mean():.2f} ± {returns.std():.2f})" if len(returns) else "")]
+    lines += [f"  {k}: {v}" for k, v in sorted(data.metadata.items())]
+    return "\n".join(lines)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = "python -m gnc_brax.datasets"
+    try:
+        if argv[:1] == ["make"]:
+            from gnc_brax.offline.collect import make_main
+            return make_main(argv[1:], prog=f"{prog} make")
+        if argv[:1] == ["info"] and len(argv) == 2:
+            print(summary(load(argv[1])))
+            return 0
+        if argv[:1] in (["-h"], ["--help"]):
+            print(f"usage: {prog} make --env ENV --kind KIND[,KIND...] [options]  (make --help)\n"
+                  f"       {prog} info DATASET")
+            return 0
+        raise ConfigError(f"usage: {prog} {{make ...|info DATASET}}; got {' '.join(argv)!r}")
+    except ConfigError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

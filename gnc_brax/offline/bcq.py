@@ -1,0 +1,116 @@
+"""BCQ (Fujimoto, Meger & Precup 2019): a conditional VAE models the dataset's actions; a
+perturbation network moves each decoded action by at most Φ; the critics' target takes, over n
+decoded-and-perturbed actions at s', the max of ``λ min_i Q'_i + (1 - λ) max_i Q'_i``; acting
+picks the best of n such candidates by Q_1. Sizes as the paper's code: critic and perturbation
+nets of two layers (hidden_size, 3/4 of it: 400-300), VAE 750-750 with a latent of 2|A|, the
+latent clipped to [-0.5, 0.5] when sampled, the encoder's log std to [-4, 15].
+"""
+import jax
+import jax.numpy as jnp
+
+from gnc_brax.networks import MLP
+from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, every, first_critic,
+                                     target_update)
+from gnc_brax.offline.config import OfflineConfig
+
+LATENT_CLIP = 0.5
+LOG_STD_RANGE = (-4.0, 15.0)
+NUM_CRITICS = 2
+
+
+def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
+    widths = (config.hidden_size, max(1, 3 * config.hidden_size // 4))
+    latent_size = 2 * action_size
+    n = config.num_samples
+    critic_net = MLP(widths, 1)
+    perturb_net = MLP(widths, action_size)
+    encoder = MLP((config.vae_hidden_size,) * 2, 2 * latent_size)
+    decoder = MLP((config.vae_hidden_size,) * 2, action_size)
+
+    def q_one(params, obs, action):
+        return critic_net.apply(params, jnp.concatenate([obs, action], -1))[..., 0]
+
+    def q_all(params, obs, action):  # [critics, B]
+        return jax.vmap(q_one, in_axes=(0, None, None))(params, obs, action)
+
+    def perturb(params, obs, action, phi):
+        shift = phi * jnp.tanh(perturb_net.apply(params, jnp.concatenate([obs, action], -1)))
+        return jnp.clip(action + shift, -1.0, 1.0)
+
+    def decode(vae, obs, key):
+        z = jnp.clip(jax.random.normal(key, (obs.shape[0], latent_size)), -LATENT_CLIP,
+                     LATENT_CLIP)
+        return jnp.tanh(decoder.apply(vae["decoder"], jnp.concatenate([obs, z], -1)))
+
+    def candidates(vae, actor, obs, key, phi):
+        """n perturbed VAE samples per state: (obs repeated [B·n, S], actions [B·n, A])."""
+        obs = jnp.repeat(obs, n, axis=0)
+        return obs, perturb(actor, obs, jax.lax.stop_gradient(decode(vae, obs, key)), phi)
+
+    def init(key, hyper):
+        k_critic, k_actor, k_enc, k_dec = jax.random.split(key, 4)
+        critic = jax.vmap(lambda k: critic_net.init(k, jnp.zeros((1, obs_size + action_size))))(
+            jax.random.split(k_critic, NUM_CRITICS))
+        actor = perturb_net.init(k_actor, jnp.zeros((1, obs_size + action_size)))
+        vae = dict(encoder=encoder.init(k_enc, jnp.zeros((1, obs_size + action_size))),
+                   decoder=decoder.init(k_dec, jnp.zeros((1, obs_size + latent_size))))
+        return dict(actor=actor, target_actor=actor, critic=critic, target_critic=critic, vae=vae,
+                    actor_opt=adam_init(actor, hyper.lr_actor),
+                    critic_opt=adam_init(critic, hyper.lr_critic),
+                    vae_opt=adam_init(vae, hyper.lr_vae))
+
+    def vae_loss(vae, batch, key):
+        out = encoder.apply(vae["encoder"], jnp.concatenate([batch.obs, batch.action], -1))
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        std = jnp.exp(jnp.clip(log_std, *LOG_STD_RANGE))
+        z = mean + std * jax.random.normal(key, mean.shape)
+        recon = jnp.tanh(decoder.apply(vae["decoder"], jnp.concatenate([batch.obs, z], -1)))
+        recon_loss = jnp.mean((recon - batch.action) ** 2)
+        kl = -0.5 * jnp.mean(1.0 + jnp.log(std ** 2) - mean ** 2 - std ** 2)
+        return recon_loss + 0.5 * kl
+
+    def critic_loss(critic, params, hyper, batch, key):
+        obs, action = candidates(params["vae"], params["target_actor"], batch.next_obs, key,
+                                 hyper.phi)
+        q = q_all(params["target_critic"], obs, action)
+        q = hyper.lmbda * jnp.min(q, 0) + (1.0 - hyper.lmbda) * jnp.max(q, 0)
+        next_value = jnp.max(q.reshape(-1, n), axis=1)
+        target = jax.lax.stop_gradient(hyper.reward_scale * batch.reward
+                                       + hyper.gamma * (1.0 - batch.terminated) * next_value)
+        current = q_all(critic, batch.obs, batch.action)
+        return jnp.mean(jnp.sum((current - target) ** 2, axis=0)), jnp.mean(current[0])
+
+    def actor_loss(actor, critic, vae, hyper, batch, key):
+        action = perturb(actor, batch.obs, jax.lax.stop_gradient(decode(vae, batch.obs, key)),
+                         hyper.phi)
+        return -jnp.mean(q_one(first_critic(critic), batch.obs, action))
+
+    def update(params, hyper, batch, key, step):
+        k_vae, k_critic, k_actor = jax.random.split(key, 3)
+        v_loss, v_grads = jax.value_and_grad(vae_loss)(params["vae"], batch, k_vae)
+        vae, vae_opt = adam_step(v_grads, params["vae_opt"], params["vae"])
+        params = dict(params, vae=vae, vae_opt=vae_opt)
+        (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            params["critic"], params, hyper, batch, k_critic)
+        critic, critic_opt = adam_step(c_grads, params["critic_opt"], params["critic"])
+        a_loss, a_grads = jax.value_and_grad(actor_loss)(params["actor"], critic, vae, hyper,
+                                                         batch, k_actor)
+        actor, actor_opt = adam_step(a_grads, params["actor_opt"], params["actor"])
+        sync = every(step, hyper.target_period)
+        params = dict(params, actor=actor, actor_opt=actor_opt, critic=critic,
+                      critic_opt=critic_opt,
+                      target_actor=target_update(params["target_actor"], actor, hyper.tau, sync),
+                      target_critic=target_update(params["target_critic"], critic, hyper.tau,
+                                                  sync))
+        return params, dict(critic_loss=c_loss, actor_loss=a_loss, vae_loss=v_loss,
+                            q_mean=q_mean)
+
+    def act(params, hyper, obs, key):
+        """The best of n candidates by Q_1."""
+        reps, action = candidates(params["vae"], params["actor"], obs, key, hyper.phi)
+        q = q_one(first_critic(params["critic"]), reps, action).reshape(-1, n)
+        best = jnp.argmax(q, axis=1)
+        return jnp.take_along_axis(action.reshape(-1, n, action_size), best[:, None, None],
+                                   axis=1)[:, 0]
+
+    return Algorithm(init=init, update=update, act=act)

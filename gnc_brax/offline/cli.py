@@ -1,0 +1,344 @@
+"""``python train.py --offline DATASET --algo gnc-bc [...]``: trains on a fixed dataset, evaluates in
+the vectorized MJX env every ``--eval_every`` updates, and writes the online runs' folder
+(config.json, metrics.jsonl with ``updates`` and ``normalized_score``, params.msgpack,
+status.json). Seeds and ``--sweep`` values are one vmapped program sharing the dataset; a sweep
+writes each run under ``runs/NAME`` and a summary beside them.
+
+Bad input (a missing or malformed file, a dataset of another env, an unknown algo or flag) is
+one line on stderr and exit code 2, before anything is compiled.
+"""
+import argparse
+import csv
+import dataclasses
+import os
+import sys
+import time
+import typing
+from datetime import datetime
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from envs import UnknownEnvError, get_spec, make as make_env
+from gnc_brax import datasets, runlog, stats
+from gnc_brax.cli import OneLineParser, parse_bool, parse_float, parse_int
+from gnc_brax.config import ConfigError
+from gnc_brax.offline.config import (AUTO, HYPER_DEFAULTS, HYPER_HELP, HYPER_NAMES,
+                                     STATIC_DEFAULTS, OfflineConfig, algo_flags, check_algo,
+                                     check_flags_used, make_hyper, validate_config,
+                                     validate_hyper)
+from gnc_brax.runner import device_description, prepare_run_dir, versions
+from gnc_brax.sweep import RunSpec, _run_sharding, expand
+
+PROG = "train.py"
+STATIC_FLAGS = [f for f in dataclasses.fields(OfflineConfig) if f.name not in ("algo", "env")]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(prog=f"{PROG} --offline", allow_abbrev=False,
+                      description="Offline RL on a D4RL-layout HDF5 file or a Minari folder.")
+    p.add_argument("--offline", required=True, metavar="DATASET",
+                   help="D4RL-layout .hdf5 file, or a Minari dataset folder")
+    p.add_argument("--algo", default="gnc-bc", help="gnc-bc, td3-bc, iql or bcq")
+    p.add_argument("--env", default=None, help="env name [default: the dataset's]")
+    for f in STATIC_FLAGS:
+        p.add_argument(f"--{f.name}", type=_flag_type(f.type), default=None,
+                       metavar=f.name.split("_")[-1].upper(),
+                       help=f"{STATIC_HELP[f.name]} [default: per algo, else {f.default}]")
+    for name in HYPER_NAMES:
+        p.add_argument(f"--{name}", type=_hyper_value, default=None, metavar="X",
+                       help=f"{HYPER_HELP[name]} [default: per algo]")
+    p.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                   help="sweep a traced hyperparameter in one vmapped program; repeat for a grid")
+    p.add_argument("--seeds", type=parse_int, default=1, help="seeds per setting, vmapped")
+    p.add_argument("--random_return", type=parse_float, default=None,
+                   help="reference return of a random policy [default: the dataset's]")
+    p.add_argument("--expert_return", type=parse_float, default=None,
+                   help="reference return of an expert policy [default: the dataset's]")
+    p.add_argument("--out", default=None, help="run folder [default: runs/offline-ENV-ALGO-TIME]")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
+                   help="persistent XLA compilation cache folder; '' turns it off")
+    return p
+
+
+STATIC_HELP = dict(
+    num_updates="gradient updates in all (App. G: 1e6)",
+    eval_every="updates between evaluations (App. G: 5000)",
+    batch_size="transitions per update",
+    num_eval_envs="parallel deterministic evaluation episodes (App. G: 10)",
+    episode_length="time limit of evaluation episodes [None: the env's]",
+    hidden_size="units per hidden layer",
+    critic_layers="hidden layers of each critic (and of IQL's value net)",
+    policy_layers="hidden layers of the policy",
+    num_critics="critics; targets take their minimum",
+    action_cube="critic input [s, a, a^3] [gnc-bc: the env's]",
+    normalize_obs="normalize states by the dataset's mean and std",
+    policy_freq="critic updates per actor update (TD3's delay)",
+    pr_gradient="gradient of eq. (16)'s GNC term: exact or diag (eq. 15)",
+    vae_hidden_size="units of BCQ's VAE layers",
+    num_samples="BCQ's sampled actions n",
+    seed="first random seed",
+)
+
+
+def _flag_type(annotation):
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    return {bool: parse_bool, int: parse_int}.get(args[0] if args else annotation, str)
+
+
+def _hyper_value(text: str):
+    return AUTO if text == AUTO else parse_float(text)
+
+
+def parse_axes(items: List[str], algo: str):
+    axes = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        name = name.strip().lstrip("-")
+        if not sep or not values.strip():
+            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
+        if name not in HYPER_NAMES:
+            raise ConfigError(f"--sweep {name}: not a traced hyperparameter; sweepable: "
+                              f"{', '.join(n for n in HYPER_NAMES if n in HYPER_DEFAULTS[algo])}")
+        check_flags_used(algo, [name])
+        if name in [n for n, _ in axes]:
+            raise ConfigError(f"--sweep {name} given twice")
+        try:
+            parsed = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise ConfigError(f"--sweep {name}: not a number in {values!r}") from None
+        for v in parsed:
+            validate_hyper({name: v})
+        axes.append((name, parsed))
+    return axes
+
+
+def resolve(args, data: datasets.Dataset):
+    """-> (OfflineConfig, traced hyperparameter values, sweep axes); everything checked."""
+    given = {f.name: getattr(args, f.name) for f in STATIC_FLAGS
+             if getattr(args, f.name) is not None}
+    given_hyper = {n: getattr(args, n) for n in HYPER_NAMES if getattr(args, n) is not None}
+    check_flags_used(args.algo, list(given) + list(given_hyper))
+    config = OfflineConfig(algo=args.algo, env=args.env,
+                           **{**STATIC_DEFAULTS[args.algo], **given})
+    validate_config(config)
+    hyper = {**HYPER_DEFAULTS[args.algo], **given_hyper}
+    if hyper.get("reward_scale") == AUTO:
+        hyper["reward_scale"] = iql_reward_scale(data)
+    validate_hyper(hyper)
+    if args.seeds <= 0:
+        raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
+    return config, hyper, parse_axes(args.sweep, args.algo)
+
+
+def iql_reward_scale(data: datasets.Dataset) -> float:
+    """IQL's MuJoCo rewards: scaled so that the dataset's episode returns span 1000."""
+    returns = datasets.episode_returns(data)
+    spread = float(returns.max() - returns.min()) if len(returns) > 1 else 0.0
+    return 1000.0 / spread if spread > 0 else 1.0
+
+
+def load_for_env(path: str, env_name: Optional[str]):
+    data = datasets.load(path)
+    name = env_name or data.metadata.get("env")
+    if not name:
+        raise ConfigError(f"dataset {path} does not name its env; pass --env")
+    try:
+        spec = get_spec(name)
+    except UnknownEnvError as e:
+        raise ConfigError(f"{e}{'' if env_name else f' (named by dataset {path}; pass --env)'}"
+                          ) from None
+    datasets.check_env(data, path, spec.obs_size, spec.action_size, name)
+    return data, name
+
+
+def references(args, data: datasets.Dataset):
+    meta = data.metadata
+
+    def pick(flag, key):
+        value = flag if flag is not None else meta.get(key)
+        return float(value) if value is not None and np.isfinite(float(value)) else None
+
+    return (pick(args.random_return, "ref_random_return"),
+            pick(args.expert_return, "ref_expert_return"))
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser().parse_args(argv)
+        check_algo(args.algo)
+        data, env_name = load_for_env(args.offline, args.env)
+        args.env = env_name
+        config, hyper, axes = resolve(args, data)
+        if args.compile_cache:
+            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = args.out or f"runs/offline-{config.env}-{config.algo}-{stamp}"
+        random_ref, expert_ref = references(args, data)
+        train_offline(config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,
+                      random_return=random_ref, expert_return=expert_ref,
+                      overwrite=args.overwrite, print_fn=lambda line: print(line, flush=True))
+        return 0
+    except ConfigError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run_params(state, data, j: int) -> bytes:
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x[j]), tree)
+    return serialization.msgpack_serialize(serialization.to_state_dict({
+        "params": pick(state.params), "obs_mean": np.asarray(data.obs_mean),
+        "obs_std": np.asarray(data.obs_std)}))
+
+
+def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seeds: int,
+                  data: datasets.Dataset, out: Path, *, dataset_path: str = "",
+                  random_return: Optional[float] = None, expert_return: Optional[float] = None,
+                  overwrite: bool = False, print_fn: Callable[[str], None] = print,
+                  trainer=None) -> dict:
+    """All runs of (axes × seeds) as one vmapped program; returns the run folders, the final
+    state and each run's last metrics."""
+    from gnc_brax.offline.trainer import make_offline_train, to_device
+
+    start = time.perf_counter()
+    runs = expand(axes, num_seeds, config.seed, hyper)
+    single = len(runs) == 1 and not axes
+    root = prepare_run_dir(out, overwrite)
+    run_dirs = [root] if single else [prepare_run_dir(root / "runs" / r.name, True) for r in runs]
+    trainer = trainer or make_offline_train(config, make_env(config.env), data.obs_size,
+                                            data.action_size)
+    config = trainer.config  # resolved: episode length, critic input
+    device_data = to_device(data, config.normalize_obs)
+
+    used = sorted(algo_flags(config.algo) & set(HYPER_NAMES))
+    info = {"config": dataclasses.asdict(config), "offline": True,
+            "dataset": {"path": str(dataset_path), "transitions": len(data),
+                        "obs_size": data.obs_size, "action_size": data.action_size,
+                        "metadata": data.metadata, "ref_random_return": random_return,
+                        "ref_expert_return": expert_return},
+            "versions": versions(), "device": device_description(), "command": " ".join(sys.argv)}
+    runlog.write_json(root / runlog.CONFIG, {**info, "hyper": {k: hyper[k] for k in used},
+                                             **({} if single else {"sweep": {
+                                                 "axes": [{"name": n, "values": v}
+                                                          for n, v in axes],
+                                                 "seeds": num_seeds,
+                                                 "runs": [r.name for r in runs]}})})
+    runlog.write_json(root / runlog.STATUS, {"finished": False})
+    if not single:
+        for r, d in zip(runs, run_dirs):
+            run_info = {**info, "hyper": {k: r.hyper[k] for k in used},
+                        "sweep_run": {"swept": r.swept, "seed": r.seed}}
+            run_info["config"] = {**info["config"], "seed": r.seed}
+            runlog.write_json(d / runlog.CONFIG, run_info)
+    print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
+             f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
+             f"{config.batch_size}, evaluation every {config.eval_every}; folder {root}")
+
+    num_devices = jax.local_device_count()
+    padded = list(runs) + [runs[-1]] * (-len(runs) % num_devices)  # equal shards
+    keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
+    hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                    *[make_hyper(r.hyper) for r in padded])
+    sharding = _run_sharding(num_devices)
+    if sharding is not None:
+        keys, hypers = jax.device_put((keys, hypers), sharding)
+    t0 = time.perf_counter()
+    state = jax.jit(jax.vmap(trainer.init))(keys, hypers)
+    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
+    epoch = epoch.lower(state, device_data).compile()
+    compile_s = time.perf_counter() - t0
+    print_fn(f"compiled in {compile_s:.1f}s")
+
+    last = [{} for _ in runs]
+    for e in range(1, config.num_epochs + 1):
+        t = time.perf_counter()
+        state, metrics = epoch(state, device_data)
+        metrics = jax.device_get(metrics)
+        dt = time.perf_counter() - t
+        for j, (r, d) in enumerate(zip(runs, run_dirs)):
+            record = {k: float(v[j]) for k, v in metrics.items()}
+            record.update(epoch=e, updates=int(metrics["updates"][j]),
+                          normalized_score=float(datasets.normalized_score(
+                              record["eval_return"], random_return, expert_return)),
+                          wall_s=time.perf_counter() - start, epoch_s=dt,
+                          updates_per_s=config.eval_every * len(padded) / dt,
+                          compile_s=compile_s)
+            runlog.append_metrics(d, record)
+            last[j] = record
+        scores = np.array([m["normalized_score"] for m in last])
+        returns = np.array([m["eval_return"] for m in last])
+        print_fn(f"[{e}/{config.num_epochs}] updates {last[0]['updates']}, eval return "
+                 f"{returns.mean():.2f} (best {returns.max():.2f})"
+                 + (f", normalized score {scores.mean():.1f}" if np.isfinite(scores).all()
+                    else "")
+                 + f", {runlog.format_count(config.eval_every * len(padded) / dt)} updates/s")
+
+    for j, (r, d) in enumerate(zip(runs, run_dirs)):
+        runlog.atomic_write(d / runlog.PARAMS, _run_params(state, device_data, j))
+        runlog.write_json(d / runlog.STATUS, {
+            "finished": True, "final_eval_return": last[j].get("eval_return"),
+            "final_normalized_score": last[j].get("normalized_score"),
+            "updates": last[j].get("updates"), "wall_s": time.perf_counter() - start,
+            "compile_s": compile_s})
+    table = None if single else summarize(root, runs, axes, config, print_fn)
+    if not single:
+        runlog.write_json(root / runlog.STATUS, {"finished": True, "runs": len(runs),
+                                                 "wall_s": time.perf_counter() - start})
+    print_fn(f"done in {runlog.format_duration(time.perf_counter() - start)}; results in {root}")
+    return {"run_dirs": [str(d) for d in run_dirs], "state": state, "last": last,
+            "table": table, "trainer": trainer}
+
+
+def summarize(root: Path, runs: List[RunSpec], axes, config: OfflineConfig, print_fn=print):
+    """summary.csv and a printed table of the final return and normalized score over seeds;
+    learning curves, and final score against the first swept value."""
+    names = [n for n, _ in axes]
+    groups: Dict[tuple, List[RunSpec]] = {}
+    for r in runs:
+        groups.setdefault(tuple(r.swept[n] for n in names), []).append(r)
+    rows, curves = [], {}
+    for values, members in groups.items():
+        metrics = [runlog.read_metrics(root / "runs" / r.name) for r in members]
+        ret = stats.mean_ci([m[-1]["eval_return"] for m in metrics])
+        score = stats.mean_ci([m[-1]["normalized_score"] for m in metrics])
+        row = dict(zip(names, values), seeds=ret["n"], return_mean=ret["mean"],
+                   return_ci95=ret["ci95"], score_mean=score["mean"], score_ci95=score["ci95"])
+        rows.append(row)
+        y = "normalized_score" if np.isfinite(score["mean"]) else "eval_return"
+        label = ", ".join(f"{n}={v:g}" for n, v in zip(names, values)) or config.algo
+        curves[label] = {"x": [line["updates"] for line in metrics[0]],
+                         "runs": [[line[y] for line in m] for m in metrics], "y": y}
+    with open(root / "summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print_fn(f"final evaluation, {config.algo} on {config.env} (mean ± 95% CI over seeds):")
+    for row in rows:
+        setting = ", ".join(f"{n}={row[n]:g}" for n in names) or config.algo
+        print_fn(f"  {setting}: return {row['return_mean']:.2f} ± {row['return_ci95']:.2f}, "
+                 f"normalized score {row['score_mean']:.1f} ± {row['score_ci95']:.1f} "
+                 f"({row['seeds']} seeds)")
+    title = f"{config.algo} on {config.env} (offline)"
+    y = next(iter(curves.values()))["y"]
+    stats.plot_curves(root / "curves.png", {k: {"x": v["x"], "runs": v["runs"]}
+                                            for k, v in curves.items()}, title,
+                      xlabel="updates", ylabel=y.replace("_", " "))
+    if names:
+        key = "score_mean" if y == "normalized_score" else "return_mean"
+        ci = "score_ci95" if y == "normalized_score" else "return_ci95"
+        by_rest: Dict[str, Dict[float, dict]] = {}
+        for row in rows:
+            label = ", ".join(f"{n}={row[n]:g}" for n in names[1:])
+            by_rest.setdefault(label, {})[row[names[0]]] = {"mean": row[key], "ci95": row[ci]}
+        stats.plot_final_vs_param(root / f"{y}_vs_{names[0]}.png", names[0], by_rest, title)
+    return rows

@@ -1,0 +1,260 @@
+"""Datasets from our own policies, collected by the vectorized MJX envs:
+
+    python -m gnc_brax.datasets make --env hopper --kind all --size 1e6 --out datasets
+
+One online run (SAC unless ``--algo`` says otherwise; every ``train.py`` flag is accepted)
+trains the policies: ``expert`` is its final policy, ``medium`` the policy of the epoch whose
+evaluation is closest to a third of the way from the random to the expert return (up to the first
+epoch that crosses it), ``medium-replay`` the replay buffer's contents at that epoch,
+``medium-expert`` the medium and expert datasets together; ``random`` takes uniform actions.
+Medium and expert act stochastically, as D4RL's do. Streams are stored env by env, so every
+episode is contiguous; a stream cut by the collection ends in a timeout (its next_observation is
+the true one, so bootstrapping from it is right).
+"""
+import argparse
+import time
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import make as make_env
+from envs.wrappers import Transition, VecEnv
+from gnc_brax import datasets, normalizer
+from gnc_brax.cli import OneLineParser, parse_int, parse_float
+from gnc_brax.config import ConfigError
+from gnc_brax.datasets import KINDS, Dataset
+
+TRAINED_KINDS = ("medium", "medium-replay", "expert", "medium-expert")
+
+
+def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):
+    """``num_steps`` vectorized steps of ``act(params, obs, key)``: the transitions [T, n] and
+    each env's first-episode return [n] (NaN where it did not end), an unbiased estimate of the
+    policy's return (later episodes of short-lived policies are over-represented)."""
+    def step(carry, k):
+        env_state, first_return, first_open = carry
+        env_state, tr, done, ep_return = venv.step(env_state,
+                                                   act(params, env_state.core.obs, k))
+        first_return = jnp.where(first_open & done, ep_return, first_return)
+        return (env_state, first_return, first_open & ~done), tr
+
+    k_reset, k_steps = jax.random.split(key)
+    n = venv.num_envs
+    carry = (venv.reset(k_reset), jnp.zeros(n), jnp.ones(n, bool))
+    (_, first_return, first_open), rows = jax.lax.scan(step, carry,
+                                                       jax.random.split(k_steps, num_steps))
+    return rows, jnp.where(first_open, jnp.nan, first_return)
+
+
+def uniform_actions(action_size: int):
+    return lambda params, obs, key: jax.random.uniform(key, (obs.shape[0], action_size),
+                                                       minval=-1.0, maxval=1.0)
+
+
+def as_dataset(rows: Transition, size: Optional[int], metadata: Dict[str, object]) -> Dataset:
+    """Time-major rows [T, n, ...] to env-major transitions, cut to ``size``; every stream ends
+    in a terminal or a timeout."""
+    rows = jax.device_get(rows)
+    steps, n = rows.reward.shape[:2]
+    flat = jax.tree_util.tree_map(
+        lambda x: np.asarray(x).swapaxes(0, 1).reshape((steps * n,) + x.shape[2:]), rows)
+    size = steps * n if size is None else min(size, steps * n)
+    flat = jax.tree_util.tree_map(lambda x: x[:size], flat)
+    terminals = flat.terminated > 0
+    timeouts = flat.truncated > 0
+    ends = np.unique(np.minimum(np.arange(1, n + 1) * steps, size) - 1)
+    timeouts[ends] |= ~terminals[ends]
+    return Dataset(observations=flat.obs, actions=flat.action, rewards=flat.reward,
+                   next_observations=flat.next_obs, terminals=terminals, timeouts=timeouts,
+                   metadata=metadata)
+
+
+def choose_medium(returns, random_return: float, expert_return: float, fraction: float) -> int:
+    """The epoch closest to ``random + fraction (expert - random)``, among those up to the first
+    that reaches it."""
+    target = random_return + fraction * (expert_return - random_return)
+    returns = np.asarray(returns, np.float64)
+    reached = np.flatnonzero(returns >= target)
+    last = reached[0] if len(reached) else len(returns) - 1
+    return int(np.argmin(np.abs(returns[:last + 1] - target)))
+
+
+class ReplayHistory:
+    """Every row the online run writes to its replay ring, copied to the host epoch by epoch, so
+    the ring's contents at any past epoch can be rebuilt after the run."""
+
+    def __init__(self, capacity: int, num_envs: int):
+        self.capacity, self.num_envs = capacity, num_envs
+        self.chunks: List[Transition] = []
+        self.rows = 0
+        self._take = jax.jit(lambda data, idx: jax.tree_util.tree_map(lambda x: x[idx], data))
+
+    def add(self, replay, env_steps: int) -> None:
+        new = env_steps - self.rows
+        if new > self.capacity:
+            raise ConfigError(f"an epoch writes {new} rows to a replay ring of {self.capacity}; "
+                              f"raise --buffer_size or --num_evals for medium-replay")
+        idx = np.arange(self.rows, env_steps) % self.capacity
+        self.chunks.append(jax.device_get(self._take(replay.data, idx)))
+        self.rows = env_steps
+
+    def at(self, env_steps: int) -> Transition:
+        """The ring's rows after ``env_steps`` env steps, time-major [T, num_envs, ...]."""
+        rows = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *self.chunks)
+        start = max(0, env_steps - self.capacity)
+        return jax.tree_util.tree_map(
+            lambda x: x[start:env_steps].reshape((-1, self.num_envs) + x.shape[1:]), rows)
+
+
+def env_version(env_name: str, episode_length: int) -> str:
+    import importlib.metadata as md
+    return (f"{env_name} (brax {md.version('brax')}, mujoco-mjx {md.version('mujoco-mjx')}, "
+            f"episode {episode_length})")
+
+
+def parse_kinds(text: str) -> List[str]:
+    kinds = list(KINDS) if text == "all" else [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in KINDS]
+    if unknown or not kinds:
+        raise ConfigError(f"--kind {text!r}: choose from {', '.join(KINDS)} (comma-separated) "
+                          f"or all")
+    return kinds
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = OneLineParser(prog=prog, allow_abbrev=False,
+                      description="Make D4RL-layout datasets from our own policies. Every flag "
+                                  "of train.py also sets the online run that trains them.")
+    p.add_argument("--env", required=True)
+    p.add_argument("--kind", required=True, help=f"{', '.join(KINDS)}, comma-separated, or all")
+    p.add_argument("--size", type=parse_int, default=1_000_000,
+                   help="transitions of each collected dataset (medium-expert: of each half; "
+                        "medium-replay: the replay buffer's)")
+    p.add_argument("--out", default="datasets", help="folder for ENV-KIND.hdf5")
+    p.add_argument("--collect_envs", type=parse_int, default=256,
+                   help="parallel envs that collect")
+    p.add_argument("--medium_fraction", type=parse_float, default=1 / 3,
+                   help="medium: this far from the random to the expert return")
+    p.add_argument("--overwrite", action="store_true")
+    return p
+
+
+def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
+    from gnc_brax import cli as online_cli
+    args, rest = build_parser(prog).parse_known_args(argv)
+    kinds = parse_kinds(args.kind)
+    if args.size <= 0 or args.collect_envs <= 0:
+        raise ConfigError("--size and --collect_envs must be positive integers")
+    if not 0 < args.medium_fraction < 1:
+        raise ConfigError(f"--medium_fraction must be in (0, 1), got {args.medium_fraction}")
+    if any(flag.split("=")[0] in ("--sweep", "--seeds") for flag in rest):
+        raise ConfigError("make trains one policy: --sweep and --seeds don't apply")
+    out = Path(args.out)
+    paths = {k: out / f"{args.env}-{k}.hdf5" for k in kinds}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing and not args.overwrite:
+        raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
+    train_argv = rest + ["--env", args.env] + ([] if "--algo" in rest else ["--algo", "sac"])
+    _, config, hyper, _ = online_cli.parse(train_argv)
+    if getattr(config, "deterministic", False):
+        raise ConfigError(f"make collects with a stochastic policy, as D4RL; --algo "
+                          f"{config.algo} has a deterministic one (use sac or a gnc variant)")
+    made = make_datasets(config, hyper, kinds, args.size, args.collect_envs,
+                         args.medium_fraction, print_fn)
+    for kind, data in made.items():
+        datasets.save(paths[kind], data)
+        print_fn(f"wrote {paths[kind]}: {len(data)} transitions, policy return "
+                 f"{data.metadata['policy_return']:.2f}")
+    return 0
+
+
+def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs: int,
+                  medium_fraction: float, print_fn=print) -> Dict[str, Dataset]:
+    """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one."""
+    from gnc_brax.config import make_hyper, resolve_episode_length
+    from gnc_brax.loop import make_train
+
+    env = make_env(config.env)
+    episode_length = resolve_episode_length(config)
+    venv = VecEnv(env, collect_envs, episode_length)
+    key = jax.random.PRNGKey(config.seed)
+    k_random, k_train, k_medium, k_expert = jax.random.split(key, 4)
+    steps = -(-size // collect_envs)
+    collect_fn = jax.jit(lambda act, params, key, n: collect(venv, act, params, key, n),
+                         static_argnums=(0, 3))
+    base = dict(env=config.env, env_version=env_version(config.env, episode_length),
+                episode_length=episode_length, seed=config.seed,
+                created_by="python -m gnc_brax.datasets make")
+
+    # The random reference: first episodes of uniform actions (all of them end in time).
+    random_rows, random_returns = collect_fn(uniform_actions(env.action_size), None, k_random,
+                                             max(steps, episode_length))
+    random_return = float(np.nanmean(random_returns))
+    made = {}
+    if "random" in kinds:
+        made["random"] = as_dataset(random_rows, size, dict(
+            base, kind="random", policy="uniform random actions", policy_return=random_return))
+    if not set(kinds) & set(TRAINED_KINDS):
+        for data in made.values():
+            data.metadata.update(ref_random_return=random_return,
+                                 ref_expert_return=float("nan"))
+        return made
+
+    trainer = make_train(config, env)
+    history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
+               if "medium-replay" in kinds else None)
+    t0 = time.perf_counter()
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(k_train, make_hyper(**hyper)))
+    epoch = jax.jit(trainer.epoch)
+    if history:
+        history.add(state.replay, int(state.env_steps))
+    snapshots, returns, env_steps = [], [], []
+    for e in range(1, config.num_evals + 1):
+        state, metrics = epoch(state)
+        returns.append(float(metrics["eval_return"]))
+        env_steps.append(int(metrics["env_steps"]))
+        snapshots.append(jax.device_get((state.policy_params, state.normalizer)))
+        if history:
+            history.add(state.replay, env_steps[-1])
+        print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
+                 f"{env_steps[-1]} env steps, eval return {returns[-1]:.2f} "
+                 f"({time.perf_counter() - t0:.0f}s)")
+    expert_return = returns[-1]
+    medium = choose_medium(returns, random_return, expert_return, medium_fraction)
+    print_fn(f"random {random_return:.2f}, expert {expert_return:.2f} (epoch "
+             f"{config.num_evals}), medium {returns[medium]:.2f} (epoch {medium + 1})")
+
+    networks, norm_on = trainer.networks, config.normalize_obs
+
+    def act(params, obs, key):
+        policy_params, norm = params
+        return networks.sample(policy_params, normalizer.apply(norm, obs, norm_on), key)[0]
+
+    def policy_dataset(kind, index, key):
+        rows, first = collect_fn(act, snapshots[index], key, steps)
+        return as_dataset(rows, size, dict(
+            base, kind=kind, policy=f"{config.algo} after {env_steps[index]} env steps "
+                                    f"(epoch {index + 1} of {config.num_evals}), stochastic",
+            policy_return=float(np.nanmean(first)), policy_eval_return=returns[index]))
+
+    if {"medium", "medium-expert"} & set(kinds):
+        made["medium"] = policy_dataset("medium", medium, k_medium)
+    if {"expert", "medium-expert"} & set(kinds):
+        made["expert"] = policy_dataset("expert", config.num_evals - 1, k_expert)
+    if "medium-expert" in kinds:
+        parts = [made["medium"], made["expert"]]
+        made["medium-expert"] = datasets.concatenate(parts, dict(
+            base, kind="medium-expert", policy="medium + expert datasets",
+            policy_return=float(np.mean([p.metadata["policy_return"] for p in parts]))))
+    if "medium-replay" in kinds:
+        made["medium-replay"] = as_dataset(history.at(env_steps[medium]), None, dict(
+            base, kind="medium-replay",
+            policy=f"replay buffer of {config.algo} up to {env_steps[medium]} env steps",
+            policy_return=returns[medium]))
+    for data in made.values():
+        data.metadata.update(ref_random_return=random_return, ref_expert_return=expert_return,
+                             train_algo=config.algo)
+    return {k: made[k] for k in kinds}

@@ -1,0 +1,261 @@
+"""Offline datasets: the D4RL layout round-trips, Minari folders load, bad files are one line and
+exit code 2, and the pieces of ``make`` (collection order, medium choice, replay history)."""
+import json
+import os
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import make as make_env
+from envs.wrappers import Transition, VecEnv
+from gnc_brax import datasets
+from gnc_brax.config import ConfigError
+from gnc_brax.datasets import Dataset, DatasetError
+from gnc_brax.offline import cli
+from gnc_brax.offline.collect import ReplayHistory, as_dataset, choose_medium, collect
+
+
+def toy(n=12, obs=4, act=2, seed=0) -> Dataset:
+    """Two episodes: one ends in a termination at row 4, one in a time limit at row 9; rows
+    10-11 are an episode still running."""
+    rng = np.random.default_rng(seed)
+    terminals = np.zeros(n, bool)
+    timeouts = np.zeros(n, bool)
+    terminals[4], timeouts[9] = True, True
+    return Dataset(observations=rng.normal(size=(n, obs)).astype(np.float32),
+                   actions=rng.uniform(-1, 1, (n, act)).astype(np.float32),
+                   rewards=np.arange(n, dtype=np.float32),
+                   next_observations=rng.normal(size=(n, obs)).astype(np.float32),
+                   terminals=terminals, timeouts=timeouts,
+                   metadata=dict(env="point_mass", env_version="point_mass (test)",
+                                 policy="toy", policy_return=12.5, ref_random_return=40.0,
+                                 ref_expert_return=95.0))
+
+
+def write_raw(path, **arrays):
+    with h5py.File(path, "w") as f:
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v)
+        f.attrs["env"] = "point_mass"
+    return str(path)
+
+
+def raw_fields(data: Dataset) -> dict:
+    return {k: getattr(data, k) for k in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS}
+
+
+def test_hdf5_round_trip_keeps_every_field(tmp_path):
+    data = toy()
+    path = datasets.save(tmp_path / "toy.hdf5", data)
+    back = datasets.load(path, obs_size=4, action_size=2)
+    for name in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name), err_msg=name)
+        assert getattr(back, name).dtype == getattr(data, name).dtype, name
+    assert back.metadata == data.metadata
+    # Terminals and timeouts stay apart: one is a true end, the other a time limit.
+    assert np.flatnonzero(back.terminals).tolist() == [4]
+    assert np.flatnonzero(back.timeouts).tolist() == [9]
+    with h5py.File(path) as f:  # the D4RL layout itself, readable without our code
+        assert set(f.keys()) == {"observations", "actions", "rewards", "next_observations",
+                                 "terminals", "timeouts"}
+        assert f["terminals"].dtype == bool and f["rewards"].shape == (12,)
+
+
+def test_episode_returns_end_at_terminals_and_timeouts():
+    np.testing.assert_allclose(datasets.episode_returns(toy()), [0 + 1 + 2 + 3 + 4,
+                                                                 5 + 6 + 7 + 8 + 9])
+
+
+@pytest.mark.parametrize("ret, random, expert, score", [
+    (95.0, 40.0, 95.0, 100.0), (40.0, 40.0, 95.0, 0.0), (67.5, 40.0, 95.0, 50.0),
+    (12.5, 40.0, 95.0, -50.0), (3000.0, -20.0, 3180.0, 94.375)])
+def test_normalized_score(ret, random, expert, score):
+    assert datasets.normalized_score(ret, random, expert) == pytest.approx(score)
+
+
+def test_normalized_score_without_references_is_nan():
+    assert np.isnan(datasets.normalized_score(50.0, None, 95.0))
+    assert np.isnan(datasets.normalized_score(50.0, 40.0, 40.0))
+
+
+def test_minari_folder_loads_as_flat_transitions(tmp_path):
+    root = tmp_path / "pm-v0"
+    (root / "data").mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    lengths = (3, 5)
+    with h5py.File(root / "data" / "main_data.hdf5", "w") as f:
+        for i, steps in enumerate(lengths):
+            g = f.create_group(f"episode_{i}")
+            g["observations"] = rng.normal(size=(steps + 1, 4)).astype(np.float32)
+            g["actions"] = rng.uniform(-1, 1, (steps, 2)).astype(np.float32)
+            g["rewards"] = np.ones(steps, np.float32) * (i + 1)
+            g["terminations"] = np.eye(steps, dtype=bool)[-1] if i == 0 else np.zeros(steps, bool)
+            g["truncations"] = np.zeros(steps, bool) if i == 0 else np.eye(steps, dtype=bool)[-1]
+    (root / "data" / "metadata.json").write_text(json.dumps(
+        {"dataset_id": "pm-v0", "ref_min_score": 40.0, "ref_max_score": 95.0,
+         "env_spec": json.dumps({"id": "Point_Mass-v1"})}))
+    data = datasets.load(root, obs_size=4, action_size=2)
+    assert len(data) == 8
+    with h5py.File(root / "data" / "main_data.hdf5") as f:
+        np.testing.assert_array_equal(data.observations[:3], f["episode_0/observations"][:-1])
+        np.testing.assert_array_equal(data.next_observations[:3], f["episode_0/observations"][1:])
+        np.testing.assert_array_equal(data.next_observations[3:], f["episode_1/observations"][1:])
+    assert np.flatnonzero(data.terminals).tolist() == [2]
+    assert np.flatnonzero(data.timeouts).tolist() == [7]
+    assert data.metadata["env"] == "point_mass"
+    assert (data.metadata["ref_random_return"], data.metadata["ref_expert_return"]) == (40, 95)
+    np.testing.assert_allclose(datasets.episode_returns(data), [3.0, 10.0])
+
+
+def test_old_d4rl_file_without_next_observations(tmp_path):
+    data = toy()
+    fields = raw_fields(data)
+    del fields["next_observations"]
+    back = datasets.load(write_raw(tmp_path / "old.hdf5", **fields))
+    # Row 9 (a time limit: its successor starts another episode) and the last row are dropped.
+    keep = [i for i in range(12) if i not in (9, 11)]
+    np.testing.assert_array_equal(back.observations, data.observations[keep])
+    np.testing.assert_array_equal(back.next_observations, data.observations[[i + 1 for i in keep]])
+
+
+def _bad(data: Dataset, **changes):
+    fields = raw_fields(data)
+    fields.update(changes)
+    return {k: v for k, v in fields.items() if v is not None}
+
+
+@pytest.mark.parametrize("name, make_fields, message", [
+    ("missing", lambda d: _bad(d, actions=None), "missing key actions"),
+    ("missing2", lambda d: _bad(d, actions=None, rewards=None), "missing keys actions, rewards"),
+    ("short", lambda d: _bad(d, actions=d.actions[:-1]), "actions has shape [11, 2]; expected"),
+    ("flat_obs", lambda d: _bad(d, observations=d.observations[:, 0]), "observations has shape"),
+    ("next_obs", lambda d: _bad(d, next_observations=d.next_observations[:, :3]),
+     "next_observations has shape [12, 3] but observations [12, 4]"),
+    ("nan", lambda d: _bad(d, observations=np.where(np.arange(12)[:, None] == 7, np.nan,
+                                                    d.observations)),
+     "observations holds NaN or inf (1 rows, the first is row 7)"),
+    ("inf_reward", lambda d: _bad(d, rewards=np.full(12, np.inf, np.float32)),
+     "rewards holds NaN or inf"),
+    ("flags", lambda d: _bad(d, terminals=np.full(12, 2, np.int8)), "terminals must be 0 or 1"),
+    ("strings", lambda d: _bad(d, rewards=np.array([b"x"] * 12)), "rewards must hold numbers"),
+    ("other_env", lambda d: _bad(d, observations=np.zeros((12, 5), np.float32),
+                                 next_observations=np.zeros((12, 5), np.float32)),
+     "observation size 5 does not match env point_mass's 4"),
+    ("other_actions", lambda d: _bad(d, actions=np.zeros((12, 3), np.float32)),
+     "action size 3 does not match env point_mass's 2"),
+])
+def test_malformed_file_is_one_line_and_exit_2(name, make_fields, message, tmp_path, capsys):
+    path = write_raw(tmp_path / f"{name}.hdf5", **make_fields(toy()))
+    assert cli.main(["--offline", path, "--algo", "td3-bc"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("train.py: error: "), err
+    assert message in err, err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--offline", "{dir}/nope.hdf5"], "no such file or folder"),
+    (["--offline", "{dir}/text.hdf5"], "not a readable HDF5 file"),
+    (["--offline", "{dir}"], "not a Minari dataset"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "cql"], "unknown offline algo 'cql'"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "td3-bc", "--beta", "0.1"],
+     "--beta is not a setting of td3-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--sweep", "alpha=1,2"], "--alpha is not a setting of gnc-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--sweep", "beta=0,x"], "--sweep beta: not a number"),
+    (["--offline", "{dir}/ok.hdf5", "--beta", "-1"], "--beta must be >= 0"),
+    (["--offline", "{dir}/ok.hdf5", "--target_period", "2.5"], "an integer >= 1"),
+    (["--offline", "{dir}/ok.hdf5", "--num_updates", "10", "--eval_every", "20"],
+     "no evaluation would run"),
+    (["--offline", "{dir}/ok.hdf5", "--env", "hopper"], "observation size 4 does not match"),
+    (["--offline", "{dir}/ok.hdf5", "--env", "nope"], "unknown env 'nope'"),
+    (["--offline", "{dir}/noenv.hdf5"], "does not name its env; pass --env"),
+    (["--offline", "{dir}/ok.hdf5", "--bogus", "1"], "unrecognized arguments"),
+])
+def test_bad_command_line_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
+    datasets.save(tmp_path / "ok.hdf5", toy())
+    noenv = toy()
+    noenv.metadata = {}
+    datasets.save(tmp_path / "noenv.hdf5", noenv)
+    (tmp_path / "text.hdf5").write_text("not hdf5")
+    assert cli.main([a.format(dir=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("train.py: error: "), err
+    assert message in err, err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["make", "--env", "point_mass", "--kind", "great"], "--kind 'great': choose from"),
+    (["make", "--env", "point_mass", "--kind", "medium", "--num_envs", "0"],
+     "--num_envs must be a positive integer"),
+    (["make", "--env", "point_mass", "--kind", "random", "--seeds", "2"], "--sweep and --seeds"),
+    (["make", "--kind", "random"], "the following arguments are required: --env"),
+    (["info", "nope.hdf5"], "no such file or folder"),
+    (["shuffle"], "usage:"),
+])
+def test_datasets_command_bad_input(argv, message, capsys, tmp_path):
+    assert datasets.main(argv + (["--out", str(tmp_path)] if argv[0] == "make" else [])) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+
+
+def test_collected_streams_are_contiguous_and_end_in_timeouts():
+    """Time-major rows [T, n] become env-major episodes; a stream cut by the collection ends in
+    a timeout, a real time limit too, and next_obs is the true next state within a stream."""
+    env = make_env("point_mass")
+    venv = VecEnv(env, 3, 4)  # a 4-step time limit
+    act = lambda params, obs, key: jnp.zeros((obs.shape[0], 2))
+    rows, first = jax.jit(lambda k: collect(venv, act, None, k, 6))(jax.random.PRNGKey(0))
+    data = as_dataset(rows, 16, {})
+    assert len(data) == 16
+    # Stream ends (rows 5, 11, 15 = the cut) and the time limits (rows 3, 9, 15).
+    assert np.flatnonzero(data.timeouts).tolist() == [3, 5, 9, 11, 15]
+    assert not data.terminals.any()
+    inside = [i for i in range(15) if not data.timeouts[i]]
+    np.testing.assert_allclose(data.next_observations[inside], data.observations[
+        [i + 1 for i in inside]], atol=1e-6)
+    assert np.isfinite(first).all() and first.shape == (3,)
+
+
+def test_choose_medium():
+    returns = [10, 20, 35, 60, 80, 90]
+    # target 10 + (90 - 10) / 3 = 36.7: epoch 2 (35) is closer than epoch 3 (60)
+    assert choose_medium(returns, 10.0, 90.0, 1 / 3) == 2
+    assert choose_medium(returns, 10.0, 90.0, 0.6) == 3  # 58: the first crossing, 60
+    assert choose_medium([5, 40, 26, 90], 0.0, 90.0, 0.3) == 1  # 26 is closer, but after 40
+
+
+def test_replay_history_rebuilds_the_ring_at_an_epoch():
+    from gnc_brax import replay
+    capacity, n = 8, 2
+    ring = replay.init(capacity, 1, 1)
+    history = ReplayHistory(capacity, n)
+    for step in range(7):  # 14 rows into a ring of 8: it wraps
+        value = jnp.full((n,), float(step))
+        tr = Transition(obs=value[:, None], action=value[:, None], reward=value,
+                        next_obs=value[:, None], terminated=0 * value, truncated=0 * value)
+        ring = replay.insert(ring, tr)
+        if step in (2, 6):
+            history.add(ring, (step + 1) * n)
+    np.testing.assert_array_equal(history.at(6).reward, [[0, 0], [1, 1], [2, 2]])
+    np.testing.assert_array_equal(history.at(14).reward[:, 0], [3, 4, 5, 6])
+    with pytest.raises(ConfigError, match="raise --buffer_size"):
+        ReplayHistory(4, 2).add(ring, 14)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("GNC_BRAX_SLOW"),
+                    reason="trains SAC (about a minute on a CPU); set GNC_BRAX_SLOW=1")
+def test_make_writes_every_kind(tmp_path):
+    argv = ["make", "--env", "point_mass", "--kind", "all", "--size", "2000",
+            "--collect_envs", "16", "--out", str(tmp_path), "--num_timesteps", "6400",
+            "--num_evals", "6"]
+    assert datasets.main(argv) == 0
+    for kind in datasets.KINDS:
+        data = datasets.load(tmp_path / f"point_mass-{kind}.hdf5", obs_size=4, action_size=2)
+        meta = data.metadata
+        assert meta["kind"] == kind and meta["env"] == "point_mass"
+        assert meta["ref_expert_return"] > meta["ref_random_return"]
+        if kind != "medium-replay":  # the replay buffer has its own size
+            assert len(data) == (4000 if kind == "medium-expert" else 2000), kind

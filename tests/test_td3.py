@@ -1,0 +1,96 @@
+"""TD3 and DDPG: target smoothing, delayed updates, and learning the tiny env."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.wrappers import Transition
+from gnc_brax.config import TrainConfig, make_hyper
+from gnc_brax.loop import make_train
+from gnc_brax.losses import make_losses, smoothed_target_action
+from gnc_brax.networks import make_networks
+
+TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
+            hidden_size=64, num_eval_envs=32, buffer_size=20000, learning_starts=400,
+            normalize_obs=False)
+
+
+def test_target_smoothing_noise_is_clipped():
+    action = jnp.zeros((20000, 3))
+    key = jax.random.PRNGKey(0)
+    smoothed = smoothed_target_action(action, key, 0.2, 0.5)
+    assert float(jnp.max(jnp.abs(smoothed))) <= 0.5 + 1e-7
+    np.testing.assert_allclose(float(jnp.std(smoothed)), 0.2, rtol=0.05)
+    tight = smoothed_target_action(action, key, 0.2, 0.05)
+    assert float(jnp.max(jnp.abs(tight))) <= 0.05 + 1e-7
+    near_edge = smoothed_target_action(jnp.full((1000, 3), 0.9), key, 0.2, 0.5)
+    assert float(jnp.max(near_edge)) <= 1.0  # still inside the action bounds
+    np.testing.assert_array_equal(smoothed_target_action(action, key, 0.2, 0.0), action)
+
+
+def test_td3_target_uses_the_smoothed_target_action_and_min_of_critics():
+    nets = make_networks(4, 2, hidden_size=16, num_critics=2)
+    critic = nets.critic_init(jax.random.PRNGKey(0))
+    target_critic = nets.critic_init(jax.random.PRNGKey(1))
+    target_policy = nets.policy_init(jax.random.PRNGKey(2))
+    critic_loss, _, _ = make_losses(TrainConfig(env="point_mass", algo="td3"), nets)
+    hyper = make_hyper(gamma=0.9, target_noise=0.3, target_noise_clip=0.4)
+    obs = jax.random.normal(jax.random.PRNGKey(3), (5, 4))
+    next_obs = jax.random.normal(jax.random.PRNGKey(4), (5, 4))
+    batch = Transition(obs=obs, action=jnp.zeros((5, 2)), reward=jnp.arange(5.0),
+                       next_obs=next_obs, terminated=jnp.array([0, 1, 0, 0, 0.0]),
+                       truncated=jnp.zeros(5))
+    key = jax.random.PRNGKey(5)
+    next_action = smoothed_target_action(nets.deterministic(target_policy, next_obs), key, 0.3,
+                                         0.4)
+    q_next = jnp.min(nets.critic_apply(target_critic, next_obs, next_action), axis=0)
+    target = batch.reward + 0.9 * (1 - batch.terminated) * q_next
+    q = nets.critic_apply(critic, obs, batch.action)
+    expected = 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0))
+    got = critic_loss(critic, target_critic, target_policy, 0.1, hyper, batch, key)
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+
+
+def _same(a, b):
+    return all(bool(jnp.all(x == y)) for x, y in
+               zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_td3_delays_the_actor_and_the_targets():
+    trainer = make_train(TrainConfig(**TINY, algo="td3", policy_delay=2, num_timesteps=3000,
+                                     num_evals=1))
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0),
+                                                           make_hyper(tau_actor=0.5)))
+    step = jax.jit(trainer.sgd_step)
+    s1, _ = step(state, jax.random.PRNGKey(1))  # update 1: critic only
+    assert not _same(s1.critic_params, state.critic_params)
+    assert _same(s1.policy_params, state.policy_params)
+    assert _same(s1.target_policy_params, state.target_policy_params)
+    assert _same(s1.target_critic_params, state.target_critic_params)
+    s2, _ = step(s1, jax.random.PRNGKey(2))  # update 2: actor and targets too
+    assert not _same(s2.policy_params, s1.policy_params)
+    assert not _same(s2.target_policy_params, s1.target_policy_params)
+    assert not _same(s2.target_critic_params, s1.target_critic_params)
+    # the target actor moved half way (tau_actor = 0.5) towards the new actor
+    for t_new, t_old, p in zip(jax.tree_util.tree_leaves(s2.target_policy_params),
+                               jax.tree_util.tree_leaves(s1.target_policy_params),
+                               jax.tree_util.tree_leaves(s2.policy_params)):
+        np.testing.assert_allclose(t_new, t_old + 0.5 * (p - t_old), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def test_learns_the_tiny_env(algo):
+    trainer = make_train(TrainConfig(**TINY, algo=algo, num_timesteps=20000, num_evals=5,
+                                     num_critics=1 if algo == "ddpg" else 2))
+    # DDPG explores only through its action noise: it needs more of it on this task.
+    hyper = make_hyper(expl_noise=0.3 if algo == "ddpg" else 0.2, tau_actor=0.005)
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0), hyper))
+    epoch = jax.jit(trainer.epoch)
+    returns = []
+    for _ in range(5):
+        state, m = epoch(state)
+        returns.append(float(m["eval_return"]))
+    # A random policy scores about 21 here (tests/test_loop.py measures it); the best is 100.
+    # DDPG is slow and unstable here (its returns rise and fall), so its bar is lower and the
+    # best evaluation is checked.
+    assert max(returns) > (32 if algo == "ddpg" else 45), returns
