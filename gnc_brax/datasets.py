@@ -91,8 +91,9 @@ def save(path, data: Dataset) -> Path:
         for name in FLOAT_FIELDS + FLAG_FIELDS:
             f.create_dataset(name, data=getattr(data, name), compression="gzip",
                              compression_opts=4, chunks=True)
-        for key, value in data.metadata.items():
-            f.attrs[key] = "" if value is None else value
+        for key, value in data.metadata.items():  # HDF5 attributes: scalars and strings
+            f.attrs[key] = ("" if value is None else json.dumps(value)
+                            if isinstance(value, (dict, list)) else value)
     tmp.replace(path)
     return path
 
@@ -108,14 +109,19 @@ def load(path, obs_size: Optional[int] = None, action_size: Optional[int] = None
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"dataset {path}: no such file or folder")
-    if path.is_dir():
-        main = path / "data" / "main_data.hdf5"
-        if not main.is_file():
-            raise DatasetError(f"dataset {path}: a folder, but not a Minari dataset (no "
-                               f"data/main_data.hdf5)")
-        data = _read_minari(main)
-    else:
-        data = _read_hdf5(path)
+    try:
+        if path.is_dir():
+            main = path / "data" / "main_data.hdf5"
+            if not main.is_file():
+                raise DatasetError(f"dataset {path}: a folder, but not a Minari dataset (no "
+                                   f"data/main_data.hdf5)")
+            data = _read_minari(main)
+        else:
+            data = _read_hdf5(path)
+    except (OSError, KeyError, TypeError, ValueError) as e:  # damaged files, odd layouts
+        if isinstance(e, DatasetError):
+            raise
+        raise DatasetError(f"dataset {path}: unreadable ({_first_line(e)})") from None
     validate(data, str(path))
     check_env(data, str(path), obs_size, action_size, env)
     return data
@@ -143,7 +149,21 @@ def _read_array(f, name: str, where: str) -> np.ndarray:
     return np.asarray(item[()])
 
 
+def _metadata_group(group) -> dict:
+    """D4RL's own files keep scalars (algorithm, policy settings) under a 'metadata' group."""
+    import h5py
+    out = {}
+
+    def visit(name, item):
+        if isinstance(item, h5py.Dataset) and item.shape == ():
+            out[f"metadata/{name}"] = _plain(item[()])
+
+    group.visititems(visit)
+    return out
+
+
 def _read_hdf5(path: Path) -> Dataset:
+    import h5py
     with _open(path) as f:
         if any(k.startswith("episode_") for k in f.keys()) and "observations" not in f:
             return _read_minari(path, f)
@@ -155,10 +175,8 @@ def _read_hdf5(path: Path) -> Dataset:
         arrays = {k: _read_array(f, k, f"dataset {path}") for k in FLOAT_FIELDS + FLAG_FIELDS
                   if k in f}
         metadata = {k: _plain(v) for k, v in f.attrs.items()}
-        if "metadata" in f and hasattr(f["metadata"], "visititems"):  # D4RL's metadata group
-            f["metadata"].visititems(lambda name, item: metadata.setdefault(
-                f"metadata/{name}", _plain(item[()])) if hasattr(item, "shape")
-                and item.shape == () else None)
+        if isinstance(f.get("metadata"), h5py.Group):
+            metadata.update(_metadata_group(f["metadata"]))
     n = len(arrays["rewards"])
     if "timeouts" not in arrays:
         arrays["timeouts"] = np.zeros(n, bool)

@@ -228,11 +228,23 @@ def visible_geoms(model) -> List[int]:
 
 
 def geom_rgba(model, g: int) -> np.ndarray:
-    # A geom with a material and no colour of its own takes the material's colour.
+    """The geom's colour as MuJoCo's renderer mixes it: a material's colour where the geom has
+    none of its own, times the mean colour of the material's texture (a checker floor shows as
+    its average grey)."""
+    import mujoco
     matid = model.geom_matid[g]
-    if matid >= 0 and np.allclose(model.geom_rgba[g], [0.5, 0.5, 0.5, 1.0]):
-        return np.asarray(model.mat_rgba[matid], np.float64)
-    return np.asarray(model.geom_rgba[g], np.float64)
+    rgba = np.array(model.geom_rgba[g], np.float64)
+    if matid < 0:
+        return rgba
+    if np.allclose(rgba, [0.5, 0.5, 0.5, 1.0]):  # MuJoCo's default: the material decides
+        rgba = np.array(model.mat_rgba[matid], np.float64)
+    texid = model.mat_texid[matid][int(mujoco.mjtTextureRole.mjTEXROLE_RGB)]
+    if texid >= 0 and model.tex_nchannel[texid] >= 3:
+        start, channels = model.tex_adr[texid], model.tex_nchannel[texid]
+        size = model.tex_width[texid] * model.tex_height[texid] * channels
+        texels = np.asarray(model.tex_data[start:start + size]).reshape(-1, channels)
+        rgba[:3] *= texels[:, :3].mean(0) / 255
+    return rgba
 
 
 def geom_poses(model, episode: Episode) -> Tuple[np.ndarray, np.ndarray]:
@@ -361,6 +373,8 @@ def render_frames(model, episode: Episode, view: View, size=VIDEO_SIZE):
         raise InspectError(f"--render: MuJoCo can't open an OpenGL context with "
                            f"MUJOCO_GL={backend or '(unset)'} ({type(e).__name__}: "
                            f"{str(e).splitlines()[0] if str(e) else ''})", exit_code=1)
+    # Shadows and reflections take most of a software rasterizer's time (3-4x per frame).
+    plain = _software_gl()
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.lookat[:] = view.lookat
@@ -372,11 +386,24 @@ def render_frames(model, episode: Episode, view: View, size=VIDEO_SIZE):
             data.qvel[:] = episode.qvel[t]
             mujoco.mj_forward(model, data)
             renderer.update_scene(data, camera)
+            if plain:
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             if not view.has_floor:
                 _add_grid(renderer.scene, view)
             yield renderer.render()
     finally:
         renderer.close()  # explicitly: OSMesa's context can't be freed at interpreter exit
+
+
+def _software_gl() -> bool:
+    """Whether the current OpenGL context is Mesa's or Chrome's CPU rasterizer."""
+    try:
+        from OpenGL import GL
+        name = (GL.glGetString(GL.GL_RENDERER) or b"").lower()
+    except Exception:  # no PyOpenGL or no current context: assume a GPU
+        return False
+    return any(word in name for word in (b"llvmpipe", b"softpipe", b"swiftshader"))
 
 
 def _add_grid(scene, view: View) -> None:
@@ -705,10 +732,11 @@ _VIEWER_PAGE = r"""<!doctype html>
                font: 13px system-ui, sans-serif; }
   #view { display: block; width: 100vw; height: calc(100vh - 42px); cursor: grab; }
   #view:active { cursor: grabbing; }
-  #info { position: absolute; top: 10px; left: 14px; pointer-events: none;
-          text-shadow: 0 1px 3px #000; line-height: 1.45; }
+  #info { position: absolute; top: 8px; left: 10px; pointer-events: none; line-height: 1.45;
+          padding: 6px 10px; border-radius: 6px; background: rgba(19, 23, 37, 0.72); }
   #title { font-size: 16px; font-weight: 600; }
-  #hint { position: absolute; top: 10px; right: 14px; opacity: 0.6; pointer-events: none; }
+  #hint { position: absolute; top: 8px; right: 10px; pointer-events: none; color: #aab3c5;
+          padding: 6px 10px; border-radius: 6px; background: rgba(19, 23, 37, 0.72); }
   #bar { height: 42px; display: flex; align-items: center; gap: 12px; padding: 0 14px;
          box-sizing: border-box; background: #131725; }
   #scrub { flex: 1; }

@@ -110,6 +110,27 @@ def test_minari_folder_loads_as_flat_transitions(tmp_path):
     np.testing.assert_allclose(datasets.episode_returns(data), [3.0, 10.0])
 
 
+def test_d4rl_metadata_group_is_read(tmp_path):
+    path = write_raw(tmp_path / "d4rl.hdf5", **raw_fields(toy()))
+    with h5py.File(path, "a") as f:
+        f["metadata/algorithm"] = "SAC"
+        f["metadata/policy/nonlinearity"] = "relu"
+    meta = datasets.load(path).metadata
+    assert meta["metadata/algorithm"] == "SAC" and meta["metadata/policy/nonlinearity"] == "relu"
+
+
+def test_minari_episode_of_the_wrong_length_is_refused(tmp_path):
+    with h5py.File(tmp_path / "main_data.hdf5", "w") as f:
+        g = f.create_group("episode_0")
+        g["observations"] = np.zeros((3, 4), np.float32)  # needs 4 = T + 1
+        g["actions"] = np.zeros((3, 2), np.float32)
+        for key in ("rewards", "terminations", "truncations"):
+            g[key] = np.zeros(3)
+    with pytest.raises(DatasetError, match=r"episode_0 has observations of shape \(3, 4\); it "
+                                           r"needs \[T\+1, S\] with T = 3"):
+        datasets.load(tmp_path / "main_data.hdf5")
+
+
 def test_old_d4rl_file_without_next_observations(tmp_path):
     data = toy()
     fields = raw_fields(data)

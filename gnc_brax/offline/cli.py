@@ -39,7 +39,7 @@ STATIC_FLAGS = [f for f in dataclasses.fields(OfflineConfig) if f.name not in ("
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog=f"{PROG} --offline", allow_abbrev=False,
+    p = OneLineParser(prog=PROG, allow_abbrev=False,
                       description="Offline RL on a D4RL-layout HDF5 file or a Minari folder.")
     p.add_argument("--offline", required=True, metavar="DATASET",
                    help="D4RL-layout .hdf5 file, or a Minari dataset folder")
@@ -48,10 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     for f in STATIC_FLAGS:
         p.add_argument(f"--{f.name}", type=_flag_type(f.type), default=None,
                        metavar=f.name.split("_")[-1].upper(),
-                       help=f"{STATIC_HELP[f.name]} [default: per algo, else {f.default}]")
+                       help=f"{STATIC_HELP[f.name]} {_static_default(f)}")
     for name in HYPER_NAMES:
         p.add_argument(f"--{name}", type=_hyper_value, default=None, metavar="X",
-                       help=f"{HYPER_HELP[name]} [default: per algo]")
+                       help=f"{HYPER_HELP[name]} [" + ", ".join(
+                           f"{a}: {d[name]}" for a, d in HYPER_DEFAULTS.items() if name in d)
+                       + "]")
     p.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                    help="sweep a traced hyperparameter in one vmapped program; repeat for a grid")
     p.add_argument("--seeds", type=parse_int, default=1, help="seeds per setting, vmapped")
@@ -71,12 +73,12 @@ STATIC_HELP = dict(
     eval_every="updates between evaluations (App. G: 5000)",
     batch_size="transitions per update",
     num_eval_envs="parallel deterministic evaluation episodes (App. G: 10)",
-    episode_length="time limit of evaluation episodes [None: the env's]",
+    episode_length="time limit of evaluation episodes (None: the env's)",
     hidden_size="units per hidden layer",
     critic_layers="hidden layers of each critic (and of IQL's value net)",
     policy_layers="hidden layers of the policy",
     num_critics="critics; targets take their minimum",
-    action_cube="critic input [s, a, a^3] [gnc-bc: the env's]",
+    action_cube="critic input [s, a, a^3] (None: the env's)",
     normalize_obs="normalize states by the dataset's mean and std",
     policy_freq="critic updates per actor update (TD3's delay)",
     pr_gradient="gradient of eq. (16)'s GNC term: exact or diag (eq. 15)",
@@ -84,6 +86,12 @@ STATIC_HELP = dict(
     num_samples="BCQ's sampled actions n",
     seed="first random seed",
 )
+
+
+def _static_default(f) -> str:
+    """'[256; bcq: 400]': the default, then the algorithms that change it."""
+    own = [f"{a}: {d[f.name]}" for a, d in STATIC_DEFAULTS.items() if f.name in d]
+    return f"[{f.default}" + (f"; {', '.join(own)}" if own else "") + "]"
 
 
 def _flag_type(annotation):
@@ -161,8 +169,11 @@ def references(args, data: datasets.Dataset):
     meta = data.metadata
 
     def pick(flag, key):
-        value = flag if flag is not None else meta.get(key)
-        return float(value) if value is not None and np.isfinite(float(value)) else None
+        try:
+            value = float(flag if flag is not None else meta.get(key))
+        except (TypeError, ValueError):  # absent, or not a number
+            return None
+        return value if np.isfinite(value) else None
 
     return (pick(args.random_return, "ref_random_return"),
             pick(args.expert_return, "ref_expert_return"))

@@ -1,0 +1,138 @@
+"""The paper's online comparison as one rerunnable command.
+
+    python -m gnc_brax.compare --envs hopper,halfcheetah --algos gnc,gnc-vp,gnc-pr,sac,td3,ddpg \
+        --seeds 5 --num_timesteps 1000000 --out results/online
+
+For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweep``). The folder
+gets ``table.md`` / ``table.csv`` (final eval return, mean ± 95% CI over seeds, the best per env
+in bold), ``curves_ENV.png`` (one line per algo with a confidence band), and each cell's configs
+and metrics under ``cells/ENV/ALGO``. Run again with the same folder to resume: finished cells
+are kept.
+"""
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import List
+
+from gnc_brax import runlog, stats
+from gnc_brax.config import ALGOS, ConfigError
+
+
+def parse_args(argv: List[str]):
+    from gnc_brax.cli import OneLineParser, parse_int
+    p = OneLineParser(prog="python -m gnc_brax.compare", description=__doc__.split("\n")[0])
+    p.add_argument("--envs", required=True, help="comma-separated env names")
+    p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated algos")
+    p.add_argument("--seeds", type=parse_int, default=5, help="seeds per cell")
+    p.add_argument("--num_timesteps", type=parse_int, default=None,
+                   help="env steps per run [default: each env's own]")
+    p.add_argument("--out", default="results/online", help="results folder")
+    p.add_argument("--flags", default="",
+                   help="extra train.py flags for every cell, e.g. '--num_envs 512'")
+    return p.parse_args(argv)
+
+
+def cell_argv(env: str, algo: str, args) -> List[str]:
+    argv = ["--env", env, "--algo", algo, "--seeds", str(args.seeds)]
+    if args.num_timesteps:
+        argv += ["--num_timesteps", str(args.num_timesteps)]
+    return argv + args.flags.split()
+
+
+def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
+    from gnc_brax.cli import parse
+    from gnc_brax.sweep import run_sweep
+    parsed, config, hyper, _ = parse(cell_argv(env, algo, args))
+    run_sweep(config, hyper, [], parsed.seeds, cell_dir, overwrite=True, print_fn=print_fn,
+              runs_per_batch=parsed.runs_per_batch)
+
+
+def collect(out: Path, envs, algos):
+    """Per (env, algo): final returns over seeds, and the curves, from the runs' metrics."""
+    cells = {}
+    for env in envs:
+        for algo in algos:
+            runs_dir = out / "cells" / env / algo / "runs"
+            metrics = [runlog.read_metrics(d) for d in sorted(runs_dir.iterdir())]
+            cells[env, algo] = {
+                "final": [m[-1]["eval_return"] for m in metrics],
+                "x": [line["env_steps"] for line in metrics[0]],
+                "curves": [[line["eval_return"] for line in m] for m in metrics]}
+    return cells
+
+
+def write_tables(out: Path, envs, algos, cells) -> str:
+    rows = []
+    lines = ["| algo | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    summary = {(e, a): stats.mean_ci(cells[e, a]["final"]) for e in envs for a in algos}
+    best = {e: max(algos, key=lambda a: summary[e, a]["mean"]) for e in envs}
+    for algo in algos:
+        cols = []
+        for env in envs:
+            s = summary[env, algo]
+            text = f"{s['mean']:.1f} ± {s['ci95']:.1f}"
+            cols.append(f"**{text}**" if best[env] == algo else text)
+            rows.append({"env": env, "algo": algo, "seeds": s["n"], "mean": s["mean"],
+                         "std": s["std"], "ci95": s["ci95"]})
+        lines.append(f"| {algo} | " + " | ".join(cols) + " |")
+    with open(out / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["env", "algo", "seeds", "mean", "std", "ci95"])
+        writer.writeheader()
+        writer.writerows(rows)
+    table = "\n".join(lines) + "\n"
+    (out / "table.md").write_text(
+        "Final eval return, mean ± 95% CI over seeds (best per env in bold).\n\n" + table)
+    return table
+
+
+def main(argv=None, print_fn=print) -> int:
+    try:
+        args = parse_args(sys.argv[1:] if argv is None else argv)
+        from envs import get_spec, UnknownEnvError
+        envs = [e for e in args.envs.split(",") if e]
+        algos = [a for a in args.algos.split(",") if a]
+        for env in envs:
+            try:
+                get_spec(env)
+            except UnknownEnvError as e:
+                raise ConfigError(str(e)) from None
+        for algo in algos:
+            if algo not in ALGOS:
+                raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
+        if args.seeds <= 0:
+            raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
+        from gnc_brax.cli import parse
+        for env in envs:  # every cell's flags are checked before anything runs
+            for algo in algos:
+                parse(cell_argv(env, algo, args))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        runlog.write_json(out / "compare.json", {"argv": argv if argv is not None else sys.argv,
+                                                 "envs": envs, "algos": algos,
+                                                 "seeds": args.seeds,
+                                                 "num_timesteps": args.num_timesteps,
+                                                 "flags": args.flags})
+        for env in envs:
+            for algo in algos:
+                cell_dir = out / "cells" / env / algo
+                if runlog.is_finished(cell_dir):
+                    print_fn(f"{env}/{algo}: finished earlier, kept")
+                    continue
+                print_fn(f"{env}/{algo}: {args.seeds} seeds")
+                run_cell(env, algo, args, cell_dir, print_fn)
+        cells = collect(out, envs, algos)
+        print_fn(write_tables(out, envs, algos, cells))
+        for env in envs:
+            stats.plot_curves(out / f"curves_{env}.png",
+                              {a: {"x": cells[env, a]["x"], "runs": cells[env, a]["curves"]}
+                               for a in algos}, f"{env}: eval return, mean and 95% CI")
+        print_fn(f"results in {out}")
+        return 0
+    except ConfigError as e:
+        print(f"compare: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""The comparison command on the tiny env: table and plots hold the runs' numbers; it resumes."""
+import csv
+
+import numpy as np
+import pytest
+
+from gnc_brax import compare, runlog
+
+
+def test_compare_two_algos_two_seeds_and_resume(tmp_path):
+    out = tmp_path / "results"
+    argv = ["--envs", "point_mass", "--algos", "sac,td3", "--seeds", "2", "--num_timesteps",
+            "1200", "--out", str(out), "--flags", "--num_evals 2 --compile_cache ''"]
+    lines = []
+    assert compare.main(argv, print_fn=lines.append) == 0
+    with open(out / "table.csv") as f:
+        rows = {r["algo"]: r for r in csv.DictReader(f)}
+    for algo in ("sac", "td3"):
+        finals = [runlog.read_metrics(d)[-1]["eval_return"]
+                  for d in sorted((out / "cells" / "point_mass" / algo / "runs").iterdir())]
+        assert len(finals) == 2
+        np.testing.assert_allclose(float(rows[algo]["mean"]), np.mean(finals), rtol=1e-6)
+    table = (out / "table.md").read_text()
+    best = max(("sac", "td3"), key=lambda a: float(rows[a]["mean"]))
+    assert f"| {best} | **" in table
+    assert (out / "curves_point_mass.png").stat().st_size > 5000
+    # Again with the same folder: both cells are kept, nothing reruns.
+    before = (out / "cells" / "point_mass" / "sac" / "runs" / "seed=0" / "metrics.jsonl").read_text()
+    lines = []
+    assert compare.main(argv, print_fn=lines.append) == 0
+    assert sum("finished earlier, kept" in line for line in lines) == 2
+    after = (out / "cells" / "point_mass" / "sac" / "runs" / "seed=0" / "metrics.jsonl").read_text()
+    assert before == after
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--envs", "nope"], "unknown env"),
+    (["--envs", "point_mass", "--algos", "ppo"], "unknown algo"),
+    (["--envs", "point_mass", "--seeds", "0"], "--seeds must be a positive integer"),
+    (["--envs", "point_mass", "--flags", "--beta nan"], "finite"),
+])
+def test_bad_input(argv, message, capsys, tmp_path):
+    assert compare.main(argv + ["--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
