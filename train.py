@@ -8,6 +8,13 @@ import sys
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--eval" or a.startswith("--eval=") for a in argv):
+        from gnc_brax.inspect_cli import main as inspect_main  # see what a run learned
+        return inspect_main(argv)
+    if any(a == "--offline" or a.startswith("--offline=") for a in argv):
+        from gnc_brax.offline.cli import main as offline_main
+        return offline_main(argv)
     from gnc_brax.cli import default_out, parse
     from gnc_brax.config import ConfigError
     try:

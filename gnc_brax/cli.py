@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace what --out holds")
+    parser.add_argument("--eval", metavar="RUN_DIR",
+                        help="evaluate/render/view a finished run instead of training "
+                             "(train.py --eval RUN_DIR --help)")
+    parser.add_argument("--offline", metavar="DATASET",
+                        help="train offline on a D4RL-layout HDF5 file or a Minari folder "
+                             "(train.py --offline DATASET --help)")
     parser.add_argument("--list_envs", action="store_true",
                         help="print the available envs and exit")
     parser.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",

@@ -66,6 +66,11 @@ class TrainConfig:
     learn_alpha: bool = _f(False, "learn the temperature (SAC's automatic entropy tuning) "
                                   "instead of the paper's fixed alpha")
     policy_delay: int = _f(2, "td3: actor and target updates every this many critic updates")
+    on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the env "
+                                   "step, the quantity and the last good checkpoint) or skip "
+                                   "such updates and count them", choices=("stop", "skip"))
+    steps_per_epoch: Optional[int] = _f(None, "vectorized env steps per epoch (default: from "
+                                              "num_timesteps and num_evals; fixed on --resume)")
     seed: int = _f(0, "random seed")
 
     @property
@@ -167,6 +172,8 @@ def validate_config(config: TrainConfig) -> None:
             raise ConfigError(f"--{name} must be a positive integer, got {value!r}")
     if config.episode_length is not None and config.episode_length <= 0:
         raise ConfigError(f"--episode_length must be positive, got {config.episode_length}")
+    if config.steps_per_epoch is not None and config.steps_per_epoch <= 0:
+        raise ConfigError(f"--steps_per_epoch must be positive, got {config.steps_per_epoch}")
     if config.learning_starts < 0:
         raise ConfigError(f"--learning_starts must be >= 0, got {config.learning_starts}")
     if config.learn_alpha and config.deterministic:
@@ -191,7 +198,7 @@ def schedule(config: TrainConfig) -> Schedule:
     n = config.num_envs
     prefill = max(-(-config.learning_starts // n), -(-config.batch_size // n))
     remaining = config.num_timesteps - prefill * n
-    steps_per_epoch = remaining // (n * config.num_evals)
+    steps_per_epoch = config.steps_per_epoch or remaining // (n * config.num_evals)
     if steps_per_epoch < 1:
         need = (prefill + config.num_evals) * n
         raise ConfigError(f"--num_timesteps {config.num_timesteps} is too small for "

@@ -40,11 +40,25 @@ class TrainingState:
     env_steps: jax.Array  # int32, all envs together
     grad_steps: jax.Array  # int32
     epochs: jax.Array  # int32, finished epochs (= evaluations)
+    nonfinite_updates: jax.Array  # int32, updates skipped for NaN/inf (--on_nonfinite skip)
+    nonfinite_step: jax.Array  # int32, env step of the first NaN/inf, -1 if none (stop mode)
+    nonfinite_what: jax.Array  # int32 bit mask of NONFINITE_QUANTITIES seen first
     hyper: Hyper
     seed_key: jax.Array  # PRNGKey(seed): evaluation keys derive from it (see eval_key)
 
 
 EVAL_STREAM = 0xE7A1
+NONFINITE_QUANTITIES = ("critic loss", "actor loss", "critic gradients", "actor gradients",
+                        "parameters")
+
+
+def describe_nonfinite(mask: int) -> str:
+    return ", ".join(q for i, q in enumerate(NONFINITE_QUANTITIES) if mask & (1 << i))
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
 def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
@@ -127,6 +141,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             env_steps=jnp.zeros((), jnp.int32),
             grad_steps=jnp.zeros((), jnp.int32),
             epochs=jnp.zeros((), jnp.int32),
+            nonfinite_updates=jnp.zeros((), jnp.int32),
+            nonfinite_step=jnp.full((), -1, jnp.int32),
+            nonfinite_what=jnp.zeros((), jnp.int32),
             hyper=hyper,
             seed_key=seed_key)
 
@@ -189,11 +206,25 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             policy_opt_state = keep(policy_opt_state, state.policy_opt_state)
             target = keep(target, state.target_critic_params)
             target_policy = keep(target_policy, state.target_policy_params)
-        state = state.replace(policy_params=policy_params, policy_opt_state=policy_opt_state,
-                              target_policy_params=target_policy,
-                              critic_params=critic_params, target_critic_params=target,
-                              critic_opt_state=critic_opt_state, log_alpha=log_alpha,
-                              alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
+        new = state.replace(policy_params=policy_params, policy_opt_state=policy_opt_state,
+                            target_policy_params=target_policy,
+                            critic_params=critic_params, target_critic_params=target,
+                            critic_opt_state=critic_opt_state, log_alpha=log_alpha,
+                            alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
+        checks = jnp.stack([jnp.isfinite(c_loss), jnp.isfinite(a_loss), _all_finite(c_grads),
+                            _all_finite(a_grads)])
+        finite = jnp.all(checks)
+        mask = jnp.sum(jnp.where(checks, 0, 2 ** jnp.arange(4))).astype(jnp.int32)
+        if config.on_nonfinite == "skip":
+            # Keep the old parameters and optimizer states; only the step counter moves.
+            state = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
+            state = state.replace(grad_steps=new.grad_steps,
+                                  nonfinite_updates=state.nonfinite_updates + (~finite))
+        else:
+            first = (~finite) & (state.nonfinite_step < 0)
+            state = new.replace(
+                nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
+                nonfinite_what=jnp.where(first, mask, state.nonfinite_what))
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob)}
         return state, metrics
 
@@ -242,6 +273,13 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                    env_steps=state.env_steps, grad_steps=state.grad_steps)
         out.update(diagnostics(state, k_diag))
         out["epoch"] = epochs
+        params_ok = _all_finite((state.policy_params, state.critic_params))
+        first = (~params_ok) & (state.nonfinite_step < 0)
+        state = state.replace(
+            nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
+            nonfinite_what=jnp.where(first, 1 << 4, state.nonfinite_what))
+        out.update(nonfinite_updates=state.nonfinite_updates,
+                   nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(key=key, epochs=epochs), out
 
     return Trainer(config=config, schedule=sched, networks=networks, env=env, venv=venv,

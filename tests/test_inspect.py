@@ -19,7 +19,7 @@ import pytest
 from gnc_brax import inspect_cli, plot, runlog
 
 ROOT = Path(__file__).resolve().parent.parent
-INSPECT = [sys.executable, "-m", "gnc_brax.inspect_cli"]  # what train.py --eval hands over to
+INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspect_cli
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
