@@ -17,17 +17,26 @@ def main(argv=None) -> int:
         return offline_main(argv)
     from gnc_brax.cli import default_out, parse
     from gnc_brax.config import ConfigError
+    from gnc_brax.runner import Interrupted, NonFiniteError
     try:
         args, config, hyper, axes = parse(argv)
         if args.list_envs:
             from envs import list_envs
             print(list_envs())
             return 0
+        if args.resume is not None:
+            from gnc_brax.runner import resume_config
+            config, hyper, every, keep = resume_config(args.resume, args.num_timesteps)
         if args.compile_cache:
             import jax
             jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         print_fn = lambda line: print(line, flush=True)
+        if args.resume is not None:
+            from gnc_brax.runner import train_run
+            train_run(config, hyper, args.resume, resume=True, checkpoint_every=every,
+                      keep_checkpoints=keep, print_fn=print_fn)
+            return 0
         if axes is not None:
             from gnc_brax.sweep import run_sweep
             run_sweep(config, hyper, axes, args.seeds, args.out or default_out(config, True),
@@ -36,11 +45,18 @@ def main(argv=None) -> int:
             return 0
         from gnc_brax.runner import train_run
         train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
+                  checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
                   print_fn=print_fn)
         return 0
     except ConfigError as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
+    except NonFiniteError as e:
+        print(f"train.py: stopped: {e}", file=sys.stderr)
+        return 3
+    except Interrupted as e:
+        print(f"train.py: {e}", file=sys.stderr)
+        return e.code
     except KeyboardInterrupt:
         print("train.py: interrupted", file=sys.stderr)
         return 130

@@ -80,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",
                         help="split a sweep into sequential batches of K runs "
                              "[default: all at once if memory allows]")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+                        help="continue RUN_DIR from its latest checkpoint with its saved "
+                             "config; only --num_timesteps may be given beside it (raised)")
+    parser.add_argument("--checkpoint_every", type=parse_int, default=1, metavar="N",
+                        help="write a full checkpoint every N evaluations")
+    parser.add_argument("--keep_checkpoints", type=parse_int, default=2, metavar="K",
+                        help="checkpoints kept on disk (the newest K)")
     parser.add_argument("--out", default=None,
                         help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
     parser.add_argument("--overwrite", action="store_true",
@@ -140,6 +147,18 @@ def parse(argv: Optional[List[str]] = None):
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.list_envs:
+        return args, None, None, None
+    for name in ("checkpoint_every", "keep_checkpoints"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    if args.resume is not None:
+        meaning = [f.name for f in dataclasses.fields(TrainConfig)] + list(HYPER_DEFAULTS)
+        given = [n for n in meaning if n != "num_timesteps" and getattr(args, n) is not None]
+        given += ["sweep"] if args.sweep else []
+        given += ["out"] if args.out else []
+        if given:
+            raise ConfigError(f"--resume continues the run as it was configured; "
+                              f"{', '.join('--' + g for g in given)} would change it")
         return args, None, None, None
     config, hyper = resolve(args)
     if args.seeds <= 0:

@@ -1,7 +1,9 @@
 """The host side of a run: checks, compile, the loop over epochs, the run folder."""
 import dataclasses
+import json
 import os
 import platform
+import signal
 import sys
 import time
 from pathlib import Path
@@ -109,62 +111,181 @@ def final_params(state) -> bytes:
         "log_alpha": state.log_alpha}))
 
 
+class NonFiniteError(RuntimeError):
+    """A NaN/inf in training under --on_nonfinite stop; the message is one line."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+class _StopSignals:
+    """Turns SIGINT/SIGTERM into a flag that the epoch loop reads at its next safe point."""
+
+    def __init__(self):
+        self.received = None
+
+    def __enter__(self):
+        self._old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: no handlers, no graceful stop
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
+    """Drops metric lines written after the checkpoint that a resume starts from."""
+    lines = [m for m in runlog.read_metrics(run_dir) if m["epoch"] <= last_epoch]
+    data = "".join(json.dumps(m, sort_keys=True) + "\n" for m in lines)
+    runlog.atomic_write(Path(run_dir) / runlog.METRICS, data.encode())
+
+
 def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: bool = False,
-              print_fn: Callable[[str], None] = print) -> dict:
-    """One run from the command line's resolved settings to a finished run folder."""
+              print_fn: Callable[[str], None] = print, env=None, checkpoint_every: int = 1,
+              keep_checkpoints: int = 2, resume: bool = False,
+              stop_after_epochs: Optional[int] = None) -> dict:
+    """One run from the resolved settings to a finished run folder, or from its latest
+    checkpoint with ``resume``. ``stop_after_epochs`` acts like a SIGTERM there (for tests)."""
+    from gnc_brax import checkpoint
     from gnc_brax.config import make_hyper
-    from gnc_brax.loop import make_train
+    from gnc_brax.loop import describe_nonfinite, make_train
 
     start = time.perf_counter()
     check_memory(config)
-    run_dir = prepare_run_dir(out, overwrite)
-    trainer = make_train(config)
-    info = resolved_config(config, hyper_values, trainer)
-    runlog.write_json(run_dir / runlog.CONFIG, info)
-    runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
-    r = info["resolved"]
+    trainer = make_train(config, env=env)
+    hyper = make_hyper(**hyper_values)
+    key = jax.random.PRNGKey(config.seed)
+    run_dir = Path(out)
+    if resume:
+        template = jax.eval_shape(trainer.init, key, hyper)
+        state, progress, done_epochs = checkpoint.restore(run_dir, template)
+        wall_offset = float(progress.get("wall_s", 0.0))
+        info = runlog.read_json(run_dir / runlog.CONFIG)
+        info["config"] = dataclasses.asdict(config)
+        runlog.write_json(run_dir / runlog.CONFIG, info)
+        truncate_metrics(run_dir, done_epochs)
+        print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs}")
+    else:
+        run_dir = prepare_run_dir(out, overwrite)
+        info = resolved_config(config, hyper_values, trainer)
+        info["run"] = {"checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints}
+        runlog.write_json(run_dir / runlog.CONFIG, info)
+        runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
+        done_epochs, wall_offset, state = 0, 0.0, None
+    r = resolved_config(config, hyper_values, trainer)
     print_fn(f"{config.algo} on {config.env}: {config.num_envs} envs, "
              f"{runlog.format_count(config.num_timesteps)} steps, batch {config.batch_size}, "
              f"{config.grad_updates_per_step} updates/env step "
-             f"({r['updates_per_transition']:.4g} per transition), buffer "
-             f"{r['buffer_bytes'] / 2**30:.2f} GiB, device {info['device']['kind']}")
+             f"({r['resolved']['updates_per_transition']:.4g} per transition), buffer "
+             f"{r['resolved']['buffer_bytes'] / 2**30:.2f} GiB, device {r['device']['kind']}")
     print_fn(f"run folder: {run_dir}")
 
-    hyper = make_hyper(**hyper_values)
-    key = jax.random.PRNGKey(config.seed)
     t0 = time.perf_counter()
-    state = jax.jit(trainer.init)(key, hyper)
-    state = jax.jit(trainer.prefill, donate_argnums=0)(state)
+    if state is None:
+        state = jax.jit(trainer.init)(key, hyper)
+        state = jax.jit(trainer.prefill, donate_argnums=0)(state)
     epoch = jax.jit(trainer.epoch, donate_argnums=0).lower(state).compile()
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    print_fn(f"compiled and prefilled in {compile_s:.1f}s")
+    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s")
+
+    def wall():
+        return wall_offset + time.perf_counter() - start
+
+    def save(e):
+        return checkpoint.save(run_dir, e, state, {"wall_s": wall(), "epoch": e},
+                               keep=keep_checkpoints)
 
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    record = {}
-    epoch_times = []
-    for i in range(1, config.num_evals + 1):
-        t = time.perf_counter()
-        state, metrics = epoch(state)
-        metrics = jax.device_get(metrics)
-        dt = time.perf_counter() - t
-        epoch_times.append(dt)
-        record = {k: float(v) for k, v in metrics.items()}
-        record.update(epoch=i, env_steps=int(metrics["env_steps"]),
-                      grad_steps=int(metrics["grad_steps"]),
-                      wall_s=time.perf_counter() - start, epoch_s=dt,
-                      sps=steps_per_epoch / dt, compile_s=compile_s)
-        runlog.append_metrics(run_dir, record)
-        left = np.mean(epoch_times[-3:]) * (config.num_evals - i)
-        print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps, left))
+    record, epoch_times, last_saved = {}, [], checkpoint.latest(run_dir)
+    with _StopSignals() as stop:
+        for i in range(done_epochs + 1, config.num_evals + 1):
+            t = time.perf_counter()
+            state, metrics = epoch(state)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t
+            if int(metrics["nonfinite_step"]) >= 0:
+                what = describe_nonfinite(int(metrics["nonfinite_what"]))
+                good = (f"the last good checkpoint is {run_dir / checkpoint.FOLDER / str(last_saved)}"
+                        if last_saved is not None else "no checkpoint was written yet")
+                message = (f"non-finite {what} at env step {int(metrics['nonfinite_step'])} "
+                           f"(epoch {i}); {good}; --on_nonfinite skip skips such updates")
+                runlog.write_json(run_dir / runlog.STATUS, {"finished": False, "error": message})
+                raise NonFiniteError(message)
+            epoch_times.append(dt)
+            record = {k: float(v) for k, v in metrics.items()}
+            record.update(epoch=i, env_steps=int(metrics["env_steps"]),
+                          grad_steps=int(metrics["grad_steps"]), wall_s=wall(), epoch_s=dt,
+                          sps=steps_per_epoch / dt, compile_s=compile_s)
+            runlog.append_metrics(run_dir, record)
+            left = np.mean(epoch_times[-3:]) * (config.num_evals - i)
+            print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
+                                          left))
+            stopping = stop.received is not None or i == stop_after_epochs
+            if i % checkpoint_every == 0 or i == config.num_evals or stopping:
+                save(i)
+                last_saved = i
+            if stopping and i < config.num_evals:
+                code = 128 + (stop.received or signal.SIGTERM)
+                raise Interrupted(
+                    f"stopped by signal {code - 128} after epoch {i}; checkpoint in "
+                    f"{run_dir / checkpoint.FOLDER / str(i)}; continue with: "
+                    f"python train.py --resume {run_dir}", code)
 
     runlog.atomic_write(run_dir / runlog.PARAMS, final_params(state))
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
-               "env_steps": record.get("env_steps"), "wall_s": time.perf_counter() - start,
-               "compile_s": compile_s}
+               "env_steps": record.get("env_steps"), "wall_s": wall(), "compile_s": compile_s}
     runlog.write_json(run_dir / runlog.STATUS, summary)
     print_fn(f"done: eval return {record.get('eval_return', float('nan')):.1f} after "
              f"{runlog.format_count(record.get('env_steps', 0))} steps in "
              f"{runlog.format_duration(summary['wall_s'])}; results in {run_dir}")
     return {"run_dir": str(run_dir), "state": state, "metrics": runlog.read_metrics(run_dir),
             "trainer": trainer}
+
+
+def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
+    """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
+    program and the steps done are the same; more epochs are added."""
+    from gnc_brax.config import validate_config, validate_hyper
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such folder")
+    try:
+        info = runlog.read_json(run_dir / runlog.CONFIG)
+        config = TrainConfig(**info["config"])
+        hyper = dict(info["hyper"])
+        validate_config(config)
+        validate_hyper(hyper)
+    except ConfigError:
+        raise
+    except Exception:
+        raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
+                          f"(config.json missing or foreign)") from None
+    from gnc_brax import checkpoint
+    if checkpoint.latest(run_dir) is None:
+        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
+    sched = schedule(config)
+    config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
+    if num_timesteps is not None and num_timesteps != config.num_timesteps:
+        done = sched.env_steps_after(config, config.num_evals)
+        per_epoch = sched.steps_per_epoch * config.num_envs
+        evals = (num_timesteps - sched.prefill_steps * config.num_envs) // per_epoch
+        if evals < config.num_evals:
+            raise ConfigError(f"--num_timesteps {num_timesteps} is below the run's budget "
+                              f"({done} env steps); it may only be raised")
+        config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
+    run = info.get("run", {})
+    return config, hyper, run.get("checkpoint_every", 1), run.get("keep_checkpoints", 2)
