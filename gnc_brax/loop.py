@@ -239,7 +239,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         state, finished = collect(state.replace(key=key), action)
         state, metrics = jax.lax.scan(sgd_step, state,
                                       jax.random.split(k_sgd, config.grad_updates_per_step))
-        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        metrics = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         return state, (metrics, finished)
 
     def policy_fn(state: TrainingState, obs):
@@ -258,7 +258,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         trace_counts["epoch"] += 1
         state, (metrics, finished) = jax.lax.scan(train_step, state, None,
                                                   length=sched.steps_per_epoch)
-        out = jax.tree_util.tree_map(jnp.mean, metrics)
+        out = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         count = jnp.sum(finished[1])
         out["train_episodes"] = count
         out["train_return"] = jnp.where(count > 0, jnp.sum(finished[0]) / jnp.maximum(count, 1),

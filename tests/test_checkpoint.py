@@ -1,0 +1,194 @@
+"""Runs that lose nothing: resume equals an uninterrupted run, kills keep the last checkpoint,
+non-finite values stop or are skipped, and bad folders are refused without change."""
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import train
+from envs.tiny import PointMass
+from gnc_brax import checkpoint, runlog
+from gnc_brax.config import HYPER_DEFAULTS, ConfigError, TrainConfig
+from gnc_brax.runner import Interrupted, NonFiniteError, resume_config, train_run
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
+            hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,
+            normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4)
+HYPER = dict(HYPER_DEFAULTS)
+QUIET = dict(print_fn=lambda _: None)
+TIMING = {"wall_s", "epoch_s", "sps", "compile_s"}
+
+
+def _folder_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(path.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(path)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("ckpt")
+    config = TrainConfig(**TINY)
+    train_run(config, HYPER, base / "whole", **QUIET)
+    with pytest.raises(Interrupted):
+        train_run(config, HYPER, base / "split", stop_after_epochs=2, **QUIET)
+    resumed_config, hyper, every, keep = resume_config(base / "split")
+    train_run(resumed_config, hyper, base / "split", resume=True, checkpoint_every=every,
+              keep_checkpoints=keep, **QUIET)
+    return base
+
+
+def test_resume_equals_the_uninterrupted_run(runs):
+    whole, split = runs / "whole", runs / "split"
+    assert (whole / "params.msgpack").read_bytes() == (split / "params.msgpack").read_bytes()
+    a, b = runlog.read_metrics(whole), runlog.read_metrics(split)
+    assert [m["epoch"] for m in b] == [1, 2, 3, 4]  # no gap, no duplicate
+    for x, y in zip(a, b):
+        assert {k: v for k, v in x.items() if k not in TIMING} == \
+               {k: v for k, v in y.items() if k not in TIMING}
+    assert runlog.is_finished(split)
+    assert sorted(p.name for p in (split / "checkpoints").iterdir()) == ["3", "4"]  # keep 2
+
+
+def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
+    import shutil
+    run = tmp_path / "run"
+    shutil.copytree(runs / "whole", run)
+    # What a SIGKILL in the middle of orbax's write leaves: a temporary, unfinished step folder.
+    partial = run / "checkpoints" / "5.orbax-checkpoint-tmp-1234567"
+    (partial / "state").mkdir(parents=True)
+    (partial / "state" / "half_written").write_bytes(b"\0" * 100)
+    assert checkpoint.latest(run) == 4
+    config, hyper, _, _ = resume_config(run)
+    from gnc_brax.loop import make_train
+    import jax
+    from gnc_brax.config import make_hyper
+    trainer = make_train(config)
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(**hyper))
+    state, progress, epoch = checkpoint.restore(run, template)
+    assert epoch == 4 and int(state.epochs) == 4 and progress["epoch"] == 4
+    assert int(state.replay.size) > 0  # the replay buffer came back too
+
+
+def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, capsys):
+    import shutil
+    cases = {}
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(runs / "whole", corrupt)
+    for f in (corrupt / "checkpoints" / "4").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0:
+            f.write_bytes(b"garbage")
+    cases[corrupt] = "can't be read"
+    foreign = tmp_path / "foreign"
+    shutil.copytree(runs / "whole", foreign)
+    info = json.loads((foreign / "config.json").read_text())
+    info["config"]["hidden_size"] = 48
+    (foreign / "config.json").write_text(json.dumps(info))
+    cases[foreign] = "can't be read"  # the stored shapes are not this config's
+    stranger = tmp_path / "stranger"
+    stranger.mkdir()
+    (stranger / "config.json").write_text('{"hello": 1}')
+    cases[stranger] = "not a run folder"
+    for folder, message in cases.items():
+        before = _folder_digest(folder)
+        assert train.main(["--resume", str(folder), "--compile_cache", ""]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+        assert _folder_digest(folder) == before
+    assert train.main(["--resume", str(tmp_path / "missing")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert train.main(["--resume", str(runs / "whole"), "--beta", "0.2"]) == 2
+    assert "--beta would change it" in capsys.readouterr().err
+
+
+def test_raising_the_budget_adds_epochs(runs):
+    config, _, _, _ = resume_config(runs / "whole", TINY["num_timesteps"] + 2 * 16 * 10)
+    assert config.num_evals == 6 and config.steps_per_epoch == 10
+    with pytest.raises(ConfigError, match="may only be raised"):
+        resume_config(runs / "whole", 200)
+
+
+def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "train.py", "--env", "point_mass", "--num_timesteps", "60000",
+           "--num_evals", "30", "--out", str(out), "--compile_cache", ""]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(runlog.read_metrics(out)) < 1:
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "checkpoint in" in err and "--resume" in err
+    stopped_at = checkpoint.latest(out)
+    assert stopped_at is not None and stopped_at < 30
+    assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, stopped_at + 1))
+    done = subprocess.run([sys.executable, "train.py", "--resume", str(out), "--compile_cache",
+                           ""], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, 31))
+    assert runlog.is_finished(out)
+
+
+@pytest.mark.parametrize("mode", ["stop", "skip"])
+def test_an_injected_nan_reward_stops_or_is_skipped(mode, tmp_path):
+    config = TrainConfig(**{**TINY, "on_nonfinite": mode, "normalize_obs": False})
+    env = PointMass(nan_reward_at=30)  # every episode's rewards turn NaN from step 30 on
+    if mode == "stop":
+        with pytest.raises(NonFiniteError) as err:
+            train_run(config, HYPER, tmp_path / "run", env=env, **QUIET)
+        message = str(err.value)
+        assert "non-finite critic loss" in message and "at env step" in message
+        # The NaN rewards start at episode step 30, in epoch 2: epoch 1's checkpoint is good.
+        assert "(epoch 2)" in message and "last good checkpoint is" in message
+        assert message.endswith("--on_nonfinite skip skips such updates")
+        assert checkpoint.latest(tmp_path / "run") == 1
+        assert not runlog.is_finished(tmp_path / "run")
+    else:
+        result = train_run(config, HYPER, tmp_path / "run", env=env, **QUIET)
+        metrics = runlog.read_metrics(tmp_path / "run")
+        assert metrics[-1]["nonfinite_updates"] > 0  # counted in the metrics
+        assert runlog.is_finished(tmp_path / "run")
+        import jax
+        state = result["state"]
+        for leaf in jax.tree_util.tree_leaves((state.policy_params, state.critic_params)):
+            assert np.all(np.isfinite(leaf))  # the bad updates were not applied
+
+
+FLAG_NAMES = ["--env", "--algo", "--num_envs", "--num_timesteps", "--beta", "--alpha", "--seed",
+              "--batch_size", "--sweep", "--seeds", "--gamma", "--tau", "--policy",
+              "--q_relu", "--resume", "--num_evals", "--buffer_size", "--out", "--lr_actor"]
+VALUES = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "1e9", "abc", "", "point_mass",
+                                    "gnc", "beta=0,0.1", "num_envs=2", "true", "maybe",
+                                    "/nonexistent", "3.5", "1_000"]),
+                   st.text(max_size=8))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                   HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.sampled_from(FLAG_NAMES), VALUES), max_size=5))
+def test_no_command_line_crashes_with_a_traceback(monkeypatch, capsys, pairs):
+    """Whatever the flags, train.py exits 0 or 2 with one line; training itself is stubbed."""
+    import gnc_brax.runner as runner_mod
+    import gnc_brax.sweep as sweep_mod
+    monkeypatch.setattr(runner_mod, "train_run", lambda *a, **k: None)
+    monkeypatch.setattr(sweep_mod, "run_sweep", lambda *a, **k: None)
+    argv = [x for pair in pairs for x in pair]
+    code = train.main(argv)
+    err = capsys.readouterr().err
+    assert code in (0, 2), (argv, err)
+    if code == 2:
+        assert err.count("\n") == 1 and err.startswith("train.py") and "error: " in err, (argv, err)
