@@ -33,6 +33,16 @@ def main(argv=None) -> int:
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         print_fn = lambda line: print(line, flush=True)
         if args.resume is not None:
+            from gnc_brax import runlog
+            info = runlog.read_json(os.path.join(args.resume, runlog.CONFIG))
+            if "sweep" in info:
+                from gnc_brax.sweep import resume_sweep_args, run_sweep
+                if args.num_timesteps is not None:
+                    raise ConfigError("a sweep's budget can't be raised on --resume")
+                axes, seeds, per_batch = resume_sweep_args(info)
+                run_sweep(config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
+                          resume=True, keep_checkpoints=keep, print_fn=print_fn)
+                return 0
             from gnc_brax.runner import train_run
             train_run(config, hyper, args.resume, resume=True, checkpoint_every=every,
                       keep_checkpoints=keep, print_fn=print_fn)

@@ -121,72 +121,128 @@ def run_index(tree, i):
 
 def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
               out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
-              print_fn: Callable[[str], None] = print, trainer=None, fns=None) -> dict:
+              print_fn: Callable[[str], None] = print, trainer=None, fns=None,
+              resume: bool = False, keep_checkpoints: int = 2,
+              stop_after_epochs: Optional[int] = None) -> dict:
+    """All runs, batch by batch; the batch's vmapped state is checkpointed after every epoch
+    (checkpoint step = epochs done over the whole sweep), so ``resume`` continues a sweep as a
+    whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM there, for tests."""
+    from gnc_brax import checkpoint
     from gnc_brax.loop import make_train
+    from gnc_brax.runner import Interrupted, _StopSignals
 
     start = time.perf_counter()
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = jax.local_device_count()
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
-    sweep_dir = prepare_run_dir(out, overwrite)
     trainer = trainer or make_train(config)
     init, prefill, epoch = fns or make_sweep_fns(trainer)
     sharding = _run_sharding(num_devices)
-    info = resolved_config(config, base_hyper, trainer)
-    info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes], "seeds": num_seeds,
-                     "runs": [r.name for r in runs], "runs_per_batch": batch,
-                     "devices": num_devices}
-    runlog.write_json(sweep_dir / runlog.CONFIG, info)
-    runlog.write_json(sweep_dir / runlog.STATUS, {"finished": False})
+    chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
+    done, state, wall_offset = 0, None, 0.0
+    if resume:
+        sweep_dir = Path(out)
+        template = jax.eval_shape(init, *_batch_inputs(chunks[0], batch, None))
+        state, progress, done = checkpoint.restore(sweep_dir, template)
+        wall_offset = float(progress.get("wall_s", 0.0))
+        c_done, e_done = divmod(done - 1, config.num_evals)
+        for r in chunks[c_done]:
+            from gnc_brax.runner import truncate_metrics
+            truncate_metrics(sweep_dir / "runs" / r.name, e_done + 1)
+        if e_done + 1 == config.num_evals:  # that batch had finished: close it, start the next
+            _finish_batch(sweep_dir, chunks[c_done], state)
+            state = None
+        print_fn(f"resuming the sweep in {sweep_dir} after {done} epochs")
+    else:
+        sweep_dir = prepare_run_dir(out, overwrite)
+        info = resolved_config(config, base_hyper, trainer)
+        info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
+                         "seeds": num_seeds, "runs": [r.name for r in runs],
+                         "runs_per_batch": batch, "devices": num_devices}
+        runlog.write_json(sweep_dir / runlog.CONFIG, info)
+        runlog.write_json(sweep_dir / runlog.STATUS, {"finished": False})
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs per run; folder {sweep_dir}")
 
-    chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    for c, chunk in enumerate(chunks, 1):
-        padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))  # same shape: no recompile
-        keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
-        hypers = stack_hypers(padded)
-        if sharding is not None:
-            keys, hypers = jax.device_put((keys, hypers), sharding)
-        for r in chunk:
-            run_dir = prepare_run_dir(sweep_dir / "runs" / r.name, overwrite=True)
-            run_info = resolved_config(config, r.hyper, trainer)
-            run_info["config"]["seed"] = r.seed
-            run_info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
-            runlog.write_json(run_dir / runlog.CONFIG, run_info)
-        t0 = time.perf_counter()
-        state = prefill(init(keys, hypers))
-        jax.block_until_ready(state)
-        print_fn(f"[batch {c}/{len(chunks)}] compiled and prefilled in "
-                 f"{time.perf_counter() - t0:.1f}s")
-        for e in range(1, config.num_evals + 1):
-            t = time.perf_counter()
-            state, metrics = epoch(state)
-            metrics = jax.device_get(metrics)
-            dt = time.perf_counter() - t
-            for j, r in enumerate(chunk):
-                record = {k: float(v[j]) for k, v in metrics.items()}
-                record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
-                              grad_steps=int(metrics["grad_steps"][j]),
-                              wall_s=time.perf_counter() - start, epoch_s=dt,
-                              sps=steps_per_epoch * len(padded) / dt)
-                runlog.append_metrics(sweep_dir / "runs" / r.name, record)
-            returns = np.asarray(metrics["eval_return"][:len(chunk)])
-            print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
-                     f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
-                     f"{runlog.format_count(steps_per_epoch * len(padded) / dt)} steps/s in all, "
-                     f"eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
-        for j, r in enumerate(chunk):
-            run_dir = sweep_dir / "runs" / r.name
-            runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))
-            runlog.write_json(run_dir / runlog.STATUS, {"finished": True})
+    last_state = state
+    with _StopSignals() as stop:
+        for c, chunk in enumerate(chunks, 1):
+            first_epoch = done - (c - 1) * config.num_evals + 1
+            if first_epoch > config.num_evals:
+                continue  # finished before the resume
+            padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))  # same shape: no recompile
+            if state is None:
+                for r in chunk:
+                    run_dir = prepare_run_dir(sweep_dir / "runs" / r.name, overwrite=True)
+                    run_info = resolved_config(config, r.hyper, trainer)
+                    run_info["config"]["seed"] = r.seed
+                    run_info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
+                    runlog.write_json(run_dir / runlog.CONFIG, run_info)
+                t0 = time.perf_counter()
+                state = prefill(init(*_batch_inputs(chunk, batch, sharding)))
+                jax.block_until_ready(state)
+                print_fn(f"[batch {c}/{len(chunks)}] prefilled in {time.perf_counter() - t0:.1f}s"
+                         f" (the first epoch compiles)")
+            for e in range(first_epoch, config.num_evals + 1):
+                t = time.perf_counter()
+                state, metrics = epoch(state)
+                metrics = jax.device_get(metrics)
+                dt = time.perf_counter() - t
+                wall = wall_offset + time.perf_counter() - start
+                for j, r in enumerate(chunk):
+                    record = {k: float(v[j]) for k, v in metrics.items()}
+                    record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
+                                  grad_steps=int(metrics["grad_steps"][j]), wall_s=wall,
+                                  epoch_s=dt, sps=steps_per_epoch * len(padded) / dt)
+                    runlog.append_metrics(sweep_dir / "runs" / r.name, record)
+                returns = np.asarray(metrics["eval_return"][:len(chunk)])
+                print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
+                         f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
+                         f"{runlog.format_count(steps_per_epoch * len(padded) / dt)} steps/s in "
+                         f"all, eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
+                done += 1
+                checkpoint.save(sweep_dir, done, state, {"wall_s": wall, "epoch": done},
+                                keep=keep_checkpoints)
+                if (stop.received is not None or done == stop_after_epochs) and not (
+                        c == len(chunks) and e == config.num_evals):
+                    code = 128 + (stop.received or 15)
+                    raise Interrupted(
+                        f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "
+                        f"in {sweep_dir / checkpoint.FOLDER / str(done)}; continue with: "
+                        f"python train.py --resume {sweep_dir}", code)
+            _finish_batch(sweep_dir, chunk, state)
+            last_state, state = state, None
     table = summarize(sweep_dir, runs, axes, config, print_fn)
     runlog.write_json(sweep_dir / runlog.STATUS,
-                      {"finished": True, "wall_s": time.perf_counter() - start,
+                      {"finished": True, "wall_s": wall_offset + time.perf_counter() - start,
                        "runs": len(runs)})
-    return {"sweep_dir": str(sweep_dir), "table": table, "state": state}
+    return {"sweep_dir": str(sweep_dir), "table": table, "state": last_state}
+
+
+def _finish_batch(sweep_dir: Path, chunk, state) -> None:
+    for j, r in enumerate(chunk):
+        run_dir = Path(sweep_dir) / "runs" / r.name
+        runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))
+        runlog.write_json(run_dir / runlog.STATUS, {"finished": True})
+
+
+def _batch_inputs(chunk, batch: int, sharding):
+    """(keys, hypers) of a batch, padded to ``batch`` runs with copies of its last run."""
+    padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))
+    keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
+    hypers = stack_hypers(padded)
+    if sharding is not None:
+        keys, hypers = jax.device_put((keys, hypers), sharding)
+    return keys, hypers
+
+
+def resume_sweep_args(info: dict):
+    """The saved sweep's (axes, seeds, runs_per_batch) from its config.json."""
+    sweep = info["sweep"]
+    axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]]
+    return axes, int(sweep["seeds"]), int(sweep["runs_per_batch"])
 
 
 def summarize(sweep_dir: Path, runs: Sequence[RunSpec], axes, config: TrainConfig,

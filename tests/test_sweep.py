@@ -137,3 +137,28 @@ def test_sweep_sharded_over_four_cpu_devices(tmp_path):
     assert len(list((out / "runs").iterdir())) == 4
     finals = [runlog.read_metrics(d)[-1]["eval_return"] for d in (out / "runs").iterdir()]
     assert all(np.isfinite(finals)) and len(set(finals)) == 4
+
+
+def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
+    """Two batches of two runs; stopped after 3 sweep epochs (inside the second batch)."""
+    from gnc_brax.runner import Interrupted
+    axes = parse_axes(["beta=0,0.2"])
+    whole = tmp_path / "whole"
+    run_sweep(TrainConfig(**TINY), BASE, axes, 2, whole, runs_per_batch=2, trainer=trainer,
+              fns=fns, print_fn=lambda _: None)
+    split = tmp_path / "split"
+    with pytest.raises(Interrupted):
+        run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
+                  fns=fns, print_fn=lambda _: None, stop_after_epochs=3)
+    run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
+              fns=fns, print_fn=lambda _: None, resume=True)
+    timing = {"wall_s", "epoch_s", "sps"}
+    for run in (whole / "runs").iterdir():
+        a = runlog.read_metrics(run)
+        b = runlog.read_metrics(split / "runs" / run.name)
+        assert [m["epoch"] for m in b] == [1, 2]
+        assert [{k: v for k, v in m.items() if k not in timing} for m in a] == \
+               [{k: v for k, v in m.items() if k not in timing} for m in b]
+        assert (run / "params.msgpack").read_bytes() == \
+               (split / "runs" / run.name / "params.msgpack").read_bytes()
+    assert runlog.is_finished(split)
