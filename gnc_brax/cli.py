@@ -32,6 +32,11 @@ def parse_int(text: str) -> int:
     return int(value)
 
 
+def parse_devices(text: str) -> int:
+    """A device count, or 'all' (0 here, resolved to the local device count at run time)."""
+    return 0 if text.strip().lower() == "all" else parse_int(text)
+
+
 def parse_float(text: str) -> float:
     try:
         return float(text)
@@ -64,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
         kwargs = dict(default=None, help=help_text, dest=f.name)
         if kind is bool:
             parser.add_argument(f"--{f.name}", type=parse_bool, metavar="BOOL", **kwargs)
+        elif f.name == "devices":
+            parser.add_argument(f"--{f.name}", type=parse_devices, metavar="N|all", **kwargs)
         elif kind is int:
             parser.add_argument(f"--{f.name}", type=parse_int, metavar="N", **kwargs)
         else:
@@ -167,4 +174,7 @@ def parse(argv: Optional[List[str]] = None):
         raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
     axes = parse_axes(args.sweep)
     is_sweep = bool(axes) or args.seeds > 1
+    if is_sweep and config.devices != 1:
+        raise ConfigError("a sweep spreads its runs over the local devices by itself; "
+                          "--devices is for single runs")
     return args, config, hyper, (axes if is_sweep else None)

@@ -71,6 +71,8 @@ class TrainConfig:
                                    "such updates and count them", choices=("stop", "skip"))
     steps_per_epoch: Optional[int] = _f(None, "vectorized env steps per epoch (default: from "
                                               "num_timesteps and num_evals; fixed on --resume)")
+    devices: int = _f(1, "local devices to spread the envs and the replay buffer over, data "
+                         "parallel (all: every local device); the batch stays global")
     seed: int = _f(0, "random seed")
 
     @property
@@ -172,6 +174,11 @@ def validate_config(config: TrainConfig) -> None:
             raise ConfigError(f"--{name} must be a positive integer, got {value!r}")
     if config.episode_length is not None and config.episode_length <= 0:
         raise ConfigError(f"--episode_length must be positive, got {config.episode_length}")
+    if config.devices < 0:
+        raise ConfigError(f"--devices must be a positive integer or 'all', got {config.devices}")
+    if config.devices > 1 and config.num_envs % config.devices:
+        raise ConfigError(f"--num_envs {config.num_envs} is not divisible by --devices "
+                          f"{config.devices}")
     if config.steps_per_epoch is not None and config.steps_per_epoch <= 0:
         raise ConfigError(f"--steps_per_epoch must be positive, got {config.steps_per_epoch}")
     if config.learning_starts < 0:

@@ -51,6 +51,35 @@ def check_memory(config: TrainConfig, num_runs: int = 1) -> None:
             f"{have / 2**30:.2f} GiB free; lower --buffer_size")
 
 
+def resolve_devices(config: TrainConfig) -> int:
+    available = jax.local_device_count()
+    n = available if config.devices == 0 else config.devices
+    if n > available:
+        raise ConfigError(f"--devices {n}: only {available} local device"
+                          f"{'s' if available > 1 else ''} here")
+    if config.num_envs % n:
+        raise ConfigError(f"--num_envs {config.num_envs} is not divisible by {n} devices")
+    return n
+
+
+def data_parallel_sharding(state_shape, num_devices: int):
+    """Envs and replay rows split over the devices along their leading axis; everything else
+    (parameters, optimizer states, normalizer, keys, counters) replicated. XLA's SPMD
+    partitioner then runs each device's envs locally and all-reduces the gradients of the
+    global batch, so the parameters stay identical on every device."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    mesh = Mesh(np.array(jax.local_devices()[:num_devices]), ("data",))
+    split = NamedSharding(mesh, PartitionSpec("data"))
+    same = NamedSharding(mesh, PartitionSpec())
+
+    def pick(path, leaf):
+        top = getattr(path[0], "name", None)
+        batched = top == "env_state" or (top == "replay" and getattr(path[1], "name", None) == "data")
+        return split if batched and leaf.ndim >= 1 and leaf.shape[0] % num_devices == 0 else same
+
+    return jax.tree_util.tree_map_with_path(pick, state_shape), same
+
+
 def versions() -> dict:
     import importlib.metadata as md
     out = {"python": platform.python_version()}
@@ -165,6 +194,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
 
     start = time.perf_counter()
     check_memory(config)
+    num_devices = resolve_devices(config)
     trainer = make_train(config, env=env)
     hyper = make_hyper(**hyper_values)
     key = jax.random.PRNGKey(config.seed)
@@ -190,14 +220,28 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
              f"{runlog.format_count(config.num_timesteps)} steps, batch {config.batch_size}, "
              f"{config.grad_updates_per_step} updates/env step "
              f"({r['resolved']['updates_per_transition']:.4g} per transition), buffer "
-             f"{r['resolved']['buffer_bytes'] / 2**30:.2f} GiB, device {r['device']['kind']}")
+             f"{r['resolved']['buffer_bytes'] / 2**30:.2f} GiB, device {r['device']['kind']}"
+             + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
     print_fn(f"run folder: {run_dir}")
 
     t0 = time.perf_counter()
+    if num_devices > 1:
+        shardings, same = data_parallel_sharding(
+            jax.eval_shape(trainer.init, key, hyper), num_devices)
+        jit_init = jax.jit(trainer.init, out_shardings=shardings)
+        jit_prefill = jax.jit(trainer.prefill, in_shardings=(shardings,),
+                              out_shardings=shardings, donate_argnums=0)
+        jit_epoch = jax.jit(trainer.epoch, in_shardings=(shardings,),
+                            out_shardings=(shardings, same), donate_argnums=0)
+        if state is not None:
+            state = jax.device_put(state, shardings)
+    else:
+        jit_init = jax.jit(trainer.init)
+        jit_prefill = jax.jit(trainer.prefill, donate_argnums=0)
+        jit_epoch = jax.jit(trainer.epoch, donate_argnums=0)
     if state is None:
-        state = jax.jit(trainer.init)(key, hyper)
-        state = jax.jit(trainer.prefill, donate_argnums=0)(state)
-    epoch = jax.jit(trainer.epoch, donate_argnums=0).lower(state).compile()
+        state = jit_prefill(jit_init(key, hyper))
+    epoch = jit_epoch.lower(state).compile()
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s")
