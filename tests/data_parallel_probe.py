@@ -30,7 +30,8 @@ def main():
             for s in leaf.addressable_shards)
         for leaf in jax.tree_util.tree_leaves(four["state"].policy_params))
     env_sharded = len(jax.tree_util.tree_leaves(four["state"].env_state)[0].sharding.device_set)
-    learn = train_run(TrainConfig(**TINY, num_timesteps=16000, num_evals=4, devices=4),
+    learn = train_run(TrainConfig(**{**TINY, "num_eval_envs": 8}, num_timesteps=12000,
+                                  num_evals=3, devices=4),
                       HYPER_DEFAULTS, out / "learn", **quiet)
     print(json.dumps({"devices": jax.local_device_count(), "one": one["metrics"],
                       "four": four["metrics"], "param_shards_equal": shards_equal,

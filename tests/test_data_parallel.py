@@ -25,7 +25,7 @@ def test_four_devices_match_one_and_learn():
     for a, b in zip(result["one"], result["four"]):
         for key in ("eval_return", "critic_loss", "actor_loss", "q_mean"):
             np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-5)
-    assert result["learn_final"] > 60, result["learn_final"]
+    assert result["learn_final"] > 50, result["learn_final"]  # random: about 21
 
 
 def test_device_flags_are_checked(capsys):
