@@ -36,6 +36,7 @@ def main():
     p.add_argument("--num_timesteps", type=int, default=1_000_000)
     p.add_argument("--num_evals", type=int, default=5)
     p.add_argument("--buffer_size", type=int, default=1_000_000)
+    p.add_argument("--learning_starts", type=int, default=8192)
     p.add_argument("--runs", type=int, default=8)
     p.add_argument("--json", default=None)
     args = p.parse_args()
@@ -43,7 +44,7 @@ def main():
     from gnc_brax.config import HYPER_DEFAULTS, TrainConfig
     config = TrainConfig(env=args.env, algo=args.algo, num_envs=args.num_envs,
                          num_timesteps=args.num_timesteps, num_evals=args.num_evals,
-                         buffer_size=args.buffer_size)
+                         buffer_size=args.buffer_size, learning_starts=args.learning_starts)
     tmp = Path(tempfile.mkdtemp())
     one = timed_sweep(config, dict(HYPER_DEFAULTS), 1, tmp / "one")
     many = timed_sweep(config, dict(HYPER_DEFAULTS), args.runs, tmp / "many")
