@@ -208,14 +208,13 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
         runlog.write_json(run_dir / runlog.CONFIG, info)
         truncate_metrics(run_dir, done_epochs)
         print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs}")
-    else:
+    r = resolved_config(config, hyper_values, trainer)
+    if not resume:
         run_dir = prepare_run_dir(out, overwrite)
-        info = resolved_config(config, hyper_values, trainer)
-        info["run"] = {"checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints}
-        runlog.write_json(run_dir / runlog.CONFIG, info)
+        r["run"] = {"checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints}
+        runlog.write_json(run_dir / runlog.CONFIG, r)
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         done_epochs, wall_offset, state = 0, 0.0, None
-    r = resolved_config(config, hyper_values, trainer)
     print_fn(f"{config.algo} on {config.env}: {config.num_envs} envs, "
              f"{runlog.format_count(config.num_timesteps)} steps, batch {config.batch_size}, "
              f"{config.grad_updates_per_step} updates/env step "

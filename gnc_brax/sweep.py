@@ -100,7 +100,7 @@ def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int]
     return batch
 
 
-def _run_sharding(num_devices: int):
+def run_sharding(num_devices: int):
     if num_devices <= 1:
         return None
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("runs",))
@@ -137,7 +137,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
     trainer = trainer or make_train(config)
     init, prefill, epoch = fns or make_sweep_fns(trainer)
-    sharding = _run_sharding(num_devices)
+    sharding = run_sharding(num_devices)
     chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     done, state, wall_offset = 0, None, 0.0
     if resume:
@@ -172,7 +172,6 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
             first_epoch = done - (c - 1) * config.num_evals + 1
             if first_epoch > config.num_evals:
                 continue  # finished before the resume
-            padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))  # same shape: no recompile
             if state is None:
                 for r in chunk:
                     run_dir = prepare_run_dir(sweep_dir / "runs" / r.name, overwrite=True)
@@ -195,12 +194,12 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                     record = {k: float(v[j]) for k, v in metrics.items()}
                     record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
                                   grad_steps=int(metrics["grad_steps"][j]), wall_s=wall,
-                                  epoch_s=dt, sps=steps_per_epoch * len(padded) / dt)
+                                  epoch_s=dt, sps=steps_per_epoch * batch / dt)
                     runlog.append_metrics(sweep_dir / "runs" / r.name, record)
                 returns = np.asarray(metrics["eval_return"][:len(chunk)])
                 print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
                          f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
-                         f"{runlog.format_count(steps_per_epoch * len(padded) / dt)} steps/s in "
+                         f"{runlog.format_count(steps_per_epoch * batch / dt)} steps/s in "
                          f"all, eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
                 done += 1
                 checkpoint.save(sweep_dir, done, state, {"wall_s": wall, "epoch": done},
@@ -229,7 +228,8 @@ def _finish_batch(sweep_dir: Path, chunk, state) -> None:
 
 
 def _batch_inputs(chunk, batch: int, sharding):
-    """(keys, hypers) of a batch, padded to ``batch`` runs with copies of its last run."""
+    """(keys, hypers) of a batch, padded to ``batch`` runs with copies of its last run, so
+    every batch has the same shape and reuses the compiled program."""
     padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))
     keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
     hypers = stack_hypers(padded)

@@ -32,7 +32,7 @@ from gnc_brax.offline.config import (AUTO, HYPER_DEFAULTS, HYPER_HELP, HYPER_NAM
                                      check_flags_used, make_hyper, validate_config,
                                      validate_hyper)
 from gnc_brax.runner import device_description, prepare_run_dir, versions
-from gnc_brax.sweep import RunSpec, _run_sharding, expand
+from gnc_brax.sweep import RunSpec, run_sharding, expand
 
 PROG = "train.py"
 STATIC_FLAGS = [f for f in dataclasses.fields(OfflineConfig) if f.name not in ("algo", "env")]
@@ -260,7 +260,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
     hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
                                     *[make_hyper(r.hyper) for r in padded])
-    sharding = _run_sharding(num_devices)
+    sharding = run_sharding(num_devices)
     if sharding is not None:
         keys, hypers = jax.device_put((keys, hypers), sharding)
     t0 = time.perf_counter()
