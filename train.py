@@ -20,6 +20,9 @@ def main(argv=None) -> int:
     from gnc_brax.runner import Interrupted, NonFiniteError
     try:
         args, config, hyper, axes = parse(argv)
+        from gnc_brax import distributed
+        distributed.initialize(distributed.launch_settings(
+            args.coordinator, args.num_processes, args.process_id))
         if args.list_envs:
             from envs import list_envs
             print(list_envs())
@@ -31,7 +34,9 @@ def main(argv=None) -> int:
             import jax
             jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-        print_fn = lambda line: print(line, flush=True)
+        # Process 0 speaks for a multi-process run.
+        print_fn = ((lambda line: print(line, flush=True)) if distributed.is_primary()
+                    else (lambda line: None))
         if args.resume is not None:
             from gnc_brax import runlog
             info = runlog.read_json(os.path.join(args.resume, runlog.CONFIG))

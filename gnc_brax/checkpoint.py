@@ -47,15 +47,21 @@ def latest(run_dir: Path) -> Optional[int]:
     return step
 
 
-def restore(run_dir: Path, template: Any, epoch: Optional[int] = None) -> Tuple[Any, dict, int]:
+def restore(run_dir: Path, template: Any, epoch: Optional[int] = None,
+            shardings: Any = None) -> Tuple[Any, dict, int]:
     """-> (state, progress, epoch). ``template`` is a pytree of ShapeDtypeStructs (eval_shape of
-    init). A corrupt or foreign checkpoint is a ConfigError, one line."""
+    init); ``shardings``, a matching pytree, places each leaf (data parallel: every process
+    reads only its own shards). A corrupt or foreign checkpoint is a ConfigError, one line."""
     import orbax.checkpoint as ocp
     epoch = latest(run_dir) if epoch is None else epoch
     if epoch is None:
         raise ConfigError(f"{run_dir} has no checkpoint to resume from")
     manager = _manager(run_dir, create=False)
-    abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype) for k, x in _payload(template).items()}
+    if shardings is not None:
+        template = jax.tree_util.tree_map(
+            lambda t, s: jax.ShapeDtypeStruct(t.shape, t.dtype, sharding=s), template, shardings)
+    abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+                for k, x in _payload(template).items()}
     try:
         restored = manager.restore(epoch, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), progress=ocp.args.JsonRestore()))
@@ -72,5 +78,11 @@ def restore(run_dir: Path, template: Any, epoch: Optional[int] = None) -> Tuple[
         raise ConfigError(f"checkpoint {epoch} in {run_dir} does not match this run's config")
     import jax.numpy as jnp
     values = [payload.get(f"leaf{i:05d}", None) for i in range(len(leaves))]
-    values = [jnp.zeros(t.shape, t.dtype) if v is None else v for v, t in zip(values, leaves)]
+
+    def empty(t):
+        if t.sharding is None:
+            return jnp.zeros(t.shape, t.dtype)
+        return jax.jit(lambda: jnp.zeros(t.shape, t.dtype), out_shardings=t.sharding)()
+
+    values = [empty(t) if v is None else v for v, t in zip(values, leaves)]
     return jax.tree_util.tree_unflatten(treedef, values), dict(restored["progress"]), epoch

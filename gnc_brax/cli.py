@@ -106,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "(train.py --offline DATASET --help)")
     parser.add_argument("--list_envs", action="store_true",
                         help="print the available envs and exit")
+    launch = parser.add_argument_group(
+        "multi-process launch (one command per process; see gnc_brax/distributed.py)")
+    launch.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="address of process 0's coordinator [env GNC_COORDINATOR]")
+    launch.add_argument("--num_processes", type=parse_int, default=None, metavar="N",
+                        help="processes in the run [env GNC_NUM_PROCESSES]")
+    launch.add_argument("--process_id", type=parse_int, default=None, metavar="I",
+                        help="this process's index, 0 to N-1 [env GNC_PROCESS_ID]")
     parser.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
                         help="persistent XLA compilation cache folder; '' turns it off")
     parser.argument_default = None

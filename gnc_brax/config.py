@@ -71,8 +71,13 @@ class TrainConfig:
                                    "such updates and count them", choices=("stop", "skip"))
     steps_per_epoch: Optional[int] = _f(None, "vectorized env steps per epoch (default: from "
                                               "num_timesteps and num_evals; fixed on --resume)")
-    devices: int = _f(1, "local devices to spread the envs and the replay buffer over, data "
-                         "parallel (all: every local device); the batch stays global")
+    devices: int = _f(1, "devices to spread the envs and the replay buffer over, data parallel "
+                         "(all: every local device, or every device of a multi-process run); "
+                         "--num_envs and --batch_size stay global")
+    replay_shards: Optional[int] = _f(None, "replay rings, each fed by its block of envs and "
+                                            "sampled for its share of the batch (default: one "
+                                            "per device); a 1-device run with the shards of an "
+                                            "N-device run draws the same batches")
     seed: int = _f(0, "random seed")
 
     @property
@@ -176,9 +181,19 @@ def validate_config(config: TrainConfig) -> None:
         raise ConfigError(f"--episode_length must be positive, got {config.episode_length}")
     if config.devices < 0:
         raise ConfigError(f"--devices must be a positive integer or 'all', got {config.devices}")
-    if config.devices > 1 and config.num_envs % config.devices:
-        raise ConfigError(f"--num_envs {config.num_envs} is not divisible by --devices "
-                          f"{config.devices}")
+    for name in ("num_envs", "batch_size"):  # both are split evenly over the devices
+        if config.devices > 1 and getattr(config, name) % config.devices:
+            raise ConfigError(f"--{name} {getattr(config, name)} is not divisible by --devices "
+                              f"{config.devices}")
+        if config.replay_shards is not None and getattr(config, name) % config.replay_shards:
+            raise ConfigError(f"--{name} {getattr(config, name)} is not divisible by "
+                              f"--replay_shards {config.replay_shards}")
+    if config.replay_shards is not None and config.replay_shards <= 0:
+        raise ConfigError(f"--replay_shards must be a positive integer, got {config.replay_shards}")
+    if config.replay_shards is not None and config.devices not in (0, 1) and (
+            config.replay_shards % config.devices):
+        raise ConfigError(f"--replay_shards {config.replay_shards} is not a multiple of "
+                          f"--devices {config.devices}")
     if config.steps_per_epoch is not None and config.steps_per_epoch <= 0:
         raise ConfigError(f"--steps_per_epoch must be positive, got {config.steps_per_epoch}")
     if config.learning_starts < 0:

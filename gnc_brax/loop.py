@@ -97,6 +97,16 @@ class Trainer:
     trace_counts: Dict[str, int]
 
 
+def replay_shards(config: TrainConfig) -> int:
+    """``--replay_shards``, else the data-parallel device count (``--devices``; 0: all)."""
+    if config.replay_shards is not None:
+        return config.replay_shards
+    if config.devices == 0:
+        from gnc_brax.distributed import device_count
+        return device_count()
+    return config.devices
+
+
 def make_train(config: TrainConfig, env=None) -> Trainer:
     sched = schedule(config)
     env = env if env is not None else make_env(config.env)
@@ -111,6 +121,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         q_relu=config.q_relu, layer_norm=config.layer_norm, squash=config.policy == "tanh")
     critic_loss, actor_loss, alpha_loss = make_losses(config, networks)
     norm_on = config.normalize_obs
+    shards = replay_shards(config)  # one replay ring per data-parallel device
     trace_counts = {"epoch": 0, "prefill": 0, "init": 0}
 
     def init(key, hyper: Hyper) -> TrainingState:
@@ -150,7 +161,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def collect(state: TrainingState, action, env_key=None):
         env_state, tr, done, ep_return = venv.step(state.env_state, action)
         norm = normalizer.update(state.normalizer, tr.obs) if norm_on else state.normalizer
-        state = state.replace(env_state=env_state, replay=replay.insert(state.replay, tr),
+        state = state.replace(env_state=env_state, replay=replay.insert(state.replay, tr, shards),
                               normalizer=norm, env_steps=state.env_steps + config.num_envs)
         finished = (jnp.sum(jnp.where(done, ep_return, 0.0)), jnp.sum(done.astype(jnp.float32)))
         return state, finished
@@ -171,7 +182,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def sgd_step(state: TrainingState, key):
         k_sample, k_critic, k_actor = jax.random.split(key, 3)
-        batch = replay.sample(state.replay, k_sample, config.batch_size)
+        batch = replay.sample(state.replay, k_sample, config.batch_size, shards)
         batch = batch.replace(obs=normalizer.apply(state.normalizer, batch.obs, norm_on),
                               next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
         hyper = state.hyper
@@ -248,7 +259,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def diagnostics(state: TrainingState, key):
         """Mean Q and mean ‖∇_a Q‖ of the first critic on a replay batch."""
-        batch = replay.sample(state.replay, key, config.batch_size)
+        batch = replay.sample(state.replay, key, config.batch_size, shards)
         obs = normalizer.apply(state.normalizer, batch.obs, norm_on)
         first = jax.tree_util.tree_map(lambda x: x[0], state.critic_params)
         q, grad = gnc.action_gradient(networks.critic_apply_one, first, obs, batch.action)

@@ -31,18 +31,36 @@ def init(capacity: int, obs_size: int, action_size: int) -> ReplayState:
     return ReplayState(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
 
-def insert(state: ReplayState, batch: Transition) -> ReplayState:
-    """Writes ``n`` rows at the ring position. The capacity is a multiple of ``n``, so a batch
-    never wraps around the end."""
-    n = batch.reward.shape[0]
-    capacity = state.data.reward.shape[0]
+# Shards: with data parallelism the rows are split over ``shards`` devices in equal contiguous
+# blocks, and each block is a ring of its own, fed by that device's envs and sampled by that
+# device alone. Every function below works on the [shards, rows/shards, ...] view, whose
+# leading axis follows the devices, so XLA keeps inserts and samples local (a flat ring with a
+# dynamic write position would make it gather the whole buffer onto every device). Position and
+# size count rows per shard; with one shard this is the plain ring.
+
+def _blocks(x: jax.Array, shards: int) -> jax.Array:
+    return x.reshape((shards, x.shape[0] // shards) + x.shape[1:])
+
+
+def _flat(x: jax.Array) -> jax.Array:
+    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+
+
+def insert(state: ReplayState, batch: Transition, shards: int = 1) -> ReplayState:
+    """Writes ``n`` rows (``n / shards`` into each shard, in env order: shard d takes the rows
+    of the d-th block of envs) at the ring position. The capacity is a multiple of ``n``, so a
+    write never wraps around the end."""
+    n = batch.reward.shape[0] // shards
+    capacity = state.data.reward.shape[0] // shards
     data = jax.tree_util.tree_map(
-        lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x.astype(buf.dtype),
-                                                           state.position, axis=0),
+        lambda buf, x: _flat(jax.lax.dynamic_update_slice_in_dim(
+            _blocks(buf, shards), _blocks(x.astype(buf.dtype), shards), state.position, axis=1)),
         state.data, batch)
     return ReplayState(data, (state.position + n) % capacity, jnp.minimum(state.size + n, capacity))
 
 
-def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Transition:
-    idx = jax.random.randint(key, (batch_size,), 0, state.size)
-    return jax.tree_util.tree_map(lambda buf: jnp.take(buf, idx, axis=0), state.data)
+def sample(state: ReplayState, key: jax.Array, batch_size: int, shards: int = 1) -> Transition:
+    """``batch_size / shards`` rows drawn uniformly from each shard's written rows."""
+    idx = jax.random.randint(key, (shards, batch_size // shards), 0, state.size)
+    take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
+    return jax.tree_util.tree_map(lambda buf: _flat(take(_blocks(buf, shards), idx)), state.data)

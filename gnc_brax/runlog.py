@@ -1,5 +1,6 @@
 """The run folder: config.json, metrics.jsonl, params.msgpack, status.json. Every file is
-written atomically (a temporary file, then a rename) or appended line by line with fsync."""
+written atomically (a temporary file, then a rename) or appended line by line with fsync.
+In a multi-process run only process 0 writes them (the others skip these writes)."""
 import json
 import math
 import os
@@ -9,6 +10,8 @@ from typing import Any, Dict
 
 import numpy as np
 
+from gnc_brax.distributed import is_primary
+
 STATUS = "status.json"
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
@@ -16,6 +19,8 @@ PARAMS = "params.msgpack"
 
 
 def atomic_write(path: Path, data: bytes) -> None:
+    if not is_primary():
+        return
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
@@ -53,6 +58,8 @@ def read_json(path: Path) -> Dict[str, Any]:
 
 
 def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
+    if not is_primary():
+        return
     with open(Path(run_dir) / METRICS, "a") as f:
         f.write(json.dumps(_plain(record), sort_keys=True) + "\n")
         f.flush()

@@ -14,7 +14,7 @@ import numpy as np
 from flax import serialization
 
 from envs import get_spec
-from gnc_brax import replay, runlog
+from gnc_brax import distributed, replay, runlog
 from gnc_brax.config import ConfigError, Hyper, TrainConfig, schedule
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
@@ -52,13 +52,25 @@ def check_memory(config: TrainConfig, num_runs: int = 1) -> None:
 
 
 def resolve_devices(config: TrainConfig) -> int:
-    available = jax.local_device_count()
-    n = available if config.devices == 0 else config.devices
-    if n > available:
-        raise ConfigError(f"--devices {n}: only {available} local device"
-                          f"{'s' if available > 1 else ''} here")
-    if config.num_envs % n:
-        raise ConfigError(f"--num_envs {config.num_envs} is not divisible by {n} devices")
+    """Devices of the data-parallel mesh: local ones, or every process's in a multi-process run
+    (which takes them all)."""
+    if distributed.is_multiprocess():
+        n = jax.device_count()
+        if config.devices not in (0, n):
+            raise ConfigError(f"a run of {jax.process_count()} processes uses all their {n} "
+                              f"devices: pass --devices all")
+    else:
+        available = jax.local_device_count()
+        n = available if config.devices == 0 else config.devices
+        if n > available:
+            raise ConfigError(f"--devices {n}: only {available} local device"
+                              f"{'s' if available > 1 else ''} here")
+    for name in ("num_envs", "batch_size"):  # both are split evenly over the devices
+        if getattr(config, name) % n:
+            raise ConfigError(f"--{name} {getattr(config, name)} is not divisible by {n} devices")
+    if config.replay_shards is not None and config.replay_shards % n:
+        raise ConfigError(f"--replay_shards {config.replay_shards} is not a multiple of {n} "
+                          f"devices")
     return n
 
 
@@ -68,7 +80,8 @@ def data_parallel_sharding(state_shape, num_devices: int):
     partitioner then runs each device's envs locally and all-reduces the gradients of the
     global batch, so the parameters stay identical on every device."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    mesh = Mesh(np.array(jax.local_devices()[:num_devices]), ("data",))
+    devices = jax.devices() if distributed.is_multiprocess() else jax.local_devices()
+    mesh = Mesh(np.array(devices[:num_devices]), ("data",))
     split = NamedSharding(mesh, PartitionSpec("data"))
     same = NamedSharding(mesh, PartitionSpec())
 
@@ -94,7 +107,7 @@ def versions() -> dict:
 def device_description() -> dict:
     devices = jax.devices()
     return {"platform": devices[0].platform, "kind": devices[0].device_kind,
-            "count": len(devices)}
+            "count": len(devices), "processes": jax.process_count()}
 
 
 def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
@@ -121,23 +134,27 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
 
 
 def prepare_run_dir(out: Path, overwrite: bool) -> Path:
+    """Every process checks (so all of them fail alike), then process 0 alone writes."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         what = "a finished run" if runlog.is_finished(out) else "files of another run"
         raise ConfigError(f"--out {out} already holds {what}; pass --overwrite to replace it")
-    if out.exists() and overwrite:
-        for name in (runlog.METRICS, runlog.STATUS, runlog.PARAMS, runlog.CONFIG):
-            if (out / name).exists():
-                (out / name).unlink()
-    out.mkdir(parents=True, exist_ok=True)
+    distributed.barrier(f"checked {out}")
+    if distributed.is_primary():
+        if out.exists() and overwrite:
+            for name in (runlog.METRICS, runlog.STATUS, runlog.PARAMS, runlog.CONFIG):
+                if (out / name).exists():
+                    (out / name).unlink()
+        out.mkdir(parents=True, exist_ok=True)
+    distributed.barrier(f"made {out}")
     return out
 
 
 def final_params(state) -> bytes:
-    return serialization.msgpack_serialize(serialization.to_state_dict({
+    return serialization.msgpack_serialize(serialization.to_state_dict(distributed.to_host({
         "policy": state.policy_params, "critic": state.critic_params,
         "target_critic": state.target_critic_params, "normalizer": state.normalizer,
-        "log_alpha": state.log_alpha}))
+        "log_alpha": state.log_alpha})))
 
 
 class NonFiniteError(RuntimeError):
@@ -199,9 +216,11 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     hyper = make_hyper(**hyper_values)
     key = jax.random.PRNGKey(config.seed)
     run_dir = Path(out)
+    template = jax.eval_shape(trainer.init, key, hyper)
+    shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
+                       else (None, None))
     if resume:
-        template = jax.eval_shape(trainer.init, key, hyper)
-        state, progress, done_epochs = checkpoint.restore(run_dir, template)
+        state, progress, done_epochs = checkpoint.restore(run_dir, template, shardings=shardings)
         wall_offset = float(progress.get("wall_s", 0.0))
         info = runlog.read_json(run_dir / runlog.CONFIG)
         info["config"] = dataclasses.asdict(config)
@@ -225,15 +244,11 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
 
     t0 = time.perf_counter()
     if num_devices > 1:
-        shardings, same = data_parallel_sharding(
-            jax.eval_shape(trainer.init, key, hyper), num_devices)
         jit_init = jax.jit(trainer.init, out_shardings=shardings)
         jit_prefill = jax.jit(trainer.prefill, in_shardings=(shardings,),
                               out_shardings=shardings, donate_argnums=0)
         jit_epoch = jax.jit(trainer.epoch, in_shardings=(shardings,),
                             out_shardings=(shardings, same), donate_argnums=0)
-        if state is not None:
-            state = jax.device_put(state, shardings)
     else:
         jit_init = jax.jit(trainer.init)
         jit_prefill = jax.jit(trainer.prefill, donate_argnums=0)
@@ -258,7 +273,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
         for i in range(done_epochs + 1, config.num_evals + 1):
             t = time.perf_counter()
             state, metrics = epoch(state)
-            metrics = jax.device_get(metrics)
+            metrics = distributed.to_host(metrics)
             dt = time.perf_counter() - t
             if int(metrics["nonfinite_step"]) >= 0:
                 what = describe_nonfinite(int(metrics["nonfinite_what"]))
@@ -277,12 +292,13 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
             left = np.mean(epoch_times[-3:]) * (config.num_evals - i)
             print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
                                           left))
-            stopping = stop.received is not None or i == stop_after_epochs
+            signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
+            stopping = signum > 0 or i == stop_after_epochs
             if i % checkpoint_every == 0 or i == config.num_evals or stopping:
                 save(i)
                 last_saved = i
             if stopping and i < config.num_evals:
-                code = 128 + (stop.received or signal.SIGTERM)
+                code = 128 + (signum or signal.SIGTERM)
                 raise Interrupted(
                     f"stopped by signal {code - 128} after epoch {i}; checkpoint in "
                     f"{run_dir / checkpoint.FOLDER / str(i)}; continue with: "
@@ -292,6 +308,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
                "env_steps": record.get("env_steps"), "wall_s": wall(), "compile_s": compile_s}
     runlog.write_json(run_dir / runlog.STATUS, summary)
+    distributed.barrier(f"finished {run_dir}")  # no process reads the folder before it is whole
     print_fn(f"done: eval return {record.get('eval_return', float('nan')):.1f} after "
              f"{runlog.format_count(record.get('env_steps', 0))} steps in "
              f"{runlog.format_duration(summary['wall_s'])}; results in {run_dir}")

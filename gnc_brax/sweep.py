@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gnc_brax import runlog, stats
+from gnc_brax import distributed, runlog, stats
 from gnc_brax.config import (HYPER_DEFAULTS, ConfigError, Hyper, TrainConfig, make_hyper,
                              validate_hyper)
 from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
@@ -103,7 +103,7 @@ def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int]
 def run_sharding(num_devices: int):
     if num_devices <= 1:
         return None
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()), ("runs",))
+    mesh = jax.sharding.Mesh(np.array(distributed.mesh_devices()), ("runs",))
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
 
 
@@ -133,7 +133,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
 
     start = time.perf_counter()
     runs = expand(axes, num_seeds, config.seed, base_hyper)
-    num_devices = jax.local_device_count()
+    num_devices = distributed.device_count()
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
     trainer = trainer or make_train(config)
     init, prefill, epoch = fns or make_sweep_fns(trainer)
@@ -143,7 +143,9 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     if resume:
         sweep_dir = Path(out)
         template = jax.eval_shape(init, *_batch_inputs(chunks[0], batch, None))
-        state, progress, done = checkpoint.restore(sweep_dir, template)
+        state, progress, done = checkpoint.restore(
+            sweep_dir, template, shardings=None if sharding is None else
+            jax.tree_util.tree_map(lambda _: sharding, template))
         wall_offset = float(progress.get("wall_s", 0.0))
         c_done, e_done = divmod(done - 1, config.num_evals)
         for r in chunks[c_done]:
@@ -187,7 +189,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
             for e in range(first_epoch, config.num_evals + 1):
                 t = time.perf_counter()
                 state, metrics = epoch(state)
-                metrics = jax.device_get(metrics)
+                metrics = distributed.to_host(metrics)
                 dt = time.perf_counter() - t
                 wall = wall_offset + time.perf_counter() - start
                 for j, r in enumerate(chunk):
@@ -204,16 +206,17 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                 done += 1
                 checkpoint.save(sweep_dir, done, state, {"wall_s": wall, "epoch": done},
                                 keep=keep_checkpoints)
-                if (stop.received is not None or done == stop_after_epochs) and not (
+                signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
+                if (signum > 0 or done == stop_after_epochs) and not (
                         c == len(chunks) and e == config.num_evals):
-                    code = 128 + (stop.received or 15)
+                    code = 128 + (signum or 15)
                     raise Interrupted(
                         f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "
                         f"in {sweep_dir / checkpoint.FOLDER / str(done)}; continue with: "
                         f"python train.py --resume {sweep_dir}", code)
             _finish_batch(sweep_dir, chunk, state)
             last_state, state = state, None
-    table = summarize(sweep_dir, runs, axes, config, print_fn)
+    table = summarize(sweep_dir, runs, axes, config, print_fn) if distributed.is_primary() else []
     runlog.write_json(sweep_dir / runlog.STATUS,
                       {"finished": True, "wall_s": wall_offset + time.perf_counter() - start,
                        "runs": len(runs)})
@@ -221,6 +224,10 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
 
 
 def _finish_batch(sweep_dir: Path, chunk, state) -> None:
+    # Gathered once from every process (a collective), then written by process 0.
+    state = state.replace(**distributed.to_host({
+        k: getattr(state, k) for k in ("policy_params", "critic_params", "target_critic_params",
+                                       "normalizer", "log_alpha")}))
     for j, r in enumerate(chunk):
         run_dir = Path(sweep_dir) / "runs" / r.name
         runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))

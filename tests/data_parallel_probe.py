@@ -23,7 +23,10 @@ def main():
     out = Path(tempfile.mkdtemp())
     short = dict(TINY, num_timesteps=400 + 2 * 3 * 16, num_evals=2)
     quiet = dict(print_fn=lambda _: None)
-    one = train_run(TrainConfig(**short, devices=1), HYPER_DEFAULTS, out / "one", **quiet)
+    # The 1-device run keeps 4 replay rings, as the 4-device run does (one per device), so both
+    # draw the same batches.
+    one = train_run(TrainConfig(**short, devices=1, replay_shards=4), HYPER_DEFAULTS,
+                    out / "one", **quiet)
     four = train_run(TrainConfig(**short, devices=4), HYPER_DEFAULTS, out / "four", **quiet)
     shards_equal = all(
         all(np.array_equal(np.asarray(s.data), np.asarray(leaf.addressable_shards[0].data))

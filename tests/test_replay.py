@@ -51,3 +51,23 @@ def test_running_normalizer_matches_numpy():
     np.testing.assert_allclose(state.var, everything.var(0), rtol=1e-4)
     out = normalizer.apply(state, jnp.asarray(everything, jnp.float32), True)
     np.testing.assert_allclose(np.mean(out, 0), 0.0, atol=1e-4)
+
+
+def test_sharded_ring_keeps_each_block_of_envs_in_its_own_shard():
+    """2 shards of 4 rows: shard d holds only the rows of env block d, each shard is a ring of
+    its own, and a sample draws half the batch from each."""
+    state = replay.init(8, 3, 2)
+    for start in (0, 4, 8):  # envs 0-1 write start, start+1; envs 2-3 write start+2, start+3
+        state = replay.insert(state, _batch(4, start), shards=2)
+    assert int(state.size) == 4 and int(state.position) == 2  # per shard
+    np.testing.assert_array_equal(state.data.reward, [8, 9, 4, 5, 10, 11, 6, 7])
+    drawn = np.asarray(replay.sample(state, jax.random.PRNGKey(1), 64, shards=2).reward)
+    assert set(drawn[:32]) <= {4, 5, 8, 9} and set(drawn[32:]) <= {6, 7, 10, 11}
+    assert len(set(drawn[:32])) == 4 and len(set(drawn[32:])) == 4
+
+
+def test_replay_shards_must_split_the_envs_and_the_batch():
+    import train
+    assert train.main(["--env", "point_mass", "--num_envs", "16", "--replay_shards", "3"]) == 2
+    assert train.main(["--env", "point_mass", "--num_envs", "16", "--batch_size", "66",
+                       "--replay_shards", "4"]) == 2
