@@ -49,6 +49,20 @@ class InspectError(Exception):
 # The run folder
 # ---------------------------------------------------------------------------------------------
 
+def code_changed(info: dict) -> str:
+    """Why a re-evaluation may differ from the run's own: the commit it was trained at."""
+    from gnc_brax.runner import code_version
+    then, now = info.get("code") or {}, code_version()
+    if not then.get("git_commit"):
+        return "has the env's or the policy's code changed since the run?"
+    if then["git_commit"] != now["git_commit"] or now["dirty"] or then.get("dirty"):
+        return (f"trained at commit {then['git_commit'][:12]}"
+                f"{' with local changes' if then.get('dirty') else ''}, evaluated at "
+                f"{(now['git_commit'] or 'no commit')[:12]}"
+                f"{' with local changes' if now['dirty'] else ''}")
+    return "same commit: the versions or the device differ (config.json has the run's)"
+
+
 @dataclasses.dataclass(frozen=True)
 class Run:
     path: Path
@@ -682,8 +696,7 @@ def run_inspect(args) -> int:
                                abs_tol=1e-4)
         print(f"the run reported at evaluation {run.last_epoch}: return "
               f"{last['eval_return']:.4f} ± {math.nan if std is None else std:.4f}"
-              + ("" if matches else " (differs: has the env's or the policy's code changed "
-                                    "since the run?)"))
+              + ("" if matches else " (differs: " + code_changed(run.info) + ")"))
     if not (args.render or args.html or args.serve):
         return 0
 

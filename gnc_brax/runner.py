@@ -104,6 +104,23 @@ def versions() -> dict:
     return out
 
 
+def code_version() -> dict:
+    """The git commit of this checkout, and whether it had uncommitted changes (None outside
+    a git checkout): what reproduces the run."""
+    import subprocess
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": None, "dirty": None}
+    return {"git_commit": commit or None, "dirty": dirty if commit else None}
+
+
 def device_description() -> dict:
     devices = jax.devices()
     return {"platform": devices[0].platform, "kind": devices[0].device_kind,
@@ -128,6 +145,7 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
             "updates_per_transition": config.grad_updates_per_step / config.num_envs,
         },
         "versions": versions(),
+        "code": code_version(),
         "device": device_description(),
         "command": " ".join(sys.argv),
     }

@@ -204,3 +204,14 @@ def test_no_opengl_is_one_line_not_a_traceback(monkeypatch):
         inspect_cli.choose_gl_backend()
     assert error.value.exit_code == 1 and "no OpenGL" in str(error.value)
     assert "\n" not in str(error.value)
+
+
+def test_a_differing_reevaluation_names_the_commits():
+    from gnc_brax.inspect_cli import code_changed
+    from gnc_brax.runner import code_version
+    now = code_version()
+    other = {"code": {"git_commit": "0123456789abcdef", "dirty": False}}
+    assert "trained at commit 0123456789ab" in code_changed(other)
+    assert "code changed" in code_changed({})  # a run from before commits were recorded
+    if now["git_commit"] and not now["dirty"]:
+        assert "same commit" in code_changed({"code": now})

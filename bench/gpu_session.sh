@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The GPU measurements of BENCHMARKS.md, in parts that each fit one 10-minute device call.
+#   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
+#   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps at the bar's settings; then hopper 5M
+#   bash bench/gpu_session.sh sweep     # 8 hopper seeds in one program against one run
+# Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
+# 8 updates per env step.
+set -uo pipefail
+OUT=${OUT:-gpu_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+BAR="--num_envs 1024 --batch_size 512 --grad_updates_per_step 8"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
+case "${1:-bench}" in
+  bench)
+    timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1500000 --num_evals 3 \
+      --algos sac,gnc --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
+  humanoid)
+    timeout 420 python train.py --env humanoid --algo gnc $BAR --num_timesteps 20000000 \
+      --num_evals 20 --out "$OUT/humanoid_gnc" --compile_cache "" 2>&1 | tee "$OUT/humanoid.log"
+    timeout 150 python train.py --env hopper --algo gnc $BAR --num_timesteps 5000000 \
+      --num_evals 10 --out "$OUT/hopper_gnc" --compile_cache "" 2>&1 | tee "$OUT/hopper.log" ;;
+  sweep)
+    timeout 540 python bench/sweep_bench.py --env hopper --num_envs 1024 --runs 8 \
+      --num_timesteps 1000000 2>&1 | tee "$OUT/sweep.log" ;;
+esac
