@@ -17,17 +17,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def time_ours(algo: str, args) -> dict:
+def parse_algo(item: str):
+    """``sac`` or ``sac:critic_layers=2+hidden_size=256``: an algo with TrainConfig overrides
+    (e.g. Brax SAC's 2-layer critics, for a like-for-like row)."""
+    name, _, rest = item.partition(":")
+    extra = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in rest.split("+") if kv)}
+    return name, extra
+
+
+def time_ours(item: str, args) -> dict:
     import jax
     from gnc_brax.config import TrainConfig, make_hyper
     from gnc_brax.loop import make_train
+    algo, extra = parse_algo(item)
 
     config = TrainConfig(env=args.env, algo=algo, num_envs=args.num_envs,
                          num_timesteps=args.num_timesteps, batch_size=args.batch_size,
                          grad_updates_per_step=args.grad_updates_per_step,
                          num_evals=args.num_evals, num_eval_envs=args.num_eval_envs,
                          buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-                         num_critics=2, normalize_obs=True, **json.loads(args.ours_config))
+                         num_critics=2, normalize_obs=True,
+                         **{**json.loads(args.ours_config), **extra})
     start = time.perf_counter()
     trainer = make_train(config)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), make_hyper())
@@ -45,7 +55,7 @@ def time_ours(algo: str, args) -> dict:
         curve.append({"env_steps": int(m["env_steps"]), "wall_s": time.perf_counter() - start,
                       "eval_return": float(m["eval_return"])})
     steady = times[1:] if len(times) > 1 else times
-    return {"name": f"ours-{algo}", "startup_s": startup, "curve": curve,
+    return {"name": f"ours-{item}", "startup_s": startup, "curve": curve,
             "steady_sps": steps_per_epoch * len(steady) / sum(steady),
             "time_to_first_eval_s": curve[0]["wall_s"], "total_s": time.perf_counter() - start}
 
@@ -61,7 +71,8 @@ def main():
     p.add_argument("--num_eval_envs", type=int, default=128)
     p.add_argument("--buffer_size", type=int, default=1_000_000)
     p.add_argument("--learning_starts", type=int, default=8192)
-    p.add_argument("--algos", default="sac,gnc")
+    p.add_argument("--algos", default="sac,gnc",
+                   help="comma-separated; ALGO:FIELD=V+FIELD=V overrides TrainConfig fields")
     p.add_argument("--ours_config", default="{}", help="JSON of extra TrainConfig fields")
     p.add_argument("--brax_timesteps", type=int, default=None,
                    help="Brax SAC's budget (default: --num_timesteps); 0 skips it")
@@ -75,13 +86,14 @@ def main():
     results = {"device": device, "settings": vars(args), "runs": []}
     raw = raw_env_sps(args.env, args.num_envs, args.raw_steps)
     results["raw"] = raw
+    print(f"device {device}", flush=True)
     print(f"raw MJX {args.env} x{args.num_envs}: {raw['steps_per_s']:.0f} steps/s", flush=True)
-    for algo in args.algos.split(","):
-        r = time_ours(algo, args)
-        results["runs"].append(r)
-        print(f"{r['name']}: {r['steady_sps']:.0f} steps/s, start-up {r['startup_s']:.1f}s, "
-              f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in r['curve']]}",
-              flush=True)
+
+    def save():  # after every run, so a run cut off by a time limit keeps the earlier ones
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+
+    # Brax first: the peer's row is the one every ratio needs.
     brax_steps = args.num_timesteps if args.brax_timesteps is None else args.brax_timesteps
     if brax_steps:
         b = brax_sac(args.env, args.num_envs, args.batch_size, args.grad_updates_per_step,
@@ -89,20 +101,27 @@ def main():
                      min_replay_size=args.learning_starts, num_eval_envs=args.num_eval_envs)
         b["name"] = "brax-sac"
         results["runs"].append(b)
+        save()
         print(f"brax-sac: {b['steady_sps']:.0f} steps/s, first eval {b['time_to_first_eval_s']:.1f}s, "
               f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in b['curve']]}",
+              flush=True)
+    for algo in args.algos.split(","):
+        r = time_ours(algo, args)
+        results["runs"].append(r)
+        save()
+        print(f"{r['name']}: {r['steady_sps']:.0f} steps/s, start-up {r['startup_s']:.1f}s, "
+              f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in r['curve']]}",
               flush=True)
     brax = next((r for r in results["runs"] if r["name"] == "brax-sac"), None)
     print(f"\n{device}, {args.env}, {args.num_envs} envs, batch {args.batch_size}, "
           f"{args.grad_updates_per_step} updates/env step")
-    print(f"{'run':<12} {'steps/s':>10} {'x brax':>7} {'x raw':>6} {'first eval s':>13}")
-    print(f"{'raw-mjx':<12} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
+    print(f"{'run':<30} {'steps/s':>10} {'x brax':>7} {'x raw':>6} {'first eval s':>13}")
+    print(f"{'raw-mjx':<30} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
     for r in results["runs"]:
         vs_brax = r["steady_sps"] / brax["steady_sps"] if brax else float("nan")
-        print(f"{r['name']:<12} {r['steady_sps']:>10.0f} {vs_brax:>7.2f} "
+        print(f"{r['name']:<30} {r['steady_sps']:>10.0f} {vs_brax:>7.2f} "
               f"{r['steady_sps'] / raw['steps_per_s']:>6.2f} {r['time_to_first_eval_s']:>13.1f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+    save()
 
 
 if __name__ == "__main__":

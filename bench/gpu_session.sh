@@ -14,7 +14,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.
 case "${1:-bench}" in
   bench)
     timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1500000 --num_evals 3 \
-      --algos sac,gnc --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
+      --algos sac,gnc,sac:critic_layers=2 --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
   humanoid)
     timeout 420 python train.py --env humanoid --algo gnc $BAR --num_timesteps 20000000 \
       --num_evals 20 --out "$OUT/humanoid_gnc" --compile_cache "" 2>&1 | tee "$OUT/humanoid.log"

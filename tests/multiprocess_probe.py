@@ -38,10 +38,13 @@ def main():
     process_id, port, out = int(sys.argv[1]), sys.argv[2], Path(sys.argv[3])
     launch = ["--coordinator", f"localhost:{port}", "--num_processes", "2",
               "--process_id", str(process_id)]
+    import jax
+    # The resume compiles the same programs again: a cache in the run's temp folder serves them.
+    jax.config.update("jax_compilation_cache_dir", str(out / "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         code = train.main(FLAGS + launch + ["--out", str(out / "run")])
-    import jax
     from gnc_brax.runner import resume_config, train_run
     from gnc_brax.sweep import run_sweep
 
