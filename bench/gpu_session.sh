@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements of BENCHMARKS.md, in parts that each fit one 10-minute device call.
 #   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
+#   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py)
 #   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps at the bar's settings; then hopper 5M
 #   bash bench/gpu_session.sh sweep     # 8 hopper seeds in one program against one run
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
@@ -15,6 +16,9 @@ case "${1:-bench}" in
   bench)
     timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1500000 --num_evals 3 \
       --algos sac,gnc,sac:critic_layers=2 --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
+  breakdown)
+    timeout 540 python bench/breakdown.py --env humanoid $BAR --algo gnc \
+      --json "$OUT/breakdown_gnc.json" 2>&1 | grep -v Warning | tee "$OUT/breakdown.log" ;;
   humanoid)
     timeout 420 python train.py --env humanoid --algo gnc $BAR --num_timesteps 20000000 \
       --num_evals 20 --out "$OUT/humanoid_gnc" --compile_cache "" 2>&1 | tee "$OUT/humanoid.log"
