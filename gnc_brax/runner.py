@@ -80,8 +80,7 @@ def data_parallel_sharding(state_shape, num_devices: int):
     partitioner then runs each device's envs locally and all-reduces the gradients of the
     global batch, so the parameters stay identical on every device."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    devices = jax.devices() if distributed.is_multiprocess() else jax.local_devices()
-    mesh = Mesh(np.array(devices[:num_devices]), ("data",))
+    mesh = Mesh(np.array(distributed.mesh_devices()[:num_devices]), ("data",))
     split = NamedSharding(mesh, PartitionSpec("data"))
     same = NamedSharding(mesh, PartitionSpec())
 
