@@ -19,8 +19,32 @@ TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step
             normalize_obs=False)
 
 
+def replay_collectives(config) -> dict:
+    """Collectives in the compiled 4-device epoch: how many move replay-sized arrays (a
+    sharded ring must stay local), and whether an all-reduce carries the gradients."""
+    import re
+    from gnc_brax.config import make_hyper
+    from gnc_brax.loop import make_train
+    from gnc_brax.runner import data_parallel_sharding
+    trainer = make_train(config)
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper())
+    shardings, same = data_parallel_sharding(template, 4)
+    text = jax.jit(trainer.epoch, in_shardings=(shardings,), out_shardings=(shardings, same)
+                   ).lower(template).compile().as_text()
+    rows = trainer.schedule.buffer_capacity
+    lines = [l for l in text.splitlines()
+             if re.search(r" (all-gather|all-to-all|collective-permute|all-reduce)(-start)?\(", l)]
+    hidden = template.critic_params["params"]["Dense_1"]["kernel"].shape  # [critics, h, h]
+    return {"replay_sized_collectives": sum(f"[{rows}" in l for l in lines),
+            "gradient_all_reduce": any(" all-reduce" in l and
+                                       f"[{','.join(map(str, hidden))}]" in l for l in lines)}
+
+
 def main():
     out = Path(tempfile.mkdtemp())
+    # The HLO check below compiles the 4-device epoch again: a cache serves it.
+    jax.config.update("jax_compilation_cache_dir", str(out / "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     short = dict(TINY, num_timesteps=400 + 2 * 3 * 16, num_evals=2)
     quiet = dict(print_fn=lambda _: None)
     # The 1-device run keeps 4 replay rings, as the 4-device run does (one per device), so both
@@ -33,13 +57,14 @@ def main():
             for s in leaf.addressable_shards)
         for leaf in jax.tree_util.tree_leaves(four["state"].policy_params))
     env_sharded = len(jax.tree_util.tree_leaves(four["state"].env_state)[0].sharding.device_set)
+    collectives = replay_collectives(TrainConfig(**short, devices=4))
     learn = train_run(TrainConfig(**{**TINY, "num_eval_envs": 8}, num_timesteps=12000,
                                   num_evals=3, devices=4),
                       HYPER_DEFAULTS, out / "learn", **quiet)
     print(json.dumps({"devices": jax.local_device_count(), "one": one["metrics"],
                       "four": four["metrics"], "param_shards_equal": shards_equal,
                       "env_devices": env_sharded,
-                      "learn_final": learn["metrics"][-1]["eval_return"]}))
+                      "learn_final": learn["metrics"][-1]["eval_return"], **collectives}))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,11 @@ def test_four_devices_match_one_and_learn():
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["devices"] == 4 and result["env_devices"] == 4
     assert result["param_shards_equal"]
+    # Each device's replay ring stays on it (no buffer-sized collective: a flat ring with a
+    # dynamic write position made XLA all-gather the whole buffer), and the gradients are
+    # all-reduced (true data parallelism, not every device computing the whole batch).
+    assert result["replay_sized_collectives"] == 0
+    assert result["gradient_all_reduce"]
     # The same global settings (16 envs, batch 128, 4 replay rings): over these 48 updates the
     # two agree to float rounding (sums over the split batch are reordered).
     for a, b in zip(result["one"], result["four"]):
