@@ -70,9 +70,8 @@ def main():
     @jax.jit
     def physics(env_state, keys):
         def one(s, k):
-            s, tr, _, _ = venv.step(s, jax.random.uniform(k, (config.num_envs, size), minval=-1,
-                                                          maxval=1))
-            return s, None
+            action = jax.random.uniform(k, (config.num_envs, size), minval=-1, maxval=1)
+            return venv.step(s, action)[0], None
         return jax.lax.scan(one, env_state, keys)[0]
 
     @jax.jit

@@ -233,7 +233,9 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     hyper = make_hyper(**hyper_values)
     key = jax.random.PRNGKey(config.seed)
     run_dir = Path(out)
-    template = jax.eval_shape(trainer.init, key, hyper)
+    # The state's shapes, traced only where a restore or a device mesh needs them.
+    template = (jax.eval_shape(trainer.init, key, hyper) if resume or num_devices > 1
+                else None)
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
