@@ -15,7 +15,7 @@ def main(argv=None) -> int:
     if any(a == "--offline" or a.startswith("--offline=") for a in argv):
         from gnc_brax.offline.cli import main as offline_main
         return offline_main(argv)
-    from gnc_brax.cli import default_out, parse
+    from gnc_brax.cli import checkpoint_schedule, default_out, parse
     from gnc_brax.config import ConfigError
     from gnc_brax.runner import Interrupted, NonFiniteError
     try:
@@ -29,7 +29,7 @@ def main(argv=None) -> int:
             return 0
         if args.resume is not None:
             from gnc_brax.runner import resume_config
-            config, hyper, every, keep = resume_config(args.resume, args.num_timesteps)
+            config, hyper, checkpoints = resume_config(args.resume, args.num_timesteps)
         if args.compile_cache:
             import jax
             jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
@@ -46,22 +46,21 @@ def main(argv=None) -> int:
                     raise ConfigError("a sweep's budget can't be raised on --resume")
                 axes, seeds, per_batch = resume_sweep_args(info)
                 run_sweep(config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
-                          resume=True, keep_checkpoints=keep, print_fn=print_fn)
+                          resume=True, checkpoints=checkpoints, print_fn=print_fn)
                 return 0
             from gnc_brax.runner import train_run
-            train_run(config, hyper, args.resume, resume=True, checkpoint_every=every,
-                      keep_checkpoints=keep, print_fn=print_fn)
+            train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
+                      print_fn=print_fn)
             return 0
         if axes is not None:
             from gnc_brax.sweep import run_sweep
             run_sweep(config, hyper, axes, args.seeds, args.out or default_out(config, True),
                       runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
-                      print_fn=print_fn)
+                      checkpoints=checkpoint_schedule(args), print_fn=print_fn)
             return 0
         from gnc_brax.runner import train_run
         train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
-                  checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
-                  print_fn=print_fn)
+                  checkpoints=checkpoint_schedule(args), print_fn=print_fn)
         return 0
     except ConfigError as e:
         print(f"train.py: error: {e}", file=sys.stderr)

@@ -1,23 +1,50 @@
 """Full checkpoints with orbax: every array of the TrainingState (parameters, targets, optimizer
 states, normalizer, replay buffer, env states, RNG keys, counters) plus the host's progress.
 
-Orbax writes a step into a temporary folder and renames it when complete, so a kill during a
-write leaves the previous checkpoint whole; ``latest`` ignores unfinished folders.
+Writes are asynchronous: ``Writer.save`` takes a host copy of the state at once (the next
+epoch donates the device buffers) and a background thread writes it while training goes on. Orbax writes a step into a temporary folder and renames it when complete, so a kill
+during a write leaves the previous checkpoint whole; ``latest`` ignores unfinished folders.
+``Schedule`` says when to write: by wall clock (default every 10 minutes) or every N epochs,
+and always after the last epoch and on a stop.
 """
+import dataclasses
+import threading
+import time
 from pathlib import Path
 from typing import Any, Optional, Tuple
 
 import jax
+import numpy as np
 
 from gnc_brax.config import ConfigError
 
 FOLDER = "checkpoints"
+DEFAULT_INTERVAL_S = 600.0
 
 
-def _manager(run_dir: Path, keep: int = 2, create: bool = True):
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """``every`` epochs if given, else whenever ``interval_s`` of wall clock has passed since
+    the last write; always after the last epoch and when the run stops early."""
+    every: Optional[int] = None
+    interval_s: float = DEFAULT_INTERVAL_S
+    keep: int = 2
+
+    def due(self, epoch: int, seconds_since_write: float, final: bool) -> bool:
+        if final:
+            return True
+        if self.every is not None:
+            return epoch % self.every == 0
+        return seconds_since_write >= self.interval_s
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _manager(run_dir: Path, keep: int = 2, create: bool = True, asynchronous: bool = False):
     import orbax.checkpoint as ocp
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
-                                           enable_async_checkpointing=False)
+                                           enable_async_checkpointing=asynchronous)
     return ocp.CheckpointManager(Path(run_dir).absolute() / FOLDER, options=options)
 
 
@@ -28,13 +55,92 @@ def _payload(state) -> dict:
     return {f"leaf{i:05d}": x for i, x in enumerate(leaves) if x.size > 0}
 
 
+def host_copy(payload: dict) -> Optional[dict]:
+    """NumPy copies of every array, owned by the host (None where a process holds only some
+    shards: those are written from the device arrays, synchronously)."""
+    if not all(getattr(x, "is_fully_addressable", True) for x in payload.values()):
+        return None
+    on_cpu = all(getattr(x, "platform", lambda: "cpu")() == "cpu" for x in payload.values()
+                 if isinstance(x, jax.Array))
+    if on_cpu:  # np.asarray of a CPU array can alias the buffer that the next epoch donates
+        return {k: np.array(x, copy=True) for k, x in payload.items()}
+    return jax.device_get(payload)  # one batched device-to-host transfer
+
+
+class Writer:
+    """The checkpoints of one run folder, written in a background thread from a host copy
+    (orbax's own asynchronous save still holds the caller for seconds per GiB). Use as a
+    context manager: leaving it, normally or by an exception, waits for the write in flight.
+    With several processes each holds only its shards: those writes are synchronous."""
+
+    def __init__(self, run_dir: Path, keep: int = 2):
+        self.run_dir = Path(run_dir)
+        self._manager = _manager(run_dir, keep)
+        self.last_epoch = self._manager.latest_step()  # the newest complete checkpoint
+        self._thread: Optional[threading.Thread] = None
+        self._error: Optional[BaseException] = None
+
+    def save(self, epoch: int, state: Any, progress: dict) -> float:
+        """Starts writing ``epoch``'s checkpoint; returns the seconds the caller was held (the
+        wait for the previous write, the host copy)."""
+        start = time.perf_counter()
+        self.wait()  # one write in flight at a time
+        payload = _payload(state)
+        copy = host_copy(payload)
+        if copy is None:
+            self._write(epoch, payload, progress)
+        else:
+            self._thread = threading.Thread(target=self._write_or_keep_error,
+                                            args=(epoch, copy, progress),
+                                            name=f"checkpoint-{epoch}")
+            self._thread.start()
+        return time.perf_counter() - start
+
+    def _write(self, epoch: int, payload: dict, progress: dict) -> None:
+        import orbax.checkpoint as ocp
+        self._manager.save(epoch, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(payload), progress=ocp.args.JsonSave(progress)))
+        self._manager.wait_until_finished()
+        self.last_epoch = epoch
+
+    def _write_or_keep_error(self, *args) -> None:
+        try:
+            self._write(*args)
+        except BaseException as e:  # raised in the main thread by wait()
+            self._error = e
+
+    def in_flight(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise OSError(f"writing a checkpoint to {self.run_dir / FOLDER} failed: "
+                          f"{str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__}")
+
+    def path(self, epoch: int) -> Path:
+        return self.run_dir / FOLDER / str(epoch)
+
+    def close(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self._manager.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def save(run_dir: Path, epoch: int, state: Any, progress: dict, keep: int = 2) -> Path:
-    import orbax.checkpoint as ocp
-    manager = _manager(run_dir, keep)
-    manager.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(_payload(state)),
-                                                progress=ocp.args.JsonSave(progress)))
-    manager.wait_until_finished()
-    manager.close()
+    """One synchronous write (tests, tools)."""
+    with Writer(run_dir, keep) as writer:
+        writer.save(epoch, state, progress)
     return Path(run_dir) / FOLDER / str(epoch)
 
 
@@ -84,5 +190,13 @@ def restore(run_dir: Path, template: Any, epoch: Optional[int] = None,
             return jnp.zeros(t.shape, t.dtype)
         return jax.jit(lambda: jnp.zeros(t.shape, t.dtype), out_shardings=t.sharding)()
 
-    values = [empty(t) if v is None else v for v, t in zip(values, leaves)]
+    # Arrays written from host copies come back as NumPy: place them as the template says.
+    values = [empty(t) if v is None else
+              jax.device_put(v, t.sharding) if isinstance(v, np.ndarray) else v
+              for v, t in zip(values, leaves)]
     return jax.tree_util.tree_unflatten(treedef, values), dict(restored["progress"]), epoch
+
+
+def size_on_disk(run_dir: Path, epoch: int) -> int:
+    return sum(p.stat().st_size for p in (Path(run_dir) / FOLDER / str(epoch)).rglob("*")
+               if p.is_file())

@@ -6,6 +6,7 @@ import typing
 from datetime import datetime
 from typing import List, Optional, Tuple
 
+from gnc_brax.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (HYPER_DEFAULTS, HYPER_HELP, ConfigError, TrainConfig,
                              validate_config, validate_hyper)
 
@@ -90,10 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue RUN_DIR from its latest checkpoint with its saved "
                              "config; only --num_timesteps may be given beside it (raised)")
-    parser.add_argument("--checkpoint_every", type=parse_int, default=1, metavar="N",
-                        help="write a full checkpoint every N evaluations")
-    parser.add_argument("--keep_checkpoints", type=parse_int, default=2, metavar="K",
-                        help="checkpoints kept on disk (the newest K)")
+    parser.add_argument("--checkpoint_every", type=parse_int, default=None, metavar="N",
+                        help="write a full checkpoint every N evaluations instead of by wall "
+                             "clock [default: off, see --checkpoint_interval]")
+    parser.add_argument("--checkpoint_interval", type=parse_float, default=None,
+                        metavar="SECONDS",
+                        help="write a full checkpoint once this much wall clock has passed "
+                             "since the last one; always after the last evaluation and on "
+                             "Ctrl-C/SIGTERM; written in the background "
+                             f"[default: {DEFAULT_INTERVAL_S:g}]")
+    parser.add_argument("--keep_checkpoints", type=parse_int, default=None, metavar="K",
+                        help="checkpoints kept on disk (the newest K) [default: 2]")
     parser.add_argument("--out", default=None,
                         help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
     parser.add_argument("--overwrite", action="store_true",
@@ -151,6 +159,13 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     return config, hyper
 
 
+def checkpoint_schedule(args: argparse.Namespace) -> Schedule:
+    """When a run writes its checkpoints, from the flags (defaults in ``Schedule``)."""
+    given = {"every": args.checkpoint_every, "interval_s": args.checkpoint_interval,
+             "keep": args.keep_checkpoints}
+    return Schedule(**{k: v for k, v in given.items() if v is not None})
+
+
 def default_out(config: TrainConfig, sweep: bool = False) -> str:
     stamp = datetime.now().strftime('%Y%m%d-%H%M%S')
     return f"runs/{'sweep-' if sweep else ''}{config.env}-{config.algo}-{stamp}"
@@ -164,13 +179,23 @@ def parse(argv: Optional[List[str]] = None):
     if args.list_envs:
         return args, None, None, None
     for name in ("checkpoint_every", "keep_checkpoints"):
-        if getattr(args, name) <= 0:
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ConfigError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    if args.checkpoint_interval is not None and not (
+            math.isfinite(args.checkpoint_interval) and args.checkpoint_interval >= 0):
+        raise ConfigError(f"--checkpoint_interval must be a number of seconds >= 0, got "
+                          f"{args.checkpoint_interval}")
+    if args.checkpoint_every is not None and args.checkpoint_interval is not None:
+        raise ConfigError("--checkpoint_every and --checkpoint_interval are two ways to say "
+                          "when to write; give one")
     if args.resume is not None:
         meaning = [f.name for f in dataclasses.fields(TrainConfig)] + list(HYPER_DEFAULTS)
         given = [n for n in meaning if n != "num_timesteps" and getattr(args, n) is not None]
         given += ["sweep"] if args.sweep else []
         given += ["out"] if args.out else []
+        given += [n for n in ("checkpoint_every", "checkpoint_interval", "keep_checkpoints")
+                  if getattr(args, n) is not None]
+        given += ["overwrite"] if args.overwrite else []
         if given:
             raise ConfigError(f"--resume continues the run as it was configured; "
                               f"{', '.join('--' + g for g in given)} would change it")

@@ -217,12 +217,15 @@ def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
 
 
 def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: bool = False,
-              print_fn: Callable[[str], None] = print, env=None, checkpoint_every: int = 1,
-              keep_checkpoints: int = 2, resume: bool = False,
+              print_fn: Callable[[str], None] = print, env=None,
+              checkpoints: Optional["checkpoint.Schedule"] = None, resume: bool = False,
               stop_after_epochs: Optional[int] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume``. ``stop_after_epochs`` acts like a SIGTERM there (for tests)."""
+    checkpoint with ``resume``. ``checkpoints`` says when to write (default: every 10 minutes
+    of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
+    SIGTERM there (for tests)."""
     from gnc_brax import checkpoint
+    checkpoints = checkpoints or checkpoint.Schedule()
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import describe_nonfinite, make_train
 
@@ -239,17 +242,22 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
+        t = time.perf_counter()
         state, progress, done_epochs = checkpoint.restore(run_dir, template, shardings=shardings)
+        jax.block_until_ready(state)
+        restore_s = time.perf_counter() - t
         wall_offset = float(progress.get("wall_s", 0.0))
         info = runlog.read_json(run_dir / runlog.CONFIG)
         info["config"] = dataclasses.asdict(config)
         runlog.write_json(run_dir / runlog.CONFIG, info)
         truncate_metrics(run_dir, done_epochs)
-        print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs}")
+        print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs} "
+                 f"({checkpoint.size_on_disk(run_dir, done_epochs) / 2**30:.2f} GiB, read in "
+                 f"{restore_s:.1f}s)")
     r = resolved_config(config, hyper_values, trainer)
     if not resume:
         run_dir = prepare_run_dir(out, overwrite)
-        r["run"] = {"checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints}
+        r["run"] = {"checkpoint": checkpoints.as_dict()}
         runlog.write_json(run_dir / runlog.CONFIG, r)
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         done_epochs, wall_offset, state = 0, 0.0, None
@@ -282,13 +290,10 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     def wall():
         return wall_offset + time.perf_counter() - start
 
-    def save(e):
-        return checkpoint.save(run_dir, e, state, {"wall_s": wall(), "epoch": e},
-                               keep=keep_checkpoints)
-
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    record, epoch_times, last_saved = {}, [], checkpoint.latest(run_dir)
-    with _StopSignals() as stop:
+    record, intervals, held = {}, [], 0.0
+    with _StopSignals() as stop, checkpoint.Writer(run_dir, checkpoints.keep) as writer:
+        last_write = mark = time.perf_counter()  # mark: where the previous epoch's wall ended
         for i in range(done_epochs + 1, config.num_evals + 1):
             t = time.perf_counter()
             state, metrics = epoch(state)
@@ -296,32 +301,42 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
             dt = time.perf_counter() - t
             if int(metrics["nonfinite_step"]) >= 0:
                 what = describe_nonfinite(int(metrics["nonfinite_what"]))
-                good = (f"the last good checkpoint is {run_dir / checkpoint.FOLDER / str(last_saved)}"
-                        if last_saved is not None else "no checkpoint was written yet")
+                writer.wait()
+                good = (f"the last good checkpoint is {writer.path(writer.last_epoch)}"
+                        if writer.last_epoch is not None else "no checkpoint was written yet")
                 message = (f"non-finite {what} at env step {int(metrics['nonfinite_step'])} "
                            f"(epoch {i}); {good}; --on_nonfinite skip skips such updates")
                 runlog.write_json(run_dir / runlog.STATUS, {"finished": False, "error": message})
                 raise NonFiniteError(message)
-            epoch_times.append(dt)
+            # The record is written before the checkpoint, so a checkpoint never runs ahead of
+            # the metrics; ``sps`` is the wall-clock rate since the previous record (that
+            # interval holds the previous checkpoint's write, ``checkpoint_s``).
+            now = time.perf_counter()
+            intervals.append(now - mark)
             record = {k: float(v) for k, v in metrics.items()}
             record.update(epoch=i, env_steps=int(metrics["env_steps"]),
                           grad_steps=int(metrics["grad_steps"]), wall_s=wall(), epoch_s=dt,
-                          sps=steps_per_epoch / dt, compile_s=compile_s)
+                          sps=steps_per_epoch / (now - mark), compute_sps=steps_per_epoch / dt,
+                          checkpoint_s=held, compile_s=compile_s)
+            mark, held = now, 0.0
             runlog.append_metrics(run_dir, record)
-            left = np.mean(epoch_times[-3:]) * (config.num_evals - i)
+            left = np.mean(intervals[-3:]) * (config.num_evals - i)
             print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
                                           left))
             signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
             stopping = signum > 0 or i == stop_after_epochs
-            if i % checkpoint_every == 0 or i == config.num_evals or stopping:
-                save(i)
-                last_saved = i
+            due = checkpoints.due(i, time.perf_counter() - last_write,
+                                  final=i == config.num_evals or stopping)
+            if distributed.agree_max(int(due)):  # the processes' clocks may disagree
+                held = writer.save(i, state, {"wall_s": wall(), "epoch": i})
+                last_write = time.perf_counter()
             if stopping and i < config.num_evals:
+                writer.wait()
                 code = 128 + (signum or signal.SIGTERM)
                 raise Interrupted(
                     f"stopped by signal {code - 128} after epoch {i}; checkpoint in "
-                    f"{run_dir / checkpoint.FOLDER / str(i)}; continue with: "
-                    f"python train.py --resume {run_dir}", code)
+                    f"{writer.path(i)}; continue with: python train.py --resume {run_dir}",
+                    code)
 
     runlog.atomic_write(run_dir / runlog.PARAMS, final_params(state))
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
@@ -367,4 +382,9 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
                               f"({done} env steps); it may only be raised")
         config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
     run = info.get("run", {})
-    return config, hyper, run.get("checkpoint_every", 1), run.get("keep_checkpoints", 2)
+    if "checkpoint" in run:
+        schedule_ = checkpoint.Schedule(**run["checkpoint"])
+    else:  # folders written before the time-based schedule
+        schedule_ = checkpoint.Schedule(every=run.get("checkpoint_every", 1),
+                                        keep=run.get("keep_checkpoints", 2))
+    return config, hyper, schedule_

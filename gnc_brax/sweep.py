@@ -122,12 +122,14 @@ def run_index(tree, i):
 def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
               out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
               print_fn: Callable[[str], None] = print, trainer=None, fns=None,
-              resume: bool = False, keep_checkpoints: int = 2,
+              resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None) -> dict:
-    """All runs, batch by batch; the batch's vmapped state is checkpointed after every epoch
-    (checkpoint step = epochs done over the whole sweep), so ``resume`` continues a sweep as a
-    whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM there, for tests."""
+    """All runs, batch by batch; the batch's vmapped state is checkpointed as ``checkpoints``
+    says (by default every 10 minutes, at the end of every batch and on a stop; checkpoint
+    step = epochs done over the whole sweep), so ``resume`` continues a sweep as a whole.
+    ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM there, for tests."""
     from gnc_brax import checkpoint
+    checkpoints = checkpoints or checkpoint.Schedule()
     from gnc_brax.loop import make_train
     from gnc_brax.runner import Interrupted, _StopSignals
 
@@ -161,6 +163,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
         info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
                          "seeds": num_seeds, "runs": [r.name for r in runs],
                          "runs_per_batch": batch, "devices": num_devices}
+        info["run"] = {"checkpoint": checkpoints.as_dict()}
         runlog.write_json(sweep_dir / runlog.CONFIG, info)
         runlog.write_json(sweep_dir / runlog.STATUS, {"finished": False})
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
@@ -169,7 +172,9 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
 
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
     last_state = state
-    with _StopSignals() as stop:
+    with _StopSignals() as stop, checkpoint.Writer(sweep_dir, checkpoints.keep) as writer:
+        last_write = mark = time.perf_counter()
+        compiled = False
         for c, chunk in enumerate(chunks, 1):
             first_epoch = done - (c - 1) * config.num_evals + 1
             if first_epoch > config.num_evals:
@@ -185,30 +190,40 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                 state = prefill(init(*_batch_inputs(chunk, batch, sharding)))
                 jax.block_until_ready(state)
                 print_fn(f"[batch {c}/{len(chunks)}] prefilled in {time.perf_counter() - t0:.1f}s"
-                         f" (the first epoch compiles)")
+                         f"{'' if compiled else ' (the first epoch compiles)'}")
+                mark = time.perf_counter()
             for e in range(first_epoch, config.num_evals + 1):
                 t = time.perf_counter()
                 state, metrics = epoch(state)
                 metrics = distributed.to_host(metrics)
-                dt = time.perf_counter() - t
-                wall = wall_offset + time.perf_counter() - start
+                now = time.perf_counter()
+                dt, interval, mark = now - t, now - mark, now
+                wall = wall_offset + now - start
+                # Rates by wall clock: the first epoch of a batch includes its compile.
+                rate = steps_per_epoch * len(chunk) / interval
                 for j, r in enumerate(chunk):
                     record = {k: float(v[j]) for k, v in metrics.items()}
                     record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
                                   grad_steps=int(metrics["grad_steps"][j]), wall_s=wall,
-                                  epoch_s=dt, sps=steps_per_epoch * batch / dt)
+                                  epoch_s=dt, sps=rate, compute_sps=steps_per_epoch * len(chunk) / dt)
                     runlog.append_metrics(sweep_dir / "runs" / r.name, record)
                 returns = np.asarray(metrics["eval_return"][:len(chunk)])
+                compiling = "" if compiled else " (this epoch compiled the program)"
+                compiled = True
                 print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
                          f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
-                         f"{runlog.format_count(steps_per_epoch * batch / dt)} steps/s in "
-                         f"all, eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
+                         f"{runlog.format_count(rate)} steps/s in all{compiling}, "
+                         f"eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
                 done += 1
-                checkpoint.save(sweep_dir, done, state, {"wall_s": wall, "epoch": done},
-                                keep=keep_checkpoints)
                 signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
-                if (signum > 0 or done == stop_after_epochs) and not (
-                        c == len(chunks) and e == config.num_evals):
+                stopping = signum > 0 or done == stop_after_epochs
+                due = checkpoints.due(done, time.perf_counter() - last_write,
+                                      final=e == config.num_evals or stopping)
+                if distributed.agree_max(int(due)):
+                    writer.save(done, state, {"wall_s": wall, "epoch": done})
+                    last_write = time.perf_counter()
+                if stopping and not (c == len(chunks) and e == config.num_evals):
+                    writer.wait()
                     code = 128 + (signum or 15)
                     raise Interrupted(
                         f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "

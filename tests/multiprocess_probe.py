@@ -48,9 +48,9 @@ def main():
     from gnc_brax.runner import resume_config, train_run
     from gnc_brax.sweep import run_sweep
 
-    config, hyper, every, keep = resume_config(out / "run", 200 + 3 * 5 * 8)
-    resumed = train_run(config, hyper, out / "run", resume=True, checkpoint_every=every,
-                        keep_checkpoints=keep, print_fn=lambda _: None)
+    config, hyper, checkpoints = resume_config(out / "run", 200 + 3 * 5 * 8)
+    resumed = train_run(config, hyper, out / "run", resume=True, checkpoints=checkpoints,
+                        print_fn=lambda _: None)
     state = resumed["state"]
     env_leaf = jax.tree_util.tree_leaves(state.env_state)[0]
     sweep = run_sweep(dataclasses.replace(config, devices=1), hyper, [], 2, out / "sweep",

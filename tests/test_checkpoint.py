@@ -25,7 +25,8 @@ TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updat
             normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4)
 HYPER = dict(HYPER_DEFAULTS)
 QUIET = dict(print_fn=lambda _: None)
-TIMING = {"wall_s", "epoch_s", "sps", "compile_s"}
+EVERY = dict(checkpoints=checkpoint.Schedule(every=1))  # a checkpoint after every epoch
+TIMING = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "compile_s"}
 
 
 def _folder_digest(path: Path) -> str:
@@ -41,12 +42,13 @@ def _folder_digest(path: Path) -> str:
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("ckpt")
     config = TrainConfig(**TINY)
-    train_run(config, HYPER, base / "whole", **QUIET)
+    train_run(config, HYPER, base / "whole", **EVERY, **QUIET)
     with pytest.raises(Interrupted):
-        train_run(config, HYPER, base / "split", stop_after_epochs=2, **QUIET)
-    resumed_config, hyper, every, keep = resume_config(base / "split")
-    train_run(resumed_config, hyper, base / "split", resume=True, checkpoint_every=every,
-              keep_checkpoints=keep, **QUIET)
+        train_run(config, HYPER, base / "split", stop_after_epochs=2, **EVERY, **QUIET)
+    resumed_config, hyper, checkpoints = resume_config(base / "split")
+    assert checkpoints == EVERY["checkpoints"]  # the run's own schedule comes back
+    train_run(resumed_config, hyper, base / "split", resume=True, checkpoints=checkpoints,
+              **QUIET)
     return base
 
 
@@ -71,7 +73,7 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     (partial / "state").mkdir(parents=True)
     (partial / "state" / "half_written").write_bytes(b"\0" * 100)
     assert checkpoint.latest(run) == 4
-    config, hyper, _, _ = resume_config(run)
+    config, hyper, _ = resume_config(run)
     from gnc_brax.loop import make_train
     import jax
     from gnc_brax.config import make_hyper
@@ -96,7 +98,7 @@ def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, caps
     info = json.loads((foreign / "config.json").read_text())
     info["config"]["hidden_size"] = 48
     (foreign / "config.json").write_text(json.dumps(info))
-    cases[foreign] = "can't be read"  # the stored shapes are not this config's
+    cases[foreign] = "does not match this run's config"  # the stored shapes are not its own
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "config.json").write_text('{"hello": 1}')
@@ -113,8 +115,44 @@ def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, caps
     assert "--beta would change it" in capsys.readouterr().err
 
 
+def test_the_schedule_writes_by_wall_clock_or_every_n_and_always_at_the_end():
+    by_time = checkpoint.Schedule(interval_s=600)
+    assert not by_time.due(1, 599.0, final=False) and by_time.due(1, 600.0, final=False)
+    assert by_time.due(1, 0.0, final=True)
+    every_3 = checkpoint.Schedule(every=3)
+    assert [every_3.due(i, 1e9, final=False) for i in range(1, 7)] == [False, False, True] * 2
+    assert every_3.due(4, 0.0, final=True)
+
+
+def test_a_signal_during_a_background_write_resumes_bit_exact(runs, tmp_path, monkeypatch):
+    """SIGTERM lands while epoch 2's checkpoint is still being written in the background: the
+    run finishes epoch 3, writes it, waits for the writes and stops; resuming it ends with the
+    uninterrupted run's parameters, bit for bit."""
+    real_save, in_flight = checkpoint.Writer.save, []
+
+    def save_then_signal(self, epoch, state, progress):
+        held = real_save(self, epoch, state, progress)
+        if epoch == 2:
+            in_flight.append(self.in_flight())
+            os.kill(os.getpid(), signal.SIGTERM)
+        return held
+
+    monkeypatch.setattr(checkpoint.Writer, "save", save_then_signal)
+    run = tmp_path / "run"
+    with pytest.raises(Interrupted) as stopped:
+        train_run(TrainConfig(**TINY), HYPER, run, **EVERY, **QUIET)
+    monkeypatch.undo()
+    assert in_flight == [True] and stopped.value.code == 128 + signal.SIGTERM
+    assert checkpoint.latest(run) == 3 and [m["epoch"] for m in runlog.read_metrics(run)] == [1, 2, 3]
+    config, hyper, checkpoints = resume_config(run)
+    train_run(config, hyper, run, resume=True, checkpoints=checkpoints, **QUIET)
+    assert (run / "params.msgpack").read_bytes() == (runs / "whole" / "params.msgpack").read_bytes()
+    metrics = runlog.read_metrics(run)
+    assert all(m["sps"] <= m["compute_sps"] for m in metrics)  # wall clock holds the compute
+
+
 def test_raising_the_budget_adds_epochs(runs):
-    config, _, _, _ = resume_config(runs / "whole", TINY["num_timesteps"] + 2 * 16 * 10)
+    config, _, _ = resume_config(runs / "whole", TINY["num_timesteps"] + 2 * 16 * 10)
     assert config.num_evals == 6 and config.steps_per_epoch == 10
     with pytest.raises(ConfigError, match="may only be raised"):
         resume_config(runs / "whole", 200)
@@ -135,6 +173,8 @@ def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
     assert "checkpoint in" in err and "--resume" in err
     stopped_at = checkpoint.latest(out)
     assert stopped_at is not None and stopped_at < 30
+    # The default schedule writes by wall clock (every 10 minutes) and on a stop: here, once.
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [str(stopped_at)]
     assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, stopped_at + 1))
     done = subprocess.run([sys.executable, "train.py", "--resume", str(out), "--compile_cache",
                            ""], cwd=ROOT, capture_output=True, text=True, timeout=600)
@@ -149,7 +189,7 @@ def test_an_injected_nan_reward_stops_or_is_skipped(mode, tmp_path):
     env = PointMass(nan_reward_at=30)  # every episode's rewards turn NaN from step 30 on
     if mode == "stop":
         with pytest.raises(NonFiniteError) as err:
-            train_run(config, HYPER, tmp_path / "run", env=env, **QUIET)
+            train_run(config, HYPER, tmp_path / "run", env=env, **EVERY, **QUIET)
         message = str(err.value)
         assert "non-finite critic loss" in message and "at env step" in message
         # The NaN rewards start at episode step 30, in epoch 2: epoch 1's checkpoint is good.

@@ -32,6 +32,12 @@ ROOT = Path(__file__).resolve().parent.parent
     (["--buffer_size", "1e12"], "lower --buffer_size"),
     (["--learn_alpha", "true", "--alpha", "0"], "--learn_alpha needs an initial --alpha > 0"),
     (["--bogus_flag", "1"], "unrecognized arguments"),
+    (["--checkpoint_every", "2", "--checkpoint_interval", "60"], "give one"),
+    (["--checkpoint_interval", "-1"], "--checkpoint_interval must be a number of seconds"),
+    (["--checkpoint_interval", "nan"], "--checkpoint_interval must be a number of seconds"),
+    (["--resume", "runs/x", "--checkpoint_every", "3"], "--checkpoint_every would change it"),
+    (["--resume", "runs/x", "--keep_checkpoints", "3"], "--keep_checkpoints would change it"),
+    (["--resume", "runs/x", "--overwrite"], "--overwrite would change it"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
     assert train.main(argv) == 2
