@@ -38,11 +38,13 @@ def time_ours(item: str, args) -> dict:
                          buffer_size=args.buffer_size, learning_starts=args.learning_starts,
                          num_critics=2, normalize_obs=True,
                          **{**json.loads(args.ours_config), **extra})
+    from gnc_brax.programs import Programs
     start = time.perf_counter()
     trainer = make_train(config)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), make_hyper())
-    state = jax.jit(trainer.prefill, donate_argnums=0)(state)
-    epoch = jax.jit(trainer.epoch, donate_argnums=0).lower(state).compile()
+    key, hyper = jax.random.PRNGKey(0), make_hyper()
+    programs = Programs(trainer, key, hyper, print_fn=lambda _: None)  # as train.py starts
+    state = programs.get("prefill")(programs.get("init")(key, hyper))
+    epoch = programs.get("train_epoch")
     jax.block_until_ready(state)
     startup = time.perf_counter() - start
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
@@ -50,12 +52,13 @@ def time_ours(item: str, args) -> dict:
     for _ in range(config.num_evals):
         t = time.perf_counter()
         state, m = epoch(state)
-        m = jax.device_get(m)
+        m = jax.device_get({**m, **programs.get("evaluate")(state)})
         times.append(time.perf_counter() - t)
         curve.append({"env_steps": int(m["env_steps"]), "wall_s": time.perf_counter() - start,
                       "eval_return": float(m["eval_return"])})
     steady = times[1:] if len(times) > 1 else times
     return {"name": f"ours-{item}", "startup_s": startup, "curve": curve,
+            "compile_ready_s": dict(programs.seconds),
             "steady_sps": steps_per_epoch * len(steady) / sum(steady),
             "time_to_first_eval_s": curve[0]["wall_s"], "total_s": time.perf_counter() - start}
 

@@ -15,7 +15,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.
 case "${1:-bench}" in
   bench)
     timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1500000 --num_evals 3 \
-      --algos sac,gnc,sac:critic_layers=2 --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
+      --algos gnc,sac,sac:critic_layers=2 --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
   breakdown)
     timeout 540 python bench/breakdown.py --env humanoid $BAR --algo gnc \
       --json "$OUT/breakdown_gnc.json" 2>&1 | grep -v Warning | tee "$OUT/breakdown.log" ;;

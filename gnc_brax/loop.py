@@ -1,9 +1,9 @@
 """``make_train(config)``: the whole rollout-plus-update loop as pure, jittable functions.
 
 ``init(key, hyper)`` builds a ``TrainingState``; ``prefill(state)`` collects random-action
-transitions; ``epoch(state) -> (state, metrics)`` runs ``steps_per_epoch`` vectorized env steps,
-each followed by ``grad_updates_per_step`` gradient updates (a ``lax.scan`` inside a ``lax.scan``),
-then a deterministic evaluation. The host loops only over epochs. ``hyper`` lives in the state
+transitions; ``train_epoch(state) -> (state, metrics)`` runs ``steps_per_epoch`` vectorized env
+steps, each followed by ``grad_updates_per_step`` gradient updates (a ``lax.scan`` inside a
+``lax.scan``); ``evaluate(state)`` runs the deterministic evaluation; ``epoch`` is the two. The host loops only over epochs. ``hyper`` lives in the state
 as traced arrays, so every function can be vmapped over runs for sweeps.
 """
 import dataclasses
@@ -91,7 +91,9 @@ class Trainer:
     obs_size: int
     init: Any
     prefill: Any
-    epoch: Any
+    epoch: Any  # train_epoch then evaluate, one function
+    train_epoch: Any  # (state) -> (state, metrics): env steps and updates
+    evaluate: Any  # (state) -> metrics of the deterministic evaluation
     policy_fn: Any  # (state, obs) -> deterministic action
     sgd_step: Any  # (state, key) -> (state, metrics): one gradient update, for tests
     trace_counts: Dict[str, int]
@@ -122,7 +124,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     critic_loss, actor_loss, alpha_loss = make_losses(config, networks)
     norm_on = config.normalize_obs
     shards = replay_shards(config)  # one replay ring per data-parallel device
-    trace_counts = {"epoch": 0, "prefill": 0, "init": 0}
+    trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
 
     def init(key, hyper: Hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``."""
@@ -265,7 +267,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         q, grad = gnc.action_gradient(networks.critic_apply_one, first, obs, batch.action)
         return {"q_mean": jnp.mean(q), "grad_a_q_norm": jnp.mean(gnc.safe_norm(grad))}
 
-    def epoch(state: TrainingState):
+    def train_epoch(state: TrainingState):
+        """The epoch's env steps and updates, without the evaluation (a program of its own, so
+        the two compile side by side and training starts before the evaluation is ready)."""
         trace_counts["epoch"] += 1
         state, (metrics, finished) = jax.lax.scan(train_step, state, None,
                                                   length=sched.steps_per_epoch)
@@ -276,12 +280,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                                         jnp.nan)
         key, k_diag = jax.random.split(state.key)
         epochs = state.epochs + 1
-        returns, lengths = evaluate(env, lambda o: policy_fn(state, o),
-                                    eval_key(state.seed_key, epochs), config.num_eval_envs,
-                                    episode_length)
-        out.update(eval_return=jnp.mean(returns), eval_return_std=jnp.std(returns),
-                   eval_length=jnp.mean(lengths), alpha=alpha_of(state),
-                   env_steps=state.env_steps, grad_steps=state.grad_steps)
+        out.update(alpha=alpha_of(state), env_steps=state.env_steps, grad_steps=state.grad_steps)
         out.update(diagnostics(state, k_diag))
         out["epoch"] = epochs
         params_ok = _all_finite((state.policy_params, state.critic_params))
@@ -293,7 +292,23 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(key=key, epochs=epochs), out
 
+    def evaluate_policy(state: TrainingState):
+        """The evaluation after the epoch ``state.epochs``: deterministic episodes from keys
+        derived from the seed alone."""
+        trace_counts["evaluate"] += 1
+        returns, lengths = evaluate(env, lambda o: policy_fn(state, o),
+                                    eval_key(state.seed_key, state.epochs),
+                                    config.num_eval_envs, episode_length)
+        return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
+                "eval_length": jnp.mean(lengths)}
+
+    def epoch(state: TrainingState):
+        """``train_epoch`` then ``evaluate_policy``, as one function (sweeps vmap it)."""
+        state, out = train_epoch(state)
+        return state, {**out, **evaluate_policy(state)}
+
     return Trainer(config=config, schedule=sched, networks=networks, env=env, venv=venv,
                    episode_length=episode_length, obs_size=obs_size, init=init, prefill=prefill,
-                   epoch=epoch, policy_fn=policy_fn, sgd_step=sgd_step,
+                   epoch=epoch, train_epoch=train_epoch, evaluate=evaluate_policy,
+                   policy_fn=policy_fn, sgd_step=sgd_step,
                    trace_counts=trace_counts)

@@ -14,7 +14,7 @@ import numpy as np
 from flax import serialization
 
 from envs import get_spec
-from gnc_brax import distributed, replay, runlog
+from gnc_brax import LAUNCHED_AT, distributed, replay, runlog
 from gnc_brax.config import ConfigError, Hyper, TrainConfig, schedule
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
@@ -269,23 +269,20 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
              + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
     print_fn(f"run folder: {run_dir}")
 
+    from gnc_brax.programs import Programs
     t0 = time.perf_counter()
-    if num_devices > 1:
-        jit_init = jax.jit(trainer.init, out_shardings=shardings)
-        jit_prefill = jax.jit(trainer.prefill, in_shardings=(shardings,),
-                              out_shardings=shardings, donate_argnums=0)
-        jit_epoch = jax.jit(trainer.epoch, in_shardings=(shardings,),
-                            out_shardings=(shardings, same), donate_argnums=0)
-    else:
-        jit_init = jax.jit(trainer.init)
-        jit_prefill = jax.jit(trainer.prefill, donate_argnums=0)
-        jit_epoch = jax.jit(trainer.epoch, donate_argnums=0)
-    if state is None:
-        state = jit_prefill(jit_init(key, hyper))
-    epoch = jit_epoch.lower(state).compile()
-    jax.block_until_ready(state)
+    programs = Programs(trainer, key, hyper, shardings, same, print_fn)
+    try:
+        if state is None:
+            state = programs.get("prefill")(programs.get("init")(key, hyper))
+        epoch = programs.get("train_epoch")
+        jax.block_until_ready(state)
+    except BaseException:
+        programs.abandon()
+        raise
     compile_s = time.perf_counter() - t0
-    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s")
+    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; "
+             f"training starts {time.time() - LAUNCHED_AT:.1f}s after launch")
 
     def wall():
         return wall_offset + time.perf_counter() - start
@@ -297,7 +294,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
         for i in range(done_epochs + 1, config.num_evals + 1):
             t = time.perf_counter()
             state, metrics = epoch(state)
-            metrics = distributed.to_host(metrics)
+            metrics = distributed.to_host({**metrics, **programs.get("evaluate")(state)})
             dt = time.perf_counter() - t
             if int(metrics["nonfinite_step"]) >= 0:
                 what = describe_nonfinite(int(metrics["nonfinite_what"]))

@@ -1,0 +1,69 @@
+"""A run's compiled programs, compiled side by side: init, prefill, the training epoch and the
+evaluation.
+
+XLA compiles each program on one thread, and most of a GPU run's start-up is compilation, so
+the four compile concurrently (tracing, which holds Python's lock, stays serial). Each accessor
+waits only for its own program: the run initializes and prefills while the epoch compiles, and
+trains its first epoch while the evaluation compiles.
+"""
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Callable, Dict, Optional
+
+import jax
+
+NAMES = ("init", "prefill", "train_epoch", "evaluate")
+LABELS = {"init": "init", "prefill": "prefill", "train_epoch": "training epoch",
+          "evaluate": "evaluation"}
+
+
+class Programs:
+    """``trainer``'s programs for one run; ``shardings``/``replicated`` place the state and the
+    metrics over a data-parallel mesh (None: one device). ``init_shape`` is the state's
+    ShapeDtypeStruct tree, known right after init is traced (a resume restores into it)."""
+
+    def __init__(self, trainer, key, hyper, shardings=None, replicated=None,
+                 print_fn: Callable[[str], None] = print):
+        self.print_fn = print_fn
+        self.seconds: Dict[str, float] = {}
+        self._futures: Dict[str, Future] = {}
+        self._reported: set = set()
+        self._pool = ThreadPoolExecutor(max_workers=len(NAMES), thread_name_prefix="compile")
+        placed = shardings is not None
+        jits = {
+            "init": jax.jit(trainer.init, **({"out_shardings": shardings} if placed else {})),
+            "prefill": jax.jit(trainer.prefill, donate_argnums=0, **(
+                {"in_shardings": (shardings,), "out_shardings": shardings} if placed else {})),
+            "train_epoch": jax.jit(trainer.train_epoch, donate_argnums=0, **(
+                {"in_shardings": (shardings,), "out_shardings": (shardings, replicated)}
+                if placed else {})),
+            "evaluate": jax.jit(trainer.evaluate, **(
+                {"in_shardings": (shardings,), "out_shardings": replicated} if placed else {})),
+        }
+        start = time.perf_counter()
+        print_fn("compiling init, prefill, the training epoch and the evaluation side by side")
+        lowered = jits["init"].lower(key, hyper)
+        self.init_shape = lowered.out_info
+        self._submit("init", lowered, start)
+        for name in NAMES[1:]:
+            self._submit(name, jits[name].lower(self.init_shape), start)
+
+    def _submit(self, name: str, lowered, start: float) -> None:
+        def compile_it():
+            compiled = lowered.compile()
+            self.seconds[name] = time.perf_counter() - start
+            return compiled
+        self._futures[name] = self._pool.submit(compile_it)
+
+    def get(self, name: str):
+        """The compiled program, waiting for it if it is still compiling."""
+        compiled = self._futures[name].result()
+        if name not in self._reported:
+            self._reported.add(name)
+            self.print_fn(f"compiled the {LABELS[name]} ({self.seconds[name]:.1f}s after "
+                          f"compilation started)")
+        return compiled
+
+    def abandon(self) -> None:
+        """Drops the programs not yet started (an error or a signal before training)."""
+        self._pool.shutdown(wait=False, cancel_futures=True)
