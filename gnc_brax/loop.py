@@ -182,11 +182,20 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def alpha_of(state):
         return jnp.exp(state.log_alpha) if config.learn_alpha else state.hyper.alpha
 
+    def normalized(state: TrainingState, batch):
+        return batch.replace(obs=normalizer.apply(state.normalizer, batch.obs, norm_on),
+                             next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
+
     def sgd_step(state: TrainingState, key):
-        k_sample, k_critic, k_actor = jax.random.split(key, 3)
+        """One update on a freshly sampled batch (the epoch samples all of a step's batches at
+        once instead; tests use this)."""
+        k_sample, k_update = jax.random.split(key)
         batch = replay.sample(state.replay, k_sample, config.batch_size, shards)
-        batch = batch.replace(obs=normalizer.apply(state.normalizer, batch.obs, norm_on),
-                              next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
+        return update(state, (normalized(state, batch), k_update))
+
+    def update(state: TrainingState, batch_and_key):
+        batch, key = batch_and_key
+        k_critic, k_actor = jax.random.split(key)
         hyper = state.hyper
         alpha = alpha_of(state)
         next_policy = state.target_policy_params if config.deterministic else state.policy_params
@@ -224,10 +233,14 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                             critic_params=critic_params, target_critic_params=target,
                             critic_opt_state=critic_opt_state, log_alpha=log_alpha,
                             alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
-        checks = jnp.stack([jnp.isfinite(c_loss), jnp.isfinite(a_loss), _all_finite(c_grads),
-                            _all_finite(a_grads)])
+        if config.on_nonfinite == "skip":  # skipping needs every update's gradients checked
+            checks = jnp.stack([jnp.isfinite(c_loss), jnp.isfinite(a_loss),
+                                _all_finite(c_grads), _all_finite(a_grads)])
+        else:  # stopping needs only detection: a bad gradient reaches the parameters, which
+            # the epoch checks; the losses here give the env step of the usual case at once
+            checks = jnp.stack([jnp.isfinite(c_loss), jnp.isfinite(a_loss)])
         finite = jnp.all(checks)
-        mask = jnp.sum(jnp.where(checks, 0, 2 ** jnp.arange(4))).astype(jnp.int32)
+        mask = jnp.sum(jnp.where(checks, 0, 2 ** jnp.arange(checks.shape[0]))).astype(jnp.int32)
         if config.on_nonfinite == "skip":
             # Keep the old parameters and optimizer states; only the step counter moves.
             state = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
@@ -250,8 +263,11 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         else:
             action, _ = networks.sample(state.policy_params, obs, k_act)
         state, finished = collect(state.replace(key=key), action)
-        state, metrics = jax.lax.scan(sgd_step, state,
-                                      jax.random.split(k_sgd, config.grad_updates_per_step))
+        k_sample, k_updates = jax.random.split(k_sgd)
+        batches = normalized(state, replay.sample_many(
+            state.replay, k_sample, config.grad_updates_per_step, config.batch_size, shards))
+        state, metrics = jax.lax.scan(
+            update, state, (batches, jax.random.split(k_updates, config.grad_updates_per_step)))
         metrics = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         return state, (metrics, finished)
 

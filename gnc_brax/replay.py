@@ -64,3 +64,21 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int, shards: int = 1)
     idx = jax.random.randint(key, (shards, batch_size // shards), 0, state.size)
     take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
     return jax.tree_util.tree_map(lambda buf: _flat(take(_blocks(buf, shards), idx)), state.data)
+
+
+def sample_many(state: ReplayState, key: jax.Array, num_batches: int, batch_size: int,
+                shards: int = 1) -> Transition:
+    """``num_batches`` batches at once (leading axes [num_batches, batch_size]): one index
+    draw and one gather for all the updates of an env step, each batch drawn as ``sample``
+    draws one (``batch_size / shards`` rows from each shard)."""
+    per = batch_size // shards
+    idx = jax.random.randint(key, (shards, num_batches * per), 0, state.size)
+    take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
+
+    def one(buf):
+        rows = take(_blocks(buf, shards), idx)  # [shards, num_batches * per, ...]
+        rows = rows.reshape((shards, num_batches, per) + rows.shape[2:])
+        rows = jnp.swapaxes(rows, 0, 1)  # [num_batches, shards, per, ...]
+        return rows.reshape((num_batches, batch_size) + rows.shape[3:])
+
+    return jax.tree_util.tree_map(one, state.data)

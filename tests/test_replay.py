@@ -71,3 +71,17 @@ def test_replay_shards_must_split_the_envs_and_the_batch():
     assert train.main(["--env", "point_mass", "--num_envs", "16", "--replay_shards", "3"]) == 2
     assert train.main(["--env", "point_mass", "--num_envs", "16", "--batch_size", "66",
                        "--replay_shards", "4"]) == 2
+
+
+def test_all_batches_of_a_step_drawn_at_once_keep_each_shards_share():
+    """``sample_many`` draws G batches in one gather; each batch takes ``batch / shards`` rows
+    from each shard's written rows, in shard order, as G calls of ``sample`` would."""
+    state = replay.init(16, 3, 2)
+    state = replay.insert(state, _batch(4, 0), shards=2)  # shard 0 gets rows 0-1, shard 1 2-3
+    many = replay.sample_many(state, jax.random.PRNGKey(3), 5, 6, shards=2)
+    assert many.reward.shape == (5, 6) and many.obs.shape == (5, 6, 3)
+    rewards = np.asarray(many.reward)
+    assert set(rewards[:, :3].ravel().tolist()) <= {0.0, 1.0}  # first half: shard 0
+    assert set(rewards[:, 3:].ravel().tolist()) <= {2.0, 3.0}  # second half: shard 1
+    assert len(set(map(tuple, rewards.tolist()))) > 1  # the batches differ from each other
+    np.testing.assert_array_equal(many.next_obs[..., 0], many.obs[..., 0] + 0.5)
