@@ -7,6 +7,16 @@ import os
 import sys
 
 
+def sweep_exit_code(result) -> int:
+    """3 (as a single run's non-finite stop) when any run of the sweep diverged."""
+    lost = (result or {}).get("diverged") or []
+    if lost:
+        print(f"train.py: {len(lost)} run{'s' if len(lost) > 1 else ''} of the sweep diverged "
+              f"(counted in summary.csv): {', '.join(lost)}", file=sys.stderr)
+        return 3
+    return 0
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--eval" or a.startswith("--eval=") for a in argv):
@@ -45,19 +55,19 @@ def main(argv=None) -> int:
                 if args.num_timesteps is not None:
                     raise ConfigError("a sweep's budget can't be raised on --resume")
                 axes, seeds, per_batch = resume_sweep_args(info)
-                run_sweep(config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
-                          resume=True, keep_checkpoints=keep, print_fn=print_fn)
-                return 0
+                return sweep_exit_code(run_sweep(
+                    config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
+                    resume=True, keep_checkpoints=keep, print_fn=print_fn))
             from gnc_brax.runner import train_run
             train_run(config, hyper, args.resume, resume=True, checkpoint_every=every,
                       keep_checkpoints=keep, print_fn=print_fn)
             return 0
         if axes is not None:
             from gnc_brax.sweep import run_sweep
-            run_sweep(config, hyper, axes, args.seeds, args.out or default_out(config, True),
-                      runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
-                      print_fn=print_fn)
-            return 0
+            return sweep_exit_code(run_sweep(
+                config, hyper, axes, args.seeds, args.out or default_out(config, True),
+                runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
+                print_fn=print_fn))
         from gnc_brax.runner import train_run
         train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
                   checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,

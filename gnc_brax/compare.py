@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import List
 
+import numpy as np
+
 from gnc_brax import runlog, stats
 from gnc_brax.config import ALGOS, ConfigError
 
@@ -49,16 +51,20 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
 
 
 def collect(out: Path, envs, algos):
-    """Per (env, algo): final returns over seeds, and the curves, from the runs' metrics."""
+    """Per (env, algo): final returns over all seeds (a diverged seed scores its last finite
+    evaluation), how many diverged, and the curves, from the runs' folders."""
+    from gnc_brax.sweep import run_status
     cells = {}
     for env in envs:
         for algo in algos:
-            runs_dir = out / "cells" / env / algo / "runs"
-            metrics = [runlog.read_metrics(d) for d in sorted(runs_dir.iterdir())]
+            run_dirs = sorted((out / "cells" / env / algo / "runs").iterdir())
+            metrics = [runlog.read_metrics(d) for d in run_dirs]
+            longest = max(metrics, key=len)
             cells[env, algo] = {
-                "final": [m[-1]["eval_return"] for m in metrics],
-                "x": [line["env_steps"] for line in metrics[0]],
-                "curves": [[line["eval_return"] for line in m] for m in metrics]}
+                "final": [stats.run_score(m) for m in metrics],
+                "diverged": sum(run_status(d).get("status") == "diverged" for d in run_dirs),
+                "x": [line["env_steps"] for line in longest],
+                "curves": [stats.padded_curve(m, len(longest)) for m in metrics]}
     return cells
 
 
@@ -66,23 +72,28 @@ def write_tables(out: Path, envs, algos, cells) -> str:
     rows = []
     lines = ["| algo | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
     summary = {(e, a): stats.mean_ci(cells[e, a]["final"]) for e in envs for a in algos}
-    best = {e: max(algos, key=lambda a: summary[e, a]["mean"]) for e in envs}
+    best = {e: max(algos, key=lambda a: np.nan_to_num(summary[e, a]["mean"], nan=-np.inf))
+            for e in envs}
     for algo in algos:
         cols = []
         for env in envs:
             s = summary[env, algo]
+            lost = cells[env, algo]["diverged"]
             text = f"{s['mean']:.1f} ± {s['ci95']:.1f}"
-            cols.append(f"**{text}**" if best[env] == algo else text)
-            rows.append({"env": env, "algo": algo, "seeds": s["n"], "mean": s["mean"],
-                         "std": s["std"], "ci95": s["ci95"]})
+            text = f"**{text}**" if best[env] == algo else text
+            cols.append(text + (f" ({lost}/{s['n']} diverged)" if lost else ""))
+            rows.append({"env": env, "algo": algo, "seeds": s["n"], "diverged": lost,
+                         "mean": s["mean"], "std": s["std"], "ci95": s["ci95"]})
         lines.append(f"| {algo} | " + " | ".join(cols) + " |")
     with open(out / "table.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["env", "algo", "seeds", "mean", "std", "ci95"])
+        writer = csv.DictWriter(f, fieldnames=["env", "algo", "seeds", "diverged", "mean", "std",
+                                               "ci95"])
         writer.writeheader()
         writer.writerows(rows)
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(
-        "Final eval return, mean ± 95% CI over seeds (best per env in bold).\n\n" + table)
+        "Final eval return, mean ± 95% CI over all seeds (best per env in bold); a diverged "
+        "seed is scored as its last finite evaluation and counted.\n\n" + table)
     return table
 
 
@@ -128,6 +139,11 @@ def main(argv=None, print_fn=print) -> int:
                               {a: {"x": cells[env, a]["x"], "runs": cells[env, a]["curves"]}
                                for a in algos}, f"{env}: eval return, mean and 95% CI")
         print_fn(f"results in {out}")
+        lost = {k: c["diverged"] for k, c in cells.items() if c["diverged"]}
+        if lost:  # as train.py's sweeps: 3 when a run diverged
+            print("compare: diverged runs in " + ", ".join(
+                f"{e}/{a} ({n})" for (e, a), n in lost.items()), file=sys.stderr)
+            return 3
         return 0
     except ConfigError as e:
         print(f"compare: error: {e}", file=sys.stderr)

@@ -61,6 +61,30 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
+# What a run learns; ``freeze_diverged`` keeps these as they were once a run has diverged.
+LEARNED = ("policy_params", "policy_opt_state", "target_policy_params", "critic_params",
+           "target_critic_params", "critic_opt_state", "log_alpha", "alpha_opt_state",
+           "normalizer")
+
+
+def freeze_diverged(start, state, stop: bool):
+    """Marks non-finite parameters; under ``--on_nonfinite stop`` a run that has diverged (now
+    or earlier) gets back the learned state it began the epoch with: it stops learning, and its
+    evaluations are of its last finite parameters. A single run stops on the host; in a
+    vmapped sweep the other runs go on."""
+    params_ok = _all_finite((state.policy_params, state.critic_params))
+    first = (~params_ok) & (state.nonfinite_step < 0)
+    state = state.replace(
+        nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
+        nonfinite_what=jnp.where(first, 1 << 4, state.nonfinite_what))
+    if not stop:
+        return state
+    diverged = state.nonfinite_step >= 0
+    return state.replace(**{k: jax.tree_util.tree_map(
+        lambda old, new: jnp.where(diverged, old, new), getattr(start, k), getattr(state, k))
+        for k in LEARNED})
+
+
 def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
     """The key of the evaluation after ``epoch`` epochs (1-based): a run's evaluations can be
     replayed from its seed alone, e.g. by ``train.py --eval``."""
@@ -267,8 +291,10 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def epoch(state: TrainingState):
         trace_counts["epoch"] += 1
+        start = state
         state, (metrics, finished) = jax.lax.scan(train_step, state, None,
                                                   length=sched.steps_per_epoch)
+        state = freeze_diverged(start, state, config.on_nonfinite == "stop")
         out = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         count = jnp.sum(finished[1])
         out["train_episodes"] = count
@@ -284,11 +310,6 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                    env_steps=state.env_steps, grad_steps=state.grad_steps)
         out.update(diagnostics(state, k_diag))
         out["epoch"] = epochs
-        params_ok = _all_finite((state.policy_params, state.critic_params))
-        first = (~params_ok) & (state.nonfinite_step < 0)
-        state = state.replace(
-            nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
-            nonfinite_what=jnp.where(first, 1 << 4, state.nonfinite_what))
         out.update(nonfinite_updates=state.nonfinite_updates,
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(key=key, epochs=epochs), out

@@ -15,14 +15,30 @@ def t95(dof: int) -> float:
 
 
 def mean_ci(values: Sequence[float]) -> Dict[str, float]:
-    """Mean, sample std and the half-width of the 95% CI of the mean (NaN for one value)."""
-    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], np.float64)
-    n = len(x)
-    if n == 0:
-        return {"n": 0, "mean": float("nan"), "std": float("nan"), "ci95": float("nan")}
+    """Mean, sample std and the half-width of the 95% CI of the mean over *all* values (NaN
+    for one value). A missing or non-finite value is never dropped: it makes the statistics
+    NaN, and ``nonfinite`` counts it (score a diverged run first, see ``run_score``)."""
+    x = np.asarray([np.nan if v is None else v for v in values], np.float64)
+    n, bad = len(x), int(np.sum(~np.isfinite(x)))
+    if n == 0 or bad:
+        return {"n": n, "nonfinite": bad, "mean": float("nan"), "std": float("nan"),
+                "ci95": float("nan")}
     std = float(np.std(x, ddof=1)) if n > 1 else float("nan")
     ci = t95(n - 1) * std / math.sqrt(n) if n > 1 else float("nan")
-    return {"n": n, "mean": float(np.mean(x)), "std": std, "ci95": ci}
+    return {"n": n, "nonfinite": 0, "mean": float(np.mean(x)), "std": std, "ci95": ci}
+
+
+def run_score(metrics: List[dict], key: str = "eval_return") -> float:
+    """A run's score: its last evaluation. A diverged run's metrics stop at the epoch it
+    diverged in, whose evaluation is of its last finite parameters (``loop.freeze_diverged``),
+    so a diverged seed is scored as its last finite evaluation and stays in the statistics."""
+    return metrics[-1][key] if metrics and metrics[-1].get(key) is not None else float("nan")
+
+
+def padded_curve(metrics: List[dict], length: int, key: str = "eval_return") -> List[float]:
+    """A run's curve over ``length`` evaluations; a diverged run's stays at its score."""
+    ys = [m[key] for m in metrics]
+    return ys + [run_score(metrics, key)] * (length - len(ys))
 
 
 def curve_band(curves: List[List[float]]):

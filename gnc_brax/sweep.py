@@ -140,6 +140,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     sharding = run_sharding(num_devices)
     chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
     done, state, wall_offset = 0, None, 0.0
+    diverged: Dict[str, dict] = {}  # run name -> where it diverged, in the current batch
     if resume:
         sweep_dir = Path(out)
         template = jax.eval_shape(init, *_batch_inputs(chunks[0], batch, None))
@@ -151,9 +152,10 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
         for r in chunks[c_done]:
             from gnc_brax.runner import truncate_metrics
             truncate_metrics(sweep_dir / "runs" / r.name, e_done + 1)
+        diverged = _restored_divergence(sweep_dir, chunks[c_done], state)
         if e_done + 1 == config.num_evals:  # that batch had finished: close it, start the next
-            _finish_batch(sweep_dir, chunks[c_done], state)
-            state = None
+            _finish_batch(sweep_dir, chunks[c_done], state, diverged)
+            state, diverged = None, {}
         print_fn(f"resuming the sweep in {sweep_dir} after {done} epochs")
     else:
         sweep_dir = prepare_run_dir(out, overwrite)
@@ -193,16 +195,30 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                 dt = time.perf_counter() - t
                 wall = wall_offset + time.perf_counter() - start
                 for j, r in enumerate(chunk):
+                    if r.name in diverged:
+                        continue  # frozen since it diverged: nothing new to report
                     record = {k: float(v[j]) for k, v in metrics.items()}
                     record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
                                   grad_steps=int(metrics["grad_steps"][j]), wall_s=wall,
                                   epoch_s=dt, sps=steps_per_epoch * batch / dt)
+                    if int(metrics["nonfinite_step"][j]) >= 0:
+                        # Its last line: the evaluation of its last finite parameters.
+                        diverged[r.name] = _divergence(metrics, j, e)
+                        record["diverged"] = True
+                        runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS,
+                                          {"finished": False, "status": "diverged",
+                                           **diverged[r.name]})
+                        print_fn(f"[batch {c}/{len(chunks)}] {r.name} diverged: "
+                                 f"{_describe(diverged[r.name])}; it stops learning")
                     runlog.append_metrics(sweep_dir / "runs" / r.name, record)
-                returns = np.asarray(metrics["eval_return"][:len(chunk)])
+                alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
+                returns = np.asarray(metrics["eval_return"])[alive]
                 print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
                          f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
                          f"{runlog.format_count(steps_per_epoch * batch / dt)} steps/s in "
-                         f"all, eval mean {np.nanmean(returns):.1f} best {np.nanmax(returns):.1f}")
+                         f"all, eval mean {np.mean(returns) if alive else np.nan:.1f} best "
+                         f"{np.max(returns) if alive else np.nan:.1f}"
+                         + (f" ({len(chunk) - len(alive)} diverged)" if diverged else ""))
                 done += 1
                 checkpoint.save(sweep_dir, done, state, {"wall_s": wall, "epoch": done},
                                 keep=keep_checkpoints)
@@ -210,28 +226,75 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                 if (signum > 0 or done == stop_after_epochs) and not (
                         c == len(chunks) and e == config.num_evals):
                     code = 128 + (signum or 15)
+                    for r in chunk:
+                        if r.name not in diverged:
+                            runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS,
+                                              {"finished": False, "status": "stopped",
+                                               "epoch": e})
                     raise Interrupted(
                         f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "
                         f"in {sweep_dir / checkpoint.FOLDER / str(done)}; continue with: "
                         f"python train.py --resume {sweep_dir}", code)
-            _finish_batch(sweep_dir, chunk, state)
-            last_state, state = state, None
+            _finish_batch(sweep_dir, chunk, state, diverged)
+            last_state, state, diverged = state, None, {}
     table = summarize(sweep_dir, runs, axes, config, print_fn) if distributed.is_primary() else []
+    lost = {r.name: run_status(sweep_dir / "runs" / r.name) for r in runs}
+    lost = {name: s for name, s in lost.items() if s.get("status") == "diverged"}
     runlog.write_json(sweep_dir / runlog.STATUS,
                       {"finished": True, "wall_s": wall_offset + time.perf_counter() - start,
-                       "runs": len(runs)})
-    return {"sweep_dir": str(sweep_dir), "table": table, "state": last_state}
+                       "runs": len(runs), "diverged": len(lost)})
+    print_fn(f"sweep finished: {len(runs)} runs, " + (
+        f"{len(lost)} diverged: " + "; ".join(f"{n} ({_describe(s)})" for n, s in lost.items())
+        if lost else "none diverged"))
+    return {"sweep_dir": str(sweep_dir), "table": table, "state": last_state,
+            "diverged": sorted(lost)}
 
 
-def _finish_batch(sweep_dir: Path, chunk, state) -> None:
+def _divergence(metrics, j: int, epoch: int) -> dict:
+    from gnc_brax.loop import describe_nonfinite
+    return {"env_step": int(metrics["nonfinite_step"][j]), "epoch": epoch,
+            "quantity": describe_nonfinite(int(metrics["nonfinite_what"][j]))}
+
+
+def _describe(info: dict) -> str:
+    return f"non-finite {info['quantity']} at env step {info['env_step']} (epoch {info['epoch']})"
+
+
+def _restored_divergence(sweep_dir: Path, chunk, state) -> Dict[str, dict]:
+    """The runs of a restored batch that had diverged by its checkpoint (their status says
+    where); the others are running again, whatever a later, discarded epoch wrote."""
+    steps = np.asarray(distributed.to_host(state.nonfinite_step))
+    out = {}
+    for j, r in enumerate(chunk):
+        status = run_status(sweep_dir / "runs" / r.name)
+        if steps[j] >= 0 and status.get("status") == "diverged":
+            out[r.name] = {k: status[k] for k in ("env_step", "epoch", "quantity")}
+        else:
+            runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS, {"finished": False})
+    return out
+
+
+def run_status(run_dir: Path) -> dict:
+    """status.json of a sweep's run: finished, diverged (env_step, epoch, quantity) or
+    stopped."""
+    try:
+        return runlog.read_json(Path(run_dir) / runlog.STATUS)
+    except (OSError, ValueError):
+        return {}
+
+
+def _finish_batch(sweep_dir: Path, chunk, state, diverged: Dict[str, dict]) -> None:
     # Gathered once from every process (a collective), then written by process 0.
     state = state.replace(**distributed.to_host({
         k: getattr(state, k) for k in ("policy_params", "critic_params", "target_critic_params",
                                        "normalizer", "log_alpha")}))
     for j, r in enumerate(chunk):
         run_dir = Path(sweep_dir) / "runs" / r.name
+        # A diverged run's parameters are its last finite ones (frozen when it diverged).
         runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))
-        runlog.write_json(run_dir / runlog.STATUS, {"finished": True})
+        runlog.write_json(run_dir / runlog.STATUS,
+                          {"finished": False, "status": "diverged", **diverged[r.name]}
+                          if r.name in diverged else {"finished": True, "status": "finished"})
 
 
 def _batch_inputs(chunk, batch: int, sharding):
@@ -262,26 +325,32 @@ def summarize(sweep_dir: Path, runs: Sequence[RunSpec], axes, config: TrainConfi
     rows, curves = [], {}
     for values, members in groups.items():
         metrics = [runlog.read_metrics(Path(sweep_dir) / "runs" / r.name) for r in members]
-        finals = [m[-1]["eval_return"] for m in metrics]
-        s = stats.mean_ci(finals)
+        # Over every seed: a diverged one counts with its last finite evaluation.
+        s = stats.mean_ci([stats.run_score(m) for m in metrics])
+        lost = sum(run_status(Path(sweep_dir) / "runs" / r.name).get("status") == "diverged"
+                   for r in members)
         row = dict(zip(names, values))
-        row.update(seeds=s["n"], mean=s["mean"], std=s["std"], ci95_low=s["mean"] - s["ci95"],
-                   ci95_high=s["mean"] + s["ci95"])
+        row.update(seeds=s["n"], diverged=lost, mean=s["mean"], std=s["std"],
+                   ci95_low=s["mean"] - s["ci95"], ci95_high=s["mean"] + s["ci95"])
         rows.append(row)
         label = ", ".join(f"{n}={v:g}" for n, v in zip(names, values)) or config.algo
-        curves[label] = {"x": [line["env_steps"] for line in metrics[0]],
-                         "runs": [[line["eval_return"] for line in m] for m in metrics]}
-    fields = names + ["seeds", "mean", "std", "ci95_low", "ci95_high"]
+        longest = max(metrics, key=len)
+        curves[label] = {"x": [line["env_steps"] for line in longest],
+                         "runs": [stats.padded_curve(m, len(longest)) for m in metrics]}
+    fields = names + ["seeds", "diverged", "mean", "std", "ci95_low", "ci95_high"]
     with open(Path(sweep_dir) / "summary.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
-    header = " ".join(f"{n:>10}" for n in names) + f" {'seeds':>5} {'mean':>10} {'std':>9} {'95% CI':>21}"
-    print_fn(f"final eval return, {config.algo} on {config.env}:")
+    header = (" ".join(f"{n:>10}" for n in names)
+              + f" {'seeds':>5} {'diverged':>8} {'mean':>10} {'std':>9} {'95% CI':>21}")
+    print_fn(f"final eval return over all seeds, {config.algo} on {config.env} (a diverged "
+             f"seed scores its last finite evaluation):")
     print_fn(header)
     for row in rows:
         print_fn(" ".join(f"{row[n]:>10g}" for n in names)
-                 + f" {row['seeds']:>5} {row['mean']:>10.2f} {row['std']:>9.2f} "
+                 + f" {row['seeds']:>5} {row['diverged']:>8} {row['mean']:>10.2f} "
+                 f"{row['std']:>9.2f} "
                  f"[{row['ci95_low']:>9.2f}, {row['ci95_high']:>9.2f}]")
     title = f"{config.algo} on {config.env}"
     stats.plot_curves(Path(sweep_dir) / "curves.png", curves, title)

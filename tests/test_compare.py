@@ -43,3 +43,27 @@ def test_bad_input(argv, message, capsys, tmp_path):
     assert compare.main(argv + ["--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_the_table_counts_diverged_seeds_and_scores_them(tmp_path):
+    """Folders as a comparison leaves them (no training): a diverged seed's metrics stop at
+    its divergence; it stays in the mean with its last finite evaluation, and is counted."""
+    finals = {"sac": {"seed=0": ([10.0, 80.0], "finished"), "seed=1": ([12.0, 90.0], "finished")},
+              "td3": {"seed=0": ([11.0, 85.0], "finished"), "seed=1": ([9.0], "diverged")}}
+    for algo, runs in finals.items():
+        for name, (returns, status) in runs.items():
+            d = tmp_path / "cells" / "point_mass" / algo / "runs" / name
+            d.mkdir(parents=True)
+            for i, r in enumerate(returns):
+                runlog.append_metrics(d, {"epoch": i + 1, "env_steps": 100 * (i + 1),
+                                          "eval_return": r})
+            runlog.write_json(d / runlog.STATUS, {"status": status})
+    cells = compare.collect(tmp_path, ["point_mass"], ["sac", "td3"])
+    table = compare.write_tables(tmp_path, ["point_mass"], ["sac", "td3"], cells)
+    with open(tmp_path / "table.csv") as f:
+        rows = {r["algo"]: r for r in csv.DictReader(f)}
+    assert int(rows["td3"]["seeds"]) == 2 and int(rows["td3"]["diverged"]) == 1
+    np.testing.assert_allclose(float(rows["td3"]["mean"]), (85.0 + 9.0) / 2)
+    assert int(rows["sac"]["diverged"]) == 0
+    assert "(1/2 diverged)" in table and "| sac | **85.0" in table
+    assert cells["point_mass", "td3"]["curves"][1] == [9.0, 9.0]  # held at its score

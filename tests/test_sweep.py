@@ -162,3 +162,80 @@ def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
         assert (run / "params.msgpack").read_bytes() == \
                (split / "runs" / run.name / "params.msgpack").read_bytes()
     assert runlog.is_finished(split)
+
+
+def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, tmp_path,
+                                                           monkeypatch, capsys):
+    """lr_critic 1e9 turns the critic loss to inf within a few updates; through train.py's
+    command line (the module's compiled program serves it: same config, same 4-run shape)."""
+    import train
+    import gnc_brax.sweep as sweep_mod
+    real = sweep_mod.run_sweep
+    monkeypatch.setattr(sweep_mod, "run_sweep",
+                        lambda *a, **k: real(*a, trainer=trainer, fns=fns, **k))
+    flags = [x for k, v in TINY.items() for x in (f"--{k}", str(v))]
+    out = tmp_path / "div"
+    code = train.main(flags + ["--sweep", "beta=0.2", "--sweep", "lr_critic=3e-4,1e9",
+                               "--seeds", "2", "--out", str(out), "--compile_cache", ""])
+    printed = capsys.readouterr()
+    assert code == 3
+    assert printed.err.count("\n") == 1 and "2 runs of the sweep diverged" in printed.err
+    assert "sweep finished: 4 runs, 2 diverged" in printed.out
+    for seed in (0, 1):
+        bad = out / "runs" / f"beta=0.2_lr_critic=1e+09_seed={seed}"
+        status = runlog.read_json(bad / "status.json")
+        assert status["status"] == "diverged" and not status["finished"]
+        assert status["env_step"] > 400 and "critic" in status["quantity"]
+        lines = runlog.read_metrics(bad)
+        assert lines[-1]["diverged"] and len(lines) == status["epoch"]  # nothing after it
+        assert np.isfinite(lines[-1]["eval_return"])  # its last finite parameters, evaluated
+        # The healthy members finish as in a sweep without the diverging ones.
+        good = out / "runs" / f"beta=0.2_lr_critic=0.0003_seed={seed}"
+        assert runlog.read_json(good / "status.json")["status"] == "finished"
+        ref = runlog.read_metrics(sweep[0] / "runs" / f"beta=0.2_seed={seed}")
+        for a, b in zip(runlog.read_metrics(good), ref):
+            for key in ("eval_return", "critic_loss", "actor_loss"):
+                np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6)
+    with open(out / "summary.csv") as f:
+        rows = {float(r["lr_critic"]): r for r in csv.DictReader(f)}
+    assert int(rows[1e9]["diverged"]) == 2 and int(rows[1e9]["seeds"]) == 2
+    assert int(rows[3e-4]["diverged"]) == 0
+    scores = [runlog.read_metrics(out / "runs" / f"beta=0.2_lr_critic=1e+09_seed={s}")[-1]
+              ["eval_return"] for s in (0, 1)]
+    np.testing.assert_allclose(float(rows[1e9]["mean"]), np.mean(scores), rtol=1e-6)
+    assert runlog.read_json(out / "status.json")["diverged"] == 2
+    assert (out / "curves.png").stat().st_size > 5000
+
+
+def test_statistics_count_every_seed():
+    from gnc_brax import stats
+    s = stats.mean_ci([80.0, 90.0, float("nan")])
+    assert s["n"] == 3 and s["nonfinite"] == 1 and np.isnan(s["mean"]) and np.isnan(s["ci95"])
+    assert stats.mean_ci([80.0, 90.0, None])["nonfinite"] == 1
+    s = stats.mean_ci([80.0, 90.0, 10.0])
+    assert s["n"] == 3 and s["mean"] == pytest.approx(60.0)
+    # A diverged run's metrics stop at its divergence: its score is that last evaluation, and
+    # its curve stays there.
+    lines = [{"eval_return": 5.0}, {"eval_return": 7.0, "diverged": True}]
+    assert stats.run_score(lines) == 7.0
+    assert stats.padded_curve(lines, 4) == [5.0, 7.0, 7.0, 7.0]
+
+
+def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_path):
+    from gnc_brax.runner import Interrupted
+    axes = parse_axes(["lr_critic=3e-4,1e9"])
+    quiet = dict(trainer=trainer, fns=fns, print_fn=lambda _: None)
+    whole = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "whole", **quiet)
+    with pytest.raises(Interrupted):
+        run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "split", stop_after_epochs=1,
+                  **quiet)
+    split = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "split", resume=True,
+                      **quiet)
+    assert whole["diverged"] == split["diverged"] == ["lr_critic=1e+09_seed=0",
+                                                      "lr_critic=1e+09_seed=1"]
+    timing = {"wall_s", "epoch_s", "sps"}
+    for run in (tmp_path / "whole" / "runs").iterdir():
+        other = tmp_path / "split" / "runs" / run.name
+        assert runlog.read_json(run / "status.json") == runlog.read_json(other / "status.json")
+        assert [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(run)] \
+            == [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(other)]
