@@ -4,7 +4,14 @@ Brax's ``AutoResetWrapper`` overwrites ``obs`` with the reset observation, so a 
 reads ``next_obs`` after a time-limit truncation bootstraps from the wrong state. Here every step
 returns a ``Transition`` whose ``next_obs`` is the observation the env really reached, and
 separate ``terminated`` (no bootstrap) and ``truncated`` (bootstrap) flags.
+
+Brax's wrapper also restarts every episode of an env from the one state drawn at ``reset``.
+Here each env holds ``start_slots`` start states, drawn anew by ``redraw_starts`` (the training
+loop calls it once per epoch: one vectorized reset of ``num_envs * start_slots`` states), and
+its successive episodes take them in turn. A reset per finished episode would cost a vectorized
+reset every step.
 """
+import functools
 from typing import Tuple
 
 import jax
@@ -30,7 +37,8 @@ class Transition:
 @struct.dataclass
 class VecEnvState:
     core: State  # the current state of every env (already reset where an episode ended)
-    first: State  # each env's reset state, reused at auto-reset as Brax does
+    starts: State  # [num_envs, start_slots]: the start states of each env's next episodes
+    next_start: jax.Array  # int32 [num_envs]: episodes begun since the draw (slot = mod slots)
     steps: jax.Array  # env steps into the current episode, int32 [num_envs]
     episode_return: jax.Array  # undiscounted return of the running episode [num_envs]
 
@@ -63,23 +71,48 @@ def _select(mask: jax.Array, on_true, on_false):
     return jax.tree_util.tree_map(one, on_true, on_false)
 
 
+START_STREAM = 0x5EED
+
+
 class VecEnv:
     """``num_envs`` copies of a Brax env, stepped in lockstep on the device."""
 
-    def __init__(self, env: Env, num_envs: int, episode_length: int):
+    def __init__(self, env: Env, num_envs: int, episode_length: int, start_slots: int = 2):
         self.env = env
         self.num_envs = num_envs
         self.episode_length = episode_length
         self.action_size = env.action_size
+        self.start_slots = start_slots
+
+    def _draw(self, key: jax.Array, count: int) -> State:
+        return jax.vmap(self.env.reset)(jax.random.split(key, count))
 
     def reset(self, key: jax.Array) -> VecEnvState:
-        keys = jax.random.split(key, self.num_envs)
-        state = jax.vmap(self.env.reset)(keys)
+        k_core, k_starts = jax.random.split(key)
+        state = self._draw(k_core, self.num_envs)
         probe = jax.vmap(self.env.step)(state, jnp.zeros((self.num_envs, self.action_size)))
         state = _with_structure(state, probe)
-        zeros = jnp.zeros((self.num_envs,))
-        return VecEnvState(core=state, first=state, steps=jnp.zeros((self.num_envs,), jnp.int32),
-                           episode_return=zeros)
+        slots = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], self.start_slots) + x.shape[1:]),
+            state)
+        env_state = VecEnvState(core=state, starts=slots,
+                                next_start=jnp.zeros((self.num_envs,), jnp.int32),
+                                steps=jnp.zeros((self.num_envs,), jnp.int32),
+                                episode_return=jnp.zeros((self.num_envs,)))
+        return self.redraw_starts(env_state, k_starts)
+
+    def redraw_starts(self, state: VecEnvState, key: jax.Array) -> VecEnvState:
+        """New start states for every env's next episodes; the running episodes go on."""
+        n, k = self.num_envs, self.start_slots
+        drawn = jax.tree_util.tree_map(lambda x: x.reshape((n, k) + x.shape[1:]),
+                                       self._draw(key, n * k))
+        return state.replace(starts=_with_structure(drawn, state.starts),
+                             next_start=jnp.zeros_like(state.next_start))
+
+    def redraw_key(self, seed_key: jax.Array, epoch) -> jax.Array:
+        """The key of the start states drawn for ``epoch``: from the seed and the epoch alone, so
+        a resumed run draws what the uninterrupted one drew."""
+        return jax.random.fold_in(jax.random.fold_in(seed_key, START_STREAM), epoch)
 
     def step(self, state: VecEnvState, action: jax.Array
              ) -> Tuple[VecEnvState, Transition, jax.Array, jax.Array]:
@@ -92,11 +125,21 @@ class VecEnv:
         transition = Transition(obs=state.core.obs, action=action, reward=nxt.reward,
                                 next_obs=nxt.obs, terminated=terminated, truncated=truncated)
         episode_return = state.episode_return + nxt.reward
-        core = _select(done, state.first, nxt.replace(done=jnp.zeros_like(nxt.done)))
-        new_state = VecEnvState(core=core, first=state.first,
+        core = _select(done, self._next_start(state), nxt.replace(done=jnp.zeros_like(nxt.done)))
+        new_state = VecEnvState(core=core, starts=state.starts,
+                                next_start=state.next_start + done.astype(jnp.int32),
                                 steps=jnp.where(done, 0, steps),
                                 episode_return=jnp.where(done, 0.0, episode_return))
         return new_state, transition, done, episode_return
+
+
+    def _next_start(self, state: VecEnvState) -> State:
+        """Each env's start slot ``next_start mod start_slots``, chosen by selects along the env
+        axis (no gather across envs, so data-parallel envs stay on their devices)."""
+        slot = state.next_start % self.start_slots
+        take = lambda k: jax.tree_util.tree_map(lambda x: x[:, k], state.starts)
+        return functools.reduce(lambda acc, k: _select(slot == k, take(k), acc),
+                                range(1, self.start_slots), take(0))
 
 
 def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int):

@@ -291,6 +291,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def epoch(state: TrainingState):
         trace_counts["epoch"] += 1
+        state = state.replace(env_state=venv.redraw_starts(  # fresh start states every epoch
+            state.env_state, venv.redraw_key(state.seed_key, state.epochs + 1)))
         start = state
         state, (metrics, finished) = jax.lax.scan(train_step, state, None,
                                                   length=sched.steps_per_epoch)

@@ -40,7 +40,9 @@ def _folder_digest(path: Path) -> str:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("ckpt")
-    config = TrainConfig(**TINY)
+    # 15-step episodes: the envs restart from start states redrawn every epoch (a resume must
+    # draw the same ones).
+    config = TrainConfig(**TINY, episode_length=15)
     train_run(config, HYPER, base / "whole", **QUIET)
     with pytest.raises(Interrupted):
         train_run(config, HYPER, base / "split", stop_after_epochs=2, **QUIET)

@@ -25,3 +25,41 @@ def test_unknown_env_lists_the_available_ones():
 def test_humanoid_drops_the_cube_feature():
     assert get_spec("humanoid").action_cube is False
     assert all(get_spec(n).action_cube for n in ("ant", "halfcheetah", "hopper", "walker2d"))
+
+
+def test_successive_episodes_start_from_new_states():
+    """A 3-step time limit, start states redrawn every 6 steps (as the loop does every epoch):
+    each env's episodes start from states that all differ, and together from more than
+    num_envs of them; the draw depends on the key alone."""
+    import jax.numpy as jnp
+    import numpy as np
+    from envs.wrappers import VecEnv
+    venv = VecEnv(envs.make("point_mass"), 4, 3)
+    zeros = jnp.zeros((4, 2))
+
+    @jax.jit
+    def starts_of_episodes(key):
+        def one_epoch(state, epoch):
+            state = venv.redraw_starts(state, venv.redraw_key(key, epoch))
+
+            def one_step(state, _):
+                state, _, done, _ = venv.step(state, zeros)
+                return state, (done, state.core.obs)
+
+            return jax.lax.scan(one_step, state, None, length=6)
+
+        state = venv.reset(key)
+        first = state.core.obs
+        state, (done, obs) = jax.lax.scan(one_epoch, state, jnp.arange(1, 4))
+        return first, done.reshape(18, 4), obs.reshape(18, 4, 4), state
+
+    key = jax.random.PRNGKey(0)
+    first, done, obs, state = starts_of_episodes(key)
+    assert np.all(np.asarray(state.next_start) == 2)  # two episodes begun since the last draw
+    done, obs = np.asarray(done), np.asarray(obs).round(6)
+    assert done.sum() == 4 * 6  # an episode every 3 steps
+    for i in range(4):
+        env_starts = [tuple(np.asarray(first[i]).round(6))] + [tuple(o) for o in obs[done[:, i], i]]
+        assert len(set(env_starts)) == len(env_starts) == 7
+    assert len({tuple(o) for o in obs[done]}) == 24 > 4
+    np.testing.assert_array_equal(obs, np.asarray(starts_of_episodes(key)[2]).round(6))

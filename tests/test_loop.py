@@ -58,8 +58,13 @@ def test_learns_the_tiny_env(algo, random_return, gnc_trainer, sac_trainer):
     assert final > 70 and final > 2.5 * random_return, (final, random_return)
 
 
-def test_compiles_once_and_keeps_its_structure(gnc_trainer):
-    state, _, epoch = run(gnc_trainer, epochs=3)
+@pytest.fixture(scope="module")
+def three_epochs(gnc_trainer):
+    return run(gnc_trainer, epochs=3)
+
+
+def test_compiles_once_and_keeps_its_structure(gnc_trainer, three_epochs):
+    state, _, epoch = three_epochs
     # Traced once in this module, whichever test ran it first and however many epochs ran.
     assert gnc_trainer.trace_counts["epoch"] == 1
     assert epoch._cache_size() == 1
@@ -67,16 +72,32 @@ def test_compiles_once_and_keeps_its_structure(gnc_trainer):
     assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(state)
 
 
-def test_a_new_beta_reuses_the_program(gnc_trainer):
-    epoch = jax.jit(gnc_trainer.epoch)
-    init = jax.jit(gnc_trainer.init)
-    for beta in (0.0, 0.2):
-        state = init(jax.random.PRNGKey(0), make_hyper(beta=beta))
-        epoch.lower(state)  # tracing only, no run
-    assert epoch._cache_size() <= 1
-    lowered = [epoch.lower(init(jax.random.PRNGKey(0), make_hyper(beta=b))).as_text()
-               for b in (0.0, 0.2)]
-    assert lowered[0] == lowered[1]
+def test_a_new_beta_reuses_the_program(gnc_trainer, three_epochs):
+    """A real call after the first epochs, with another β: no trace, no XLA compile."""
+    from jax._src.dispatch import BACKEND_COMPILE_EVENT, JAXPR_TRACE_EVENT
+    state, history, epoch = three_epochs
+    events = []
+    listener = lambda name, *args, **kwargs: events.append(name)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    traces = gnc_trainer.trace_counts["epoch"]
+    try:
+        state, metrics = epoch(state.replace(hyper=make_hyper(beta=0.2)))
+        jax.block_until_ready(metrics)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert BACKEND_COMPILE_EVENT not in events and JAXPR_TRACE_EVENT not in events, events
+    assert gnc_trainer.trace_counts["epoch"] == traces and epoch._cache_size() == 1
+    assert int(metrics["epoch"]) == 4 and np.isfinite(float(metrics["eval_return"]))
+
+
+def test_the_start_states_of_a_run_are_fresh(three_epochs):
+    """point_mass starts at rest (zero velocity) and never is after a step: the replay's rows
+    at rest are the start states the run's episodes began from. 16 envs, 100-step episodes,
+    about 750 steps: far more distinct start states than envs."""
+    state, _, _ = three_epochs
+    obs = np.asarray(state.replay.data.obs).reshape(-1, 4)[:int(state.replay.size)]
+    starts = {tuple(o) for o in obs[np.all(obs[:, 2:] == 0, axis=1)]}
+    assert len(starts) > 5 * 16, len(starts)
 
 
 def test_same_seed_same_result_other_seed_differs(gnc_trainer):

@@ -280,3 +280,13 @@ def test_make_writes_every_kind(tmp_path):
         assert meta["ref_expert_return"] > meta["ref_random_return"]
         if kind != "medium-replay":  # the replay buffer has its own size
             assert len(data) == (4000 if kind == "medium-expert" else 2000), kind
+
+
+def test_collected_episodes_start_from_fresh_states():
+    """Every episode of the collection starts from a newly drawn state, not the env's first."""
+    venv = VecEnv(make_env("point_mass"), 3, 4)
+    act = lambda params, obs, key: jnp.zeros((obs.shape[0], 2))
+    rows, _ = jax.jit(lambda k: collect(venv, act, None, k, 24))(jax.random.PRNGKey(0))
+    starts = np.asarray(rows.obs)[::4].reshape(-1, 4)  # each env's obs at episode steps 0
+    assert starts.shape == (18, 4) and np.all(starts[:, 2:] == 0)  # at rest: start states
+    assert len({tuple(s) for s in starts.round(6)}) == 18

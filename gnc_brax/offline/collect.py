@@ -7,7 +7,8 @@ trains the policies: ``expert`` is its final policy, ``medium`` the policy of th
 evaluation is closest to a third of the way from the random to the expert return (up to the first
 epoch that crosses it), ``medium-replay`` the replay buffer's contents at that epoch,
 ``medium-expert`` the medium and expert datasets together; ``random`` takes uniform actions.
-Medium and expert act stochastically, as D4RL's do. Streams are stored env by env, so every
+Medium and expert act stochastically, as D4RL's do. Every env draws fresh start states once per
+episode length (``VecEnv.redraw_starts``). Streams are stored env by env, so every
 episode is contiguous; a stream cut by the collection ends in a timeout (its next_observation is
 the true one, so bootstrapping from it is right).
 """
@@ -34,18 +35,33 @@ def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):
     """``num_steps`` vectorized steps of ``act(params, obs, key)``: the transitions [T, n] and
     each env's first-episode return [n] (NaN where it did not end), an unbiased estimate of the
     policy's return (later episodes of short-lived policies are over-represented)."""
-    def step(carry, k):
+    def step(carry, xs):
+        k, t = xs
         env_state, first_return, first_open = carry
         env_state, tr, done, ep_return = venv.step(env_state,
                                                    act(params, env_state.core.obs, k))
+        done = done & (t < num_steps)  # the last period's steps past num_steps are cut
         first_return = jnp.where(first_open & done, ep_return, first_return)
         return (env_state, first_return, first_open & ~done), tr
 
-    k_reset, k_steps = jax.random.split(key)
+    period = min(num_steps, venv.episode_length)
+    periods = -(-num_steps // period)
+
+    def one_period(carry, xs):
+        # Fresh start states once per episode length, as training draws them once per epoch.
+        k, p = xs
+        k_starts, k_steps = jax.random.split(k)
+        env_state, first_return, first_open = carry
+        carry = (venv.redraw_starts(env_state, k_starts), first_return, first_open)
+        return jax.lax.scan(step, carry, (jax.random.split(k_steps, period),
+                                          p * period + jnp.arange(period)))
+
+    k_reset, k_periods = jax.random.split(key)
     n = venv.num_envs
     carry = (venv.reset(k_reset), jnp.zeros(n), jnp.ones(n, bool))
-    (_, first_return, first_open), rows = jax.lax.scan(step, carry,
-                                                       jax.random.split(k_steps, num_steps))
+    (_, first_return, first_open), rows = jax.lax.scan(
+        one_period, carry, (jax.random.split(k_periods, periods), jnp.arange(periods)))
+    rows = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:num_steps], rows)
     return rows, jnp.where(first_open, jnp.nan, first_return)
 
 
