@@ -1,4 +1,5 @@
-"""The paper's two terms against finite differences in float64."""
+"""The paper's two terms: against finite differences, and the losses and the policy gradient
+against eqs. (12) and (14) written from scratch, all in float64."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -71,25 +72,140 @@ def _flatten(tree):
     return jnp.concatenate([x.ravel() for x in leaves])
 
 
-@pytest.mark.parametrize("algo", ["gnc", "gnc-pr", "sac"])
-def test_actor_gradient_matches_finite_differences(x64, algo):
-    """d/dθ of the actor loss (minus eq. 14 with entropy), along random directions."""
-    nets, critic, policy, obs, _ = _setup()
-    config = TrainConfig(env="point_mass", algo=algo, num_critics=2)
-    _, actor_loss, _ = make_losses(config, nets)
-    hyper = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), make_hyper(beta=0.5))
-    key = jax.random.PRNGKey(7)
-    loss = lambda p: actor_loss(p, critic, 0.1, hyper, obs, key)[0]
-    grad = jax.grad(loss)(policy)
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        direction = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=x.shape)), policy)
-        eps = 1e-6
-        plus = jax.tree_util.tree_map(lambda p, d: p + eps * d, policy, direction)
-        minus = jax.tree_util.tree_map(lambda p, d: p - eps * d, policy, direction)
-        fd = (loss(plus) - loss(minus)) / (2 * eps)
-        analytic = jnp.dot(_flatten(grad), _flatten(direction))
-        np.testing.assert_allclose(analytic, fd, rtol=1e-5, atol=1e-8)
+# --- eqs. (12) and (14) from scratch, per sample, in float64 ---------------------------------
+# Written from the paper and Appendix E, not from our code: the networks as plain matrix
+# products on the parameter arrays, ∇_a Q by jax.grad and the action Hessian by jax.hessian of
+# one sample's Q, the tanh-Gaussian sample and its log-density by hand, and the minimum over
+# critics taken after penalising (or regularizing) each.
+
+def _ref_mlp(p, x, layers, layer_norm=False):
+    for i in range(layers):
+        x = x @ p[f"Dense_{i}"]["kernel"] + p[f"Dense_{i}"]["bias"]
+        if layer_norm:
+            ln = p[f"LayerNorm_{i}"]
+            centred = x - jnp.mean(x)
+            x = centred / jnp.sqrt(jnp.mean(centred ** 2) + 1e-6) * ln["scale"] + ln["bias"]
+        x = jnp.maximum(x, 0.0)
+    return x @ p[f"Dense_{layers}"]["kernel"] + p[f"Dense_{layers}"]["bias"]
+
+
+def _ref_q(critic, s, a, cube, layer_norm):
+    """One critic, one sample: Q(s, a) on [s, a, a³] (or [s, a])."""
+    x = jnp.concatenate([s, a, a ** 3] if cube else [s, a])
+    return _ref_mlp(critic["params"], x, 3, layer_norm)[0]
+
+
+def _ref_sample(policy, s, eps):
+    """SAC's tanh-squashed Gaussian: a = tanh(loc + std·ε), and log π(a|s)."""
+    loc = _ref_mlp(policy["params"]["mean"], s, 2)
+    std = jnp.log1p(jnp.exp(_ref_mlp(policy["params"]["std"], s, 2))) + 1e-3  # softplus + MIN_STD
+    u = loc + std * eps
+    a = jnp.tanh(u)
+    log_prob = jnp.sum(-0.5 * eps ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)
+                       - jnp.log(1.0 - jnp.tanh(u) ** 2))
+    return a, log_prob
+
+
+def _critics(critic):
+    n = jax.tree_util.tree_leaves(critic)[0].shape[0]
+    return [jax.tree_util.tree_map(lambda x: x[i], critic) for i in range(n)]
+
+
+def _ref_critic_loss(critic, target, policy, batch, eps, alpha, beta, gamma, cube, ln):
+    """Eq. (11) with eq. (12)'s target: r + γ(1-d)[min_i (Q'_i - β‖∇_a' Q'_i‖) - α log π]."""
+    def target_of(s, r, done, s2, e):
+        a2, log_prob = _ref_sample(policy, s2, e)
+        penalised = []
+        for t in _critics(target):
+            grad = jax.grad(_ref_q, argnums=2)(t, s2, a2, cube, ln)
+            penalised.append(_ref_q(t, s2, a2, cube, ln) - beta * jnp.sqrt(jnp.sum(grad ** 2)))
+        return r + gamma * (1 - done) * (jnp.min(jnp.stack(penalised)) - alpha * log_prob)
+
+    y = jax.lax.stop_gradient(jax.vmap(target_of)(batch.obs, batch.reward, batch.terminated,
+                                                  batch.next_obs, eps))
+    per_critic = [jax.vmap(lambda s, a: _ref_q(c, s, a, cube, ln))(batch.obs, batch.action)
+                  for c in _critics(critic)]
+    return 0.5 * jnp.mean(sum((q - y) ** 2 for q in per_critic))
+
+
+def _ref_regularized(critic, s, a, beta, cube, ln):
+    """Eq. (14) per critic: Q(s, a) - β/√|A| Σ_j ∂Q/∂a_j."""
+    return jnp.stack([_ref_q(c, s, a, cube, ln) - beta / jnp.sqrt(a.shape[0]) * jnp.sum(
+        jax.grad(_ref_q, argnums=2)(c, s, a, cube, ln)) for c in _critics(critic)])
+
+
+def _ref_actor(policy, critic, obs, eps, alpha, beta, cube, ln):
+    """The actor loss, mean_b [α log π(a|s) - min_i eq. (14)], and its policy gradient by the
+    chain rule: α ∂log π/∂θ - [∇_a Q_i* - β/√|A| H_i*·1] ∂a/∂θ, i* the minimizing critic and
+    H its action Hessian (jax.hessian of one sample's Q)."""
+    def per_sample(s, e):
+        a, log_prob = _ref_sample(policy, s, e)
+        return alpha * log_prob - jnp.min(_ref_regularized(critic, s, a, beta, cube, ln))
+
+    loss = jnp.mean(jax.vmap(per_sample)(obs, eps))
+    actions = lambda p: jax.vmap(lambda s, e: _ref_sample(p, s, e)[0])(obs, eps)
+    a = actions(policy)
+
+    def action_cotangent(s, a_b):
+        i = jnp.argmin(_ref_regularized(critic, s, a_b, beta, cube, ln))
+        c = jax.tree_util.tree_map(lambda x: x[i], critic)
+        grad = jax.grad(_ref_q, argnums=2)(c, s, a_b, cube, ln)
+        hess = jax.hessian(_ref_q, argnums=2)(c, s, a_b, cube, ln)
+        return grad - beta / jnp.sqrt(a_b.shape[0]) * hess @ jnp.ones_like(a_b)
+
+    g = jax.vmap(action_cotangent)(obs, a)
+    _, pull = jax.vjp(actions, policy)
+    (through_q,) = pull(-g / obs.shape[0])
+    through_log_prob = jax.grad(lambda p: alpha * jnp.mean(jax.vmap(
+        lambda s, e: _ref_sample(p, s, e)[1])(obs, eps)))(policy)
+    return loss, jax.tree_util.tree_map(jnp.add, through_q, through_log_prob)
+
+
+def _check_against_reference(layer_norm, action_cube, beta_sign=1.0, alpha_sign=1.0):
+    nets, critic, policy, obs, action = _setup(action_cube=action_cube, layer_norm=layer_norm)
+    rng = np.random.default_rng(3)
+    jiggle = lambda tree: jax.tree_util.tree_map(  # non-zero biases, LayerNorm scales != 1
+        lambda x: x + 0.2 * jnp.asarray(rng.normal(size=x.shape)), tree)
+    critic, target, policy = jiggle(critic), jiggle(critic), jiggle(policy)
+    from envs.wrappers import Transition
+    next_obs = jnp.asarray(rng.normal(size=obs.shape))
+    batch = Transition(obs=obs, action=action, reward=jnp.asarray(rng.normal(size=B)),
+                       next_obs=next_obs, terminated=jnp.array([0.0, 1.0, 0.0, 0.0]),
+                       truncated=jnp.zeros(B))
+    alpha, beta, gamma = 0.2, 0.5, 0.75  # exact in float32, as make_hyper stores them
+    critic_loss, actor_loss, _ = make_losses(TrainConfig(env="point_mass", algo="gnc"), nets)
+    key = jax.random.PRNGKey(11)
+    eps = jax.random.normal(key, (B, ACT), jnp.float64)  # the noise our sampler draws from key
+    hyper = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), make_hyper(
+        beta=beta_sign * beta, gamma=gamma))
+    ours_c = lambda c: critic_loss(c, target, policy, alpha_sign * alpha, hyper, batch, key)
+    ref_c = lambda c: _ref_critic_loss(c, target, policy, batch, eps, alpha, beta, gamma,
+                                       action_cube, layer_norm)
+    np.testing.assert_allclose(ours_c(critic), ref_c(critic), rtol=1e-9)
+    for x, y in zip(jax.tree_util.tree_leaves(jax.grad(ours_c)(critic)),
+                    jax.tree_util.tree_leaves(jax.grad(ref_c)(critic))):
+        np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-12)
+    (loss, _), grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        policy, critic, alpha_sign * alpha, hyper, obs, key)
+    ref_loss, ref_grads = _ref_actor(policy, critic, obs, eps, alpha, beta, action_cube,
+                                     layer_norm)
+    np.testing.assert_allclose(loss, ref_loss, rtol=1e-9)
+    for x, y in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref_grads)):
+        np.testing.assert_allclose(x, y, rtol=1e-7, atol=1e-11)
+
+
+@pytest.mark.parametrize("layer_norm, action_cube",
+                         [(False, True), (True, True), (False, False), (True, False)])
+def test_losses_and_policy_gradient_match_the_paper_from_scratch(x64, layer_norm, action_cube):
+    _check_against_reference(layer_norm, action_cube)
+
+
+@pytest.mark.parametrize("planted", ["beta_sign", "alpha_sign"])
+def test_the_reference_check_fails_on_a_planted_bug(x64, planted):
+    """Ours with the β term's sign flipped (or the entropy term's) must not pass."""
+    with pytest.raises(AssertionError):
+        _check_against_reference(True, True, beta_sign=-1.0 if planted == "beta_sign" else 1.0,
+                                 alpha_sign=-1.0 if planted == "alpha_sign" else 1.0)
 
 
 @pytest.mark.parametrize("layer_norm", [False, True])
