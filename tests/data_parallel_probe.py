@@ -40,6 +40,19 @@ def replay_collectives(config) -> dict:
                                        f"[{','.join(map(str, hidden))}]" in l for l in lines)}
 
 
+def per_device_copies(tree):
+    """Every device's own copy of the trained (replicated) parameters, gathered to the host:
+    inside shard_map each device hands over the buffer it trained, stacked on a device axis,
+    so copies that had drifted apart would differ here."""
+    from jax.sharding import PartitionSpec
+    mesh = jax.tree_util.tree_leaves(tree)[0].sharding.mesh
+    gather = jax.jit(jax.shard_map(lambda t: jax.tree_util.tree_map(lambda x: x[None], t),
+                                   mesh=mesh, in_specs=PartitionSpec(),
+                                   out_specs=PartitionSpec(mesh.axis_names[0]),
+                                   check_vma=False))
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(jax.device_get(gather(tree)))]
+
+
 def main():
     out = Path(tempfile.mkdtemp())
     # The HLO check below compiles the 4-device epoch again: a cache serves it.
@@ -52,17 +65,25 @@ def main():
     one = train_run(TrainConfig(**short, devices=1, replay_shards=4), HYPER_DEFAULTS,
                     out / "one", **quiet)
     four = train_run(TrainConfig(**short, devices=4), HYPER_DEFAULTS, out / "four", **quiet)
-    shards_equal = all(
-        all(np.array_equal(np.asarray(s.data), np.asarray(leaf.addressable_shards[0].data))
-            for s in leaf.addressable_shards)
-        for leaf in jax.tree_util.tree_leaves(four["state"].policy_params))
+    trained = (four["state"].policy_params, four["state"].critic_params)
+    copies = per_device_copies(trained)
+    params_equal = all(np.array_equal(leaf[d], leaf[0]) for leaf in copies
+                       for d in range(len(leaf)))
+    # The same gather on a "replicated" array whose device buffers were planted apart.
+    leaf = jax.tree_util.tree_leaves(trained)[0]
+    planted = jax.make_array_from_single_device_arrays(leaf.shape, leaf.sharding, [
+        jax.device_put(np.asarray(leaf) + d, dev)
+        for d, dev in enumerate(leaf.sharding.mesh.devices.flat)])
+    sees_drift = not np.array_equal(*per_device_copies(planted)[0][[0, 3]])
     env_sharded = len(jax.tree_util.tree_leaves(four["state"].env_state)[0].sharding.device_set)
     collectives = replay_collectives(TrainConfig(**short, devices=4))
     learn = train_run(TrainConfig(**{**TINY, "num_eval_envs": 8}, num_timesteps=12000,
                                   num_evals=3, devices=4),
                       HYPER_DEFAULTS, out / "learn", **quiet)
     print(json.dumps({"devices": jax.local_device_count(), "one": one["metrics"],
-                      "four": four["metrics"], "param_shards_equal": shards_equal,
+                      "four": four["metrics"], "device_copies": len(copies[0]),
+                      "params_equal_across_devices": params_equal,
+                      "gather_sees_planted_drift": sees_drift,
                       "env_devices": env_sharded,
                       "learn_final": learn["metrics"][-1]["eval_return"], **collectives}))
 

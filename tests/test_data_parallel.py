@@ -1,4 +1,5 @@
-"""Data parallel over 4 (forced) CPU devices: same results as one device, learns, replicas agree."""
+"""Data parallel over 4 (forced) CPU devices: same results as one device, learns, and every
+device's trained copy of the parameters, gathered from it, agrees."""
 import json
 import os
 import subprocess
@@ -19,7 +20,9 @@ def test_four_devices_match_one_and_learn():
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["devices"] == 4 and result["env_devices"] == 4
-    assert result["param_shards_equal"]
+    # Each device's own trained copy, gathered from it after training: all the same.
+    assert result["device_copies"] == 4 and result["params_equal_across_devices"]
+    assert result["gather_sees_planted_drift"]  # the check can fail
     # Each device's replay ring stays on it (no buffer-sized collective: a flat ring with a
     # dynamic write position made XLA all-gather the whole buffer), and the gradients are
     # all-reduced (true data parallelism, not every device computing the whole batch).
