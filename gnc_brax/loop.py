@@ -215,12 +215,13 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         c_loss, c_grads = jax.value_and_grad(critic_loss)(
             state.critic_params, state.target_critic_params, next_policy, alpha, hyper,
             batch, k_critic)
-        # The actor reads the critic from before this step's critic update (as Brax's SAC does),
-        # so the two gradients can be computed side by side.
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.policy_params, state.critic_params, alpha, hyper, batch.obs, k_actor)
         c_updates, critic_opt_state = _ADAM.update(c_grads, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
+        # The SAC family's actor reads the critic from before this step's critic update (as
+        # Brax's SAC does); td3/ddpg's reads the updated one, as their reference code does.
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.policy_params, critic_params if config.deterministic else state.critic_params,
+            alpha, hyper, batch.obs, k_actor)
         a_updates, policy_opt_state = _ADAM.update(a_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, a_updates)
         log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state

@@ -56,12 +56,41 @@ def _same(a, b):
                zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-def test_td3_delays_the_actor_and_the_targets():
+@pytest.fixture(scope="module")
+def td3():
     trainer = make_train(TrainConfig(**TINY, algo="td3", policy_delay=2, num_timesteps=3000,
                                      num_evals=1))
     state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0),
                                                            make_hyper(tau_actor=0.5)))
-    step = jax.jit(trainer.sgd_step)
+    return trainer, state, jax.jit(trainer.sgd_step)
+
+
+def test_td3_actor_ascends_the_updated_critic(td3):
+    """TD3's reference code updates the critic, then the actor on the updated critic."""
+    from gnc_brax import replay
+    trainer, state, step = td3
+    s1, _ = step(state, jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    s2, _ = step(s1, key)  # an actor update
+    _, _, k_actor = jax.random.split(key, 3)
+    batch = replay.sample(s1.replay, jax.random.split(key, 3)[0], TINY["batch_size"])
+    _, actor_loss, _ = make_losses(trainer.config, trainer.networks)
+
+    def actor_grads(critic):
+        return jax.grad(lambda p: actor_loss(p, critic, 0.0, s1.hyper, batch.obs, k_actor)[0])(
+            s1.policy_params)
+
+    # The actor's first Adam step: its first moment is (1 - b1) times the gradient it used.
+    mu = s2.policy_opt_state.inner_state[0].mu
+    leaves = lambda tree: jax.tree_util.tree_leaves(tree)
+    for got, want in zip(leaves(mu), leaves(actor_grads(s2.critic_params))):
+        np.testing.assert_allclose(got, 0.1 * want, rtol=1e-4, atol=1e-8)
+    stale = leaves(actor_grads(s1.critic_params))
+    assert not all(np.allclose(g, 0.1 * w, rtol=1e-4, atol=1e-8) for g, w in zip(leaves(mu), stale))
+
+
+def test_td3_delays_the_actor_and_the_targets(td3):
+    _, state, step = td3
     s1, _ = step(state, jax.random.PRNGKey(1))  # update 1: critic only
     assert not _same(s1.critic_params, state.critic_params)
     assert _same(s1.policy_params, state.policy_params)
