@@ -15,7 +15,8 @@ from gnc_brax import datasets
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import Dataset, DatasetError
 from gnc_brax.offline import cli
-from gnc_brax.offline.collect import ReplayHistory, as_dataset, choose_medium, collect
+from gnc_brax.offline.collect import (ReplayHistory, as_dataset, choose_expert, choose_medium,
+                                      collect)
 
 
 def toy(n=12, obs=4, act=2, seed=0) -> Dataset:
@@ -237,6 +238,12 @@ def test_collected_streams_are_contiguous_and_end_in_timeouts():
     np.testing.assert_allclose(data.next_observations[inside], data.observations[
         [i + 1 for i in inside]], atol=1e-6)
     assert np.isfinite(first).all() and first.shape == (3,)
+
+
+def test_choose_expert_is_the_best_epoch_and_beats_random():
+    assert choose_expert(np.array([10.0, 80.0, 60.0]), 20.0) == 1  # not the final epoch
+    with pytest.raises(ConfigError, match="not above the random return 20.00"):
+        choose_expert(np.array([10.0, 15.0, 12.0]), 20.0)
 
 
 def test_choose_medium():

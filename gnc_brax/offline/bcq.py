@@ -3,7 +3,9 @@ perturbation network moves each decoded action by at most Φ; the critics' targe
 decoded-and-perturbed actions at s', the max of ``λ min_i Q'_i + (1 - λ) max_i Q'_i``; acting
 picks the best of n such candidates by Q_1. Sizes as the paper's code: critic and perturbation
 nets of two layers (hidden_size, 3/4 of it: 400-300), VAE 750-750 with a latent of 2|A|, the
-latent clipped to [-0.5, 0.5] when sampled, the encoder's log std to [-4, 15].
+latent clipped to [-0.5, 0.5] when sampled, the encoder's log std to [-4, 15]. The target takes
+n = ``num_samples`` (10) candidates; acting takes ``ACT_SAMPLES`` (100), as BCQ's
+``select_action`` does.
 """
 import jax
 import jax.numpy as jnp
@@ -16,6 +18,7 @@ from gnc_brax.offline.config import OfflineConfig
 LATENT_CLIP = 0.5
 LOG_STD_RANGE = (-4.0, 15.0)
 NUM_CRITICS = 2
+ACT_SAMPLES = 100  # candidates per state when acting (BCQ's code: 100; its target uses 10)
 
 
 def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
@@ -42,9 +45,9 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
                      LATENT_CLIP)
         return jnp.tanh(decoder.apply(vae["decoder"], jnp.concatenate([obs, z], -1)))
 
-    def candidates(vae, actor, obs, key, phi):
-        """n perturbed VAE samples per state: (obs repeated [B·n, S], actions [B·n, A])."""
-        obs = jnp.repeat(obs, n, axis=0)
+    def candidates(vae, actor, obs, key, phi, count=n):
+        """``count`` perturbed VAE samples per state: (obs repeated, actions), [B·count, ...]."""
+        obs = jnp.repeat(obs, count, axis=0)
         return obs, perturb(actor, obs, jax.lax.stop_gradient(decode(vae, obs, key)), phi)
 
     def init(key, hyper):
@@ -106,11 +109,13 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
                             q_mean=q_mean)
 
     def act(params, hyper, obs, key):
-        """The best of n candidates by Q_1."""
-        reps, action = candidates(params["vae"], params["actor"], obs, key, hyper.phi)
-        q = q_one(first_critic(params["critic"]), reps, action).reshape(-1, n)
+        """The best of ACT_SAMPLES candidates by Q_1."""
+        reps, action = candidates(params["vae"], params["actor"], obs, key, hyper.phi,
+                                  ACT_SAMPLES)
+        q = q_one(first_critic(params["critic"]), reps, action).reshape(-1, ACT_SAMPLES)
         best = jnp.argmax(q, axis=1)
-        return jnp.take_along_axis(action.reshape(-1, n, action_size), best[:, None, None],
+        return jnp.take_along_axis(action.reshape(-1, ACT_SAMPLES, action_size),
+                                   best[:, None, None],
                                    axis=1)[:, 0]
 
     return Algorithm(init=init, update=update, act=act)

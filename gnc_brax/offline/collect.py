@@ -3,7 +3,9 @@
     python -m gnc_brax.datasets make --env hopper --kind all --size 1e6 --out datasets
 
 One online run (SAC unless ``--algo`` says otherwise; every ``train.py`` flag is accepted)
-trains the policies: ``expert`` is its final policy, ``medium`` the policy of the epoch whose
+trains the policies: ``expert`` is the policy of its best-evaluated epoch (refused, exit 2, when
+that is no better than uniform random actions: such a policy is no expert), ``medium`` the policy
+of the epoch whose
 evaluation is closest to a third of the way from the random to the expert return (up to the first
 epoch that crosses it), ``medium-replay`` the replay buffer's contents at that epoch,
 ``medium-expert`` the medium and expert datasets together; ``random`` takes uniform actions.
@@ -86,6 +88,16 @@ def as_dataset(rows: Transition, size: Optional[int], metadata: Dict[str, object
     return Dataset(observations=flat.obs, actions=flat.action, rewards=flat.reward,
                    next_observations=flat.next_obs, terminals=terminals, timeouts=timeouts,
                    metadata=metadata)
+
+
+def choose_expert(returns, random_return: float) -> int:
+    """The epoch with the best evaluation; refused unless it beats uniform random actions."""
+    best = int(np.nanargmax(returns)) if np.isfinite(returns).any() else 0
+    if not returns[best] > random_return:
+        raise ConfigError(f"the online run's best eval return {returns[best]:.2f} (epoch "
+                          f"{best + 1}) is not above the random return {random_return:.2f}: no "
+                          f"policy to label expert; train longer (--num_timesteps)")
+    return best
 
 
 def choose_medium(returns, random_return: float, expert_return: float, fraction: float) -> int:
@@ -238,10 +250,11 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
         print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
                  f"{env_steps[-1]} env steps, eval return {returns[-1]:.2f} "
                  f"({time.perf_counter() - t0:.0f}s)")
-    expert_return = returns[-1]
+    expert = choose_expert(returns, random_return)
+    expert_return = returns[expert]
     medium = choose_medium(returns, random_return, expert_return, medium_fraction)
     print_fn(f"random {random_return:.2f}, expert {expert_return:.2f} (epoch "
-             f"{config.num_evals}), medium {returns[medium]:.2f} (epoch {medium + 1})")
+             f"{expert + 1}), medium {returns[medium]:.2f} (epoch {medium + 1})")
 
     networks, norm_on = trainer.networks, config.normalize_obs
 
@@ -259,7 +272,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     if {"medium", "medium-expert"} & set(kinds):
         made["medium"] = policy_dataset("medium", medium, k_medium)
     if {"expert", "medium-expert"} & set(kinds):
-        made["expert"] = policy_dataset("expert", config.num_evals - 1, k_expert)
+        made["expert"] = policy_dataset("expert", expert, k_expert)
     if "medium-expert" in kinds:
         parts = [made["medium"], made["expert"]]
         made["medium-expert"] = datasets.concatenate(parts, dict(

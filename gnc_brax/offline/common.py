@@ -28,6 +28,16 @@ def adam_step(grads, opt_state, params):
     return optax.apply_updates(params, updates), opt_state
 
 
+def with_learning_rate(opt_state, lr):
+    """``opt_state`` of ``adam_init`` with its learning rate set to ``lr`` (a schedule's value)."""
+    return opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": lr})
+
+
+def cosine_decay(value, step, total):
+    """optax.cosine_decay_schedule(value, total) at ``step``: value -> 0 over ``total`` steps."""
+    return value * 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.minimum(step, total) / total))
+
+
 def where_tree(condition, on_true, on_false):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
 

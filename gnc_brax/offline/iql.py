@@ -2,14 +2,15 @@
 dataset actions only, a TD target from V(s'), and advantage-weighted regression of the policy,
 ``exp(temperature · (Q - V))`` clipped at 100. The policy is Gaussian around the tanh mean (as
 IQL's MuJoCo policy, not tanh-squashed); evaluation takes the mean. The order is IQL's: value,
-actor (with the new value), critic (with the new value), soft target update.
+actor (with the new value), critic (with the new value), soft target update. The actor's
+learning rate decays to 0 on IQL's cosine schedule over ``num_updates``.
 """
 import jax
 import jax.numpy as jnp
 
 from gnc_brax.networks import MLP, make_networks
-from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, every, normal_log_prob,
-                                     target_update)
+from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, cosine_decay, every,
+                                     normal_log_prob, target_update, with_learning_rate)
 from gnc_brax.offline.config import OfflineConfig
 
 MAX_WEIGHT = 100.0  # IQL's clip of the exponentiated advantage
@@ -59,7 +60,9 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
         value, value_opt = adam_step(v_grads, params["value_opt"], params["value"])
         advantage = q_target - value_fn(value, batch.obs)
         a_loss, a_grads = jax.value_and_grad(actor_loss)(params["policy"], advantage, hyper, batch)
-        policy, policy_opt = adam_step(a_grads, params["policy_opt"], params["policy"])
+        policy_opt = with_learning_rate(params["policy_opt"], cosine_decay(
+            hyper.lr_actor, step, config.num_updates))
+        policy, policy_opt = adam_step(a_grads, policy_opt, params["policy"])
         c_loss, c_grads = jax.value_and_grad(critic_loss)(params["critic"], value, hyper, batch)
         critic, critic_opt = adam_step(c_grads, params["critic_opt"], params["critic"])
         target = target_update(params["target_critic"], critic, hyper.tau,
