@@ -52,7 +52,7 @@ def test_vec_env_keeps_the_true_final_observation():
     env = PointMass(start_radius=(0.1, 0.2))
     venv = VecEnv(env, num_envs=2, episode_length=5)
     state = jax.jit(venv.reset)(jax.random.PRNGKey(0))
-    first_obs = np.asarray(state.first.obs)
+    first_obs = np.asarray(state.starts.obs[:, 0])  # each env's start slot for its next episode
     step = jax.jit(venv.step)
     action = jnp.array([[0.5, 0.0], [0.0, 0.0]])
     for t in range(5):
@@ -63,7 +63,7 @@ def test_vec_env_keeps_the_true_final_observation():
             assert not np.any(np.asarray(done))
             np.testing.assert_array_equal(tr.next_obs, state.core.obs)
     # The time limit: truncated, not terminated; next_obs is where the env got to, the state
-    # went back to the reset observation.
+    # restarted from its first start slot.
     np.testing.assert_array_equal(tr.truncated, [1.0, 1.0])
     np.testing.assert_array_equal(tr.terminated, [0.0, 0.0])
     assert not np.allclose(tr.next_obs[0], first_obs[0])
