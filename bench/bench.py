@@ -51,7 +51,7 @@ def time_ours(item: str, args) -> dict:
     curve, times = [], []
     for _ in range(config.num_evals):
         t = time.perf_counter()
-        state, m = epoch(state)
+        state, m = epoch(programs.get("redraw_starts")(state))
         m = jax.device_get({**m, **programs.get("evaluate")(state)})
         times.append(time.perf_counter() - t)
         curve.append({"env_steps": int(m["env_steps"]), "wall_s": time.perf_counter() - start,

@@ -61,6 +61,30 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
+# What a run learns; ``freeze_diverged`` keeps these as they were once a run has diverged.
+LEARNED = ("policy_params", "policy_opt_state", "target_policy_params", "critic_params",
+           "target_critic_params", "critic_opt_state", "log_alpha", "alpha_opt_state",
+           "normalizer")
+
+
+def freeze_diverged(start, state, stop: bool):
+    """Marks non-finite parameters; under ``--on_nonfinite stop`` a run that has diverged (now
+    or earlier) gets back the learned state it began the epoch with: it stops learning, and its
+    evaluations are of its last finite parameters. A single run stops on the host; in a
+    vmapped sweep the other runs go on."""
+    params_ok = _all_finite((state.policy_params, state.critic_params))
+    first = (~params_ok) & (state.nonfinite_step < 0)
+    state = state.replace(
+        nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
+        nonfinite_what=jnp.where(first, 1 << 4, state.nonfinite_what))
+    if not stop:
+        return state
+    diverged = state.nonfinite_step >= 0
+    return state.replace(**{k: jax.tree_util.tree_map(
+        lambda old, new: jnp.where(diverged, old, new), getattr(start, k), getattr(state, k))
+        for k in LEARNED})
+
+
 def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
     """The key of the evaluation after ``epoch`` epochs (1-based): a run's evaluations can be
     replayed from its seed alone, e.g. by ``train.py --eval``."""
@@ -92,6 +116,7 @@ class Trainer:
     init: Any
     prefill: Any
     epoch: Any  # train_epoch then evaluate, one function
+    redraw_starts: Any  # (state) -> state: the start states of the next epoch's episodes
     train_epoch: Any  # (state) -> (state, metrics): env steps and updates
     evaluate: Any  # (state) -> metrics of the deterministic evaluation
     policy_fn: Any  # (state, obs) -> deterministic action
@@ -202,12 +227,13 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         c_loss, c_grads = jax.value_and_grad(critic_loss)(
             state.critic_params, state.target_critic_params, next_policy, alpha, hyper,
             batch, k_critic)
-        # The actor reads the critic from before this step's critic update (as Brax's SAC does),
-        # so the two gradients can be computed side by side.
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.policy_params, state.critic_params, alpha, hyper, batch.obs, k_actor)
         c_updates, critic_opt_state = _ADAM.update(c_grads, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
+        # The SAC family's actor reads the critic from before this step's critic update (as
+        # Brax's SAC does); td3/ddpg's reads the updated one, as their reference code does.
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.policy_params, critic_params if config.deterministic else state.critic_params,
+            alpha, hyper, batch.obs, k_actor)
         a_updates, policy_opt_state = _ADAM.update(a_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, a_updates)
         log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
@@ -287,8 +313,10 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         """The epoch's env steps and updates, without the evaluation (a program of its own, so
         the two compile side by side and training starts before the evaluation is ready)."""
         trace_counts["epoch"] += 1
+        start = state
         state, (metrics, finished) = jax.lax.scan(train_step, state, None,
                                                   length=sched.steps_per_epoch)
+        state = freeze_diverged(start, state, config.on_nonfinite == "stop")
         out = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         count = jnp.sum(finished[1])
         out["train_episodes"] = count
@@ -299,11 +327,6 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         out.update(alpha=alpha_of(state), env_steps=state.env_steps, grad_steps=state.grad_steps)
         out.update(diagnostics(state, k_diag))
         out["epoch"] = epochs
-        params_ok = _all_finite((state.policy_params, state.critic_params))
-        first = (~params_ok) & (state.nonfinite_step < 0)
-        state = state.replace(
-            nonfinite_step=jnp.where(first, state.env_steps, state.nonfinite_step),
-            nonfinite_what=jnp.where(first, 1 << 4, state.nonfinite_what))
         out.update(nonfinite_updates=state.nonfinite_updates,
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(key=key, epochs=epochs), out
@@ -318,13 +341,21 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
                 "eval_length": jnp.mean(lengths)}
 
+    def redraw_starts(state: TrainingState) -> TrainingState:
+        """Fresh start states for the coming epoch (its own small program: the reset it holds
+        would otherwise add to the training epoch's compile)."""
+        return state.replace(env_state=venv.redraw_starts(
+            state.env_state, venv.redraw_key(state.seed_key, state.epochs + 1)))
+
     def epoch(state: TrainingState):
-        """``train_epoch`` then ``evaluate_policy``, as one function (sweeps vmap it)."""
-        state, out = train_epoch(state)
+        """``redraw_starts``, ``train_epoch`` and ``evaluate_policy`` as one function (sweeps
+        vmap it)."""
+        state, out = train_epoch(redraw_starts(state))
         return state, {**out, **evaluate_policy(state)}
 
     return Trainer(config=config, schedule=sched, networks=networks, env=env, venv=venv,
                    episode_length=episode_length, obs_size=obs_size, init=init, prefill=prefill,
-                   epoch=epoch, train_epoch=train_epoch, evaluate=evaluate_policy,
+                   epoch=epoch, redraw_starts=redraw_starts, train_epoch=train_epoch,
+                   evaluate=evaluate_policy,
                    policy_fn=policy_fn, sgd_step=sgd_step,
                    trace_counts=trace_counts)

@@ -1,5 +1,5 @@
-"""A run's compiled programs, compiled side by side: init, prefill, the training epoch and the
-evaluation.
+"""A run's compiled programs, compiled side by side: init, prefill, the start-state redraw, the
+training epoch and the evaluation.
 
 XLA compiles each program on one thread, and most of a GPU run's start-up is compilation, so
 the four compile concurrently (tracing, which holds Python's lock, stays serial). Each accessor
@@ -12,9 +12,9 @@ from typing import Any, Callable, Dict, Optional
 
 import jax
 
-NAMES = ("init", "prefill", "train_epoch", "evaluate")
-LABELS = {"init": "init", "prefill": "prefill", "train_epoch": "training epoch",
-          "evaluate": "evaluation"}
+NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
+LABELS = {"init": "init", "prefill": "prefill", "redraw_starts": "start-state redraw",
+          "train_epoch": "training epoch", "evaluate": "evaluation"}
 
 
 class Programs:
@@ -34,6 +34,8 @@ class Programs:
             "init": jax.jit(trainer.init, **({"out_shardings": shardings} if placed else {})),
             "prefill": jax.jit(trainer.prefill, donate_argnums=0, **(
                 {"in_shardings": (shardings,), "out_shardings": shardings} if placed else {})),
+            "redraw_starts": jax.jit(trainer.redraw_starts, donate_argnums=0, **(
+                {"in_shardings": (shardings,), "out_shardings": shardings} if placed else {})),
             "train_epoch": jax.jit(trainer.train_epoch, donate_argnums=0, **(
                 {"in_shardings": (shardings,), "out_shardings": (shardings, replicated)}
                 if placed else {})),
@@ -41,7 +43,8 @@ class Programs:
                 {"in_shardings": (shardings,), "out_shardings": replicated} if placed else {})),
         }
         start = time.perf_counter()
-        print_fn("compiling init, prefill, the training epoch and the evaluation side by side")
+        print_fn("compiling init, prefill, the start-state redraw, the training epoch and the "
+                 "evaluation side by side")
         lowered = jits["init"].lower(key, hyper)
         self.init_shape = lowered.out_info
         self._submit("init", lowered, start)

@@ -274,8 +274,9 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     programs = Programs(trainer, key, hyper, shardings, same, print_fn)
     try:
         if state is None:
-            state = programs.get("prefill")(programs.get("init")(key, hyper))
-        epoch = programs.get("train_epoch")
+            state = programs.get("init")(key, hyper)
+            state = programs.get("prefill")(state)
+        redraw, epoch = programs.get("redraw_starts"), programs.get("train_epoch")
         jax.block_until_ready(state)
     except BaseException:
         programs.abandon()
@@ -293,7 +294,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
         last_write = mark = time.perf_counter()  # mark: where the previous epoch's wall ended
         for i in range(done_epochs + 1, config.num_evals + 1):
             t = time.perf_counter()
-            state, metrics = epoch(state)
+            state, metrics = epoch(redraw(state))
             metrics = distributed.to_host({**metrics, **programs.get("evaluate")(state)})
             dt = time.perf_counter() - t
             if int(metrics["nonfinite_step"]) >= 0:

@@ -41,7 +41,9 @@ def _folder_digest(path: Path) -> str:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("ckpt")
-    config = TrainConfig(**TINY)
+    # 15-step episodes: the envs restart from start states redrawn every epoch (a resume must
+    # draw the same ones).
+    config = TrainConfig(**TINY, episode_length=15)
     train_run(config, HYPER, base / "whole", **EVERY, **QUIET)
     with pytest.raises(Interrupted):
         train_run(config, HYPER, base / "split", stop_after_epochs=2, **EVERY, **QUIET)
@@ -140,7 +142,7 @@ def test_a_signal_during_a_background_write_resumes_bit_exact(runs, tmp_path, mo
     monkeypatch.setattr(checkpoint.Writer, "save", save_then_signal)
     run = tmp_path / "run"
     with pytest.raises(Interrupted) as stopped:
-        train_run(TrainConfig(**TINY), HYPER, run, **EVERY, **QUIET)
+        train_run(TrainConfig(**TINY, episode_length=15), HYPER, run, **EVERY, **QUIET)
     monkeypatch.undo()
     assert in_flight == [True] and stopped.value.code == 128 + signal.SIGTERM
     assert checkpoint.latest(run) == 3 and [m["epoch"] for m in runlog.read_metrics(run)] == [1, 2, 3]

@@ -15,7 +15,8 @@ from gnc_brax import datasets
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import Dataset, DatasetError
 from gnc_brax.offline import cli
-from gnc_brax.offline.collect import ReplayHistory, as_dataset, choose_medium, collect
+from gnc_brax.offline.collect import (ReplayHistory, as_dataset, choose_expert, choose_medium,
+                                      collect)
 
 
 def toy(n=12, obs=4, act=2, seed=0) -> Dataset:
@@ -239,6 +240,12 @@ def test_collected_streams_are_contiguous_and_end_in_timeouts():
     assert np.isfinite(first).all() and first.shape == (3,)
 
 
+def test_choose_expert_is_the_best_epoch_and_beats_random():
+    assert choose_expert(np.array([10.0, 80.0, 60.0]), 20.0) == 1  # not the final epoch
+    with pytest.raises(ConfigError, match="not above the random return 20.00"):
+        choose_expert(np.array([10.0, 15.0, 12.0]), 20.0)
+
+
 def test_choose_medium():
     returns = [10, 20, 35, 60, 80, 90]
     # target 10 + (90 - 10) / 3 = 36.7: epoch 2 (35) is closer than epoch 3 (60)
@@ -280,3 +287,13 @@ def test_make_writes_every_kind(tmp_path):
         assert meta["ref_expert_return"] > meta["ref_random_return"]
         if kind != "medium-replay":  # the replay buffer has its own size
             assert len(data) == (4000 if kind == "medium-expert" else 2000), kind
+
+
+def test_collected_episodes_start_from_fresh_states():
+    """Every episode of the collection starts from a newly drawn state, not the env's first."""
+    venv = VecEnv(make_env("point_mass"), 3, 4)
+    act = lambda params, obs, key: jnp.zeros((obs.shape[0], 2))
+    rows, _ = jax.jit(lambda k: collect(venv, act, None, k, 24))(jax.random.PRNGKey(0))
+    starts = np.asarray(rows.obs)[::4].reshape(-1, 4)  # each env's obs at episode steps 0
+    assert starts.shape == (18, 4) and np.all(starts[:, 2:] == 0)  # at rest: start states
+    assert len({tuple(s) for s in starts.round(6)}) == 18

@@ -3,11 +3,14 @@
     python -m gnc_brax.datasets make --env hopper --kind all --size 1e6 --out datasets
 
 One online run (SAC unless ``--algo`` says otherwise; every ``train.py`` flag is accepted)
-trains the policies: ``expert`` is its final policy, ``medium`` the policy of the epoch whose
+trains the policies: ``expert`` is the policy of its best-evaluated epoch (refused, exit 2, when
+that is no better than uniform random actions: such a policy is no expert), ``medium`` the policy
+of the epoch whose
 evaluation is closest to a third of the way from the random to the expert return (up to the first
 epoch that crosses it), ``medium-replay`` the replay buffer's contents at that epoch,
 ``medium-expert`` the medium and expert datasets together; ``random`` takes uniform actions.
-Medium and expert act stochastically, as D4RL's do. Streams are stored env by env, so every
+Medium and expert act stochastically, as D4RL's do. Every env draws fresh start states once per
+episode length (``VecEnv.redraw_starts``). Streams are stored env by env, so every
 episode is contiguous; a stream cut by the collection ends in a timeout (its next_observation is
 the true one, so bootstrapping from it is right).
 """
@@ -34,18 +37,33 @@ def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):
     """``num_steps`` vectorized steps of ``act(params, obs, key)``: the transitions [T, n] and
     each env's first-episode return [n] (NaN where it did not end), an unbiased estimate of the
     policy's return (later episodes of short-lived policies are over-represented)."""
-    def step(carry, k):
+    def step(carry, xs):
+        k, t = xs
         env_state, first_return, first_open = carry
         env_state, tr, done, ep_return = venv.step(env_state,
                                                    act(params, env_state.core.obs, k))
+        done = done & (t < num_steps)  # the last period's steps past num_steps are cut
         first_return = jnp.where(first_open & done, ep_return, first_return)
         return (env_state, first_return, first_open & ~done), tr
 
-    k_reset, k_steps = jax.random.split(key)
+    period = min(num_steps, venv.episode_length)
+    periods = -(-num_steps // period)
+
+    def one_period(carry, xs):
+        # Fresh start states once per episode length, as training draws them once per epoch.
+        k, p = xs
+        k_starts, k_steps = jax.random.split(k)
+        env_state, first_return, first_open = carry
+        carry = (venv.redraw_starts(env_state, k_starts), first_return, first_open)
+        return jax.lax.scan(step, carry, (jax.random.split(k_steps, period),
+                                          p * period + jnp.arange(period)))
+
+    k_reset, k_periods = jax.random.split(key)
     n = venv.num_envs
     carry = (venv.reset(k_reset), jnp.zeros(n), jnp.ones(n, bool))
-    (_, first_return, first_open), rows = jax.lax.scan(step, carry,
-                                                       jax.random.split(k_steps, num_steps))
+    (_, first_return, first_open), rows = jax.lax.scan(
+        one_period, carry, (jax.random.split(k_periods, periods), jnp.arange(periods)))
+    rows = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:num_steps], rows)
     return rows, jnp.where(first_open, jnp.nan, first_return)
 
 
@@ -70,6 +88,16 @@ def as_dataset(rows: Transition, size: Optional[int], metadata: Dict[str, object
     return Dataset(observations=flat.obs, actions=flat.action, rewards=flat.reward,
                    next_observations=flat.next_obs, terminals=terminals, timeouts=timeouts,
                    metadata=metadata)
+
+
+def choose_expert(returns, random_return: float) -> int:
+    """The epoch with the best evaluation; refused unless it beats uniform random actions."""
+    best = int(np.nanargmax(returns)) if np.isfinite(returns).any() else 0
+    if not returns[best] > random_return:
+        raise ConfigError(f"the online run's best eval return {returns[best]:.2f} (epoch "
+                          f"{best + 1}) is not above the random return {random_return:.2f}: no "
+                          f"policy to label expert; train longer (--num_timesteps)")
+    return best
 
 
 def choose_medium(returns, random_return: float, expert_return: float, fraction: float) -> int:
@@ -222,10 +250,11 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
         print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
                  f"{env_steps[-1]} env steps, eval return {returns[-1]:.2f} "
                  f"({time.perf_counter() - t0:.0f}s)")
-    expert_return = returns[-1]
+    expert = choose_expert(returns, random_return)
+    expert_return = returns[expert]
     medium = choose_medium(returns, random_return, expert_return, medium_fraction)
     print_fn(f"random {random_return:.2f}, expert {expert_return:.2f} (epoch "
-             f"{config.num_evals}), medium {returns[medium]:.2f} (epoch {medium + 1})")
+             f"{expert + 1}), medium {returns[medium]:.2f} (epoch {medium + 1})")
 
     networks, norm_on = trainer.networks, config.normalize_obs
 
@@ -243,7 +272,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     if {"medium", "medium-expert"} & set(kinds):
         made["medium"] = policy_dataset("medium", medium, k_medium)
     if {"expert", "medium-expert"} & set(kinds):
-        made["expert"] = policy_dataset("expert", config.num_evals - 1, k_expert)
+        made["expert"] = policy_dataset("expert", expert, k_expert)
     if "medium-expert" in kinds:
         parts = [made["medium"], made["expert"]]
         made["medium-expert"] = datasets.concatenate(parts, dict(
