@@ -2,7 +2,9 @@
 # The GPU measurements of BENCHMARKS.md, in parts that each fit one 10-minute device call.
 #   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
 #   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py)
-#   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps at the bar's settings; then hopper 5M
+#   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps via train.py; then a resume
+#                                       # (STEPS=10000000 EVALS=10 for a shorter call)
+#   bash bench/gpu_session.sh hopper    # our gnc, hopper, 5M steps via train.py
 #   bash bench/gpu_session.sh sweep     # 8 hopper seeds in one program against one run
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
@@ -20,10 +22,19 @@ case "${1:-bench}" in
     timeout 540 python bench/breakdown.py --env humanoid $BAR --algo gnc \
       --json "$OUT/breakdown_gnc.json" 2>&1 | grep -v Warning | tee "$OUT/breakdown.log" ;;
   humanoid)
-    timeout 420 python train.py --env humanoid --algo gnc $BAR --num_timesteps 20000000 \
-      --num_evals 20 --out "$OUT/humanoid_gnc" --compile_cache "" 2>&1 | tee "$OUT/humanoid.log"
-    timeout 150 python train.py --env hopper --algo gnc $BAR --num_timesteps 5000000 \
-      --num_evals 10 --out "$OUT/hopper_gnc" --compile_cache "" 2>&1 | tee "$OUT/hopper.log" ;;
+    # Cold start (an empty compile cache), 20M steps at the default checkpoint schedule; then a
+    # resume that raises the budget by one epoch: restore seconds and size, warm-cache start-up.
+    # Run folders stay outside $OUT (a checkpoint is ~1.9 GiB); their logs come back.
+    R=/tmp/runs; rm -rf $R /tmp/xla_cache; mkdir -p $R
+    timeout 330 python train.py --env humanoid --algo gnc $BAR --num_timesteps ${STEPS:-20000000} \
+      --num_evals ${EVALS:-20} --out $R/humanoid_gnc --compile_cache /tmp/xla_cache 2>&1 | tee "$OUT/humanoid.log"
+    cp $R/humanoid_gnc/metrics.jsonl "$OUT/humanoid_metrics.jsonl"
+    timeout 100 python train.py --resume $R/humanoid_gnc --num_timesteps $(( ${STEPS:-20000000} / ${EVALS:-20} * (${EVALS:-20} + 1) )) \
+      --compile_cache /tmp/xla_cache 2>&1 | tee "$OUT/humanoid_resume.log"
+    du -sh $R/humanoid_gnc/checkpoints/* 2>&1 | tee -a "$OUT/humanoid_resume.log" ;;
+  hopper)
+    timeout 300 python train.py --env hopper --algo gnc $BAR --num_timesteps 5000000 \
+      --num_evals 10 --out /tmp/hopper_gnc --compile_cache "" 2>&1 | tee "$OUT/hopper.log" ;;
   sweep)
     timeout 540 python bench/sweep_bench.py --env hopper --num_envs 1024 --runs 8 \
       --num_timesteps 1000000 2>&1 | tee "$OUT/sweep.log" ;;

@@ -152,7 +152,7 @@ def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
                   fns=fns, print_fn=lambda _: None, stop_after_epochs=3)
     run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
               fns=fns, print_fn=lambda _: None, resume=True)
-    timing = {"wall_s", "epoch_s", "sps"}
+    timing = {"wall_s", "epoch_s", "sps", "compute_sps"}
     for run in (whole / "runs").iterdir():
         a = runlog.read_metrics(run)
         b = runlog.read_metrics(split / "runs" / run.name)
@@ -233,7 +233,7 @@ def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_pat
                       **quiet)
     assert whole["diverged"] == split["diverged"] == ["lr_critic=1e+09_seed=0",
                                                       "lr_critic=1e+09_seed=1"]
-    timing = {"wall_s", "epoch_s", "sps"}
+    timing = {"wall_s", "epoch_s", "sps", "compute_sps"}
     for run in (tmp_path / "whole" / "runs").iterdir():
         other = tmp_path / "split" / "runs" / run.name
         assert runlog.read_json(run / "status.json") == runlog.read_json(other / "status.json")
