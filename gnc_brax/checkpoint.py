@@ -41,10 +41,10 @@ class Schedule:
         return dataclasses.asdict(self)
 
 
-def _manager(run_dir: Path, keep: int = 2, create: bool = True, asynchronous: bool = False):
+def _manager(run_dir: Path, keep: int = 2, create: bool = True):
     import orbax.checkpoint as ocp
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
-                                           enable_async_checkpointing=asynchronous)
+                                           enable_async_checkpointing=False)
     return ocp.CheckpointManager(Path(run_dir).absolute() / FOLDER, options=options)
 
 
@@ -135,13 +135,6 @@ class Writer:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def save(run_dir: Path, epoch: int, state: Any, progress: dict, keep: int = 2) -> Path:
-    """One synchronous write (tests, tools)."""
-    with Writer(run_dir, keep) as writer:
-        writer.save(epoch, state, progress)
-    return Path(run_dir) / FOLDER / str(epoch)
 
 
 def latest(run_dir: Path) -> Optional[int]:

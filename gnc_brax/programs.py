@@ -8,7 +8,7 @@ trains its first epoch while the evaluation compiles.
 """
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, Callable, Dict, Optional
+from typing import Callable, Dict
 
 import jax
 
