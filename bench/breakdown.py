@@ -48,7 +48,7 @@ def main():
 
     import jax
     import jax.numpy as jnp
-    from envs.wrappers import evaluate
+    from gnc_brax.acting import evaluate
     from gnc_brax import normalizer, replay
     from gnc_brax.config import TrainConfig, make_hyper
     from gnc_brax.loop import make_train

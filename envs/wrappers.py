@@ -19,19 +19,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.quiet import quiet_imports
+from gnc_brax.types import Transition
 
 with quiet_imports():
     from brax.envs.base import Env, State
-
-
-@struct.dataclass
-class Transition:
-    obs: jax.Array
-    action: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array  # the true final observation at the end of an episode
-    terminated: jax.Array  # 1.0: the episode ended in a terminal state, the target does not bootstrap
-    truncated: jax.Array  # 1.0: the time limit ended the episode, the target bootstraps
 
 
 @struct.dataclass
@@ -43,7 +34,7 @@ class VecEnvState:
     episode_return: jax.Array  # undiscounted return of the running episode [num_envs]
 
 
-def _with_structure(reset_state: State, stepped_state: State) -> State:
+def with_structure(reset_state: State, stepped_state: State) -> State:
     """``reset_state``'s values in ``stepped_state``'s tree structure.
 
     Some envs add keys to ``info`` or ``metrics`` on their first step; a loop carrying the reset
@@ -91,7 +82,7 @@ class VecEnv:
         k_core, k_starts = jax.random.split(key)
         state = self._draw(k_core, self.num_envs)
         probe = jax.vmap(self.env.step)(state, jnp.zeros((self.num_envs, self.action_size)))
-        state = _with_structure(state, probe)
+        state = with_structure(state, probe)
         slots = jax.tree_util.tree_map(
             lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], self.start_slots) + x.shape[1:]),
             state)
@@ -106,7 +97,7 @@ class VecEnv:
         n, k = self.num_envs, self.start_slots
         drawn = jax.tree_util.tree_map(lambda x: x.reshape((n, k) + x.shape[1:]),
                                        self._draw(key, n * k))
-        return state.replace(starts=_with_structure(drawn, state.starts),
+        return state.replace(starts=with_structure(drawn, state.starts),
                              next_start=jnp.zeros_like(state.next_start))
 
     def redraw_key(self, seed_key: jax.Array, epoch) -> jax.Array:
@@ -140,31 +131,3 @@ class VecEnv:
         take = lambda k: jax.tree_util.tree_map(lambda x: x[:, k], state.starts)
         return functools.reduce(lambda acc, k: _select(slot == k, take(k), acc),
                                 range(1, self.start_slots), take(0))
-
-
-def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int):
-    """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
-
-    Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
-    ``policy(obs) -> action``. Returns per-episode (returns, lengths).
-    """
-    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-    probe = jax.vmap(env.step)(state, jnp.zeros((num_envs, env.action_size)))
-    state = _with_structure(state, probe)
-
-    def cond(carry):
-        t, _, _, alive, _ = carry
-        return (t < episode_length) & jnp.any(alive > 0)
-
-    def body(carry):
-        t, s, ret, alive, length = carry
-        s = jax.vmap(env.step)(s, policy(s.obs))
-        ret = ret + alive * s.reward
-        length = length + alive
-        alive = alive * (1.0 - (s.done > 0))
-        return t + 1, s, ret, alive, length
-
-    zeros = jnp.zeros((num_envs,))
-    init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros)
-    _, _, returns, _, lengths = jax.lax.while_loop(cond, body, init)
-    return returns, lengths

@@ -7,8 +7,8 @@ from datetime import datetime
 from typing import List, Optional, Tuple
 
 from gnc_brax.checkpoint import DEFAULT_INTERVAL_S, Schedule
-from gnc_brax.config import (HYPER_DEFAULTS, HYPER_HELP, ConfigError, TrainConfig,
-                             validate_config, validate_hyper)
+from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
+                             default_hyper, hyper_fields, validate_config, validate_hyper)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -59,14 +59,24 @@ def _base_type(annotation):
     return args[0] if args else annotation
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(
-        prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
-        allow_abbrev=False)
-    defaults = TrainConfig()
-    for f in dataclasses.fields(TrainConfig):
+def defaults_text(name: str, default, algos) -> str:
+    """'[default: 2; ddpg: 1]': the field's default, then the algorithms that change it."""
+    own = [f"{a}: {algo_defaults(a)[name]}" for a in algos if name in algo_defaults(a)]
+    return f"[default: {default}" + (f"; {', '.join(own)}" if own else "") + "]"
+
+
+def add_config_flags(parser, config_cls, algos) -> None:
+    """A flag per static field of ``config_cls`` and per traced field of ``algos``' families,
+    with the field's help, the algorithms that read it, and its defaults."""
+    everyone = set(algos)
+    for f in dataclasses.fields(config_cls):
+        if f.name in {a.dest for a in parser._actions}:  # the entry point's own, e.g. --env
+            continue
         kind = _base_type(f.type if not isinstance(f.type, str) else eval(f.type, vars(typing)))
-        help_text = f.metadata["help"] + f" [default: {getattr(defaults, f.name)}]"
+        who = f.metadata["readers"]
+        help_text = (f.metadata["help"] + ("" if set(who) == everyone else
+                                           f" (read by {', '.join(who)})")
+                     + " " + defaults_text(f.name, f.default, algos))
         kwargs = dict(default=None, help=help_text, dest=f.name)
         if kind is bool:
             parser.add_argument(f"--{f.name}", type=parse_bool, metavar="BOOL", **kwargs)
@@ -76,13 +86,26 @@ def build_parser() -> argparse.ArgumentParser:
             parser.add_argument(f"--{f.name}", type=parse_int, metavar="N", **kwargs)
         else:
             parser.add_argument(f"--{f.name}", choices=f.metadata.get("choices"), **kwargs)
-    for name, default in HYPER_DEFAULTS.items():
-        parser.add_argument(f"--{name}", type=parse_float, default=None, metavar="X",
-                            help=f"{HYPER_HELP[name]} [default: {default}]")
+    for name, (f, who) in hyper_fields(algos).items():
+        parser.add_argument(f"--{name}", type=parse_hyper, default=None, metavar="X",
+                            help=f.metadata["help"] + ("" if set(who) == everyone else
+                                                       f" (read by {', '.join(who)})")
+                            + " " + defaults_text(name, f.default, who))
+
+
+def parse_hyper(text: str):
+    """A traced value: a number ('auto' where an algorithm computes it from its data)."""
+    return text if text == "auto" else parse_float(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
+        allow_abbrev=False)
+    add_config_flags(parser, TrainConfig, ALGOS)
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
-                        help="sweep a traced hyperparameter (beta, alpha, lr_actor, lr_critic, "
-                             "lr_alpha, tau, gamma, reward_scale) in one compiled program; "
-                             "repeat for a grid")
+                        help="sweep a traced hyperparameter that the algorithm reads (beta, "
+                             "alpha, lr_actor, ...) in one compiled program; repeat for a grid")
     parser.add_argument("--seeds", type=parse_int, default=1, metavar="N",
                         help="seeds per setting (seed, seed+1, ...), vmapped with the sweep")
     parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",
@@ -128,33 +151,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def given_flags(args: argparse.Namespace, config_cls, algos) -> dict:
+    """The config and hyperparameter flags the user gave (None: not given)."""
+    names = [f.name for f in dataclasses.fields(config_cls)] + list(hyper_fields(algos))
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+
+
 def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
-    """Flags over the env's registry defaults over the global defaults; then validated."""
+    """Flags over the env's registry defaults over the algorithm's over the fields'; a flag the
+    algorithm does not read is refused; then everything is validated."""
     from envs import UnknownEnvError, get_spec
-    from gnc_brax.config import ALGO_DEFAULTS
-    env_name = args.env or TrainConfig().env
-    algo_defaults = ALGO_DEFAULTS.get(args.algo or TrainConfig().algo, {})
+    algo = args.algo or TrainConfig().algo
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
     try:
-        spec = get_spec(env_name)
+        spec = get_spec(args.env or TrainConfig().env)
     except UnknownEnvError as e:
         raise ConfigError(str(e)) from None
-    values = {}
-    for f in dataclasses.fields(TrainConfig):
-        given = getattr(args, f.name)
-        if given is not None:
-            values[f.name] = given
-        elif f.name in spec.train_defaults:
-            values[f.name] = spec.train_defaults[f.name]
-        elif f.name in algo_defaults:
-            values[f.name] = algo_defaults[f.name]
-    config = TrainConfig(**values)
-    hyper = {name: getattr(args, name) for name in HYPER_DEFAULTS if getattr(args, name) is not None}
-    hyper = {**HYPER_DEFAULTS,
-             **{k: v for k, v in algo_defaults.items() if k in HYPER_DEFAULTS},
-             **{k: v for k, v in spec.train_defaults.items() if k in HYPER_DEFAULTS}, **hyper}
+    given = given_flags(args, TrainConfig, ALGOS)
+    static = {f.name for f in dataclasses.fields(TrainConfig)}
+    readers = {f.name: f.metadata["readers"] for f in dataclasses.fields(TrainConfig)}
+    traced = default_hyper(algo)
+    # Env defaults only where the algorithm reads them (e.g. a network size).
+    env_defaults = {k: v for k, v in spec.train_defaults.items()
+                    if algo in readers.get(k, ()) or k in traced}
+    merged = {**algo_defaults(algo), **env_defaults, **given}
+    check_read(TrainConfig, algo, given, merged)
+    config = TrainConfig(**{k: v for k, v in merged.items() if k in static})
+    hyper = {**traced, **{k: v for k, v in merged.items() if k in traced}}
     validate_config(config)
-    validate_hyper(hyper)
-    if config.learn_alpha and hyper["alpha"] <= 0:
+    validate_hyper(algo, hyper)
+    if getattr(config, "learn_alpha", False) and hyper["alpha"] <= 0:
         raise ConfigError("--learn_alpha needs an initial --alpha > 0")
     return config, hyper
 
@@ -189,8 +216,7 @@ def parse(argv: Optional[List[str]] = None):
         raise ConfigError("--checkpoint_every and --checkpoint_interval are two ways to say "
                           "when to write; give one")
     if args.resume is not None:
-        meaning = [f.name for f in dataclasses.fields(TrainConfig)] + list(HYPER_DEFAULTS)
-        given = [n for n in meaning if n != "num_timesteps" and getattr(args, n) is not None]
+        given = [n for n in given_flags(args, TrainConfig, ALGOS) if n != "num_timesteps"]
         given += ["sweep"] if args.sweep else []
         given += ["out"] if args.out else []
         given += [n for n in ("checkpoint_every", "checkpoint_interval", "keep_checkpoints")
@@ -205,7 +231,7 @@ def parse(argv: Optional[List[str]] = None):
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
     if args.runs_per_batch is not None and args.runs_per_batch <= 0:
         raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
-    axes = parse_axes(args.sweep)
+    axes = parse_axes(args.sweep, config.algo)
     is_sweep = bool(axes) or args.seeds > 1
     if is_sweep and config.devices != 1:
         raise ConfigError("a sweep spreads its runs over the local devices by itself; "

@@ -59,20 +59,21 @@ class Networks:
         if self.squash:
             u = loc + std * noise
             action = jnp.tanh(u)
-            log_prob = _normal_log_prob(noise, std) - jnp.sum(
+            log_prob = normal_log_prob(noise, std) - jnp.sum(
                 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
         else:
             # The paper's Gaussian; the env's action bounds are [-1, 1], so the sample is clipped
             # there (the critic never sees actions it was not trained on).
             action = jnp.clip(jnp.tanh(loc) + std * noise, -1.0, 1.0)
-            log_prob = _normal_log_prob(noise, std)
+            log_prob = normal_log_prob(noise, std)
         return action, log_prob
 
     def deterministic(self, params, obs):
         return jnp.tanh(self.policy_apply(params, obs)[0])
 
 
-def _normal_log_prob(noise, std):
+def normal_log_prob(noise, std):
+    """log N(x; mean, std) summed over the action, from ``noise = (x - mean) / std``."""
     return jnp.sum(-0.5 * noise ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
 
 

@@ -3,7 +3,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.wrappers import Transition
+from gnc_brax.types import Transition
 
 BYTES_PER_FLOAT = 4
 

@@ -15,7 +15,7 @@ from flax import serialization
 
 from envs import get_spec
 from gnc_brax import LAUNCHED_AT, distributed, replay, runlog
-from gnc_brax.config import ConfigError, Hyper, TrainConfig, schedule
+from gnc_brax.config import ConfigError, TrainConfig, schedule
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -167,11 +167,10 @@ def prepare_run_dir(out: Path, overwrite: bool) -> Path:
     return out
 
 
-def final_params(state) -> bytes:
-    return serialization.msgpack_serialize(serialization.to_state_dict(distributed.to_host({
-        "policy": state.policy_params, "critic": state.critic_params,
-        "target_critic": state.target_critic_params, "normalizer": state.normalizer,
-        "log_alpha": state.log_alpha})))
+def final_params(trainer, state) -> bytes:
+    """params.msgpack: what the agent keeps of a run (``Trainer.saved``), as a state dict."""
+    return serialization.msgpack_serialize(serialization.to_state_dict(distributed.to_host(
+        trainer.saved(state))))
 
 
 class NonFiniteError(RuntimeError):
@@ -227,13 +226,13 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     from gnc_brax import checkpoint
     checkpoints = checkpoints or checkpoint.Schedule()
     from gnc_brax.config import make_hyper
-    from gnc_brax.loop import describe_nonfinite, make_train
+    from gnc_brax.loop import make_train
 
     start = time.perf_counter()
     check_memory(config)
     num_devices = resolve_devices(config)
     trainer = make_train(config, env=env)
-    hyper = make_hyper(**hyper_values)
+    hyper = make_hyper(config.algo, hyper_values)
     key = jax.random.PRNGKey(config.seed)
     run_dir = Path(out)
     # The state's shapes, traced only where a restore or a device mesh needs them.
@@ -298,7 +297,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
             metrics = distributed.to_host({**metrics, **programs.get("evaluate")(state)})
             dt = time.perf_counter() - t
             if int(metrics["nonfinite_step"]) >= 0:
-                what = describe_nonfinite(int(metrics["nonfinite_what"]))
+                what = trainer.describe_nonfinite(int(metrics["nonfinite_what"]))
                 writer.wait()
                 good = (f"the last good checkpoint is {writer.path(writer.last_epoch)}"
                         if writer.last_epoch is not None else "no checkpoint was written yet")
@@ -336,7 +335,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
                     f"{writer.path(i)}; continue with: python train.py --resume {run_dir}",
                     code)
 
-    runlog.atomic_write(run_dir / runlog.PARAMS, final_params(state))
+    runlog.atomic_write(run_dir / runlog.PARAMS, final_params(trainer, state))
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
                "env_steps": record.get("env_steps"), "wall_s": wall(), "compile_s": compile_s}
     runlog.write_json(run_dir / runlog.STATUS, summary)
@@ -360,7 +359,7 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
         config = TrainConfig(**info["config"])
         hyper = dict(info["hyper"])
         validate_config(config)
-        validate_hyper(hyper)
+        validate_hyper(config.algo, hyper)
     except ConfigError:
         raise
     except Exception:

@@ -16,13 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from gnc_brax import distributed, runlog, stats
-from gnc_brax.config import (HYPER_DEFAULTS, ConfigError, Hyper, TrainConfig, make_hyper,
+from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
+from flax import serialization
+
 from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
-                             final_params, prepare_run_dir, resolved_config)
-
-SWEEPABLE = tuple(HYPER_DEFAULTS)
-
+                             prepare_run_dir, resolved_config)
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
@@ -32,9 +31,11 @@ class RunSpec:
     swept: Dict[str, float]  # the swept ones only
 
 
-def parse_axes(items: Sequence[str]) -> List[Tuple[str, List[float]]]:
-    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``."""
-    static = {f.name for f in dataclasses.fields(TrainConfig)}
+def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig) -> List[Tuple[str, List[float]]]:
+    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``;
+    only traced hyperparameters that ``algo`` reads."""
+    static = {f.name for f in dataclasses.fields(config_cls)}
+    sweepable = ", ".join(default_hyper(algo))
     axes, seen = [], set()
     for item in items:
         name, sep, values = item.partition("=")
@@ -44,10 +45,10 @@ def parse_axes(items: Sequence[str]) -> List[Tuple[str, List[float]]]:
         if name in static:
             raise ConfigError(
                 f"--sweep {name}: can't be swept, it is static (it fixes array shapes or the "
-                f"program, which all runs of a sweep share); sweepable: {', '.join(SWEEPABLE)}")
-        if name not in SWEEPABLE:
-            raise ConfigError(f"--sweep {name}: unknown hyperparameter; sweepable: "
-                              f"{', '.join(SWEEPABLE)}")
+                f"program, which all runs of a sweep share); sweepable: {sweepable}")
+        check_read(config_cls, algo, [name], {})
+        if name not in default_hyper(algo):
+            raise ConfigError(f"--sweep {name}: unknown hyperparameter; sweepable: {sweepable}")
         if name in seen:
             raise ConfigError(f"--sweep {name} given twice")
         seen.add(name)
@@ -57,7 +58,7 @@ def parse_axes(items: Sequence[str]) -> List[Tuple[str, List[float]]]:
                 value = float(text)
             except ValueError:
                 raise ConfigError(f"--sweep {name}: not a number: {text!r}") from None
-            validate_hyper({name: value})
+            validate_hyper(algo, {name: value})
             parsed.append(value)
         axes.append((name, parsed))
     return axes
@@ -75,9 +76,9 @@ def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) 
     return runs
 
 
-def stack_hypers(runs: Sequence[RunSpec]) -> Hyper:
-    return make_hyper(**{k: np.array([r.hyper[k] for r in runs], np.float32)
-                         for k in HYPER_DEFAULTS})
+def stack_hypers(algo: str, runs: Sequence[RunSpec]):
+    return make_hyper(algo, {k: np.array([r.hyper[k] for r in runs], np.float32)
+                             for k in runs[0].hyper})
 
 
 def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int],
@@ -145,7 +146,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     diverged: Dict[str, dict] = {}  # run name -> where it diverged, in the current batch
     if resume:
         sweep_dir = Path(out)
-        template = jax.eval_shape(init, *_batch_inputs(chunks[0], batch, None))
+        template = jax.eval_shape(init, *_batch_inputs(config.algo, chunks[0], batch, None))
         state, progress, done = checkpoint.restore(
             sweep_dir, template, shardings=None if sharding is None else
             jax.tree_util.tree_map(lambda _: sharding, template))
@@ -156,7 +157,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
             truncate_metrics(sweep_dir / "runs" / r.name, e_done + 1)
         diverged = _restored_divergence(sweep_dir, chunks[c_done], state)
         if e_done + 1 == config.num_evals:  # that batch had finished: close it, start the next
-            _finish_batch(sweep_dir, chunks[c_done], state, diverged)
+            _finish_batch(trainer, sweep_dir, chunks[c_done], state, diverged)
             state, diverged = None, {}
         print_fn(f"resuming the sweep in {sweep_dir} after {done} epochs")
     else:
@@ -189,7 +190,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                     run_info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
                     runlog.write_json(run_dir / runlog.CONFIG, run_info)
                 t0 = time.perf_counter()
-                state = prefill(init(*_batch_inputs(chunk, batch, sharding)))
+                state = prefill(init(*_batch_inputs(config.algo, chunk, batch, sharding)))
                 jax.block_until_ready(state)
                 print_fn(f"[batch {c}/{len(chunks)}] prefilled in {time.perf_counter() - t0:.1f}s"
                          f"{'' if compiled else ' (the first epoch compiles)'}")
@@ -213,7 +214,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                                   compute_sps=steps_per_epoch * len(chunk) / dt)
                     if int(metrics["nonfinite_step"][j]) >= 0:
                         # Its last line: the evaluation of its last finite parameters.
-                        diverged[r.name] = _divergence(metrics, j, e)
+                        diverged[r.name] = _divergence(trainer, metrics, j, e)
                         record["diverged"] = True
                         runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS,
                                           {"finished": False, "status": "diverged",
@@ -251,7 +252,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                         f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "
                         f"in {sweep_dir / checkpoint.FOLDER / str(done)}; continue with: "
                         f"python train.py --resume {sweep_dir}", code)
-            _finish_batch(sweep_dir, chunk, state, diverged)
+            _finish_batch(trainer, sweep_dir, chunk, state, diverged)
             last_state, state, diverged = state, None, {}
     table = summarize(sweep_dir, runs, axes, config, print_fn) if distributed.is_primary() else []
     lost = {r.name: run_status(sweep_dir / "runs" / r.name) for r in runs}
@@ -266,10 +267,9 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
             "diverged": sorted(lost)}
 
 
-def _divergence(metrics, j: int, epoch: int) -> dict:
-    from gnc_brax.loop import describe_nonfinite
+def _divergence(trainer, metrics, j: int, epoch: int) -> dict:
     return {"env_step": int(metrics["nonfinite_step"][j]), "epoch": epoch,
-            "quantity": describe_nonfinite(int(metrics["nonfinite_what"][j]))}
+            "quantity": trainer.describe_nonfinite(int(metrics["nonfinite_what"][j]))}
 
 
 def _describe(info: dict) -> str:
@@ -299,26 +299,25 @@ def run_status(run_dir: Path) -> dict:
         return {}
 
 
-def _finish_batch(sweep_dir: Path, chunk, state, diverged: Dict[str, dict]) -> None:
+def _finish_batch(trainer, sweep_dir: Path, chunk, state, diverged: Dict[str, dict]) -> None:
     # Gathered once from every process (a collective), then written by process 0.
-    state = state.replace(**distributed.to_host({
-        k: getattr(state, k) for k in ("policy_params", "critic_params", "target_critic_params",
-                                       "normalizer", "log_alpha")}))
+    saved = distributed.to_host(jax.vmap(trainer.saved)(state))
     for j, r in enumerate(chunk):
         run_dir = Path(sweep_dir) / "runs" / r.name
         # A diverged run's parameters are its last finite ones (frozen when it diverged).
-        runlog.atomic_write(run_dir / runlog.PARAMS, final_params(run_index(state, j)))
+        runlog.atomic_write(run_dir / runlog.PARAMS, serialization.msgpack_serialize(
+            serialization.to_state_dict(run_index(saved, j))))
         runlog.write_json(run_dir / runlog.STATUS,
                           {"finished": False, "status": "diverged", **diverged[r.name]}
                           if r.name in diverged else {"finished": True, "status": "finished"})
 
 
-def _batch_inputs(chunk, batch: int, sharding):
+def _batch_inputs(algo: str, chunk, batch: int, sharding):
     """(keys, hypers) of a batch, padded to ``batch`` runs with copies of its last run, so
     every batch has the same shape and reuses the compiled program."""
     padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))
     keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
-    hypers = stack_hypers(padded)
+    hypers = stack_hypers(algo, padded)
     if sharding is not None:
         keys, hypers = jax.device_put((keys, hypers), sharding)
     return keys, hypers

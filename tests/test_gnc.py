@@ -167,7 +167,7 @@ def _check_against_reference(layer_norm, action_cube, beta_sign=1.0, alpha_sign=
     jiggle = lambda tree: jax.tree_util.tree_map(  # non-zero biases, LayerNorm scales != 1
         lambda x: x + 0.2 * jnp.asarray(rng.normal(size=x.shape)), tree)
     critic, target, policy = jiggle(critic), jiggle(critic), jiggle(policy)
-    from envs.wrappers import Transition
+    from gnc_brax.types import Transition
     next_obs = jnp.asarray(rng.normal(size=obs.shape))
     batch = Transition(obs=obs, action=action, reward=jnp.asarray(rng.normal(size=B)),
                        next_obs=next_obs, terminated=jnp.array([0.0, 1.0, 0.0, 0.0]),

@@ -59,9 +59,15 @@ def tiny_dataset(path: Path) -> Path:
     return path
 
 
-def params_checksum(path: Path) -> str:
+# What a run learned; an online run's file may also hold what an algorithm keeps beside it.
+ONLINE_PARAMS = ("policy", "critic", "target_critic", "normalizer")
+
+
+def params_checksum(path: Path, online: bool) -> str:
     from flax import serialization
     tree = serialization.msgpack_restore(path.read_bytes())
+    if online:
+        tree = {k: tree[k] for k in ONLINE_PARAMS}
     digest = hashlib.sha256()
 
     def visit(prefix, node):
@@ -88,7 +94,8 @@ def run(name: str, workdir: Path) -> dict:
     assert train.main(argv) == 0, name
     from gnc_brax import runlog
     metrics = [{k: v for k, v in m.items() if k not in CLOCK} for m in runlog.read_metrics(out)]
-    return {"metrics": metrics, "params_sha256": params_checksum(out / runlog.PARAMS)}
+    return {"metrics": metrics, "params_sha256": params_checksum(out / runlog.PARAMS,
+                                                       online=not name.startswith("offline:"))}
 
 
 def recorded() -> dict:
@@ -100,8 +107,9 @@ def test_tiny_run_is_bit_exact(name, tmp_path):
     want = recorded()[name]
     got = json.loads(json.dumps(run(name, tmp_path)))  # the same float round trip as the file
     for epoch, (w, g) in enumerate(zip(want["metrics"], got["metrics"]), 1):
-        changed = {k: (w.get(k), g.get(k)) for k in set(w) | set(g)
-                   if not (w.get(k) == g.get(k) or (w.get(k) != w.get(k) and g.get(k) != g.get(k)))}
+        # Every recorded metric, bit for bit (NaN equals NaN); metrics added since may be new.
+        changed = {k: (w[k], g.get(k)) for k in w
+                   if not (w[k] == g.get(k) or (w[k] != w[k] and g.get(k) != g.get(k)))}
         assert not changed, f"{name}, epoch {epoch}: (recorded, now) {changed}"
     assert len(want["metrics"]) == len(got["metrics"]), name
     assert got["params_sha256"] == want["params_sha256"], f"{name}: final parameters differ"

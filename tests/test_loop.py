@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.wrappers import evaluate
+from gnc_brax.acting import evaluate
 from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.loop import make_train
 

@@ -172,7 +172,7 @@ def test_single_run_folder(runs):
 def test_iql_actor_learning_rate_follows_the_cosine_schedule():
     """IQL's reference decays the actor's learning rate by optax.cosine_decay_schedule."""
     import optax
-    from envs.wrappers import Transition
+    from gnc_brax.types import Transition
     from gnc_brax.offline import iql
     from gnc_brax.offline.config import OfflineConfig, make_hyper
     config = OfflineConfig(algo="iql", env="point_mass", num_updates=1000, hidden_size=8)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from envs import make as make_env
-from envs.wrappers import Transition, VecEnv
+from envs.wrappers import VecEnv
+from gnc_brax.types import Transition
 from gnc_brax import datasets
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import Dataset, DatasetError

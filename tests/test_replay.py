@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.wrappers import Transition
+from gnc_brax.types import Transition
 from gnc_brax import normalizer, replay
 from gnc_brax.config import TrainConfig
 from gnc_brax.runner import estimate_buffer_bytes

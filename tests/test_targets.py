@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from envs.tiny import PointMass
-from envs.wrappers import Transition, VecEnv
+from envs.wrappers import VecEnv
+from gnc_brax.types import Transition
 from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.losses import make_losses
 from gnc_brax.networks import make_networks

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.wrappers import Transition
+from gnc_brax.types import Transition
 from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.losses import make_losses, smoothed_target_action

@@ -25,17 +25,14 @@ from flax import serialization
 
 from envs import UnknownEnvError, get_spec, make as make_env
 from gnc_brax import datasets, runlog, stats
-from gnc_brax.cli import OneLineParser, parse_bool, parse_float, parse_int
-from gnc_brax.config import ConfigError
-from gnc_brax.offline.config import (AUTO, HYPER_DEFAULTS, HYPER_HELP, HYPER_NAMES,
-                                     STATIC_DEFAULTS, OfflineConfig, algo_flags, check_algo,
-                                     check_flags_used, make_hyper, validate_config,
-                                     validate_hyper)
+from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
+from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
+                             validate_hyper)
+from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, check_algo, validate_config
 from gnc_brax.runner import device_description, prepare_run_dir, versions
-from gnc_brax.sweep import RunSpec, run_sharding, expand
+from gnc_brax.sweep import RunSpec, expand, parse_axes, run_sharding
 
 PROG = "train.py"
-STATIC_FLAGS = [f for f in dataclasses.fields(OfflineConfig) if f.name not in ("algo", "env")]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,17 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
                       description="Offline RL on a D4RL-layout HDF5 file or a Minari folder.")
     p.add_argument("--offline", required=True, metavar="DATASET",
                    help="D4RL-layout .hdf5 file, or a Minari dataset folder")
-    p.add_argument("--algo", default="gnc-bc", help="gnc-bc, td3-bc, iql or bcq")
+    p.add_argument("--algo", default="gnc-bc", choices=ALGOS, help="offline algorithm")
     p.add_argument("--env", default=None, help="env name [default: the dataset's]")
-    for f in STATIC_FLAGS:
-        p.add_argument(f"--{f.name}", type=_flag_type(f.type), default=None,
-                       metavar=f.name.split("_")[-1].upper(),
-                       help=f"{STATIC_HELP[f.name]} {_static_default(f)}")
-    for name in HYPER_NAMES:
-        p.add_argument(f"--{name}", type=_hyper_value, default=None, metavar="X",
-                       help=f"{HYPER_HELP[name]} [" + ", ".join(
-                           f"{a}: {d[name]}" for a, d in HYPER_DEFAULTS.items() if name in d)
-                       + "]")
+    add_config_flags(p, OfflineConfig, ALGOS)
     p.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                    help="sweep a traced hyperparameter in one vmapped program; repeat for a grid")
     p.add_argument("--seeds", type=parse_int, default=1, help="seeds per setting, vmapped")
@@ -68,80 +57,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-STATIC_HELP = dict(
-    num_updates="gradient updates in all (App. G: 1e6)",
-    eval_every="updates between evaluations (App. G: 5000)",
-    batch_size="transitions per update",
-    num_eval_envs="parallel deterministic evaluation episodes (App. G: 10)",
-    episode_length="time limit of evaluation episodes (None: the env's)",
-    hidden_size="units per hidden layer",
-    critic_layers="hidden layers of each critic (and of IQL's value net)",
-    policy_layers="hidden layers of the policy",
-    num_critics="critics; targets take their minimum",
-    action_cube="critic input [s, a, a^3] (None: the env's)",
-    normalize_obs="normalize states by the dataset's mean and std",
-    policy_freq="critic updates per actor update (TD3's delay)",
-    pr_gradient="gradient of eq. (16)'s GNC term: exact or diag (eq. 15)",
-    vae_hidden_size="units of BCQ's VAE layers",
-    num_samples="BCQ's sampled actions n",
-    seed="first random seed",
-)
-
-
-def _static_default(f) -> str:
-    """'[256; bcq: 400]': the default, then the algorithms that change it."""
-    own = [f"{a}: {d[f.name]}" for a, d in STATIC_DEFAULTS.items() if f.name in d]
-    return f"[{f.default}" + (f"; {', '.join(own)}" if own else "") + "]"
-
-
-def _flag_type(annotation):
-    args = [a for a in typing.get_args(annotation) if a is not type(None)]
-    return {bool: parse_bool, int: parse_int}.get(args[0] if args else annotation, str)
-
-
-def _hyper_value(text: str):
-    return AUTO if text == AUTO else parse_float(text)
-
-
-def parse_axes(items: List[str], algo: str):
-    axes = []
-    for item in items:
-        name, sep, values = item.partition("=")
-        name = name.strip().lstrip("-")
-        if not sep or not values.strip():
-            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
-        if name not in HYPER_NAMES:
-            raise ConfigError(f"--sweep {name}: not a traced hyperparameter; sweepable: "
-                              f"{', '.join(n for n in HYPER_NAMES if n in HYPER_DEFAULTS[algo])}")
-        check_flags_used(algo, [name])
-        if name in [n for n, _ in axes]:
-            raise ConfigError(f"--sweep {name} given twice")
-        try:
-            parsed = [float(v) for v in values.split(",")]
-        except ValueError:
-            raise ConfigError(f"--sweep {name}: not a number in {values!r}") from None
-        for v in parsed:
-            validate_hyper({name: v})
-        axes.append((name, parsed))
-    return axes
-
-
 def resolve(args, data: datasets.Dataset):
     """-> (OfflineConfig, traced hyperparameter values, sweep axes); everything checked."""
-    given = {f.name: getattr(args, f.name) for f in STATIC_FLAGS
-             if getattr(args, f.name) is not None}
-    given_hyper = {n: getattr(args, n) for n in HYPER_NAMES if getattr(args, n) is not None}
-    check_flags_used(args.algo, list(given) + list(given_hyper))
-    config = OfflineConfig(algo=args.algo, env=args.env,
-                           **{**STATIC_DEFAULTS[args.algo], **given})
+    algo = args.algo
+    given = {k: v for k, v in given_flags(args, OfflineConfig, ALGOS).items()
+             if k not in ("algo", "env")}
+    merged = {**algo_defaults(algo), **given}
+    check_read(OfflineConfig, algo, given, merged)
+    static = {f.name for f in dataclasses.fields(OfflineConfig)}
+    config = OfflineConfig(algo=algo, env=args.env,
+                           **{k: v for k, v in merged.items() if k in static})
     validate_config(config)
-    hyper = {**HYPER_DEFAULTS[args.algo], **given_hyper}
+    hyper = {**default_hyper(algo), **{k: v for k, v in merged.items() if k not in static}}
     if hyper.get("reward_scale") == AUTO:
         hyper["reward_scale"] = iql_reward_scale(data)
-    validate_hyper(hyper)
+    validate_hyper(algo, hyper)
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
-    return config, hyper, parse_axes(args.sweep, args.algo)
+    return config, hyper, parse_axes(args.sweep, algo, OfflineConfig)
 
 
 def iql_reward_scale(data: datasets.Dataset) -> float:
@@ -208,7 +141,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 def _run_params(state, data, j: int) -> bytes:
     pick = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x[j]), tree)
     return serialization.msgpack_serialize(serialization.to_state_dict({
-        "params": pick(state.params), "obs_mean": np.asarray(data.obs_mean),
+        "params": pick(state.agent), "obs_mean": np.asarray(data.obs_mean),
         "obs_std": np.asarray(data.obs_std)}))
 
 
@@ -231,7 +164,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     config = trainer.config  # resolved: episode length, critic input
     device_data = to_device(data, config.normalize_obs)
 
-    used = sorted(algo_flags(config.algo) & set(HYPER_NAMES))
+    used = sorted(hyper)
     info = {"config": dataclasses.asdict(config), "offline": True,
             "dataset": {"path": str(dataset_path), "transitions": len(data),
                         "obs_size": data.obs_size, "action_size": data.action_size,
@@ -259,7 +192,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     padded = list(runs) + [runs[-1]] * (-len(runs) % num_devices)  # equal shards
     keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
     hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
-                                    *[make_hyper(r.hyper) for r in padded])
+                                    *[make_hyper(config.algo, r.hyper) for r in padded])
     sharding = run_sharding(num_devices)
     if sharding is not None:
         keys, hypers = jax.device_put((keys, hypers), sharding)

@@ -24,47 +24,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import make as make_env
-from envs.wrappers import Transition, VecEnv
+from envs.wrappers import VecEnv
+from gnc_brax.acting import collect
+from gnc_brax.types import Transition
 from gnc_brax import datasets, normalizer
 from gnc_brax.cli import OneLineParser, parse_int, parse_float
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import KINDS, Dataset
 
 TRAINED_KINDS = ("medium", "medium-replay", "expert", "medium-expert")
-
-
-def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):
-    """``num_steps`` vectorized steps of ``act(params, obs, key)``: the transitions [T, n] and
-    each env's first-episode return [n] (NaN where it did not end), an unbiased estimate of the
-    policy's return (later episodes of short-lived policies are over-represented)."""
-    def step(carry, xs):
-        k, t = xs
-        env_state, first_return, first_open = carry
-        env_state, tr, done, ep_return = venv.step(env_state,
-                                                   act(params, env_state.core.obs, k))
-        done = done & (t < num_steps)  # the last period's steps past num_steps are cut
-        first_return = jnp.where(first_open & done, ep_return, first_return)
-        return (env_state, first_return, first_open & ~done), tr
-
-    period = min(num_steps, venv.episode_length)
-    periods = -(-num_steps // period)
-
-    def one_period(carry, xs):
-        # Fresh start states once per episode length, as training draws them once per epoch.
-        k, p = xs
-        k_starts, k_steps = jax.random.split(k)
-        env_state, first_return, first_open = carry
-        carry = (venv.redraw_starts(env_state, k_starts), first_return, first_open)
-        return jax.lax.scan(step, carry, (jax.random.split(k_steps, period),
-                                          p * period + jnp.arange(period)))
-
-    k_reset, k_periods = jax.random.split(key)
-    n = venv.num_envs
-    carry = (venv.reset(k_reset), jnp.zeros(n), jnp.ones(n, bool))
-    (_, first_return, first_open), rows = jax.lax.scan(
-        one_period, carry, (jax.random.split(k_periods, periods), jnp.arange(periods)))
-    rows = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:num_steps], rows)
-    return rows, jnp.where(first_open, jnp.nan, first_return)
 
 
 def uniform_actions(action_size: int):
@@ -187,9 +155,6 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
         raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
     train_argv = rest + ["--env", args.env] + ([] if "--algo" in rest else ["--algo", "sac"])
     _, config, hyper, _ = online_cli.parse(train_argv)
-    if getattr(config, "deterministic", False):
-        raise ConfigError(f"make collects with a stochastic policy, as D4RL; --algo "
-                          f"{config.algo} has a deterministic one (use sac or a gnc variant)")
     made = make_datasets(config, hyper, kinds, args.size, args.collect_envs,
                          args.medium_fraction, print_fn)
     for kind, data in made.items():
@@ -235,7 +200,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
                if "medium-replay" in kinds else None)
     t0 = time.perf_counter()
-    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(k_train, make_hyper(**hyper)))
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(k_train, make_hyper(config.algo, hyper)))
     epoch = jax.jit(trainer.epoch)
     if history:
         history.add(state.replay, int(state.env_steps))
@@ -244,7 +209,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
         state, metrics = epoch(state)
         returns.append(float(metrics["eval_return"]))
         env_steps.append(int(metrics["env_steps"]))
-        snapshots.append(jax.device_get((state.policy_params, state.normalizer)))
+        snapshots.append(jax.device_get((state.agent, state.normalizer, state.hyper)))
         if history:
             history.add(state.replay, env_steps[-1])
         print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
@@ -256,11 +221,12 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     print_fn(f"random {random_return:.2f}, expert {expert_return:.2f} (epoch "
              f"{expert + 1}), medium {returns[medium]:.2f} (epoch {medium + 1})")
 
-    networks, norm_on = trainer.networks, config.normalize_obs
+    agent, norm_on = trainer.agent, config.normalize_obs
 
     def act(params, obs, key):
-        policy_params, norm = params
-        return networks.sample(policy_params, normalizer.apply(norm, obs, norm_on), key)[0]
+        """The behaviour policy of the run (stochastic, as D4RL's)."""
+        agent_state, norm, hyper = params
+        return agent.explore(agent_state, hyper, normalizer.apply(norm, obs, norm_on), key)
 
     def policy_dataset(kind, index, key):
         rows, first = collect_fn(act, snapshots[index], key, steps)

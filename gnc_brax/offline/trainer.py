@@ -1,10 +1,11 @@
 """``make_offline_train(config, env)``: ``init(key, hyper)`` and ``epoch(state, data)``, pure and
-jittable. An epoch is ``eval_every`` updates in a ``lax.scan``, each on a uniform minibatch of the
-dataset, then deterministic episodes in the vectorized MJX env. The dataset is an argument, not
-part of the state: a vmapped sweep shares one copy of it (``in_axes=None``).
+jittable, for any offline agent (``gnc_brax.agents``). An epoch is ``eval_every`` updates in a
+``lax.scan``, each on a uniform minibatch of the dataset and guarded against non-finite values
+as online, then deterministic episodes in the vectorized MJX env. The dataset is an argument,
+not part of the state: a vmapped sweep shares one copy of it (``in_axes=None``).
 """
 import dataclasses
-from typing import Any, Callable, Dict
+from typing import Any, Callable, Dict, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -12,15 +13,16 @@ import numpy as np
 from flax import struct
 
 from envs import get_spec
-from envs.wrappers import Transition, evaluate
+from gnc_brax import agents
+from gnc_brax.acting import eval_key, evaluate
+from gnc_brax.agents.base import Agent
 from gnc_brax.datasets import Dataset
-from gnc_brax.offline import bcq, iql, td3_bc
-from gnc_brax.offline.common import Algorithm
-from gnc_brax.offline.config import OfflineConfig, OfflineHyper
+from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.types import Transition
+from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
+                              record_nonfinite)
 
-ALGORITHMS = {"gnc-bc": td3_bc.make, "td3-bc": td3_bc.make, "iql": iql.make, "bcq": bcq.make}
 STD_EPS = 1e-3  # TD3+BC's state normalization: (s - mean) / (std + 1e-3)
-EVAL_STREAM = 0x0FF1  # evaluation keys derive from the seed alone, as online
 
 
 @struct.dataclass
@@ -32,11 +34,14 @@ class OfflineData:
 
 @struct.dataclass
 class OfflineState:
-    params: Any  # the algorithm's networks, targets and optimizer states
+    agent: Any  # the agent's networks, targets and optimizer states
     key: jax.Array
     updates: jax.Array  # int32
     epochs: jax.Array  # int32, finished epochs (= evaluations)
-    hyper: OfflineHyper
+    nonfinite_updates: jax.Array  # int32, updates skipped for NaN/inf (--on_nonfinite skip)
+    nonfinite_step: jax.Array  # int32, the update of the first NaN/inf, -1 if none (stop)
+    nonfinite_what: jax.Array  # int32 bit mask of ``OfflineTrainer.health_names``
+    hyper: Any  # the agent family's ``Hyper``
     seed_key: jax.Array  # PRNGKey(seed)
 
 
@@ -52,10 +57,6 @@ def to_device(data: Dataset, normalize: bool) -> OfflineData:
     return jax.device_put(OfflineData(batch, mean.astype(np.float32), std.astype(np.float32)))
 
 
-def eval_key(seed_key, epoch):
-    return jax.random.fold_in(jax.random.fold_in(seed_key, EVAL_STREAM), epoch)
-
-
 def resolve(config: OfflineConfig) -> OfflineConfig:
     """Fills what defaults to the env's: the episode length and (gnc-bc) the a³ critic input."""
     spec = get_spec(config.env)
@@ -67,49 +68,69 @@ def resolve(config: OfflineConfig) -> OfflineConfig:
 @dataclasses.dataclass(frozen=True)
 class OfflineTrainer:
     config: OfflineConfig
-    algorithm: Algorithm
+    agent: Agent
     env: Any
+    health_names: Tuple[str, ...]  # the non-finite quantities, in the order of the mask's bits
     init: Callable  # (key, hyper) -> OfflineState; key = PRNGKey(seed)
     epoch: Callable  # (state, data) -> (state, metrics)
     policy_fn: Callable  # (state, data, obs, key) -> action
     trace_counts: Dict[str, int]
 
+    def describe_nonfinite(self, mask: int) -> str:
+        return describe_nonfinite(mask, self.health_names)
+
 
 def make_offline_train(config: OfflineConfig, env, obs_size: int,
                        action_size: int) -> OfflineTrainer:
     config = resolve(config)
-    algo = ALGORITHMS[config.algo](config, obs_size, action_size)
+    agent = agents.family(config.algo).make(config.algo, config, obs_size, action_size)
+    names = health_names(*agent.health)
+    skip = config.on_nonfinite == "skip"
     trace_counts = {"epoch": 0}
 
     def init(key, hyper):
         k_params, k_run = jax.random.split(key)
-        return OfflineState(params=algo.init(k_params, hyper), key=k_run,
-                            updates=jnp.zeros((), jnp.int32), epochs=jnp.zeros((), jnp.int32),
+        zero = jnp.zeros((), jnp.int32)
+        return OfflineState(agent=agent.init(k_params, hyper), key=k_run, updates=zero,
+                            epochs=zero, nonfinite_updates=zero,
+                            nonfinite_step=jnp.full((), -1, jnp.int32), nonfinite_what=zero,
                             hyper=hyper, seed_key=key)
 
     def policy_fn(state, data, obs, key):
-        return algo.act(state.params, state.hyper, (obs - data.obs_mean) / data.obs_std, key)
+        return agent.act(state.agent, state.hyper, (obs - data.obs_mean) / data.obs_std, key)
 
     def update(state, data):
         key, k_batch, k_update = jax.random.split(state.key, 3)
         size = data.batch.reward.shape[0]
         idx = jax.random.randint(k_batch, (config.batch_size,), 0, size)
         batch = jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0), data.batch)
-        params, metrics = algo.update(state.params, state.hyper, batch, k_update, state.updates)
-        return state.replace(params=params, key=key, updates=state.updates + 1), metrics
+        new, metrics, (losses, gradients) = agent.update(state.agent, state.hyper, batch,
+                                                         k_update, state.updates)
+        new, finite, mask = guard(new, state.agent, losses, gradients, skip)
+        state = state.replace(agent=new, key=key, updates=state.updates + 1)
+        if skip:
+            state = state.replace(nonfinite_updates=state.nonfinite_updates + (~finite))
+        else:
+            state = record_nonfinite(state, finite, mask, state.updates)
+        return state, metrics
 
     def epoch(state, data):
         trace_counts["epoch"] += 1
+        start = state
         state, metrics = jax.lax.scan(lambda s, _: update(s, data), state, None,
                                       length=config.eval_every)
-        out = jax.tree_util.tree_map(jnp.mean, metrics)
+        state = freeze_diverged(start, state, ("agent",), agent.saved(state.agent),
+                                len(names) - 1, state.updates, stop=not skip)
+        out = jax.tree_util.tree_map(jnp.nanmean if skip else jnp.mean, metrics)
         epochs = state.epochs + 1
         k_env, k_act = jax.random.split(eval_key(state.seed_key, epochs))
         returns, lengths = evaluate(env, lambda obs: policy_fn(state, data, obs, k_act), k_env,
                                     config.num_eval_envs, config.episode_length)
         out.update(eval_return=jnp.mean(returns), eval_return_std=jnp.std(returns),
-                   eval_length=jnp.mean(lengths), updates=state.updates, epoch=epochs)
+                   eval_length=jnp.mean(lengths), updates=state.updates, epoch=epochs,
+                   nonfinite_updates=state.nonfinite_updates,
+                   nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(epochs=epochs), out
 
-    return OfflineTrainer(config=config, algorithm=algo, env=env, init=init, epoch=epoch,
-                          policy_fn=policy_fn, trace_counts=trace_counts)
+    return OfflineTrainer(config=config, agent=agent, env=env, health_names=names, init=init,
+                          epoch=epoch, policy_fn=policy_fn, trace_counts=trace_counts)

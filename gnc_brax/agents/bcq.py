@@ -7,13 +7,40 @@ latent clipped to [-0.5, 0.5] when sampled, the encoder's log std to [-4, 15]. T
 n = ``num_samples`` (10) candidates; acting takes ``ACT_SAMPLES`` (100), as BCQ's
 ``select_action`` does.
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+from flax import struct
 
+from gnc_brax.agents.base import CLOSED_UNIT, PERIOD, POSITIVE, POSITIVE_INT, UNIT, Agent
+from gnc_brax.agents.base import hyper, setting
+from gnc_brax.agents.shared import OfflineCommonHyper
 from gnc_brax.networks import MLP
-from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, every, first_critic,
-                                     target_update)
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.updates import adam_init, adam_step, every, first_critic, target_update
+
+ALGOS = ("bcq",)
+ONLINE = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    vae_hidden_size: int = setting(750, "units of BCQ's VAE layers", range=POSITIVE_INT)
+    num_samples: int = setting(10, "BCQ's sampled actions n", range=POSITIVE_INT)
+
+
+@struct.dataclass
+class Hyper(OfflineCommonHyper):
+    lr_vae: float = hyper(1e-3, "BCQ's VAE learning rate", POSITIVE)
+    tau: float = hyper(0.005, "target update rate (1: copy)", UNIT)
+    target_period: float = hyper(1, "updates between target updates", PERIOD)
+    phi: float = hyper(0.05, "BCQ's perturbation range Φ")
+    lmbda: float = hyper(0.75, "BCQ's soft clipped double-Q weight λ", CLOSED_UNIT)
+
+
+# Fujimoto et al. 2019; its critic and perturbation nets are 400-300, its VAE 750-750.
+DEFAULTS = {"bcq": dict(lr_actor=1e-3, lr_critic=1e-3, batch_size=100, hidden_size=400)}
+REQUIRES = {}
 
 LATENT_CLIP = 0.5
 LOG_STD_RANGE = (-4.0, 15.0)
@@ -21,7 +48,7 @@ NUM_CRITICS = 2
 ACT_SAMPLES = 100  # candidates per state when acting (BCQ's code: 100; its target uses 10)
 
 
-def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     widths = (config.hidden_size, max(1, 3 * config.hidden_size // 4))
     latent_size = 2 * action_size
     n = config.num_samples
@@ -106,7 +133,8 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
                       target_critic=target_update(params["target_critic"], critic, hyper.tau,
                                                   sync))
         return params, dict(critic_loss=c_loss, actor_loss=a_loss, vae_loss=v_loss,
-                            q_mean=q_mean)
+                            q_mean=q_mean), ({"vae": v_loss, "critic": c_loss, "actor": a_loss},
+                                             {"vae": v_grads, "critic": c_grads, "actor": a_grads})
 
     def act(params, hyper, obs, key):
         """The best of ACT_SAMPLES candidates by Q_1."""
@@ -118,4 +146,4 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
                                    best[:, None, None],
                                    axis=1)[:, 0]
 
-    return Algorithm(init=init, update=update, act=act)
+    return Agent(init=init, update=update, act=act, health=(("vae", "critic", "actor"),) * 2)

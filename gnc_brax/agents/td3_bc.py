@@ -11,20 +11,58 @@ network's tanh mean, trained against twin critics.
 As in TD3+BC's code, mean|Q| is taken at the policy's actions and held constant (no gradient),
 and the behaviour-cloning term is the mean squared error over the batch and the action.
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from gnc_brax import gnc
+from gnc_brax.agents.base import NON_NEGATIVE, PERIOD, POSITIVE_INT, UNIT, Agent, hyper, setting
+from gnc_brax.agents.shared import OfflineCommonHyper, OfflineNetworkSettings
 from gnc_brax.networks import make_networks
-from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, every, first_critic,
-                                     target_update, where_tree)
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.updates import (adam_init, adam_step, every, first_critic, target_update,
+                              where_tree)
 
+ALGOS = ("gnc-bc", "td3-bc")
+ONLINE = False
 MIN_Q_SCALE = 1e-6  # keeps λ finite while a fresh critic outputs exactly zero
 
 
-def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
-    gnc_terms = config.algo == "gnc-bc"
+@dataclasses.dataclass(frozen=True)
+class Settings(OfflineNetworkSettings):
+    action_cube: bool = setting(False, "critic input [s, a, a^3] (None: the env's)")
+    policy_freq: int = setting(1, "critic updates per actor update (TD3's delay)",
+                               range=POSITIVE_INT)
+    pr_gradient: str = setting("exact", "gradient of eq. (16)'s GNC term: exact or diag "
+                                        "(eq. 15)", choices=("exact", "diag"), algos=("gnc-bc",))
+
+
+@struct.dataclass
+class Hyper(OfflineCommonHyper):
+    beta: float = hyper(0.05, "GNC weight β of eqs. (12) and (16)", algos=("gnc-bc",))
+    xi: float = hyper(2.5, "ξ of eq. (17): λ = ξ / mean|Q|", algos=("gnc-bc",))
+    alpha: float = hyper(2.5, "TD3+BC's α: λ = α / mean|Q|", algos=("td3-bc",))
+    tau: float = hyper(0.005, "target update rate (1: copy)", UNIT)
+    target_period: float = hyper(1, "updates between target updates (App. G: hard copies "
+                                     "every 100)", PERIOD)
+    policy_noise: float = hyper(0.2, "std of TD3's target policy smoothing noise")
+    noise_clip: float = hyper(0.5, "clip of the target policy smoothing noise")
+
+
+DEFAULTS = {
+    # Sec. 4.4 and App. G; ξ after TD3+BC's α. a' = π_θ'(s') exactly as eq. (12): no smoothing.
+    # App. E's critic: 3 hidden layers on [s, a, a^3] (None: the env's, as online).
+    "gnc-bc": dict(tau=1.0, target_period=100, policy_noise=0.0, critic_layers=3,
+                   action_cube=None, normalize_obs=True),
+    # Fujimoto & Gu 2021.
+    "td3-bc": dict(normalize_obs=True, policy_freq=2),
+}
+REQUIRES = {}
+
+
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+    gnc_terms = algo == "gnc-bc"
     nets = make_networks(obs_size, action_size, hidden_size=config.hidden_size,
                          critic_layers=config.critic_layers, policy_layers=config.policy_layers,
                          num_critics=config.num_critics, action_cube=config.action_cube)
@@ -86,9 +124,10 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
                       target_critic=target_update(params["target_critic"], critic, hyper.tau,
                                                   sync))
         return params, dict(critic_loss=c_loss, actor_loss=a_loss, q_mean=q_mean, bc_mse=bc,
-                            lam=lam)
+                            lam=lam), ({"critic": c_loss, "actor": a_loss},
+                                       {"critic": c_grads, "actor": a_grads})
 
     def act(params, hyper, obs, key):
         return nets.deterministic(params["policy"], obs)
 
-    return Algorithm(init=init, update=update, act=act)
+    return Agent(init=init, update=update, act=act, health=(("critic", "actor"),) * 2)

@@ -22,7 +22,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from gnc_brax.config import ConfigError
+from gnc_brax.errors import ConfigError
 
 FLOAT_FIELDS = ("observations", "actions", "rewards", "next_observations")
 FLAG_FIELDS = ("terminals", "timeouts")
@@ -333,27 +333,3 @@ def summary(data: Dataset) -> str:
              + (f" (return {returns.mean():.2f} ± {returns.std():.2f})" if len(returns) else "")]
     lines += [f"  {k}: {v}" for k, v in sorted(data.metadata.items())]
     return "\n".join(lines)
-
-
-def main(argv: Optional[List[str]] = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    prog = "python -m gnc_brax.datasets"
-    try:
-        if argv[:1] == ["make"]:
-            from gnc_brax.offline.collect import make_main
-            return make_main(argv[1:], prog=f"{prog} make")
-        if argv[:1] == ["info"] and len(argv) == 2:
-            print(summary(load(argv[1])))
-            return 0
-        if argv[:1] in (["-h"], ["--help"]):
-            print(f"usage: {prog} make --env ENV --kind KIND[,KIND...] [options]  (make --help)\n"
-                  f"       {prog} info DATASET")
-            return 0
-        raise ConfigError(f"usage: {prog} {{make ...|info DATASET}}; got {' '.join(argv)!r}")
-    except ConfigError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -5,19 +5,45 @@ IQL's MuJoCo policy, not tanh-squashed); evaluation takes the mean. The order is
 actor (with the new value), critic (with the new value), soft target update. The actor's
 learning rate decays to 0 on IQL's cosine schedule over ``num_updates``.
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+from flax import struct
 
-from gnc_brax.networks import MLP, make_networks
-from gnc_brax.offline.common import (Algorithm, adam_init, adam_step, cosine_decay, every,
-                                     normal_log_prob, target_update, with_learning_rate)
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.agents.base import OPEN_UNIT, PERIOD, POSITIVE, UNIT, Agent, hyper
+from gnc_brax.agents.shared import OfflineCommonHyper, OfflineNetworkSettings
+from gnc_brax.networks import MLP, make_networks, normal_log_prob
+from gnc_brax.updates import (adam_init, adam_step, cosine_decay, every, target_update,
+                              with_learning_rate)
+
+ALGOS = ("iql",)
+ONLINE = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings(OfflineNetworkSettings):
+    pass
+
+
+@struct.dataclass
+class Hyper(OfflineCommonHyper):
+    lr_value: float = hyper(3e-4, "IQL's value-network learning rate", POSITIVE)
+    tau: float = hyper(0.005, "target update rate (1: copy)", UNIT)
+    target_period: float = hyper(1, "updates between target updates", PERIOD)
+    expectile: float = hyper(0.7, "IQL's expectile τ", OPEN_UNIT)
+    temperature: float = hyper(3.0, "IQL's inverse temperature β of the advantage weights")
+
+
+# Kostrikov et al. 2021 (MuJoCo settings, rewards scaled to a 1000 return range).
+DEFAULTS = {"iql": dict(reward_scale="auto")}
+REQUIRES = {}
 
 MAX_WEIGHT = 100.0  # IQL's clip of the exponentiated advantage
 STD_RANGE = (float(jnp.exp(-5.0)), float(jnp.exp(2.0)))  # IQL clips its policy log std to [-5, 2]
 
 
-def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     nets = make_networks(obs_size, action_size, hidden_size=config.hidden_size,
                          critic_layers=config.critic_layers, policy_layers=config.policy_layers,
                          num_critics=config.num_critics, action_cube=False)
@@ -45,7 +71,7 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
         weight = jnp.minimum(jnp.exp(hyper.temperature * advantage), MAX_WEIGHT)
         loc, std = nets.policy_apply(policy, batch.obs)
         std = jnp.clip(std, *STD_RANGE)
-        return -jnp.mean(weight * normal_log_prob(batch.action, jnp.tanh(loc), std))
+        return -jnp.mean(weight * normal_log_prob((batch.action - jnp.tanh(loc)) / std, std))
 
     def critic_loss(critic, value, hyper, batch):
         target = (hyper.reward_scale * batch.reward
@@ -70,9 +96,11 @@ def make(config: OfflineConfig, obs_size: int, action_size: int) -> Algorithm:
         params = dict(policy=policy, policy_opt=policy_opt, critic=critic, critic_opt=critic_opt,
                       target_critic=target, value=value, value_opt=value_opt)
         return params, dict(critic_loss=c_loss, actor_loss=a_loss, value_loss=v_loss,
-                            q_mean=jnp.mean(q_target), advantage_mean=jnp.mean(advantage))
+                            q_mean=jnp.mean(q_target), advantage_mean=jnp.mean(advantage)), (
+            {"value": v_loss, "actor": a_loss, "critic": c_loss},
+            {"value": v_grads, "actor": a_grads, "critic": c_grads})
 
     def act(params, hyper, obs, key):
         return nets.deterministic(params["policy"], obs)
 
-    return Algorithm(init=init, update=update, act=act)
+    return Agent(init=init, update=update, act=act, health=(("value", "actor", "critic"),) * 2)

@@ -1,0 +1,82 @@
+"""Acting in the vectorized envs: the deterministic evaluation, its keys, and the collection of
+a policy's transitions (datasets). The training loop's own env step is in ``gnc_brax.loop``."""
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from envs.quiet import quiet_imports
+from envs.wrappers import VecEnv, with_structure
+
+with quiet_imports():
+    from brax.envs.base import Env
+
+EVAL_STREAM = 0xE7A1
+
+
+def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
+    """The key of the evaluation after ``epoch`` epochs (1-based): a run's evaluations can be
+    replayed from its seed alone, e.g. by ``train.py --eval``."""
+    return jax.random.fold_in(jax.random.fold_in(seed_key, EVAL_STREAM), epoch)
+
+
+def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int):
+    """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
+
+    Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
+    ``policy(obs) -> action``. Returns per-episode (returns, lengths).
+    """
+    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    probe = jax.vmap(env.step)(state, jnp.zeros((num_envs, env.action_size)))
+    state = with_structure(state, probe)
+
+    def cond(carry):
+        t, _, _, alive, _ = carry
+        return (t < episode_length) & jnp.any(alive > 0)
+
+    def body(carry):
+        t, s, ret, alive, length = carry
+        s = jax.vmap(env.step)(s, policy(s.obs))
+        ret = ret + alive * s.reward
+        length = length + alive
+        alive = alive * (1.0 - (s.done > 0))
+        return t + 1, s, ret, alive, length
+
+    zeros = jnp.zeros((num_envs,))
+    init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros)
+    _, _, returns, _, lengths = jax.lax.while_loop(cond, body, init)
+    return returns, lengths
+
+
+def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):
+    """``num_steps`` vectorized steps of ``act(params, obs, key)``: the transitions [T, n] and
+    each env's first-episode return [n] (NaN where it did not end), an unbiased estimate of the
+    policy's return (later episodes of short-lived policies are over-represented)."""
+    def step(carry, xs):
+        k, t = xs
+        env_state, first_return, first_open = carry
+        env_state, tr, done, ep_return = venv.step(env_state,
+                                                   act(params, env_state.core.obs, k))
+        done = done & (t < num_steps)  # the last period's steps past num_steps are cut
+        first_return = jnp.where(first_open & done, ep_return, first_return)
+        return (env_state, first_return, first_open & ~done), tr
+
+    period = min(num_steps, venv.episode_length)
+    periods = -(-num_steps // period)
+
+    def one_period(carry, xs):
+        # Fresh start states once per episode length, as training draws them once per epoch.
+        k, p = xs
+        k_starts, k_steps = jax.random.split(k)
+        env_state, first_return, first_open = carry
+        carry = (venv.redraw_starts(env_state, k_starts), first_return, first_open)
+        return jax.lax.scan(step, carry, (jax.random.split(k_steps, period),
+                                          p * period + jnp.arange(period)))
+
+    k_reset, k_periods = jax.random.split(key)
+    n = venv.num_envs
+    carry = (venv.reset(k_reset), jnp.zeros(n), jnp.ones(n, bool))
+    (_, first_return, first_open), rows = jax.lax.scan(
+        one_period, carry, (jax.random.split(k_periods, periods), jnp.arange(periods)))
+    rows = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:num_steps], rows)
+    return rows, jnp.where(first_open, jnp.nan, first_return)

@@ -1,0 +1,77 @@
+"""What every agent is: an ``Agent`` of pure functions, and its settings declared as dataclass
+fields whose metadata carries the help, the range and which of the family's algorithms read it.
+
+A family module (``sac``, ``td3``, ``td3_bc``, ``iql``, ``bcq``) defines
+
+* ``ALGOS``: the algorithm names it serves, and ``ONLINE`` (online or offline);
+* ``Settings``: static fields (they shape the program);
+* ``Hyper``: a ``flax.struct`` dataclass of traced fields (a sweep vmaps them);
+* ``DEFAULTS``: per-algorithm defaults over the fields' own;
+* ``make(algo, config, obs_size, action_size) -> Agent``.
+
+The trainers (``gnc_brax.loop``, ``gnc_brax.offline.trainer``) drive an ``Agent`` and know no
+algorithm by name.
+"""
+import dataclasses
+import math
+from typing import Any, Callable, Dict, Optional, Tuple
+
+from gnc_brax.errors import ConfigError
+
+# Ranges: (test, words for the error line).
+POSITIVE = (lambda v: v > 0, "> 0")
+NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+UNIT = (lambda v: 0 < v <= 1, "in (0, 1]")
+DISCOUNT = (lambda v: 0 <= v < 1, "in [0, 1)")
+OPEN_UNIT = (lambda v: 0 < v < 1, "in (0, 1)")
+CLOSED_UNIT = (lambda v: 0 <= v <= 1, "in [0, 1]")
+POSITIVE_INT = (lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+                "a positive integer")
+PERIOD = (lambda v: v >= 1 and v == int(v), "an integer >= 1")
+
+
+def setting(default, help: str, *, range=None, choices=None, algos=None):
+    """A static field. ``algos``: the family's algorithms that read it (default: all)."""
+    return dataclasses.field(default=default, metadata=dict(
+        help=help, range=range, choices=choices, algos=algos))
+
+
+def hyper(default: float, help: str, range=NON_NEGATIVE, algos=None):
+    """A traced field: a float32 scalar in the program (a run axis in a sweep)."""
+    return dataclasses.field(default=default, metadata=dict(help=help, range=range,
+                                                            algos=algos))
+
+
+def readers(f: dataclasses.Field, family_algos) -> Tuple[str, ...]:
+    return tuple(f.metadata.get("algos") or family_algos)
+
+
+def check_value(f: dataclasses.Field, value) -> None:
+    """One line for a value out of the field's range or choices."""
+    if value is None:
+        return
+    if f.metadata.get("choices") and value not in f.metadata["choices"]:
+        raise ConfigError(f"--{f.name} must be one of {', '.join(f.metadata['choices'])}, "
+                          f"got {value!r}")
+    span = f.metadata.get("range")
+    if span is None:
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"--{f.name} must be a finite number, got {value!r}")
+    if not span[0](value):
+        raise ConfigError(f"--{f.name} must be {span[1]}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """An algorithm as pure, jittable functions over its own state (a pytree: networks, targets,
+    optimizer states; nothing it does not read)."""
+    init: Callable  # (key, hyper) -> state
+    update: Callable  # (state, hyper, batch, key, step) -> (state, metrics, (losses, gradients))
+    act: Callable  # (state, hyper, obs[B, S], key) -> the evaluation's action [B, A]
+    health: Tuple[Tuple[str, ...], Tuple[str, ...]]  # names of update's losses, gradients
+    explore: Optional[Callable] = None  # (state, hyper, obs, key) -> behaviour action (online)
+    report: Callable = lambda state, hyper: {}  # epoch metrics read off the state
+    diagnostics: Optional[Callable] = None  # (state, obs, action) -> metrics on a batch
+    saved: Callable = lambda state: state  # what params.msgpack keeps of the state
+    extra: Dict[str, Any] = dataclasses.field(default_factory=dict)  # for tests and tools

@@ -1,0 +1,135 @@
+"""The SAC family: ``gnc`` (value penalty + policy regularization), ``gnc-vp`` (the penalty of
+eq. 12 only), ``gnc-pr`` (the regularization of eq. 14 only) and ``sac`` (neither).
+
+One code path serves all four. With several critics, each critic's (penalized) value is formed
+first and the minimum taken after, in the target and in the actor objective alike. The actor
+reads the critic from before this step's critic update (as Brax's SAC does). The temperature is
+the paper's fixed α unless ``learn_alpha`` (SAC's automatic entropy tuning).
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from gnc_brax import gnc
+from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE, Agent, hyper, setting
+from gnc_brax.agents.shared import (CommonHyper, NetworkSettings, critic_diagnostics,
+                                    networks_of)
+from gnc_brax.updates import adam_init, adam_step, target_update
+
+ALGOS = ("gnc", "gnc-vp", "gnc-pr", "sac")
+ONLINE = True
+VALUE_PENALTY = ("gnc", "gnc-vp")
+POLICY_REGULARIZATION = ("gnc", "gnc-pr")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings(NetworkSettings):
+    policy: str = setting("tanh", "paper: Gaussian with tanh mean and softplus std, the sample "
+                                  "clipped to the action bounds; tanh: SAC's tanh-squashed "
+                                  "Gaussian", choices=("paper", "tanh"))
+    pr_gradient: str = setting("exact", "gradient of the policy regularization: exact (JAX's "
+                                        "gradient of eq. 14, the full Hessian-vector product) "
+                                        "or diag (eq. 15 as printed: Hessian diagonal only)",
+                               choices=("exact", "diag"), algos=POLICY_REGULARIZATION)
+    learn_alpha: bool = setting(False, "learn the temperature (SAC's automatic entropy tuning) "
+                                       "instead of the paper's fixed alpha")
+
+
+@struct.dataclass
+class Hyper(CommonHyper):
+    beta: float = hyper(0.05, "GNC weight β of eqs. (12) and (14) (Table 1: 0.05)",
+                        algos=("gnc", "gnc-vp", "gnc-pr"))
+    alpha: float = hyper(0.1, "temperature α, fixed unless --learn_alpha (Table 1: 0.1); the "
+                              "initial value if learned", NON_NEGATIVE)
+    lr_alpha: float = hyper(3e-4, "temperature learning rate with --learn_alpha", POSITIVE)
+
+
+DEFAULTS = {}
+REQUIRES = {"lr_alpha": "learn_alpha"}  # read only with that setting on
+
+
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+    use_vp, use_pr = algo in VALUE_PENALTY, algo in POLICY_REGULARIZATION
+    nets = networks_of(config, obs_size, action_size, squash=config.policy == "tanh")
+    q_fn = nets.critic_apply_one
+    target_entropy = -float(action_size)
+
+    def alpha_of(state, hyper):
+        return jnp.exp(state["log_alpha"]) if config.learn_alpha else hyper.alpha
+
+    def init(key, hyper):
+        k_policy, k_critic = jax.random.split(key, 4)[:2]  # the trainer takes the other two
+        policy, critic = nets.policy_init(k_policy), nets.critic_init(k_critic)
+        state = dict(policy=policy, policy_opt=adam_init(policy, hyper.lr_actor), critic=critic,
+                     target_critic=critic, critic_opt=adam_init(critic, hyper.lr_critic))
+        if config.learn_alpha:
+            log_alpha = jnp.log(hyper.alpha)
+            state.update(log_alpha=log_alpha, alpha_opt=adam_init(log_alpha, hyper.lr_alpha))
+        return state
+
+    def critic_loss(critic, target_critic, policy, alpha, hyper, batch, key):
+        """Eq. (11) with the target of eq. (12) and SAC's entropy term; ``batch`` normalized."""
+        next_action, next_log_prob = nets.sample(policy, batch.next_obs, key)
+        if use_vp:
+            next_q, _ = jax.vmap(gnc.penalized_target, in_axes=(None, 0, None, None, None))(
+                q_fn, target_critic, batch.next_obs, next_action, hyper.beta)
+        else:
+            next_q = nets.critic_apply(target_critic, batch.next_obs, next_action)
+        next_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+        # A termination does not bootstrap; a time-limit truncation does, from the true next_obs.
+        target = jax.lax.stop_gradient(hyper.reward_scale * batch.reward
+                                       + hyper.gamma * (1.0 - batch.terminated) * next_value)
+        q = nets.critic_apply(critic, batch.obs, batch.action)
+        return 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0))
+
+    def actor_loss(policy, critic, alpha, hyper, obs, key):
+        """Minus eq. (14) with SAC's entropy term, ``a`` reparameterized. Aux: log pi [B]."""
+        action, log_prob = nets.sample(policy, obs, key)
+        if use_pr:
+            value, _ = jax.vmap(gnc.regularized_value, in_axes=(None, 0, None, None, None, None))(
+                q_fn, critic, obs, action, hyper.beta, config.pr_gradient)
+        else:
+            value = nets.critic_apply(critic, obs, action)
+        return jnp.mean(alpha * log_prob - jnp.min(value, axis=0)), log_prob
+
+    def alpha_loss(log_alpha, log_prob):
+        """SAC's automatic temperature: keeps the entropy near -|A|."""
+        return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-log_prob - target_entropy))
+
+    def update(state, hyper, batch, key, step):
+        k_critic, k_actor = jax.random.split(key)
+        alpha = alpha_of(state, hyper)
+        c_loss, c_grads = jax.value_and_grad(critic_loss)(
+            state["critic"], state["target_critic"], state["policy"], alpha, hyper, batch,
+            k_critic)
+        critic, critic_opt = adam_step(c_grads, state["critic_opt"], state["critic"])
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state["policy"], state["critic"], alpha, hyper, batch.obs, k_actor)
+        policy, policy_opt = adam_step(a_grads, state["policy_opt"], state["policy"])
+        new = dict(state, policy=policy, policy_opt=policy_opt, critic=critic,
+                   critic_opt=critic_opt,
+                   target_critic=target_update(state["target_critic"], critic, hyper.tau))
+        if config.learn_alpha:
+            grad = jax.grad(alpha_loss)(state["log_alpha"], log_prob)
+            new["log_alpha"], new["alpha_opt"] = adam_step(grad, state["alpha_opt"],
+                                                           state["log_alpha"])
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob)}
+        return new, metrics, ({"critic": c_loss, "actor": a_loss},
+                              {"critic": c_grads, "actor": a_grads})
+
+    def explore(state, hyper, obs, key):
+        return nets.sample(state["policy"], obs, key)[0]
+
+    def act(state, hyper, obs, key=None):
+        return nets.deterministic(state["policy"], obs)
+
+    return Agent(init=init, update=update, act=act, explore=explore,
+                 health=(("critic", "actor"), ("critic", "actor")),
+                 report=lambda state, hyper: {"alpha": alpha_of(state, hyper)},
+                 diagnostics=lambda state, obs, action: critic_diagnostics(
+                     nets, state["critic"], obs, action),
+                 saved=lambda state: {k: state[k] for k in ("policy", "critic", "target_critic",
+                                                            "log_alpha") if k in state},
+                 extra=dict(networks=nets, critic_loss=critic_loss, actor_loss=actor_loss))
