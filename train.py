@@ -20,7 +20,7 @@ def sweep_exit_code(result) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--eval" or a.startswith("--eval=") for a in argv):
-        from gnc_brax.inspect_cli import main as inspect_main  # see what a run learned
+        from gnc_brax.inspect import main as inspect_main  # see what a run learned
         return inspect_main(argv)
     if any(a == "--offline" or a.startswith("--offline=") for a in argv):
         from gnc_brax.offline.cli import main as offline_main

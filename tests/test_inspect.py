@@ -1,8 +1,9 @@
-"""train.py --eval (gnc_brax.inspect_cli) and gnc_brax.plot on one tiny training run.
+"""train.py --eval (gnc_brax.inspect) and gnc_brax.plot on one tiny training run.
 
 The run, and one inspect command that evaluates it, renders its MP4, writes its HTML page and
 serves that page, are made once for the module: the tests then check what came out.
 """
+import fnmatch
 import json
 import re
 import shutil
@@ -16,10 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gnc_brax import inspect_cli, plot, runlog
+from gnc_brax import plot, runlog
+from gnc_brax.inspect import main as inspect_main, render, viewer
+from gnc_brax.inspect.run import InspectError, code_changed
 
 ROOT = Path(__file__).resolve().parent.parent
-INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspect_cli
+INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspect
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
@@ -36,7 +39,7 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def gl_backend():
-    return inspect_cli.available_gl_backend()
+    return render.available_gl_backend()
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +180,7 @@ def _bad_runs(run_dir: Path, root: Path):
 
 def test_bad_run_folder_is_one_line_and_exit_2(run_dir, tmp_path, capsys):
     for folder, message in _bad_runs(run_dir, tmp_path):
-        assert inspect_cli.main(["--eval", str(folder), "--compile_cache", ""]) == 2, folder
+        assert inspect_main(["--eval", str(folder), "--compile_cache", ""]) == 2, folder
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("train.py --eval: error: "), err
         assert message in err, err
@@ -199,15 +202,14 @@ def test_plot_of_a_missing_run_is_one_line_and_exit_2(tmp_path, capsys):
 def test_no_opengl_is_one_line_not_a_traceback(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delitem(sys.modules, "mujoco", raising=False)
-    monkeypatch.setattr(inspect_cli, "gl_backend_works", lambda backend: False)
-    with pytest.raises(inspect_cli.InspectError) as error:
-        inspect_cli.choose_gl_backend()
+    monkeypatch.setattr(render, "gl_backend_works", lambda backend: False)
+    with pytest.raises(InspectError) as error:
+        render.choose_gl_backend()
     assert error.value.exit_code == 1 and "no OpenGL" in str(error.value)
     assert "\n" not in str(error.value)
 
 
 def test_a_differing_reevaluation_names_the_commits():
-    from gnc_brax.inspect_cli import code_changed
     from gnc_brax.runner import code_version
     now = code_version()
     other = {"code": {"git_commit": "0123456789abcdef", "dirty": False}}
@@ -215,3 +217,17 @@ def test_a_differing_reevaluation_names_the_commits():
     assert "code changed" in code_changed({})  # a run from before commits were recorded
     if now["git_commit"] and not now["dirty"]:
         assert "same commit" in code_changed({"code": now})
+
+
+def test_viewer_page_is_package_data_with_the_scene_placeholder():
+    template = viewer.page_template()  # FileNotFoundError where viewer.html is missing or renamed
+    assert template.startswith("<!doctype html>") and template.rstrip().endswith("</html>")
+    assert template.count(viewer.SCENE_PLACEHOLDER) == 1
+    page = viewer.viewer_page({"title": "</script>"}).decode()
+    assert viewer.SCENE_PLACEHOLDER not in page and '{"title":"<\\/script>"}' in page
+    # A non-editable install ships only the package data that pyproject.toml names.
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]
+    assert any(fnmatch.fnmatch(viewer.PAGE, pattern)
+               for pattern in package_data.get("gnc_brax.inspect", [])), package_data

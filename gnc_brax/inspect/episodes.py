@@ -1,0 +1,65 @@
+"""Deterministic episodes of a restored policy: the returns of many, the states of one."""
+import dataclasses
+from typing import Tuple
+
+import numpy as np
+
+from gnc_brax.inspect.run import InspectError, policy_of
+
+
+def evaluate_policy(trainer, params, key, episodes: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-episode (returns, lengths), exactly as the run's evaluations compute them."""
+    import jax
+    from envs.wrappers import evaluate
+
+    @jax.jit
+    def run(params, key):
+        return evaluate(trainer.env, policy_of(trainer, params), key, episodes,
+                        trainer.episode_length)
+
+    returns, lengths = jax.device_get(run(params, key))
+    return np.asarray(returns), np.asarray(lengths).astype(int)
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    qpos: np.ndarray  # [length, nq]: the state after each env step
+    qvel: np.ndarray
+    rewards: np.ndarray  # [length]
+    dt: float  # seconds per env step
+
+    @property
+    def length(self) -> int:
+        return len(self.rewards)
+
+
+def record_episode(trainer, params, reset_key) -> Episode:
+    """One deterministic episode from ``reset_key``, as the joint positions and velocities of
+    the MJX pipeline state after each step."""
+    import jax
+    import jax.numpy as jnp
+    env, horizon = trainer.env, trainer.episode_length
+
+    @jax.jit
+    def run(params, key):
+        policy = policy_of(trainer, params)
+
+        def step(state):
+            state = env.step(state, policy(state.obs))
+            ps = state.pipeline_state
+            return state, (ps.q, ps.qd, state.reward, state.done)
+
+        # The first step outside the scan: envs may add info entries on their first step, and
+        # a scan's carry must keep one structure.
+        state, first = step(env.reset(key))
+        _, rest = jax.lax.scan(lambda s, _: step(s), state, None, length=horizon - 1)
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+
+    if not hasattr(jax.eval_shape(env.reset, reset_key).pipeline_state, "q"):
+        raise InspectError(f"{trainer.config.env}: its state has no joint positions to show")
+    qpos, qvel, rewards, done = (np.asarray(x) for x in jax.device_get(run(params, reset_key)))
+    ended = np.flatnonzero(done > 0)
+    length = int(ended[0]) + 1 if len(ended) else horizon
+    return Episode(qpos=qpos[:length], qvel=qvel[:length], rewards=rewards[:length],
+                   dt=float(env.dt))
+

@@ -1,0 +1,139 @@
+"""The run folder: its config, its final parameters, and the trained networks they fill.
+
+``restore`` and ``policy_of`` are the two places that know how the core builds a run's networks
+and its evaluation policy.
+"""
+import dataclasses
+import sys
+from pathlib import Path
+from typing import List
+
+import numpy as np
+
+from gnc_brax import runlog
+from gnc_brax.config import TrainConfig, validate_config
+
+PROG = "train.py --eval"
+
+
+class InspectError(Exception):
+    """One line for the user instead of a traceback."""
+
+    def __init__(self, message: str, exit_code: int = 2):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def code_changed(info: dict) -> str:
+    """Why a re-evaluation may differ from the run's own: the commit it was trained at."""
+    from gnc_brax.runner import code_version
+    then, now = info.get("code") or {}, code_version()
+    if not then.get("git_commit"):
+        return "has the env's or the policy's code changed since the run?"
+    if then["git_commit"] != now["git_commit"] or now["dirty"] or then.get("dirty"):
+        return (f"trained at commit {then['git_commit'][:12]}"
+                f"{' with local changes' if then.get('dirty') else ''}, evaluated at "
+                f"{(now['git_commit'] or 'no commit')[:12]}"
+                f"{' with local changes' if now['dirty'] else ''}")
+    return "same commit: the versions or the device differ (config.json has the run's)"
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    path: Path
+    info: dict  # config.json
+    config: TrainConfig
+    metrics: List[dict]
+
+    @property
+    def last_epoch(self) -> int:
+        return int(self.metrics[-1]["epoch"]) if self.metrics else self.config.num_evals
+
+
+def open_run(run_dir) -> Run:
+    """Cheap checks and the run's config; nothing traced or compiled yet."""
+    path = Path(run_dir)
+    if not path.exists():
+        raise InspectError(f"no such run folder: {path}")
+    if not path.is_dir():
+        raise InspectError(f"{path} is not a folder")
+    config_path = path / runlog.CONFIG
+    if not config_path.exists():
+        if (path / "runs").is_dir():
+            raise InspectError(f"{path} is a sweep folder; pass one of its runs, "
+                               f"e.g. {path / 'runs' / '<name>'}")
+        raise InspectError(f"{path} is not a run folder (no {runlog.CONFIG})")
+    try:
+        info = runlog.read_json(config_path)
+        values = dict(info["config"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InspectError(f"{config_path} is not a run's config ({type(e).__name__}: {e})")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:  # a run of another version of the code: its other settings still apply
+        print(f"{PROG}: warning: {config_path} has settings this version does not know, "
+              f"ignored: {', '.join(unknown)}", file=sys.stderr)
+    try:
+        config = TrainConfig(**{k: v for k, v in values.items() if k in known})
+        validate_config(config)
+    except (TypeError, ValueError) as e:  # ConfigError is a ValueError
+        raise InspectError(f"{config_path}: {e}")
+    try:
+        metrics = runlog.read_metrics(path)
+    except (OSError, ValueError) as e:
+        raise InspectError(f"{path / runlog.METRICS} is corrupt ({type(e).__name__}: {e})")
+    return Run(path=path, info=info, config=config, metrics=metrics)
+
+
+def load_params(run: Run) -> dict:
+    """The run's final parameters as the state dict that ``runner.final_params`` wrote (keys
+    policy, critic, target_critic, normalizer, log_alpha). The one place that knows the file
+    format: params.msgpack now, maybe a checkpoint later."""
+    from flax import serialization
+    params_path = run.path / runlog.PARAMS
+    if not params_path.exists():
+        finished = runlog.is_finished(run.path)
+        raise InspectError(f"{run.path} has no {runlog.PARAMS}"
+                           + ("" if finished else " (the run has not finished)"))
+    try:
+        state_dict = serialization.msgpack_restore(params_path.read_bytes())
+    except Exception as e:  # msgpack raises many kinds on bad bytes
+        raise InspectError(f"{params_path} is corrupt ({type(e).__name__}: {e})")
+    if not isinstance(state_dict, dict):
+        raise InspectError(f"{params_path} is corrupt (not a state dict)")
+    return state_dict
+
+
+def restore(run: Run, state_dict: dict):
+    """-> (trainer, params): the env and networks of the run, and its final parameters in the
+    structure of the networks (checked against them)."""
+    import jax
+    from flax import serialization
+    from gnc_brax.config import make_hyper
+    from gnc_brax.loop import make_train
+    trainer = make_train(run.config)
+    hyper = make_hyper(**{k: v for k, v in run.info.get("hyper", {}).items()
+                          if isinstance(v, (int, float))})
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), hyper)
+    template = {"policy": state.policy_params, "critic": state.critic_params,
+                "target_critic": state.target_critic_params, "normalizer": state.normalizer,
+                "log_alpha": state.log_alpha}
+    mismatch = InspectError(f"{run.path / runlog.PARAMS} does not match the networks of the "
+                            f"run's config ({run.path / runlog.CONFIG})")
+    try:
+        params = serialization.from_state_dict(template, state_dict)
+        shapes = lambda tree: jax.tree_util.tree_map(
+            lambda x: (tuple(np.shape(x)), np.dtype(x.dtype)), tree)
+        if shapes(params) != shapes(template):
+            raise mismatch
+    except (ValueError, TypeError, KeyError, AttributeError):
+        raise mismatch from None
+    return trainer, params
+
+
+def policy_of(trainer, params):
+    """The deterministic policy ``obs -> action`` that the run's evaluations used."""
+    from gnc_brax import normalizer
+    norm_on = trainer.config.normalize_obs
+    return lambda obs: trainer.networks.deterministic(
+        params["policy"], normalizer.apply(params["normalizer"], obs, norm_on))
