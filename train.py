@@ -7,83 +7,66 @@ import os
 import sys
 
 
-def sweep_exit_code(result) -> int:
-    """3 (as a single run's non-finite stop) when any run of the sweep diverged."""
-    lost = (result or {}).get("diverged") or []
-    if lost:
-        print(f"train.py: {len(lost)} run{'s' if len(lost) > 1 else ''} of the sweep diverged "
-              f"(counted in summary.csv): {', '.join(lost)}", file=sys.stderr)
-        return 3
-    return 0
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--eval" or a.startswith("--eval=") for a in argv):
-        from gnc_brax.inspect import main as inspect_main  # see what a run learned
+        from gnc_brax.inspection import main as inspect_main  # see what a run learned
         return inspect_main(argv)
     if any(a == "--offline" or a.startswith("--offline=") for a in argv):
         from gnc_brax.offline.cli import main as offline_main
         return offline_main(argv)
+    from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
+    return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
+
+
+def train(argv, diverged_exit, use_compile_cache) -> int:
     from gnc_brax.cli import checkpoint_schedule, default_out, parse
     from gnc_brax.config import ConfigError
-    from gnc_brax.runner import Interrupted, NonFiniteError
-    try:
-        args, config, hyper, axes = parse(argv)
-        from gnc_brax import distributed
-        distributed.initialize(distributed.launch_settings(
-            args.coordinator, args.num_processes, args.process_id))
-        if args.list_envs:
-            from envs import list_envs
-            print(list_envs())
-            return 0
-        if args.resume is not None:
-            from gnc_brax.runner import resume_config
-            config, hyper, checkpoints = resume_config(args.resume, args.num_timesteps)
-        if args.compile_cache:
-            import jax
-            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-        # Process 0 speaks for a multi-process run.
-        print_fn = ((lambda line: print(line, flush=True)) if distributed.is_primary()
-                    else (lambda line: None))
-        if args.resume is not None:
-            from gnc_brax import runlog
-            info = runlog.read_json(os.path.join(args.resume, runlog.CONFIG))
-            if "sweep" in info:
-                from gnc_brax.sweep import resume_sweep_args, run_sweep
-                if args.num_timesteps is not None:
-                    raise ConfigError("a sweep's budget can't be raised on --resume")
-                axes, seeds, per_batch = resume_sweep_args(info)
-                return sweep_exit_code(run_sweep(
-                    config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
-                    resume=True, checkpoints=checkpoints, print_fn=print_fn))
-            from gnc_brax.runner import train_run
-            train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
-                      print_fn=print_fn)
-            return 0
-        if axes is not None:
-            from gnc_brax.sweep import run_sweep
-            return sweep_exit_code(run_sweep(
-                config, hyper, axes, args.seeds, args.out or default_out(config, True),
-                runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
-                checkpoints=checkpoint_schedule(args), print_fn=print_fn))
-        from gnc_brax.runner import train_run
-        train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
-                  checkpoints=checkpoint_schedule(args), print_fn=print_fn)
+    args, config, hyper, axes = parse(argv)
+    from gnc_brax import distributed
+    distributed.initialize(distributed.launch_settings(
+        args.coordinator, args.num_processes, args.process_id))
+    if args.list_envs:
+        from envs import list_envs
+        print(list_envs())
         return 0
-    except ConfigError as e:
-        print(f"train.py: error: {e}", file=sys.stderr)
-        return 2
-    except NonFiniteError as e:
-        print(f"train.py: stopped: {e}", file=sys.stderr)
-        return 3
-    except Interrupted as e:
-        print(f"train.py: {e}", file=sys.stderr)
-        return e.code
-    except KeyboardInterrupt:
-        print("train.py: interrupted", file=sys.stderr)
-        return 130
+    use_compile_cache(args.compile_cache)
+    # Process 0 speaks for a multi-process run.
+    print_fn = ((lambda line: print(line, flush=True)) if distributed.is_primary()
+                else (lambda line: None))
+    if args.resume is not None:
+        from gnc_brax import runlog
+        from gnc_brax.runner import resume_config
+        info = runlog.read_json(os.path.join(args.resume, runlog.CONFIG)) if os.path.isfile(
+            os.path.join(args.resume, runlog.CONFIG)) else {}
+        if info.get("offline"):
+            if args.num_timesteps is not None:
+                raise ConfigError("an offline run's budget can't be raised on --resume")
+            from gnc_brax.offline.cli import resume_offline
+            return diverged_exit(resume_offline(args.resume, print_fn=print_fn))
+        config, hyper, checkpoints = resume_config(args.resume, args.num_timesteps)
+        if "sweep" in info:
+            from gnc_brax.sweep import resume_sweep_args, run_sweep
+            if args.num_timesteps is not None:
+                raise ConfigError("a sweep's budget can't be raised on --resume")
+            axes, seeds, per_batch = resume_sweep_args(info)
+            return diverged_exit(run_sweep(
+                config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
+                resume=True, checkpoints=checkpoints, print_fn=print_fn))
+        from gnc_brax.runner import train_run
+        train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
+                  print_fn=print_fn)
+        return 0
+    if axes is not None:
+        from gnc_brax.sweep import run_sweep
+        return diverged_exit(run_sweep(
+            config, hyper, axes, args.seeds, args.out or default_out(config, True),
+            runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
+            checkpoints=checkpoint_schedule(args), print_fn=print_fn))
+    from gnc_brax.runner import train_run
+    train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
+              checkpoints=checkpoint_schedule(args), print_fn=print_fn)
+    return 0
 
 
 if __name__ == "__main__":

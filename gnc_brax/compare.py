@@ -9,7 +9,6 @@ in bold), ``curves_ENV.png`` (one line per algo with a confidence band), and eac
 and metrics under ``cells/ENV/ALGO``. Run again with the same folder to resume: finished cells
 are kept.
 """
-import argparse
 import csv
 import sys
 from pathlib import Path

@@ -80,7 +80,7 @@ def compose(name: str, run_fields, families) -> type:
     return dataclasses.make_dataclass(name, spec, frozen=True)
 
 
-TrainConfig = compose("TrainConfig", RunFields, [agents.family(a) for a in ("gnc", "td3")])
+TrainConfig = compose("TrainConfig", RunFields, [f for f in agents.FAMILIES if f.ONLINE])
 TrainConfig.__doc__ = __doc__.split("\n\n")[1]
 TrainConfig.__module__ = __name__
 

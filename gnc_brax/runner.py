@@ -1,9 +1,7 @@
 """The host side of a run: checks, compile, the loop over epochs, the run folder."""
 import dataclasses
-import json
 import os
 import platform
-import signal
 import sys
 import time
 from pathlib import Path
@@ -16,6 +14,8 @@ from flax import serialization
 from envs import get_spec
 from gnc_brax import LAUNCHED_AT, distributed, replay, runlog
 from gnc_brax.config import ConfigError, TrainConfig, schedule
+from gnc_brax.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
+                             truncate_metrics)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -173,48 +173,6 @@ def final_params(trainer, state) -> bytes:
         trainer.saved(state))))
 
 
-class NonFiniteError(RuntimeError):
-    """A NaN/inf in training under --on_nonfinite stop; the message is one line."""
-
-
-class Interrupted(RuntimeError):
-    """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code."""
-
-    def __init__(self, message: str, code: int):
-        super().__init__(message)
-        self.code = code
-
-
-class _StopSignals:
-    """Turns SIGINT/SIGTERM into a flag that the epoch loop reads at its next safe point."""
-
-    def __init__(self):
-        self.received = None
-
-    def __enter__(self):
-        self._old = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                self._old[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread: no handlers, no graceful stop
-                pass
-        return self
-
-    def _handle(self, signum, frame):
-        self.received = signum
-
-    def __exit__(self, *exc):
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
-
-
-def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
-    """Drops metric lines written after the checkpoint that a resume starts from."""
-    lines = [m for m in runlog.read_metrics(run_dir) if m["epoch"] <= last_epoch]
-    data = "".join(json.dumps(m, sort_keys=True) + "\n" for m in lines)
-    runlog.atomic_write(Path(run_dir) / runlog.METRICS, data.encode())
-
-
 def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: bool = False,
               print_fn: Callable[[str], None] = print, env=None,
               checkpoints: Optional["checkpoint.Schedule"] = None, resume: bool = False,
@@ -284,60 +242,37 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; "
              f"training starts {time.time() - LAUNCHED_AT:.1f}s after launch")
 
-    def wall():
-        return wall_offset + time.perf_counter() - start
+    def one_epoch(state):
+        state, metrics = epoch(redraw(state))
+        return state, {**metrics, **programs.get("evaluate")(state)}
 
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    record, intervals, held = {}, [], 0.0
-    with _StopSignals() as stop, checkpoint.Writer(run_dir, checkpoints.keep) as writer:
-        last_write = mark = time.perf_counter()  # mark: where the previous epoch's wall ended
+    record = {}
+    driver = RunDriver(run_dir, checkpoints, wall_offset=wall_offset, start=start,
+                       stop_after=stop_after_epochs,
+                       resume_hint=f"python train.py --resume {run_dir}")
+    with driver:
         for i in range(done_epochs + 1, config.num_evals + 1):
-            t = time.perf_counter()
-            state, metrics = epoch(redraw(state))
-            metrics = distributed.to_host({**metrics, **programs.get("evaluate")(state)})
-            dt = time.perf_counter() - t
+            state, metrics = driver.timed(one_epoch, state)
             if int(metrics["nonfinite_step"]) >= 0:
-                what = trainer.describe_nonfinite(int(metrics["nonfinite_what"]))
-                writer.wait()
-                good = (f"the last good checkpoint is {writer.path(writer.last_epoch)}"
-                        if writer.last_epoch is not None else "no checkpoint was written yet")
-                message = (f"non-finite {what} at env step {int(metrics['nonfinite_step'])} "
-                           f"(epoch {i}); {good}; --on_nonfinite skip skips such updates")
-                runlog.write_json(run_dir / runlog.STATUS, {"finished": False, "error": message})
-                raise NonFiniteError(message)
+                driver.nonfinite(run_dir, f"non-finite "
+                                 f"{trainer.describe_nonfinite(int(metrics['nonfinite_what']))} "
+                                 f"at env step {int(metrics['nonfinite_step'])} (epoch {i})")
             # The record is written before the checkpoint, so a checkpoint never runs ahead of
-            # the metrics; ``sps`` is the wall-clock rate since the previous record (that
-            # interval holds the previous checkpoint's write, ``checkpoint_s``).
-            now = time.perf_counter()
-            intervals.append(now - mark)
+            # the metrics.
             record = {k: float(v) for k, v in metrics.items()}
             record.update(epoch=i, env_steps=int(metrics["env_steps"]),
-                          grad_steps=int(metrics["grad_steps"]), wall_s=wall(), epoch_s=dt,
-                          sps=steps_per_epoch / (now - mark), compute_sps=steps_per_epoch / dt,
-                          checkpoint_s=held, compile_s=compile_s)
-            mark, held = now, 0.0
+                          grad_steps=int(metrics["grad_steps"]), compile_s=compile_s,
+                          **driver.rates(steps_per_epoch))
             runlog.append_metrics(run_dir, record)
-            left = np.mean(intervals[-3:]) * (config.num_evals - i)
             print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
-                                          left))
-            signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
-            stopping = signum > 0 or i == stop_after_epochs
-            due = checkpoints.due(i, time.perf_counter() - last_write,
-                                  final=i == config.num_evals or stopping)
-            if distributed.agree_max(int(due)):  # the processes' clocks may disagree
-                held = writer.save(i, state, {"wall_s": wall(), "epoch": i})
-                last_write = time.perf_counter()
-            if stopping and i < config.num_evals:
-                writer.wait()
-                code = 128 + (signum or signal.SIGTERM)
-                raise Interrupted(
-                    f"stopped by signal {code - 128} after epoch {i}; checkpoint in "
-                    f"{writer.path(i)}; continue with: python train.py --resume {run_dir}",
-                    code)
+                                          driver.seconds_left(config.num_evals - i)))
+            driver.end_epoch(i, state, final=i == config.num_evals)
 
     runlog.atomic_write(run_dir / runlog.PARAMS, final_params(trainer, state))
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
-               "env_steps": record.get("env_steps"), "wall_s": wall(), "compile_s": compile_s}
+               "env_steps": record.get("env_steps"), "wall_s": driver.wall(),
+               "compile_s": compile_s}
     runlog.write_json(run_dir / runlog.STATUS, summary)
     distributed.barrier(f"finished {run_dir}")  # no process reads the folder before it is whole
     print_fn(f"done: eval return {record.get('eval_return', float('nan')):.1f} after "

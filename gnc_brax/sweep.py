@@ -6,30 +6,18 @@ devices, sharded) run axis of the same jitted loop.
 import csv
 import dataclasses
 import itertools
-import math
-import time
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gnc_brax import distributed, runlog, stats
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from flax import serialization
-
+from gnc_brax.batches import Job, RunSpec, run_batches, run_status  # noqa: F401 (re-exported)
 from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
-                             prepare_run_dir, resolved_config)
-
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-    name: str
-    seed: int
-    hyper: Dict[str, float]  # every traced value of this run
-    swept: Dict[str, float]  # the swept ones only
-
+                             resolved_config)
 
 def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig) -> List[Tuple[str, List[float]]]:
     """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``;
@@ -101,13 +89,6 @@ def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int]
     return batch
 
 
-def run_sharding(num_devices: int):
-    if num_devices <= 1:
-        return None
-    mesh = jax.sharding.Mesh(np.array(distributed.mesh_devices()), ("runs",))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-
-
 def make_sweep_fns(trainer):
     """jit(vmap(...)) of init, prefill and epoch: one program for any values of ``Hyper``."""
     init = jax.jit(jax.vmap(trainer.init))
@@ -116,211 +97,50 @@ def make_sweep_fns(trainer):
     return init, prefill, epoch
 
 
-def run_index(tree, i):
-    return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
 def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
               out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
               print_fn: Callable[[str], None] = print, trainer=None, fns=None,
               resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None) -> dict:
-    """All runs, batch by batch; the batch's vmapped state is checkpointed as ``checkpoints``
-    says (by default every 10 minutes, at the end of every batch and on a stop; checkpoint
-    step = epochs done over the whole sweep), so ``resume`` continues a sweep as a whole.
-    ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM there, for tests."""
+    """All runs, batch by batch (``batches.run_batches``); the batch's vmapped state is
+    checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
+    batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
+    continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
+    there, for tests."""
     from gnc_brax import checkpoint
-    checkpoints = checkpoints or checkpoint.Schedule()
     from gnc_brax.loop import make_train
-    from gnc_brax.runner import Interrupted, _StopSignals
-
-    start = time.perf_counter()
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = distributed.device_count()
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
     trainer = trainer or make_train(config)
     init, prefill, epoch = fns or make_sweep_fns(trainer)
-    sharding = run_sharding(num_devices)
-    chunks = [runs[i:i + batch] for i in range(0, len(runs), batch)]
-    done, state, wall_offset = 0, None, 0.0
-    diverged: Dict[str, dict] = {}  # run name -> where it diverged, in the current batch
-    if resume:
-        sweep_dir = Path(out)
-        template = jax.eval_shape(init, *_batch_inputs(config.algo, chunks[0], batch, None))
-        state, progress, done = checkpoint.restore(
-            sweep_dir, template, shardings=None if sharding is None else
-            jax.tree_util.tree_map(lambda _: sharding, template))
-        wall_offset = float(progress.get("wall_s", 0.0))
-        c_done, e_done = divmod(done - 1, config.num_evals)
-        for r in chunks[c_done]:
-            from gnc_brax.runner import truncate_metrics
-            truncate_metrics(sweep_dir / "runs" / r.name, e_done + 1)
-        diverged = _restored_divergence(sweep_dir, chunks[c_done], state)
-        if e_done + 1 == config.num_evals:  # that batch had finished: close it, start the next
-            _finish_batch(trainer, sweep_dir, chunks[c_done], state, diverged)
-            state, diverged = None, {}
-        print_fn(f"resuming the sweep in {sweep_dir} after {done} epochs")
-    else:
-        sweep_dir = prepare_run_dir(out, overwrite)
-        info = resolved_config(config, base_hyper, trainer)
-        info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
-                         "seeds": num_seeds, "runs": [r.name for r in runs],
-                         "runs_per_batch": batch, "devices": num_devices}
-        info["run"] = {"checkpoint": checkpoints.as_dict()}
-        runlog.write_json(sweep_dir / runlog.CONFIG, info)
-        runlog.write_json(sweep_dir / runlog.STATUS, {"finished": False})
+
+    def run_info(r: RunSpec) -> dict:
+        info = resolved_config(config, r.hyper, trainer)
+        info["config"]["seed"] = r.seed
+        info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
+        return info
+
+    root_info = resolved_config(config, base_hyper, trainer)
+    root_info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
+                          "seeds": num_seeds, "runs": [r.name for r in runs],
+                          "runs_per_batch": batch, "devices": num_devices}
+    job = Job(label=f"sweep of {config.algo} on {config.env}", num_epochs=config.num_evals,
+              steps_per_epoch=trainer.schedule.steps_per_epoch * config.num_envs,
+              step_field="env_steps", init=init, prefill=prefill, epoch=epoch,
+              hypers=lambda padded: stack_hypers(config.algo, padded),
+              saved=jax.vmap(trainer.saved), describe_nonfinite=trainer.describe_nonfinite,
+              run_info=run_info,
+              record=lambda record: {**record, "grad_steps": int(record["grad_steps"])},
+              summarize=lambda root, runs, print_fn: summarize(root, runs, axes, config,
+                                                               print_fn))
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
-             f"{config.num_envs} envs per run; folder {sweep_dir}")
-
-    steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    last_state = state
-    with _StopSignals() as stop, checkpoint.Writer(sweep_dir, checkpoints.keep) as writer:
-        last_write = mark = time.perf_counter()
-        compiled = False
-        for c, chunk in enumerate(chunks, 1):
-            first_epoch = done - (c - 1) * config.num_evals + 1
-            if first_epoch > config.num_evals:
-                continue  # finished before the resume
-            if state is None:
-                for r in chunk:
-                    run_dir = prepare_run_dir(sweep_dir / "runs" / r.name, overwrite=True)
-                    run_info = resolved_config(config, r.hyper, trainer)
-                    run_info["config"]["seed"] = r.seed
-                    run_info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
-                    runlog.write_json(run_dir / runlog.CONFIG, run_info)
-                t0 = time.perf_counter()
-                state = prefill(init(*_batch_inputs(config.algo, chunk, batch, sharding)))
-                jax.block_until_ready(state)
-                print_fn(f"[batch {c}/{len(chunks)}] prefilled in {time.perf_counter() - t0:.1f}s"
-                         f"{'' if compiled else ' (the first epoch compiles)'}")
-                mark = time.perf_counter()
-            for e in range(first_epoch, config.num_evals + 1):
-                t = time.perf_counter()
-                state, metrics = epoch(state)
-                metrics = distributed.to_host(metrics)
-                now = time.perf_counter()
-                dt, interval, mark = now - t, now - mark, now
-                wall = wall_offset + now - start
-                # Rates by wall clock: the first epoch of a batch includes its compile.
-                rate = steps_per_epoch * len(chunk) / interval
-                for j, r in enumerate(chunk):
-                    if r.name in diverged:
-                        continue  # frozen since it diverged: nothing new to report
-                    record = {k: float(v[j]) for k, v in metrics.items()}
-                    record.update(epoch=e, env_steps=int(metrics["env_steps"][j]),
-                                  grad_steps=int(metrics["grad_steps"][j]), wall_s=wall,
-                                  epoch_s=dt, sps=rate,
-                                  compute_sps=steps_per_epoch * len(chunk) / dt)
-                    if int(metrics["nonfinite_step"][j]) >= 0:
-                        # Its last line: the evaluation of its last finite parameters.
-                        diverged[r.name] = _divergence(trainer, metrics, j, e)
-                        record["diverged"] = True
-                        runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS,
-                                          {"finished": False, "status": "diverged",
-                                           **diverged[r.name]})
-                        print_fn(f"[batch {c}/{len(chunks)}] {r.name} diverged: "
-                                 f"{_describe(diverged[r.name])}; it stops learning")
-                    runlog.append_metrics(sweep_dir / "runs" / r.name, record)
-                alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
-                returns = np.asarray(metrics["eval_return"])[alive]
-                compiling = "" if compiled else " (this epoch compiled the program)"
-                compiled = True
-                print_fn(f"[batch {c}/{len(chunks)}][{e}/{config.num_evals}] steps "
-                         f"{runlog.format_count(int(metrics['env_steps'][0]))} per run, "
-                         f"{runlog.format_count(rate)} steps/s in all{compiling}, "
-                         f"eval mean {np.mean(returns) if alive else np.nan:.1f} best "
-                         f"{np.max(returns) if alive else np.nan:.1f}"
-                         + (f" ({len(chunk) - len(alive)} diverged)" if diverged else ""))
-                done += 1
-                signum = distributed.agree_max(stop.received or 0)  # one stops, all stop
-                stopping = signum > 0 or done == stop_after_epochs
-                due = checkpoints.due(done, time.perf_counter() - last_write,
-                                      final=e == config.num_evals or stopping)
-                if distributed.agree_max(int(due)):
-                    writer.save(done, state, {"wall_s": wall, "epoch": done})
-                    last_write = time.perf_counter()
-                if stopping and not (c == len(chunks) and e == config.num_evals):
-                    writer.wait()
-                    code = 128 + (signum or 15)
-                    for r in chunk:
-                        if r.name not in diverged:
-                            runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS,
-                                              {"finished": False, "status": "stopped",
-                                               "epoch": e})
-                    raise Interrupted(
-                        f"stopped by signal {code - 128} after {done} sweep epochs; checkpoint "
-                        f"in {sweep_dir / checkpoint.FOLDER / str(done)}; continue with: "
-                        f"python train.py --resume {sweep_dir}", code)
-            _finish_batch(trainer, sweep_dir, chunk, state, diverged)
-            last_state, state, diverged = state, None, {}
-    table = summarize(sweep_dir, runs, axes, config, print_fn) if distributed.is_primary() else []
-    lost = {r.name: run_status(sweep_dir / "runs" / r.name) for r in runs}
-    lost = {name: s for name, s in lost.items() if s.get("status") == "diverged"}
-    runlog.write_json(sweep_dir / runlog.STATUS,
-                      {"finished": True, "wall_s": wall_offset + time.perf_counter() - start,
-                       "runs": len(runs), "diverged": len(lost)})
-    print_fn(f"sweep finished: {len(runs)} runs, " + (
-        f"{len(lost)} diverged: " + "; ".join(f"{n} ({_describe(s)})" for n, s in lost.items())
-        if lost else "none diverged"))
-    return {"sweep_dir": str(sweep_dir), "table": table, "state": last_state,
-            "diverged": sorted(lost)}
-
-
-def _divergence(trainer, metrics, j: int, epoch: int) -> dict:
-    return {"env_step": int(metrics["nonfinite_step"][j]), "epoch": epoch,
-            "quantity": trainer.describe_nonfinite(int(metrics["nonfinite_what"][j]))}
-
-
-def _describe(info: dict) -> str:
-    return f"non-finite {info['quantity']} at env step {info['env_step']} (epoch {info['epoch']})"
-
-
-def _restored_divergence(sweep_dir: Path, chunk, state) -> Dict[str, dict]:
-    """The runs of a restored batch that had diverged by its checkpoint (their status says
-    where); the others are running again, whatever a later, discarded epoch wrote."""
-    steps = np.asarray(distributed.to_host(state.nonfinite_step))
-    out = {}
-    for j, r in enumerate(chunk):
-        status = run_status(sweep_dir / "runs" / r.name)
-        if steps[j] >= 0 and status.get("status") == "diverged":
-            out[r.name] = {k: status[k] for k in ("env_step", "epoch", "quantity")}
-        else:
-            runlog.write_json(sweep_dir / "runs" / r.name / runlog.STATUS, {"finished": False})
-    return out
-
-
-def run_status(run_dir: Path) -> dict:
-    """status.json of a sweep's run: finished, diverged (env_step, epoch, quantity) or
-    stopped."""
-    try:
-        return runlog.read_json(Path(run_dir) / runlog.STATUS)
-    except (OSError, ValueError):
-        return {}
-
-
-def _finish_batch(trainer, sweep_dir: Path, chunk, state, diverged: Dict[str, dict]) -> None:
-    # Gathered once from every process (a collective), then written by process 0.
-    saved = distributed.to_host(jax.vmap(trainer.saved)(state))
-    for j, r in enumerate(chunk):
-        run_dir = Path(sweep_dir) / "runs" / r.name
-        # A diverged run's parameters are its last finite ones (frozen when it diverged).
-        runlog.atomic_write(run_dir / runlog.PARAMS, serialization.msgpack_serialize(
-            serialization.to_state_dict(run_index(saved, j))))
-        runlog.write_json(run_dir / runlog.STATUS,
-                          {"finished": False, "status": "diverged", **diverged[r.name]}
-                          if r.name in diverged else {"finished": True, "status": "finished"})
-
-
-def _batch_inputs(algo: str, chunk, batch: int, sharding):
-    """(keys, hypers) of a batch, padded to ``batch`` runs with copies of its last run, so
-    every batch has the same shape and reuses the compiled program."""
-    padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))
-    keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
-    hypers = stack_hypers(algo, padded)
-    if sharding is not None:
-        keys, hypers = jax.device_put((keys, hypers), sharding)
-    return keys, hypers
+             f"{config.num_envs} envs per run; folder {out}")
+    result = run_batches(job, runs, Path(out), batch, root_info=root_info,
+                         checkpoints=checkpoints or checkpoint.Schedule(), resume=resume,
+                         overwrite=overwrite, stop_after=stop_after_epochs, print_fn=print_fn)
+    return {**result, "sweep_dir": result["root"]}
 
 
 def resume_sweep_args(info: dict):

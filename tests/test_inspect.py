@@ -1,4 +1,4 @@
-"""train.py --eval (gnc_brax.inspect) and gnc_brax.plot on one tiny training run.
+"""train.py --eval (gnc_brax.inspection) and gnc_brax.plot on one tiny training run.
 
 The run, and one inspect command that evaluates it, renders its MP4, writes its HTML page and
 serves that page, are made once for the module: the tests then check what came out.
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from gnc_brax import plot, runlog
-from gnc_brax.inspect import main as inspect_main, render, viewer
-from gnc_brax.inspect.run import InspectError, code_changed
+from gnc_brax.inspection import main as inspect_main, render, viewer
+from gnc_brax.inspection.run import InspectError, code_changed
 
 ROOT = Path(__file__).resolve().parent.parent
-INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspect
+INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspection
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
@@ -230,4 +230,4 @@ def test_viewer_page_is_package_data_with_the_scene_placeholder():
     package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
         "package-data"]
     assert any(fnmatch.fnmatch(viewer.PAGE, pattern)
-               for pattern in package_data.get("gnc_brax.inspect", [])), package_data
+               for pattern in package_data.get("gnc_brax.inspection", [])), package_data

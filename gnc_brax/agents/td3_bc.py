@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gnc_brax import gnc
-from gnc_brax.agents.base import NON_NEGATIVE, PERIOD, POSITIVE_INT, UNIT, Agent, hyper, setting
+from gnc_brax.agents.base import PERIOD, POSITIVE_INT, UNIT, Agent, hyper, setting
 from gnc_brax.agents.shared import OfflineCommonHyper, OfflineNetworkSettings
 from gnc_brax.networks import make_networks
 from gnc_brax.updates import (adam_init, adam_step, every, first_critic, target_update,

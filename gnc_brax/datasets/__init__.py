@@ -16,7 +16,6 @@ episode (``observations`` [T+1, S], ``actions`` [T, A], ``rewards``, ``terminati
 import dataclasses
 import json
 import re
-import sys
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -61,6 +60,15 @@ def normalized_score(ret, random_return: float, expert_return: float):
     if random_return is None or expert_return is None or expert_return == random_return:
         return float("nan")
     return 100.0 * (np.asarray(ret, np.float64) - random_return) / (expert_return - random_return)
+
+
+def checksum(data: Dataset) -> str:
+    """sha256 of every array of the dataset: what a resumed run checks it trains on."""
+    import hashlib
+    digest = hashlib.sha256()
+    for name in FLOAT_FIELDS + FLAG_FIELDS:
+        digest.update(np.ascontiguousarray(getattr(data, name)).tobytes())
+    return digest.hexdigest()
 
 
 def episode_returns(data: Dataset) -> np.ndarray:

@@ -10,10 +10,7 @@ one line on stderr and exit code 2, before anything is compiled.
 import argparse
 import csv
 import dataclasses
-import os
 import sys
-import time
-import typing
 from datetime import datetime
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -21,16 +18,17 @@ from typing import Callable, Dict, List, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import serialization
 
 from envs import UnknownEnvError, get_spec, make as make_env
-from gnc_brax import datasets, runlog, stats
+from gnc_brax import checkpoint, datasets, runlog, stats
+from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, check_algo, validate_config
-from gnc_brax.runner import device_description, prepare_run_dir, versions
-from gnc_brax.sweep import RunSpec, expand, parse_axes, run_sharding
+from gnc_brax.runner import device_description, versions
+from gnc_brax.batches import Job, RunSpec, run_batches
+from gnc_brax.sweep import expand, parse_axes
 
 PROG = "train.py"
 
@@ -114,133 +112,119 @@ def references(args, data: datasets.Dataset):
 
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def body():
         args = build_parser().parse_args(argv)
         check_algo(args.algo)
         data, env_name = load_for_env(args.offline, args.env)
         args.env = env_name
         config, hyper, axes = resolve(args, data)
-        if args.compile_cache:
-            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        use_compile_cache(args.compile_cache)
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = args.out or f"runs/offline-{config.env}-{config.algo}-{stamp}"
         random_ref, expert_ref = references(args, data)
-        train_offline(config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,
-                      random_return=random_ref, expert_return=expert_ref,
-                      overwrite=args.overwrite, print_fn=lambda line: print(line, flush=True))
-        return 0
-    except ConfigError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        return diverged_exit(train_offline(
+            config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,
+            random_return=random_ref, expert_return=expert_ref, overwrite=args.overwrite,
+            print_fn=lambda line: print(line, flush=True)))
 
-
-def _run_params(state, data, j: int) -> bytes:
-    pick = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x[j]), tree)
-    return serialization.msgpack_serialize(serialization.to_state_dict({
-        "params": pick(state.agent), "obs_mean": np.asarray(data.obs_mean),
-        "obs_std": np.asarray(data.obs_std)}))
+    return run_entry(PROG, body)
 
 
 def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seeds: int,
                   data: datasets.Dataset, out: Path, *, dataset_path: str = "",
                   random_return: Optional[float] = None, expert_return: Optional[float] = None,
                   overwrite: bool = False, print_fn: Callable[[str], None] = print,
-                  trainer=None) -> dict:
-    """All runs of (axes × seeds) as one vmapped program; returns the run folders, the final
-    state and each run's last metrics."""
+                  trainer=None, resume: bool = False,
+                  checkpoints: Optional[checkpoint.Schedule] = None,
+                  stop_after_epochs: Optional[int] = None) -> dict:
+    """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
+    ``batches.run_batches`` (checkpoints, ``resume``, signals, non-finite stop, as online);
+    returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
-    start = time.perf_counter()
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
-    root = prepare_run_dir(out, overwrite)
-    run_dirs = [root] if single else [prepare_run_dir(root / "runs" / r.name, True) for r in runs]
     trainer = trainer or make_offline_train(config, make_env(config.env), data.obs_size,
                                             data.action_size)
     config = trainer.config  # resolved: episode length, critic input
     device_data = to_device(data, config.normalize_obs)
-
-    used = sorted(hyper)
     info = {"config": dataclasses.asdict(config), "offline": True,
             "dataset": {"path": str(dataset_path), "transitions": len(data),
+                        "sha256": datasets.checksum(data),
                         "obs_size": data.obs_size, "action_size": data.action_size,
                         "metadata": data.metadata, "ref_random_return": random_return,
                         "ref_expert_return": expert_return},
             "versions": versions(), "device": device_description(), "command": " ".join(sys.argv)}
-    runlog.write_json(root / runlog.CONFIG, {**info, "hyper": {k: hyper[k] for k in used},
-                                             **({} if single else {"sweep": {
-                                                 "axes": [{"name": n, "values": v}
-                                                          for n, v in axes],
-                                                 "seeds": num_seeds,
-                                                 "runs": [r.name for r in runs]}})})
-    runlog.write_json(root / runlog.STATUS, {"finished": False})
-    if not single:
-        for r, d in zip(runs, run_dirs):
-            run_info = {**info, "hyper": {k: r.hyper[k] for k in used},
-                        "sweep_run": {"swept": r.swept, "seed": r.seed}}
-            run_info["config"] = {**info["config"], "seed": r.seed}
-            runlog.write_json(d / runlog.CONFIG, run_info)
+
+    def run_info(r):
+        return {**info, "hyper": r.hyper, "config": {**info["config"], "seed": r.seed},
+                "sweep_run": {"swept": r.swept, "seed": r.seed}}
+
+    root_info = {**info, "hyper": hyper, **({} if single else {"sweep": {
+        "axes": [{"name": n, "values": v} for n, v in axes], "seeds": num_seeds,
+        "runs": [r.name for r in runs]}})}
+    num_devices = jax.local_device_count()
+    batch = len(runs) + (-len(runs) % num_devices)  # equal shards
+    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
+
+    def record(r):
+        return {**r, "updates_per_s": r["sps"], "normalized_score": float(
+            datasets.normalized_score(r["eval_return"], random_return, expert_return))}
+
+    def final(r):
+        return {"final_eval_return": r.get("eval_return"),
+                "final_normalized_score": r.get("normalized_score"), "updates": r.get("updates")}
+
+    def saved(state):
+        return {"params": state.agent,
+                "obs_mean": jnp.broadcast_to(device_data.obs_mean, (batch,) + device_data.obs_mean.shape),
+                "obs_std": jnp.broadcast_to(device_data.obs_std, (batch,) + device_data.obs_std.shape)}
+
+    job = Job(label=f"{config.algo} on {config.env} (offline)", num_epochs=config.num_epochs,
+              steps_per_epoch=config.eval_every, step_field="updates",
+              init=jax.jit(jax.vmap(trainer.init)), prefill=lambda state: state,
+              epoch=lambda state: epoch(state, device_data),
+              hypers=lambda padded: jax.tree_util.tree_map(
+                  lambda *x: jnp.stack(x), *[make_hyper(config.algo, r.hyper) for r in padded]),
+              saved=saved, describe_nonfinite=trainer.describe_nonfinite, run_info=run_info,
+              summarize=lambda root, runs, print_fn: summarize(root, runs, axes, config,
+                                                               print_fn),
+              record=record, final=final, lone=single)
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
-             f"{config.batch_size}, evaluation every {config.eval_every}; folder {root}")
+             f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
+    result = run_batches(job, runs, Path(out), batch, root_info=root_info,
+                         checkpoints=checkpoints or checkpoint.Schedule(), resume=resume,
+                         overwrite=overwrite, stop_after=stop_after_epochs, print_fn=print_fn)
+    root = Path(result["root"])
+    run_dirs = [root] if single else [root / "runs" / r.name for r in runs]
+    last = [(runlog.read_metrics(d) or [{}])[-1] for d in run_dirs]
+    return {**result, "run_dirs": [str(d) for d in run_dirs], "last": last,
+            "trainer": trainer}
 
-    num_devices = jax.local_device_count()
-    padded = list(runs) + [runs[-1]] * (-len(runs) % num_devices)  # equal shards
-    keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
-    hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
-                                    *[make_hyper(config.algo, r.hyper) for r in padded])
-    sharding = run_sharding(num_devices)
-    if sharding is not None:
-        keys, hypers = jax.device_put((keys, hypers), sharding)
-    t0 = time.perf_counter()
-    state = jax.jit(jax.vmap(trainer.init))(keys, hypers)
-    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
-    epoch = epoch.lower(state, device_data).compile()
-    compile_s = time.perf_counter() - t0
-    print_fn(f"compiled in {compile_s:.1f}s")
 
-    last = [{} for _ in runs]
-    for e in range(1, config.num_epochs + 1):
-        t = time.perf_counter()
-        state, metrics = epoch(state, device_data)
-        metrics = jax.device_get(metrics)
-        dt = time.perf_counter() - t
-        for j, (r, d) in enumerate(zip(runs, run_dirs)):
-            record = {k: float(v[j]) for k, v in metrics.items()}
-            record.update(epoch=e, updates=int(metrics["updates"][j]),
-                          normalized_score=float(datasets.normalized_score(
-                              record["eval_return"], random_return, expert_return)),
-                          wall_s=time.perf_counter() - start, epoch_s=dt,
-                          updates_per_s=config.eval_every * len(padded) / dt,
-                          compile_s=compile_s)
-            runlog.append_metrics(d, record)
-            last[j] = record
-        scores = np.array([m["normalized_score"] for m in last])
-        returns = np.array([m["eval_return"] for m in last])
-        print_fn(f"[{e}/{config.num_epochs}] updates {last[0]['updates']}, eval return "
-                 f"{returns.mean():.2f} (best {returns.max():.2f})"
-                 + (f", normalized score {scores.mean():.1f}" if np.isfinite(scores).all()
-                    else "")
-                 + f", {runlog.format_count(config.eval_every * len(padded) / dt)} updates/s")
-
-    for j, (r, d) in enumerate(zip(runs, run_dirs)):
-        runlog.atomic_write(d / runlog.PARAMS, _run_params(state, device_data, j))
-        runlog.write_json(d / runlog.STATUS, {
-            "finished": True, "final_eval_return": last[j].get("eval_return"),
-            "final_normalized_score": last[j].get("normalized_score"),
-            "updates": last[j].get("updates"), "wall_s": time.perf_counter() - start,
-            "compile_s": compile_s})
-    table = None if single else summarize(root, runs, axes, config, print_fn)
-    if not single:
-        runlog.write_json(root / runlog.STATUS, {"finished": True, "runs": len(runs),
-                                                 "wall_s": time.perf_counter() - start})
-    print_fn(f"done in {runlog.format_duration(time.perf_counter() - start)}; results in {root}")
-    return {"run_dirs": [str(d) for d in run_dirs], "state": state, "last": last,
-            "table": table, "trainer": trainer}
+def resume_offline(run_dir: Path, print_fn=print) -> dict:
+    """``train.py --resume RUN_DIR`` of an offline run or sweep: its saved config and
+    hyperparameters, its dataset read again from the path it names (refused if it changed)."""
+    info = runlog.read_json(Path(run_dir) / runlog.CONFIG)
+    try:
+        config = OfflineConfig(**info["config"])
+        ds = info["dataset"]
+    except (KeyError, TypeError):
+        raise ConfigError(f"--resume {run_dir}: not an offline run folder of this version") from None
+    data, _ = load_for_env(ds["path"], config.env)
+    if len(data) != ds["transitions"] or datasets.checksum(data) != ds.get("sha256"):
+        raise ConfigError(f"--resume {run_dir}: its dataset {ds['path']} has changed since the "
+                          f"run began ({len(data)} transitions now, {ds['transitions']} then)")
+    sweep = info.get("sweep", {})
+    axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep.get("axes", [])]
+    schedule = checkpoint.Schedule(**info.get("run", {}).get("checkpoint", {}))
+    return train_offline(config, info["hyper"], axes, int(sweep.get("seeds", 1)), data,
+                         Path(run_dir), dataset_path=ds["path"],
+                         random_return=ds["ref_random_return"],
+                         expert_return=ds["ref_expert_return"], resume=True,
+                         checkpoints=schedule, print_fn=print_fn)
 
 
 def summarize(root: Path, runs: List[RunSpec], axes, config: OfflineConfig, print_fn=print):

@@ -17,10 +17,9 @@ the true one, so bootstrapping from it is right).
 import argparse
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Dict, List, Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs import make as make_env

@@ -36,7 +36,7 @@ class OfflineRunFields:
 
 
 OfflineConfig = compose("OfflineConfig", OfflineRunFields,
-                        [agents.family(a) for a in ("gnc-bc", "iql", "bcq")])
+                        [f for f in agents.FAMILIES if not f.ONLINE])
 OfflineConfig.__module__ = __name__
 OfflineConfig.num_epochs = property(lambda self: self.num_updates // self.eval_every)
 

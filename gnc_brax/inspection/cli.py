@@ -13,7 +13,6 @@ Bad input (no such folder, not a run folder, corrupt params) is one line on stde
 code 2; no OpenGL for ``--render`` is one line on stderr and exit code 1.
 """
 import math
-import os
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -23,11 +22,11 @@ import numpy as np
 from gnc_brax import runlog
 from gnc_brax.cli import OneLineParser, parse_int
 from gnc_brax.config import ConfigError
-from gnc_brax.inspect.episodes import evaluate_policy, record_episode
-from gnc_brax.inspect.render import choose_gl_backend, render_frames, write_mp4
-from gnc_brax.inspect.run import PROG, InspectError, code_changed, load_params, open_run, restore
-from gnc_brax.inspect.scene import frame_episode, geom_poses
-from gnc_brax.inspect.viewer import serve_page, viewer_page, viewer_scene
+from gnc_brax.inspection.episodes import evaluate_policy, record_episode
+from gnc_brax.inspection.render import choose_gl_backend, render_frames, write_mp4
+from gnc_brax.inspection.run import PROG, InspectError, code_changed, load_params, open_run, restore
+from gnc_brax.inspection.scene import frame_episode, geom_poses
+from gnc_brax.inspection.viewer import serve_page, viewer_page, viewer_scene
 
 DEFAULT_PORT = 8000
 
@@ -99,10 +98,9 @@ def run_inspect(args) -> int:
     if args.render:  # before anything imports MuJoCo
         choose_gl_backend()
     import jax
-    from gnc_brax.loop import eval_key
-    if args.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compile_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from gnc_brax.acting import eval_key
+    from gnc_brax.entry import use_compile_cache
+    use_compile_cache(args.compile_cache)
     config = run.config
     trainer, params = restore(run, state_dict)
     seed = config.seed if args.seed is None else args.seed
@@ -152,12 +150,6 @@ def run_inspect(args) -> int:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    from gnc_brax.entry import run_entry
     argv = sys.argv[1:] if argv is None else list(argv)
-    try:
-        return run_inspect(parse_args(argv))
-    except InspectError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    return run_entry(PROG, lambda: run_inspect(parse_args(argv)))

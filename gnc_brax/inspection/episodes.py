@@ -4,13 +4,13 @@ from typing import Tuple
 
 import numpy as np
 
-from gnc_brax.inspect.run import InspectError, policy_of
+from gnc_brax.inspection.run import InspectError, policy_of
 
 
 def evaluate_policy(trainer, params, key, episodes: int) -> Tuple[np.ndarray, np.ndarray]:
     """Per-episode (returns, lengths), exactly as the run's evaluations compute them."""
     import jax
-    from envs.wrappers import evaluate
+    from gnc_brax.acting import evaluate
 
     @jax.jit
     def run(params, key):

@@ -4,6 +4,6 @@
 what it looks like, ``render`` writes the MP4, ``meshes`` and ``viewer`` the page (its HTML and JS
 in ``viewer.html``), ``cli`` is the command.
 """
-from gnc_brax.inspect.cli import main
+from gnc_brax.inspection.cli import main
 
 __all__ = ["main"]

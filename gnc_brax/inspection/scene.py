@@ -6,7 +6,7 @@ from typing import List, Tuple
 
 import numpy as np
 
-from gnc_brax.inspect.episodes import Episode
+from gnc_brax.inspection.episodes import Episode
 
 
 def geom_type(model, g: int):

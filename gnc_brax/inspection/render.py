@@ -9,9 +9,9 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from gnc_brax.inspect.episodes import Episode
-from gnc_brax.inspect.run import InspectError
-from gnc_brax.inspect.scene import View
+from gnc_brax.inspection.episodes import Episode
+from gnc_brax.inspection.run import InspectError
+from gnc_brax.inspection.scene import View
 
 VIDEO_SIZE = (640, 480)  # width, height
 # Tried in this order when MUJOCO_GL is unset: EGL is the GPU's driver on a GPU machine and

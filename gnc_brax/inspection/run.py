@@ -16,8 +16,12 @@ from gnc_brax.config import TrainConfig, validate_config
 PROG = "train.py --eval"
 
 
-class InspectError(Exception):
-    """One line for the user instead of a traceback."""
+from gnc_brax.errors import ConfigError
+
+
+class InspectError(ConfigError):
+    """One line for the user instead of a traceback (``exit_code``: 2, bad input, unless
+    said otherwise)."""
 
     def __init__(self, message: str, exit_code: int = 2):
         super().__init__(message)
@@ -105,21 +109,23 @@ def load_params(run: Run) -> dict:
 
 
 def restore(run: Run, state_dict: dict):
-    """-> (trainer, params): the env and networks of the run, and its final parameters in the
-    structure of the networks (checked against them)."""
+    """-> (trainer, params): the env and agent of the run, and its final parameters in the
+    structure of what the agent saves (``Trainer.saved``), checked against it. Parts an older
+    version saved beside them are ignored; the policy and the normalizer must be there."""
     import jax
     from flax import serialization
-    from gnc_brax.config import make_hyper
+    from gnc_brax.config import default_hyper, make_hyper
     from gnc_brax.loop import make_train
     trainer = make_train(run.config)
-    hyper = make_hyper(**{k: v for k, v in run.info.get("hyper", {}).items()
-                          if isinstance(v, (int, float))})
-    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), hyper)
-    template = {"policy": state.policy_params, "critic": state.critic_params,
-                "target_critic": state.target_critic_params, "normalizer": state.normalizer,
-                "log_alpha": state.log_alpha}
+    own = default_hyper(run.config.algo)
+    hyper = make_hyper(run.config.algo, {k: v for k, v in run.info.get("hyper", {}).items()
+                                         if k in own and isinstance(v, (int, float))})
+    saved = trainer.saved(jax.eval_shape(trainer.init, jax.random.PRNGKey(0), hyper))
     mismatch = InspectError(f"{run.path / runlog.PARAMS} does not match the networks of the "
                             f"run's config ({run.path / runlog.CONFIG})")
+    if not isinstance(state_dict, dict) or not {"policy", "normalizer"} <= set(state_dict):
+        raise mismatch
+    template = {k: v for k, v in saved.items() if k in state_dict}
     try:
         params = serialization.from_state_dict(template, state_dict)
         shapes = lambda tree: jax.tree_util.tree_map(
@@ -132,8 +138,9 @@ def restore(run: Run, state_dict: dict):
 
 
 def policy_of(trainer, params):
-    """The deterministic policy ``obs -> action`` that the run's evaluations used."""
+    """The deterministic policy ``obs -> action`` that the run's evaluations used
+    (``Trainer.policy_fn`` on the saved parts instead of a training state)."""
     from gnc_brax import normalizer
     norm_on = trainer.config.normalize_obs
-    return lambda obs: trainer.networks.deterministic(
-        params["policy"], normalizer.apply(params["normalizer"], obs, norm_on))
+    return lambda obs: trainer.agent.act(
+        params, None, normalizer.apply(params["normalizer"], obs, norm_on), None)

@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 
-from gnc_brax.inspect.episodes import Episode
-from gnc_brax.inspect.meshes import geom_mesh
-from gnc_brax.inspect.run import InspectError
-from gnc_brax.inspect.scene import View, geom_rgba, geom_type, visible_geoms
+from gnc_brax.inspection.episodes import Episode
+from gnc_brax.inspection.meshes import geom_mesh
+from gnc_brax.inspection.run import InspectError
+from gnc_brax.inspection.scene import View, geom_rgba, geom_type, visible_geoms
 
 PAGE = "viewer.html"  # shipped by [tool.setuptools.package-data] in pyproject.toml
 SCENE_PLACEHOLDER = "__SCENE_JSON__"

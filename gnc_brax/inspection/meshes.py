@@ -2,7 +2,7 @@
 in the geom's own frame, wound outward."""
 import numpy as np
 
-from gnc_brax.inspect.scene import geom_type
+from gnc_brax.inspection.scene import geom_type
 
 
 def _lathe(profile: np.ndarray, segments: int = 20):

@@ -1,0 +1,210 @@
+"""Many runs as one program, batch by batch, for online sweeps and every offline run: the run
+axis of a vmapped (and, with several devices, sharded) program, driven by ``RunDriver``.
+
+A ``Job`` says what the batches run; ``run_batches`` does the rest: the run folders, padding a
+batch to its compiled size, per-run records, diverged runs frozen and counted, checkpoints of
+the whole batch (checkpoint index = epochs done over all batches, so a resume continues the job
+as a whole), the summary.
+"""
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable, Dict, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from gnc_brax import checkpoint, distributed, runlog
+from gnc_brax.driver import RunDriver, truncate_metrics
+from gnc_brax.runner import prepare_run_dir
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    name: str
+    seed: int
+    hyper: Dict[str, float]  # every traced value of this run
+    swept: Dict[str, float]  # the swept ones only
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    label: str  # "gnc on hopper", for the lines printed
+    num_epochs: int  # per run
+    steps_per_epoch: int  # per run: env steps online, updates offline
+    step_field: str  # the record's count: "env_steps" or "updates"
+    init: Callable  # (keys, hypers) -> batched state
+    prefill: Callable  # state -> state
+    epoch: Callable  # state -> (state, metrics with a leading run axis)
+    hypers: Callable  # runs -> the stacked Hyper
+    saved: Callable  # batched state -> what params.msgpack keeps, batched
+    describe_nonfinite: Callable  # mask -> words
+    run_info: Callable  # RunSpec -> that run's config.json
+    summarize: Callable  # (root, runs, print_fn) -> rows
+    record: Callable = lambda record: record  # the job's own fields of a record
+    final: Callable = lambda record: {}  # a finished run's status fields, from its last record
+    lone: bool = False  # one run, not a sweep: it writes into the root folder itself
+
+
+def run_index(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def run_sharding(num_devices: int):
+    if num_devices <= 1:
+        return None
+    mesh = jax.sharding.Mesh(np.array(distributed.mesh_devices()), ("runs",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+
+
+def run_status(run_dir: Path) -> dict:
+    """status.json of a run: finished, diverged (step, epoch, quantity) or stopped."""
+    try:
+        return runlog.read_json(Path(run_dir) / runlog.STATUS)
+    except (OSError, ValueError):
+        return {}
+
+
+def describe(info: dict) -> str:
+    where = (f"env step {info['env_step']}" if "env_step" in info
+             else f"update {info.get('update')}")
+    return f"non-finite {info['quantity']} at {where} (epoch {info['epoch']})"
+
+
+def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
+                root_info: dict, checkpoints: checkpoint.Schedule, resume: bool = False,
+                overwrite: bool = False, stop_after: Optional[int] = None,
+                print_fn: Callable[[str], None] = print) -> dict:
+    start = time.perf_counter()
+    num_devices = distributed.device_count()
+    sharding = run_sharding(num_devices)
+    chunks = [list(runs[i:i + batch]) for i in range(0, len(runs), batch)]
+    folder = (lambda r: Path(root)) if job.lone else (lambda r: Path(root) / "runs" / r.name)
+    done, state, wall_offset = 0, None, 0.0
+    diverged: Dict[str, dict] = {}  # run name -> where it diverged, in the current batch
+    last: Dict[str, dict] = {}  # run name -> its last record
+    step_key = job.step_field[:-1]  # where a divergence happened: "env_step" or "update"
+
+    def inputs(chunk, placed=True):
+        """(keys, hypers), padded to ``batch`` runs with copies of the last: every batch has
+        the same shape and reuses the compiled program."""
+        padded = list(chunk) + [chunk[-1]] * (batch - len(chunk))
+        keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in padded])
+        hypers = job.hypers(padded)
+        return jax.device_put((keys, hypers), sharding) if placed and sharding else (keys, hypers)
+
+    def finish(chunk, state):
+        saved = distributed.to_host(job.saved(state))  # a collective; process 0 writes
+        for j, r in enumerate(chunk):
+            # A diverged run's parameters are its last finite ones (frozen when it diverged).
+            runlog.atomic_write(folder(r) / runlog.PARAMS, serialization.msgpack_serialize(
+                serialization.to_state_dict(run_index(saved, j))))
+            runlog.write_json(folder(r) / runlog.STATUS,
+                              {"finished": False, "status": "diverged", **diverged[r.name]}
+                              if r.name in diverged else {"finished": True, "status": "finished",
+                                                          **job.final(last.get(r.name, {}))})
+
+    if resume:
+        template = jax.eval_shape(job.init, *inputs(chunks[0], placed=False))
+        state, progress, done = checkpoint.restore(
+            root, template, shardings=None if sharding is None else
+            jax.tree_util.tree_map(lambda _: sharding, template))
+        wall_offset = float(progress.get("wall_s", 0.0))
+        c_done, e_done = divmod(done - 1, job.num_epochs)
+        steps = np.asarray(distributed.to_host(state.nonfinite_step))
+        for j, r in enumerate(chunks[c_done]):
+            truncate_metrics(folder(r), e_done + 1)
+            status = run_status(folder(r))
+            if steps[j] >= 0 and status.get("status") == "diverged":
+                diverged[r.name] = {k: status[k] for k in (step_key, "epoch", "quantity")}
+            else:  # running again, whatever a later, discarded epoch wrote
+                runlog.write_json(folder(r) / runlog.STATUS, {"finished": False})
+        if e_done + 1 == job.num_epochs:  # that batch had finished: close it, start the next
+            finish(chunks[c_done], state)
+            state, diverged = None, {}
+        print_fn(f"resuming {root} after {done} epochs")
+    else:
+        root = prepare_run_dir(root, overwrite)
+        runlog.write_json(root / runlog.CONFIG, {**root_info,
+                                                 "run": {"checkpoint": checkpoints.as_dict()}})
+        runlog.write_json(root / runlog.STATUS, {"finished": False})
+
+    driver = RunDriver(root, checkpoints, wall_offset=wall_offset, stop_after=stop_after,
+                       start=start, resume_hint=f"python train.py --resume {root}")
+    last_state, compiled = state, False
+    with driver:
+        for c, chunk in enumerate(chunks, 1):
+            first_epoch = done - (c - 1) * job.num_epochs + 1
+            if first_epoch > job.num_epochs:
+                continue  # finished before the resume
+            tag = f"[batch {c}/{len(chunks)}]" if len(chunks) > 1 else ""
+            if state is None:
+                for r in chunk:
+                    if not job.lone:
+                        prepare_run_dir(folder(r), overwrite=True)
+                        runlog.write_json(folder(r) / runlog.CONFIG, job.run_info(r))
+                t0 = time.perf_counter()
+                state = job.prefill(job.init(*inputs(chunk)))
+                jax.block_until_ready(state)
+                print_fn(f"{tag}{' ' if tag else ''}started in {time.perf_counter() - t0:.1f}s"
+                         f"{'' if compiled else ' (the first epoch compiles)'}")
+                driver.restart_clock()
+            for e in range(first_epoch, job.num_epochs + 1):
+                state, metrics = driver.timed(job.epoch, state)
+                rates = driver.rates(job.steps_per_epoch * len(chunk))  # real runs, no padding
+                for j, r in enumerate(chunk):
+                    if r.name in diverged:
+                        continue  # frozen since it diverged: nothing new to report
+                    record = {k: float(v[j]) for k, v in metrics.items()}
+                    record.update(epoch=e, **{job.step_field: int(metrics[job.step_field][j])},
+                                  **rates)
+                    record = job.record(record)
+                    if int(metrics["nonfinite_step"][j]) >= 0:
+                        # Its last line: the evaluation of its last finite parameters.
+                        diverged[r.name] = {step_key: int(metrics["nonfinite_step"][j]),
+                                            "epoch": e, "quantity": job.describe_nonfinite(
+                                                int(metrics["nonfinite_what"][j]))}
+                        record["diverged"] = True
+                        runlog.write_json(folder(r) / runlog.STATUS, {
+                            "finished": False, "status": "diverged", **diverged[r.name]})
+                        print_fn(f"{tag} {r.name} diverged: {describe(diverged[r.name])}; it "
+                                 f"stops learning")
+                    runlog.append_metrics(folder(r), record)
+                    last[r.name] = record
+                alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
+                returns = np.asarray(metrics["eval_return"])[alive]
+                print_fn(f"{tag}[{e}/{job.num_epochs}] {job.step_field.replace('_', ' ')} "
+                         f"{runlog.format_count(int(metrics[job.step_field][0]))} per run, "
+                         f"{runlog.format_count(rates['sps'])}/s in all"
+                         f"{'' if compiled else ' (this epoch compiled the program)'}, eval "
+                         f"mean {np.mean(returns) if alive else np.nan:.2f} best "
+                         f"{np.max(returns) if alive else np.nan:.2f}"
+                         + (f" ({len(chunk) - len(alive)} diverged)" if diverged else ""))
+                compiled = True
+                done += 1
+
+                def stopped():
+                    for r in chunk:
+                        if r.name not in diverged:
+                            runlog.write_json(folder(r) / runlog.STATUS,
+                                              {"finished": False, "status": "stopped",
+                                               "epoch": e})
+
+                driver.end_epoch(done, state, final=c == len(chunks) and e == job.num_epochs,
+                                 on_stop=stopped)
+            finish(chunk, state)
+            last_state, state, diverged = state, None, {}
+    table = job.summarize(root, runs, print_fn) if distributed.is_primary() and not job.lone \
+        else []
+    lost = {r.name: run_status(folder(r)) for r in runs}
+    lost = {name: s for name, s in lost.items() if s.get("status") == "diverged"}
+    if not job.lone:
+        runlog.write_json(root / runlog.STATUS, {"finished": True, "wall_s": driver.wall(),
+                                                 "runs": len(runs), "diverged": len(lost)})
+    print_fn(f"{job.label} finished: {len(runs)} run{'s' if len(runs) > 1 else ''}, " + (
+        f"{len(lost)} diverged: " + "; ".join(f"{n} ({describe(s)})" for n, s in lost.items())
+        if lost else "none diverged") + f"; results in {root}")
+    return {"root": str(root), "table": table, "state": last_state, "diverged": sorted(lost),
+            "wall_s": driver.wall()}

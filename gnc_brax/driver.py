@@ -1,0 +1,156 @@
+"""The one run driver: what every run does on the host between its compiled epochs, whatever it
+runs (a single online run, a sweep's batches, an offline run or sweep, a comparison's cells).
+
+``RunDriver`` owns the run folder's side of the loop: the wall clock and the rates it reports,
+SIGINT/SIGTERM turned into a stop at the next epoch boundary, checkpoints written in the
+background as ``checkpoint.Schedule`` says (always after the last epoch and on a stop), the
+non-finite stop, and the records. The callers (``runner``, ``sweep``, ``offline.cli``) own their
+programs, run axis and devices, and hand the driver each epoch's state and records.
+
+    with RunDriver(run_dir, schedule, resume_hint=...) as driver:
+        for i in epochs:
+            state, metrics = driver.timed(epoch, state)
+            driver.record(run_dir, {...})
+            driver.end_epoch(i, state, final=i == last)
+"""
+import json
+import signal
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from gnc_brax import checkpoint, distributed, runlog
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN/inf in training under --on_nonfinite stop; the message is one line."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+class StopSignals:
+    """Turns SIGINT/SIGTERM into a flag that the epoch loop reads at its next safe point."""
+
+    def __init__(self):
+        self.received = None
+
+    def __enter__(self):
+        self._old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: no handlers, no graceful stop
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
+    """Drops metric lines written after the checkpoint that a resume starts from."""
+    lines = [m for m in runlog.read_metrics(run_dir) if m["epoch"] <= last_epoch]
+    data = "".join(json.dumps(m, sort_keys=True) + "\n" for m in lines)
+    runlog.atomic_write(Path(run_dir) / runlog.METRICS, data.encode())
+
+
+class RunDriver:
+    """The host loop's bookkeeping for one run folder (a sweep's root holds its checkpoints).
+
+    ``stop_after`` (a checkpoint index) acts like a SIGTERM there, for tests; ``wall_offset``
+    carries a resumed run's earlier wall clock."""
+
+    def __init__(self, run_dir: Path, schedule: checkpoint.Schedule, *, resume_hint: str,
+                 wall_offset: float = 0.0, stop_after: Optional[int] = None,
+                 start: Optional[float] = None):
+        self.run_dir = Path(run_dir)
+        self.schedule = schedule
+        self.resume_hint = resume_hint
+        self.stop_after = stop_after
+        self._start = time.perf_counter() if start is None else start
+        self._offset = wall_offset
+        self.held = 0.0  # seconds the last checkpoint write held the loop
+        self.intervals = []  # wall seconds between consecutive epoch ends
+
+    def __enter__(self):
+        self.signals = StopSignals().__enter__()
+        self.writer = checkpoint.Writer(self.run_dir, self.schedule.keep).__enter__()
+        self._last_write = self._mark = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            self.writer.__exit__(*exc)
+        finally:
+            self.signals.__exit__(*exc)
+
+    def wall(self) -> float:
+        """The run's wall clock, earlier sessions of a resumed run included."""
+        return self._offset + time.perf_counter() - self._start
+
+    def restart_clock(self) -> None:
+        """The next interval starts now (after a batch's set-up, say)."""
+        self._mark = time.perf_counter()
+
+    def timed(self, fn: Callable, *args):
+        """``fn(*args)`` with its results fetched to the host: -> (state, host metrics); sets
+        ``epoch_s`` (compute) and ``interval_s`` (wall clock since the previous epoch's end)."""
+        t = time.perf_counter()
+        state, metrics = fn(*args)
+        metrics = distributed.to_host(metrics)
+        now = time.perf_counter()
+        self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now
+        self.intervals.append(self.interval_s)
+        return state, metrics
+
+    def rates(self, steps: float) -> dict:
+        """The record's clock fields for ``steps`` done in the last interval: ``sps`` by wall
+        clock (the previous checkpoint write included, ``checkpoint_s``), ``compute_sps`` by
+        the epoch's own time."""
+        out = dict(wall_s=self.wall(), epoch_s=self.epoch_s, sps=steps / self.interval_s,
+                   compute_sps=steps / self.epoch_s, checkpoint_s=self.held)
+        self.held = 0.0
+        return out
+
+    def seconds_left(self, epochs_left: int) -> float:
+        return float(np.mean(self.intervals[-3:])) * epochs_left
+
+    def nonfinite(self, status_dir: Path, what: str) -> None:
+        """Stops the run: its status says why and where the last good checkpoint is."""
+        self.writer.wait()
+        good = (f"the last good checkpoint is {self.writer.path(self.writer.last_epoch)}"
+                if self.writer.last_epoch is not None else "no checkpoint was written yet")
+        message = f"{what}; {good}; --on_nonfinite skip skips such updates"
+        runlog.write_json(Path(status_dir) / runlog.STATUS, {"finished": False, "error": message})
+        raise NonFiniteError(message)
+
+    def end_epoch(self, index: int, state: Any, final: bool,
+                  on_stop: Callable[[], None] = lambda: None) -> None:
+        """After epoch ``index``'s records: one stops, all stop; a due checkpoint is written
+        (in the background); a stop before the end raises ``Interrupted``."""
+        signum = distributed.agree_max(self.signals.received or 0)
+        stopping = signum > 0 or index == self.stop_after
+        due = self.schedule.due(index, time.perf_counter() - self._last_write,
+                                final=final or stopping)
+        if distributed.agree_max(int(due)):  # the processes' clocks may disagree
+            self.held = self.writer.save(index, state, {"wall_s": self.wall(), "epoch": index})
+            self._last_write = time.perf_counter()
+        if stopping and not final:
+            self.writer.wait()
+            on_stop()
+            code = 128 + (signum or signal.SIGTERM)
+            raise Interrupted(f"stopped by signal {code - 128} after epoch {index}; checkpoint "
+                              f"in {self.writer.path(index)}; continue with: "
+                              f"{self.resume_hint}", code)

@@ -1,0 +1,48 @@
+"""What the three entry points (``train.py``, ``train.py --offline``, ``train.py --eval``) share:
+one error line and its exit code, Ctrl-C, and the compile cache.
+
+Exit codes: 0 done; 2 bad input (one line, before anything long starts); 3 a run stopped on a
+NaN/inf, or runs of a sweep diverged; 128 + N stopped by signal N after a checkpoint; 130
+Ctrl-C before the loop could stop cleanly.
+"""
+import os
+import sys
+from typing import Callable
+
+from gnc_brax.driver import Interrupted, NonFiniteError
+from gnc_brax.errors import ConfigError
+
+
+def run_entry(prog: str, body: Callable[[], int]) -> int:
+    try:
+        return body()
+    except ConfigError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return getattr(e, "exit_code", 2)
+    except NonFiniteError as e:
+        print(f"{prog}: stopped: {e}", file=sys.stderr)
+        return 3
+    except Interrupted as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def use_compile_cache(folder: str) -> None:
+    """XLA's persistent compilation cache in ``folder`` ('' turns it off)."""
+    if folder:
+        import jax
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(folder))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def diverged_exit(result, prog: str = "train.py") -> int:
+    """3 (as a single run's non-finite stop) when any run of a sweep diverged."""
+    lost = (result or {}).get("diverged") or []
+    if lost:
+        print(f"{prog}: {len(lost)} run{'s' if len(lost) > 1 else ''} diverged (counted in "
+              f"the summary): {', '.join(lost)}", file=sys.stderr)
+        return 3
+    return 0
