@@ -41,7 +41,7 @@ def time_ours(item: str, args) -> dict:
     from gnc_brax.programs import Programs
     start = time.perf_counter()
     trainer = make_train(config)
-    key, hyper = jax.random.PRNGKey(0), make_hyper()
+    key, hyper = jax.random.PRNGKey(0), make_hyper(config.algo, {})
     programs = Programs(trainer, key, hyper, print_fn=lambda _: None)  # as train.py starts
     state = programs.get("prefill")(programs.get("init")(key, hyper))
     epoch = programs.get("train_epoch")

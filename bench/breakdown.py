@@ -62,8 +62,9 @@ def main():
                          num_timesteps=args.learning_starts + 4 * n * args.num_envs,
                          num_evals=4, num_critics=2, **json.loads(args.config))
     trainer = make_train(config)
-    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0), make_hyper()))
-    venv, nets, size = trainer.venv, trainer.networks, trainer.networks.action_size
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0),
+                                                           make_hyper(config.algo, {})))
+    venv, size = trainer.venv, trainer.action_size
     keys = jax.random.split(jax.random.PRNGKey(1), n)
     out = {}
 
@@ -79,7 +80,7 @@ def main():
         obs = normalizer.apply(st.normalizer, st.env_state.core.obs, config.normalize_obs)
 
         def one(total, k):
-            a, _ = nets.sample(st.policy_params, obs + total * 0.0, k)
+            a = trainer.agent.explore(st.agent, st.hyper, obs + total * 0.0, k)
             return total + jnp.sum(a) * 1e-9, None
         return jax.lax.scan(one, jnp.zeros(()), keys)[0]
 
@@ -98,7 +99,7 @@ def main():
 
     @jax.jit
     def updates(st, keys):
-        return jax.lax.scan(trainer.sgd_step, st, keys)[0].critic_params
+        return jax.lax.scan(trainer.sgd_step, st, keys)[0].agent["critic"]
 
     @jax.jit
     def evaluation(st, key):

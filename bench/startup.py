@@ -46,7 +46,7 @@ def child(args) -> dict:
     t = time.perf_counter()
     trainer = make_train(config)
     out["make_train_s"] = time.perf_counter() - t
-    key, hyper = jax.random.PRNGKey(0), make_hyper()
+    key, hyper = jax.random.PRNGKey(0), make_hyper(config.algo, {})
     if args.mode == "sequential":
         stages = {}
         t = time.perf_counter()

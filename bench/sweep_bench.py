@@ -41,13 +41,13 @@ def main():
     p.add_argument("--json", default=None)
     args = p.parse_args()
     import jax
-    from gnc_brax.config import HYPER_DEFAULTS, TrainConfig
+    from gnc_brax.config import TrainConfig, default_hyper
     config = TrainConfig(env=args.env, algo=args.algo, num_envs=args.num_envs,
                          num_timesteps=args.num_timesteps, num_evals=args.num_evals,
                          buffer_size=args.buffer_size, learning_starts=args.learning_starts)
     tmp = Path(tempfile.mkdtemp())
-    one = timed_sweep(config, dict(HYPER_DEFAULTS), 1, tmp / "one")
-    many = timed_sweep(config, dict(HYPER_DEFAULTS), args.runs, tmp / "many")
+    one = timed_sweep(config, default_hyper(args.algo), 1, tmp / "one")
+    many = timed_sweep(config, default_hyper(args.algo), args.runs, tmp / "many")
     result = {"device": jax.devices()[0].device_kind, "settings": vars(args), "one": one,
               "sweep": many, "total_ratio": many["total_s"] / one["total_s"],
               "steady_ratio": many["steady_epoch_s"] / one["steady_epoch_s"]}

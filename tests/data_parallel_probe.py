@@ -11,12 +11,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gnc_brax.config import HYPER_DEFAULTS, TrainConfig  # noqa: E402
+from gnc_brax.config import TrainConfig, default_hyper  # noqa: E402
 from gnc_brax.runner import train_run  # noqa: E402
 
 TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,
             normalize_obs=False)
+HYPER = default_hyper("gnc")  # TrainConfig's default algo
 
 
 def replay_collectives(config) -> dict:
@@ -27,14 +28,14 @@ def replay_collectives(config) -> dict:
     from gnc_brax.loop import make_train
     from gnc_brax.runner import data_parallel_sharding
     trainer = make_train(config)
-    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper())
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, {}))
     shardings, same = data_parallel_sharding(template, 4)
     text = jax.jit(trainer.epoch, in_shardings=(shardings,), out_shardings=(shardings, same)
                    ).lower(template).compile().as_text()
     rows = trainer.schedule.buffer_capacity
     lines = [l for l in text.splitlines()
              if re.search(r" (all-gather|all-to-all|collective-permute|all-reduce)(-start)?\(", l)]
-    hidden = template.critic_params["params"]["Dense_1"]["kernel"].shape  # [critics, h, h]
+    hidden = template.agent["critic"]["params"]["Dense_1"]["kernel"].shape  # [critics, h, h]
     return {"replay_sized_collectives": sum(f"[{rows}" in l for l in lines),
             "gradient_all_reduce": any(" all-reduce" in l and
                                        f"[{','.join(map(str, hidden))}]" in l for l in lines)}
@@ -62,10 +63,10 @@ def main():
     quiet = dict(print_fn=lambda _: None)
     # The 1-device run keeps 4 replay rings, as the 4-device run does (one per device), so both
     # draw the same batches.
-    one = train_run(TrainConfig(**short, devices=1, replay_shards=4), HYPER_DEFAULTS,
+    one = train_run(TrainConfig(**short, devices=1, replay_shards=4), HYPER,
                     out / "one", **quiet)
-    four = train_run(TrainConfig(**short, devices=4), HYPER_DEFAULTS, out / "four", **quiet)
-    trained = (four["state"].policy_params, four["state"].critic_params)
+    four = train_run(TrainConfig(**short, devices=4), HYPER, out / "four", **quiet)
+    trained = (four["state"].agent["policy"], four["state"].agent["critic"])
     copies = per_device_copies(trained)
     params_equal = all(np.array_equal(leaf[d], leaf[0]) for leaf in copies
                        for d in range(len(leaf)))
@@ -79,7 +80,7 @@ def main():
     collectives = replay_collectives(TrainConfig(**short, devices=4))
     learn = train_run(TrainConfig(**{**TINY, "num_eval_envs": 8}, num_timesteps=12000,
                                   num_evals=3, devices=4),
-                      HYPER_DEFAULTS, out / "learn", **quiet)
+                      HYPER, out / "learn", **quiet)
     print(json.dumps({"devices": jax.local_device_count(), "one": one["metrics"],
                       "four": four["metrics"], "device_copies": len(copies[0]),
                       "params_equal_across_devices": params_equal,

@@ -61,11 +61,11 @@ def main():
         "printed_lines": len(printed.getvalue().splitlines()),
         "env_rows_here": int(env_leaf.addressable_shards[0].data.shape[0]),
         "env_rows": int(env_leaf.shape[0]),
-        "policy": digest(state.policy_params), "critic": digest(state.critic_params),
+        "policy": digest(state.agent["policy"]), "critic": digest(state.agent["critic"]),
         "metrics": resumed["metrics"],
-        "sweep_policy": digest(sweep["state"].policy_params),
+        "sweep_policy": digest(sweep["state"].agent["policy"]),
         "sweep_seeds": [float(x) for x in
-                        distributed.to_host(sweep["state"].policy_params)["params"]
+                        distributed.to_host(sweep["state"].agent["policy"])["params"]
                         ["mean"]["Dense_0"]["bias"][:, 0]]}), flush=True)
 
 

@@ -16,14 +16,14 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 import train
 from envs.tiny import PointMass
 from gnc_brax import checkpoint, runlog
-from gnc_brax.config import HYPER_DEFAULTS, ConfigError, TrainConfig
+from gnc_brax.config import ConfigError, TrainConfig, default_hyper
 from gnc_brax.runner import Interrupted, NonFiniteError, resume_config, train_run
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
             hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,
             normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4)
-HYPER = dict(HYPER_DEFAULTS)
+HYPER = default_hyper(TINY["algo"])
 QUIET = dict(print_fn=lambda _: None)
 EVERY = dict(checkpoints=checkpoint.Schedule(every=1))  # a checkpoint after every epoch
 TIMING = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "compile_s"}
@@ -80,7 +80,7 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     import jax
     from gnc_brax.config import make_hyper
     trainer = make_train(config)
-    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(**hyper))
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, hyper))
     state, progress, epoch = checkpoint.restore(run, template)
     assert epoch == 4 and int(state.epochs) == 4 and progress["epoch"] == 4
     assert int(state.replay.size) > 0  # the replay buffer came back too
@@ -206,7 +206,7 @@ def test_an_injected_nan_reward_stops_or_is_skipped(mode, tmp_path):
         assert runlog.is_finished(tmp_path / "run")
         import jax
         state = result["state"]
-        for leaf in jax.tree_util.tree_leaves((state.policy_params, state.critic_params)):
+        for leaf in jax.tree_util.tree_leaves((state.agent["policy"], state.agent["critic"])):
             assert np.all(np.isfinite(leaf))  # the bad updates were not applied
 
 

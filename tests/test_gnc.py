@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gnc_brax import gnc
+from gnc_brax import agents
 from gnc_brax.config import TrainConfig, make_hyper
-from gnc_brax.losses import make_losses
 from gnc_brax.networks import make_networks
 
 OBS, ACT, B = 5, 3, 4
@@ -173,11 +173,22 @@ def _check_against_reference(layer_norm, action_cube, beta_sign=1.0, alpha_sign=
                        next_obs=next_obs, terminated=jnp.array([0.0, 1.0, 0.0, 0.0]),
                        truncated=jnp.zeros(B))
     alpha, beta, gamma = 0.2, 0.5, 0.75  # exact in float32, as make_hyper stores them
-    critic_loss, actor_loss, _ = make_losses(TrainConfig(env="point_mass", algo="gnc"), nets)
+    # The agent's own losses, on networks built as _setup's (the same modules, so the same
+    # parameter trees).
+    config = TrainConfig(env="point_mass", algo="gnc", hidden_size=16, critic_layers=3,
+                         policy_layers=2, num_critics=2, action_cube=action_cube,
+                         layer_norm=layer_norm, policy="tanh")
+    agent = agents.family("gnc").make("gnc", config, OBS, ACT)
+    ours = agent.extra["networks"]
+    shapes = lambda init: jax.tree_util.tree_map(jnp.shape, jax.eval_shape(
+        init, jax.random.PRNGKey(0)))
+    assert shapes(ours.critic_init) == shapes(nets.critic_init)
+    assert shapes(ours.policy_init) == shapes(nets.policy_init) and ours.squash == nets.squash
+    critic_loss, actor_loss = agent.extra["critic_loss"], agent.extra["actor_loss"]
     key = jax.random.PRNGKey(11)
     eps = jax.random.normal(key, (B, ACT), jnp.float64)  # the noise our sampler draws from key
     hyper = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), make_hyper(
-        beta=beta_sign * beta, gamma=gamma))
+        "gnc", {"beta": beta_sign * beta, "gamma": gamma}))
     ours_c = lambda c: critic_loss(c, target, policy, alpha_sign * alpha, hyper, batch, key)
     ref_c = lambda c: _ref_critic_loss(c, target, policy, batch, eps, alpha, beta, gamma,
                                        action_cube, layer_norm)

@@ -17,7 +17,7 @@ def run(trainer, seed=0, epochs=None, **hyper):
     init = jax.jit(trainer.init)
     prefill = jax.jit(trainer.prefill)
     epoch = jax.jit(trainer.epoch)
-    state = prefill(init(jax.random.PRNGKey(seed), make_hyper(**hyper)))
+    state = prefill(init(jax.random.PRNGKey(seed), make_hyper(trainer.config.algo, hyper)))
     history = []
     for _ in range(epochs or trainer.config.num_evals):
         state, metrics = epoch(state)
@@ -68,7 +68,8 @@ def test_compiles_once_and_keeps_its_structure(gnc_trainer, three_epochs):
     # Traced once in this module, whichever test ran it first and however many epochs ran.
     assert gnc_trainer.trace_counts["epoch"] == 1
     assert epoch._cache_size() == 1
-    fresh = jax.eval_shape(gnc_trainer.init, jax.random.PRNGKey(0), make_hyper())
+    fresh = jax.eval_shape(gnc_trainer.init, jax.random.PRNGKey(0),
+                           make_hyper("gnc", {}))
     assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(state)
 
 
@@ -81,7 +82,7 @@ def test_a_new_beta_reuses_the_program(gnc_trainer, three_epochs):
     jax.monitoring.register_event_duration_secs_listener(listener)
     traces = gnc_trainer.trace_counts["epoch"]
     try:
-        state, metrics = epoch(state.replace(hyper=make_hyper(beta=0.2)))
+        state, metrics = epoch(state.replace(hyper=make_hyper("gnc", {"beta": 0.2})))
         jax.block_until_ready(metrics)
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
@@ -104,12 +105,12 @@ def test_same_seed_same_result_other_seed_differs(gnc_trainer):
     a_state, a_hist, _ = run(gnc_trainer, seed=3, epochs=2)
     b_state, b_hist, _ = run(gnc_trainer, seed=3, epochs=2)
     c_state, c_hist, _ = run(gnc_trainer, seed=4, epochs=2)
-    for x, y in zip(jax.tree_util.tree_leaves(a_state.policy_params),
-                    jax.tree_util.tree_leaves(b_state.policy_params)):
+    for x, y in zip(jax.tree_util.tree_leaves(a_state.agent["policy"]),
+                    jax.tree_util.tree_leaves(b_state.agent["policy"])):
         np.testing.assert_array_equal(x, y)
     assert [float(h["eval_return"]) for h in a_hist] == [float(h["eval_return"]) for h in b_hist]
-    first_a = jax.tree_util.tree_leaves(a_state.policy_params)[0]
-    first_c = jax.tree_util.tree_leaves(c_state.policy_params)[0]
+    first_a = jax.tree_util.tree_leaves(a_state.agent["policy"])[0]
+    first_c = jax.tree_util.tree_leaves(c_state.agent["policy"])[0]
     assert not np.allclose(first_a, first_c)
     assert float(a_hist[-1]["eval_return"]) != float(c_hist[-1]["eval_return"])
 
@@ -117,13 +118,14 @@ def test_same_seed_same_result_other_seed_differs(gnc_trainer):
 def test_gnc_with_zero_beta_is_sac(gnc_trainer, sac_trainer):
     """β = 0 zeroes both GNC terms; the rest of the update is SAC's with the same fixed α."""
     gnc_state, gnc_hist, _ = run(gnc_trainer, epochs=1, beta=0.0)
-    sac_state, sac_hist, _ = run(sac_trainer, epochs=1, beta=0.0)
-    for x, y in zip(jax.tree_util.tree_leaves((gnc_state.policy_params, gnc_state.critic_params)),
-                    jax.tree_util.tree_leaves((sac_state.policy_params, sac_state.critic_params))):
+    sac_state, sac_hist, _ = run(sac_trainer, epochs=1)  # sac reads no β
+    pick = lambda state: (state.agent["policy"], state.agent["critic"])
+    for x, y in zip(jax.tree_util.tree_leaves(pick(gnc_state)),
+                    jax.tree_util.tree_leaves(pick(sac_state))):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(gnc_hist[-1]["eval_return"], sac_hist[-1]["eval_return"],
                                rtol=1e-4)
     # and a positive β changes the run
     beta_state, _, _ = run(gnc_trainer, epochs=1, beta=0.5)
-    assert not np.allclose(jax.tree_util.tree_leaves(beta_state.policy_params)[0],
-                           jax.tree_util.tree_leaves(sac_state.policy_params)[0])
+    assert not np.allclose(jax.tree_util.tree_leaves(beta_state.agent["policy"])[0],
+                           jax.tree_util.tree_leaves(sac_state.agent["policy"])[0])

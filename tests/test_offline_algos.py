@@ -172,21 +172,22 @@ def test_single_run_folder(runs):
 def test_iql_actor_learning_rate_follows_the_cosine_schedule():
     """IQL's reference decays the actor's learning rate by optax.cosine_decay_schedule."""
     import optax
+    from gnc_brax import agents
+    from gnc_brax.config import make_hyper
+    from gnc_brax.offline.config import OfflineConfig
     from gnc_brax.types import Transition
-    from gnc_brax.offline import iql
-    from gnc_brax.offline.config import OfflineConfig, make_hyper
     config = OfflineConfig(algo="iql", env="point_mass", num_updates=1000, hidden_size=8)
-    algo = iql.make(config, 4, 2)
-    hyper = make_hyper(dict(lr_actor=3e-4, lr_critic=3e-4, lr_value=3e-4, tau=0.005,
-                            target_period=1, gamma=0.99, expectile=0.7, temperature=3.0,
-                            reward_scale=1.0))
-    params = algo.init(jax.random.PRNGKey(0), hyper)
+    agent = agents.family("iql").make("iql", config, 4, 2)
+    hyper = make_hyper("iql", dict(lr_actor=3e-4, lr_critic=3e-4, lr_value=3e-4, tau=0.005,
+                                   target_period=1, gamma=0.99, expectile=0.7, temperature=3.0,
+                                   reward_scale=1.0))
+    params = agent.init(jax.random.PRNGKey(0), hyper)
     batch = Transition(obs=jnp.ones((8, 4)), action=jnp.zeros((8, 2)), reward=jnp.ones(8),
                        next_obs=jnp.ones((8, 4)), terminated=jnp.zeros(8), truncated=jnp.zeros(8))
-    update = jax.jit(algo.update)
+    update = jax.jit(agent.update)
     schedule = optax.cosine_decay_schedule(3e-4, 1000)
     for step in (0, 250, 500, 1000):
-        out, _ = update(params, hyper, batch, jax.random.PRNGKey(1), step)
+        out, _, _ = update(params, hyper, batch, jax.random.PRNGKey(1), step)
         np.testing.assert_allclose(out["policy_opt"].hyperparams["learning_rate"],
                                    schedule(step), rtol=1e-5, atol=1e-12)
         np.testing.assert_allclose(out["critic_opt"].hyperparams["learning_rate"], 3e-4)

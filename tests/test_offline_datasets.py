@@ -11,10 +11,11 @@ import pytest
 
 from envs import make as make_env
 from envs.wrappers import VecEnv
-from gnc_brax.types import Transition
 from gnc_brax import datasets
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import Dataset, DatasetError
+from gnc_brax.datasets.__main__ import main as datasets_main
+from gnc_brax.types import Transition
 from gnc_brax.offline import cli
 from gnc_brax.offline.collect import (ReplayHistory, as_dataset, choose_expert, choose_medium,
                                       collect)
@@ -182,10 +183,22 @@ def test_malformed_file_is_one_line_and_exit_2(name, make_fields, message, tmp_p
     (["--offline", "{dir}/nope.hdf5"], "no such file or folder"),
     (["--offline", "{dir}/text.hdf5"], "not a readable HDF5 file"),
     (["--offline", "{dir}"], "not a Minari dataset"),
-    (["--offline", "{dir}/ok.hdf5", "--algo", "cql"], "unknown offline algo 'cql'"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "cql"], "--algo: invalid choice: 'cql'"),
+    # A flag the algorithm does not read is refused, naming the algorithms that read it.
     (["--offline", "{dir}/ok.hdf5", "--algo", "td3-bc", "--beta", "0.1"],
-     "--beta is not a setting of td3-bc"),
-    (["--offline", "{dir}/ok.hdf5", "--sweep", "alpha=1,2"], "--alpha is not a setting of gnc-bc"),
+     "--beta is not read by td3-bc, so it would change nothing; it is read by gnc-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--sweep", "alpha=1,2"],
+     "--alpha is not read by gnc-bc, so it would change nothing; it is read by td3-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "iql", "--beta", "0.1"],
+     "--beta is not read by iql, so it would change nothing; it is read by gnc-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "iql", "--sweep", "phi=0.05,0.1"],
+     "--phi is not read by iql, so it would change nothing; it is read by bcq"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "bcq", "--expectile", "0.8"],
+     "--expectile is not read by bcq, so it would change nothing; it is read by iql"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "td3-bc", "--pr_gradient", "diag"],
+     "--pr_gradient is not read by td3-bc, so it would change nothing; it is read by gnc-bc"),
+    (["--offline", "{dir}/ok.hdf5", "--algo", "gnc-bc", "--vae_hidden_size", "64"],
+     "--vae_hidden_size is not read by gnc-bc, so it would change nothing; it is read by bcq"),
     (["--offline", "{dir}/ok.hdf5", "--sweep", "beta=0,x"], "--sweep beta: not a number"),
     (["--offline", "{dir}/ok.hdf5", "--beta", "-1"], "--beta must be >= 0"),
     (["--offline", "{dir}/ok.hdf5", "--target_period", "2.5"], "an integer >= 1"),
@@ -218,7 +231,7 @@ def test_bad_command_line_is_one_line_and_exit_2(argv, message, tmp_path, capsys
     (["shuffle"], "usage:"),
 ])
 def test_datasets_command_bad_input(argv, message, capsys, tmp_path):
-    assert datasets.main(argv + (["--out", str(tmp_path)] if argv[0] == "make" else [])) == 2
+    assert datasets_main(argv + (["--out", str(tmp_path)] if argv[0] == "make" else [])) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
 
@@ -280,7 +293,7 @@ def test_make_writes_every_kind(tmp_path):
     argv = ["make", "--env", "point_mass", "--kind", "all", "--size", "2000",
             "--collect_envs", "16", "--out", str(tmp_path), "--num_timesteps", "6400",
             "--num_evals", "6"]
-    assert datasets.main(argv) == 0
+    assert datasets_main(argv) == 0
     for kind in datasets.KINDS:
         data = datasets.load(tmp_path / f"point_mass-{kind}.hdf5", obs_size=4, action_size=2)
         meta = data.metadata

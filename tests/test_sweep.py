@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gnc_brax import runlog
-from gnc_brax.config import HYPER_DEFAULTS, ConfigError, TrainConfig, make_hyper
+from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.sweep import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
 
@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,
             normalize_obs=False, num_timesteps=400 + 2 * 3 * 16, num_evals=2)
-BASE = {k: float(v) for k, v in HYPER_DEFAULTS.items()}
+BASE = {k: float(v) for k, v in default_hyper(TINY["algo"]).items()}
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def fns(trainer):
 @pytest.fixture(scope="module")
 def sweep(trainer, fns, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"]), 2, out,
+    result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"], "gnc"), 2, out,
                        trainer=trainer, fns=fns, print_fn=lambda _: None)
     return out, result
 
@@ -46,7 +46,7 @@ def test_run_k_equals_the_single_run(trainer, sweep):
     out, _ = sweep
     init, prefill, epoch = (jax.jit(trainer.init), jax.jit(trainer.prefill),
                             jax.jit(trainer.epoch))
-    state = prefill(init(jax.random.PRNGKey(1), make_hyper(**{**BASE, "beta": 0.2})))
+    state = prefill(init(jax.random.PRNGKey(1), make_hyper("gnc", {**BASE, "beta": 0.2})))
     single = []
     for _ in range(TINY["num_evals"]):
         state, m = epoch(state)
@@ -84,14 +84,14 @@ def test_other_values_of_the_same_shape_do_not_recompile(trainer, fns, sweep, tm
     _, _, epoch = fns
     before = epoch._cache_size()
     traces = trainer.trace_counts["epoch"]
-    run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0.07,0.3", "alpha=0.05"]), 2,
+    run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0.07,0.3", "alpha=0.05"], "gnc"), 2,
               tmp_path / "again", trainer=trainer, fns=fns, print_fn=lambda _: None)
     assert epoch._cache_size() == before == 1
     assert trainer.trace_counts["epoch"] == traces
 
 
 def test_grid_of_two_parameters():
-    axes = parse_axes(["beta=0,0.1", "alpha=0.1,0.2,0.3"])
+    axes = parse_axes(["beta=0,0.1", "alpha=0.1,0.2,0.3"], "gnc")
     runs = expand(axes, 2, 5, BASE)
     assert len(runs) == 12
     assert runs[0].swept == {"beta": 0.0, "alpha": 0.1} and runs[0].seed == 5
@@ -99,18 +99,39 @@ def test_grid_of_two_parameters():
     assert runs[-1].hyper["lr_actor"] == BASE["lr_actor"]
 
 
-@pytest.mark.parametrize("item, message", [
-    ("num_envs=16,32", "can't be swept, it is static"),
-    ("hidden_size=64", "can't be swept, it is static"),
-    ("nonsense=1", "unknown hyperparameter"),
-    ("beta", "write NAME=V1,V2"),
-    ("beta=0,x", "not a number"),
-    ("beta=-1", "--beta must be >= 0"),
-    ("gamma=nan", "finite"),
+@pytest.mark.parametrize("item, message, algo", [
+    ("num_envs=16,32", "can't be swept, it is static", "gnc"),
+    ("hidden_size=64", "can't be swept, it is static", "gnc"),
+    ("nonsense=1", "unknown hyperparameter", "gnc"),
+    ("beta", "write NAME=V1,V2", "gnc"),
+    ("beta=0,x", "not a number", "gnc"),
+    ("beta=-1", "--beta must be >= 0", "gnc"),
+    ("gamma=nan", "finite", "gnc"),
+    # A value the algorithm does not read: refused, naming those that do.
+    ("beta=0,0.1", "--beta is not read by sac.*read by gnc, gnc-vp, gnc-pr", "sac"),
+    ("expl_noise=0.1,0.3", "--expl_noise is not read by gnc.*read by td3, ddpg", "gnc"),
+    ("target_noise=0.1", "--target_noise is not read by ddpg.*read by td3$", "ddpg"),
+    ("alpha=0.1", "--alpha is not read by td3.*read by gnc, gnc-vp, gnc-pr, sac", "td3"),
 ])
-def test_bad_sweeps_are_refused(item, message):
+def test_bad_sweeps_are_refused(item, message, algo):
     with pytest.raises(ConfigError, match=message):
-        parse_axes([item])
+        parse_axes([item], algo)
+
+
+@pytest.mark.parametrize("algo", ["gnc", "gnc-vp", "gnc-pr", "sac", "td3", "ddpg"])
+def test_stacked_hypers_carry_the_run_axis_in_every_field(algo):
+    """The sweep vmaps the whole Hyper over its leading axis, so every field must have it,
+    those the algorithm does not read too (sac: beta; ddpg: target_noise, target_noise_clip)."""
+    from gnc_brax.sweep import stack_hypers
+    hyper = stack_hypers(algo, expand([], 3, 0, default_hyper(algo)))
+    assert {k: v.shape for k, v in vars(hyper).items()} == {k: (3,) for k in vars(hyper)}
+
+
+def test_a_sweep_axis_of_td3():
+    axes = parse_axes(["expl_noise=0.1,0.3", "tau_actor=0.005,1"], "td3")
+    assert axes == [("expl_noise", [0.1, 0.3]), ("tau_actor", [0.005, 1.0])]
+    runs = expand(axes, 1, 0, default_hyper("td3"))
+    assert len(runs) == 4 and "beta" not in runs[0].hyper and "alpha" not in runs[0].hyper
 
 
 def test_memory_plan_suggests_a_batch_that_fits(monkeypatch):
@@ -142,7 +163,7 @@ def test_sweep_sharded_over_four_cpu_devices(tmp_path):
 def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
     """Two batches of two runs; stopped after 3 sweep epochs (inside the second batch)."""
     from gnc_brax.runner import Interrupted
-    axes = parse_axes(["beta=0,0.2"])
+    axes = parse_axes(["beta=0,0.2"], "gnc")
     whole = tmp_path / "whole"
     run_sweep(TrainConfig(**TINY), BASE, axes, 2, whole, runs_per_batch=2, trainer=trainer,
               fns=fns, print_fn=lambda _: None)
@@ -223,7 +244,7 @@ def test_statistics_count_every_seed():
 
 def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_path):
     from gnc_brax.runner import Interrupted
-    axes = parse_axes(["lr_critic=3e-4,1e9"])
+    axes = parse_axes(["lr_critic=3e-4,1e9"], "gnc")
     quiet = dict(trainer=trainer, fns=fns, print_fn=lambda _: None)
     whole = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "whole", **quiet)
     with pytest.raises(Interrupted):

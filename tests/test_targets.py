@@ -6,21 +6,21 @@ import pytest
 
 from envs.tiny import PointMass
 from envs.wrappers import VecEnv
-from gnc_brax.types import Transition
+from gnc_brax import agents
 from gnc_brax.config import TrainConfig, make_hyper
-from gnc_brax.losses import make_losses
-from gnc_brax.networks import make_networks
+from gnc_brax.types import Transition
 
 
 @pytest.mark.parametrize("algo", ["sac", "gnc"])
 def test_critic_target_on_hand_made_transitions(algo):
-    nets = make_networks(4, 2, hidden_size=16, num_critics=2)
+    config = TrainConfig(env="point_mass", algo=algo, hidden_size=16, num_critics=2,
+                         action_cube=True, policy="paper")
+    agent = agents.family(algo).make(algo, config, 4, 2)
+    nets, critic_loss = agent.extra["networks"], agent.extra["critic_loss"]
     critic = nets.critic_init(jax.random.PRNGKey(0))
     target_critic = nets.critic_init(jax.random.PRNGKey(1))
     policy = nets.policy_init(jax.random.PRNGKey(2))
-    config = TrainConfig(env="point_mass", algo=algo)
-    critic_loss, _, _ = make_losses(config, nets)
-    hyper = make_hyper(beta=0.3, gamma=0.9)
+    hyper = make_hyper(algo, {"beta": 0.3, "gamma": 0.9} if algo == "gnc" else {"gamma": 0.9})
     alpha = 0.1
     obs = jnp.array([[0.1, 0.2, 0.0, 0.0]] * 3)
     next_obs = jnp.array([[0.5, -0.5, 1.0, 0.0], [0.3, 0.3, 0.0, 1.0], [-0.2, 0.1, 0.5, 0.5]])

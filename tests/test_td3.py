@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gnc_brax.types import Transition
+from gnc_brax import agents
+from gnc_brax.agents.td3 import smoothed_target_action
 from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.loop import make_train
-from gnc_brax.losses import make_losses, smoothed_target_action
-from gnc_brax.networks import make_networks
+from gnc_brax.types import Transition
 
 TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=32, buffer_size=20000, learning_starts=400,
@@ -29,12 +29,14 @@ def test_target_smoothing_noise_is_clipped():
 
 
 def test_td3_target_uses_the_smoothed_target_action_and_min_of_critics():
-    nets = make_networks(4, 2, hidden_size=16, num_critics=2)
+    config = TrainConfig(env="point_mass", algo="td3", hidden_size=16, num_critics=2,
+                         action_cube=True)
+    agent = agents.family("td3").make("td3", config, 4, 2)
+    nets, critic_loss = agent.extra["networks"], agent.extra["critic_loss"]
     critic = nets.critic_init(jax.random.PRNGKey(0))
     target_critic = nets.critic_init(jax.random.PRNGKey(1))
     target_policy = nets.policy_init(jax.random.PRNGKey(2))
-    critic_loss, _, _ = make_losses(TrainConfig(env="point_mass", algo="td3"), nets)
-    hyper = make_hyper(gamma=0.9, target_noise=0.3, target_noise_clip=0.4)
+    hyper = make_hyper("td3", {"gamma": 0.9, "target_noise": 0.3, "target_noise_clip": 0.4})
     obs = jax.random.normal(jax.random.PRNGKey(3), (5, 4))
     next_obs = jax.random.normal(jax.random.PRNGKey(4), (5, 4))
     batch = Transition(obs=obs, action=jnp.zeros((5, 2)), reward=jnp.arange(5.0),
@@ -47,7 +49,7 @@ def test_td3_target_uses_the_smoothed_target_action_and_min_of_critics():
     target = batch.reward + 0.9 * (1 - batch.terminated) * q_next
     q = nets.critic_apply(critic, obs, batch.action)
     expected = 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0))
-    got = critic_loss(critic, target_critic, target_policy, 0.1, hyper, batch, key)
+    got = critic_loss(critic, target_critic, target_policy, hyper, batch, key)
     np.testing.assert_allclose(got, expected, rtol=1e-5)
 
 
@@ -61,7 +63,7 @@ def td3():
     trainer = make_train(TrainConfig(**TINY, algo="td3", policy_delay=2, num_timesteps=3000,
                                      num_evals=1))
     state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0),
-                                                           make_hyper(tau_actor=0.5)))
+                                                           make_hyper("td3", {"tau_actor": 0.5})))
     return trainer, state, jax.jit(trainer.sgd_step)
 
 
@@ -72,38 +74,40 @@ def test_td3_actor_ascends_the_updated_critic(td3):
     s1, _ = step(state, jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
     s2, _ = step(s1, key)  # an actor update
-    _, _, k_actor = jax.random.split(key, 3)
-    batch = replay.sample(s1.replay, jax.random.split(key, 3)[0], TINY["batch_size"])
-    _, actor_loss, _ = make_losses(trainer.config, trainer.networks)
+    # sgd_step's batch (its key's first half; observations unnormalized in TINY).
+    batch = replay.sample(s1.replay, jax.random.split(key)[0], TINY["batch_size"])
+    actor_loss = trainer.agent.extra["actor_loss"]
 
     def actor_grads(critic):
-        return jax.grad(lambda p: actor_loss(p, critic, 0.0, s1.hyper, batch.obs, k_actor)[0])(
-            s1.policy_params)
+        return jax.grad(lambda p: actor_loss(p, critic, batch.obs))(s1.agent["policy"])
 
     # The actor's first Adam step: its first moment is (1 - b1) times the gradient it used.
-    mu = s2.policy_opt_state.inner_state[0].mu
+    mu = s2.agent["policy_opt"].inner_state[0].mu
     leaves = lambda tree: jax.tree_util.tree_leaves(tree)
-    for got, want in zip(leaves(mu), leaves(actor_grads(s2.critic_params))):
+    for got, want in zip(leaves(mu), leaves(actor_grads(s2.agent["critic"]))):
         np.testing.assert_allclose(got, 0.1 * want, rtol=1e-4, atol=1e-8)
-    stale = leaves(actor_grads(s1.critic_params))
+    stale = leaves(actor_grads(s1.agent["critic"]))
     assert not all(np.allclose(g, 0.1 * w, rtol=1e-4, atol=1e-8) for g, w in zip(leaves(mu), stale))
 
 
 def test_td3_delays_the_actor_and_the_targets(td3):
     _, state, step = td3
     s1, _ = step(state, jax.random.PRNGKey(1))  # update 1: critic only
-    assert not _same(s1.critic_params, state.critic_params)
-    assert _same(s1.policy_params, state.policy_params)
-    assert _same(s1.target_policy_params, state.target_policy_params)
-    assert _same(s1.target_critic_params, state.target_critic_params)
+    a0, a1 = state.agent, s1.agent
+    assert not _same(a1["critic"], a0["critic"])
+    assert _same(a1["policy"], a0["policy"])
+    assert _same(a1["policy_opt"], a0["policy_opt"])
+    assert _same(a1["target_policy"], a0["target_policy"])
+    assert _same(a1["target_critic"], a0["target_critic"])
     s2, _ = step(s1, jax.random.PRNGKey(2))  # update 2: actor and targets too
-    assert not _same(s2.policy_params, s1.policy_params)
-    assert not _same(s2.target_policy_params, s1.target_policy_params)
-    assert not _same(s2.target_critic_params, s1.target_critic_params)
+    a2 = s2.agent
+    assert not _same(a2["policy"], a1["policy"])
+    assert not _same(a2["target_policy"], a1["target_policy"])
+    assert not _same(a2["target_critic"], a1["target_critic"])
     # the target actor moved half way (tau_actor = 0.5) towards the new actor
-    for t_new, t_old, p in zip(jax.tree_util.tree_leaves(s2.target_policy_params),
-                               jax.tree_util.tree_leaves(s1.target_policy_params),
-                               jax.tree_util.tree_leaves(s2.policy_params)):
+    for t_new, t_old, p in zip(jax.tree_util.tree_leaves(a2["target_policy"]),
+                               jax.tree_util.tree_leaves(a1["target_policy"]),
+                               jax.tree_util.tree_leaves(a2["policy"])):
         np.testing.assert_allclose(t_new, t_old + 0.5 * (p - t_old), rtol=1e-5, atol=1e-7)
 
 
@@ -112,7 +116,8 @@ def test_learns_the_tiny_env(algo):
     trainer = make_train(TrainConfig(**TINY, algo=algo, num_timesteps=20000, num_evals=5,
                                      num_critics=1 if algo == "ddpg" else 2))
     # DDPG explores only through its action noise: it needs more of it on this task.
-    hyper = make_hyper(expl_noise=0.3 if algo == "ddpg" else 0.2, tau_actor=0.005)
+    hyper = make_hyper(algo, {"expl_noise": 0.3 if algo == "ddpg" else 0.2,
+                              "tau_actor": 0.005})
     state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0), hyper))
     epoch = jax.jit(trainer.epoch)
     returns = []
