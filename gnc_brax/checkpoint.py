@@ -55,6 +55,16 @@ def _payload(state) -> dict:
     return {f"leaf{i:05d}": x for i, x in enumerate(leaves) if x.size > 0}
 
 
+def structure(tree) -> str:
+    """sha256 of the state's tree: every leaf's path, shape and dtype. A checkpoint records it,
+    and a restore into a state of another structure (another version of the code, another
+    algorithm or config) is refused instead of filling leaves by position."""
+    import hashlib
+    lines = [f"{jax.tree_util.keystr(path)} {tuple(x.shape)} {np.dtype(x.dtype)}"
+             for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()
+
+
 def host_copy(payload: dict) -> Optional[dict]:
     """NumPy copies of every array, owned by the host (None where a process holds only some
     shards: those are written from the device arrays, synchronously)."""
@@ -85,6 +95,7 @@ class Writer:
         wait for the previous write, the host copy)."""
         start = time.perf_counter()
         self.wait()  # one write in flight at a time
+        progress = {**progress, "structure": structure(state)}
         payload = _payload(state)
         copy = host_copy(payload)
         if copy is None:
@@ -170,6 +181,12 @@ def restore(run_dir: Path, template: Any, epoch: Optional[int] = None,
                           f"({first_line})") from None
     finally:
         manager.close()
+    progress = dict(restored["progress"])
+    if progress.get("structure") != structure(template):
+        raise ConfigError(
+            f"checkpoint {Path(run_dir) / FOLDER / str(epoch)} holds a state of another "
+            f"structure than this run's ({'written by an older version of gnc_brax' if 'structure' not in progress else 'another version, algorithm or config'}); "
+            f"it can't be resumed (the run still evaluates with --eval)")
     payload = restored["state"]
     leaves, treedef = jax.tree_util.tree_flatten(template)
     if set(payload) != set(abstract) or any(
@@ -187,7 +204,7 @@ def restore(run_dir: Path, template: Any, epoch: Optional[int] = None,
     values = [empty(t) if v is None else
               jax.device_put(v, t.sharding) if isinstance(v, np.ndarray) else v
               for v, t in zip(values, leaves)]
-    return jax.tree_util.tree_unflatten(treedef, values), dict(restored["progress"]), epoch
+    return jax.tree_util.tree_unflatten(treedef, values), progress, epoch
 
 
 def size_on_disk(run_dir: Path, epoch: int) -> int:

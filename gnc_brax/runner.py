@@ -285,7 +285,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
 def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
     program and the steps done are the same; more epochs are added."""
-    from gnc_brax.config import validate_config, validate_hyper
+    from gnc_brax.config import default_hyper, validate_config, validate_hyper
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
@@ -294,6 +294,10 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
         config = TrainConfig(**info["config"])
         hyper = dict(info["hyper"])
         validate_config(config)
+        if set(hyper) != set(default_hyper(config.algo)):  # the traced values of another version
+            raise ConfigError(f"--resume {run_dir}: written by an older version of gnc_brax "
+                              f"(its traced values are {', '.join(sorted(hyper))}); its "
+                              f"checkpoint can't be resumed (the run still evaluates with --eval)")
         validate_hyper(config.algo, hyper)
     except ConfigError:
         raise

@@ -72,7 +72,7 @@ def plot_curves(path, series: Dict[str, Dict[str, list]], title: str, xlabel="en
 
 
 def plot_final_vs_param(path, name: str, groups: Dict[str, Dict[float, Dict[str, float]]],
-                        title: str) -> None:
+                        title: str, ylabel: str = "final eval return (mean ± 95% CI)") -> None:
     """Final return against one swept value; one line per value of a second swept value."""
     import matplotlib
     matplotlib.use("Agg")
@@ -84,7 +84,7 @@ def plot_final_vs_param(path, name: str, groups: Dict[str, Dict[float, Dict[str,
         ci = np.nan_to_num(np.array([points[x]["ci95"] for x in xs]))
         ax.errorbar(xs, means, yerr=ci, marker="o", capsize=4, label=label or None)
     ax.set_xlabel(name)
-    ax.set_ylabel("final eval return (mean ± 95% CI)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     if any(groups):

@@ -3,7 +3,6 @@ devices, sharded) run axis of the same jitted loop.
 
     python train.py --env hopper --algo gnc --sweep beta=0,0.01,0.05,0.1,0.2 --seeds 5
 """
-import csv
 import dataclasses
 import itertools
 from pathlib import Path
@@ -12,7 +11,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from gnc_brax import distributed, runlog, stats
+from gnc_brax import distributed
+from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.batches import Job, RunSpec, run_batches, run_status  # noqa: F401 (re-exported)
@@ -132,8 +132,8 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               saved=jax.vmap(trainer.saved), describe_nonfinite=trainer.describe_nonfinite,
               run_info=run_info,
               record=lambda record: {**record, "grad_steps": int(record["grad_steps"])},
-              summarize=lambda root, runs, print_fn: summarize(root, runs, axes, config,
-                                                               print_fn))
+              summarize=lambda root, runs, print_fn: summarize(
+                  root, runs, axes, f"{config.algo} on {config.env}", print_fn=print_fn))
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs per run; folder {out}")
@@ -148,54 +148,3 @@ def resume_sweep_args(info: dict):
     sweep = info["sweep"]
     axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]]
     return axes, int(sweep["seeds"]), int(sweep["runs_per_batch"])
-
-
-def summarize(sweep_dir: Path, runs: Sequence[RunSpec], axes, config: TrainConfig,
-              print_fn=print) -> List[dict]:
-    """summary.csv, a printed table, return-vs-parameter and learning-curve plots."""
-    names = [n for n, _ in axes]
-    groups: Dict[Tuple, List[RunSpec]] = {}
-    for r in runs:
-        groups.setdefault(tuple(r.swept[n] for n in names), []).append(r)
-    rows, curves = [], {}
-    for values, members in groups.items():
-        metrics = [runlog.read_metrics(Path(sweep_dir) / "runs" / r.name) for r in members]
-        # Over every seed: a diverged one counts with its last finite evaluation.
-        s = stats.mean_ci([stats.run_score(m) for m in metrics])
-        lost = sum(run_status(Path(sweep_dir) / "runs" / r.name).get("status") == "diverged"
-                   for r in members)
-        row = dict(zip(names, values))
-        row.update(seeds=s["n"], diverged=lost, mean=s["mean"], std=s["std"],
-                   ci95_low=s["mean"] - s["ci95"], ci95_high=s["mean"] + s["ci95"])
-        rows.append(row)
-        label = ", ".join(f"{n}={v:g}" for n, v in zip(names, values)) or config.algo
-        longest = max(metrics, key=len)
-        curves[label] = {"x": [line["env_steps"] for line in longest],
-                         "runs": [stats.padded_curve(m, len(longest)) for m in metrics]}
-    fields = names + ["seeds", "diverged", "mean", "std", "ci95_low", "ci95_high"]
-    with open(Path(sweep_dir) / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
-    header = (" ".join(f"{n:>10}" for n in names)
-              + f" {'seeds':>5} {'diverged':>8} {'mean':>10} {'std':>9} {'95% CI':>21}")
-    print_fn(f"final eval return over all seeds, {config.algo} on {config.env} (a diverged "
-             f"seed scores its last finite evaluation):")
-    print_fn(header)
-    for row in rows:
-        print_fn(" ".join(f"{row[n]:>10g}" for n in names)
-                 + f" {row['seeds']:>5} {row['diverged']:>8} {row['mean']:>10.2f} "
-                 f"{row['std']:>9.2f} "
-                 f"[{row['ci95_low']:>9.2f}, {row['ci95_high']:>9.2f}]")
-    title = f"{config.algo} on {config.env}"
-    stats.plot_curves(Path(sweep_dir) / "curves.png", curves, title)
-    if names:
-        first, rest = names[0], names[1:]
-        by_rest: Dict[str, Dict[float, dict]] = {}
-        for row in rows:
-            label = ", ".join(f"{n}={row[n]:g}" for n in rest)
-            by_rest.setdefault(label, {})[row[first]] = {"mean": row["mean"],
-                                                         "ci95": row["mean"] - row["ci95_low"]}
-        stats.plot_final_vs_param(Path(sweep_dir) / f"return_vs_{first}.png", first, by_rest,
-                                  title)
-    return rows

@@ -1,5 +1,5 @@
-"""An offline run stopped by SIGTERM resumes, through ``train.py --resume``, to the result of
-the uninterrupted run, bit for bit on CPU; a NaN in offline training is counted as a diverged
+"""An offline run stopped by SIGTERM resumes, through ``train.py --resume`` and past a torn
+later write, to the result of the uninterrupted run, bit for bit on CPU; a NaN in offline training is counted as a diverged
 run (exit 3), not averaged in."""
 import os
 import signal
@@ -60,6 +60,10 @@ def test_sigterm_then_resume_equals_uninterrupted(dataset, tmp_path, extra, monk
     assert train.main(argv + ["--out", str(tmp_path / "split")]) == 128 + signal.SIGTERM
     monkeypatch.setattr(builtins, "print", real_print)
     assert not runlog.is_finished(tmp_path / "split")
+    # What a SIGKILL in the middle of the next write would leave: an unfinished step folder.
+    partial = tmp_path / "split" / "checkpoints" / "2.orbax-checkpoint-tmp-1234567" / "state"
+    partial.mkdir(parents=True)
+    (partial / "half_written").write_bytes(b"\0" * 100)
     assert train.main(["--resume", str(tmp_path / "split"), "--compile_cache", ""]) == 0
 
     runs = ["."] if not extra else ["runs/seed=0", "runs/seed=1"]

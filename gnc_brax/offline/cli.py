@@ -8,7 +8,6 @@ Bad input (a missing or malformed file, a dataset of another env, an unknown alg
 one line on stderr and exit code 2, before anything is compiled.
 """
 import argparse
-import csv
 import dataclasses
 import sys
 from datetime import datetime
@@ -20,14 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import UnknownEnvError, get_spec, make as make_env
-from gnc_brax import checkpoint, datasets, runlog, stats
+from gnc_brax import checkpoint, datasets, runlog
 from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, check_algo, validate_config
 from gnc_brax.runner import device_description, versions
-from gnc_brax.batches import Job, RunSpec, run_batches
+from gnc_brax.batches import Job, run_batches
+from gnc_brax.summary import summarize
 from gnc_brax.sweep import expand, parse_axes
 
 PROG = "train.py"
@@ -188,8 +188,10 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
               hypers=lambda padded: jax.tree_util.tree_map(
                   lambda *x: jnp.stack(x), *[make_hyper(config.algo, r.hyper) for r in padded]),
               saved=saved, describe_nonfinite=trainer.describe_nonfinite, run_info=run_info,
-              summarize=lambda root, runs, print_fn: summarize(root, runs, axes, config,
-                                                               print_fn),
+              summarize=lambda root, runs, print_fn: summarize(
+                  root, runs, axes, f"{config.algo} on {config.env} (offline)",
+                  x_field="updates", scores=("eval_return", "normalized_score"),
+                  print_fn=print_fn),
               record=record, final=final, lone=single)
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
@@ -225,48 +227,3 @@ def resume_offline(run_dir: Path, print_fn=print) -> dict:
                          random_return=ds["ref_random_return"],
                          expert_return=ds["ref_expert_return"], resume=True,
                          checkpoints=schedule, print_fn=print_fn)
-
-
-def summarize(root: Path, runs: List[RunSpec], axes, config: OfflineConfig, print_fn=print):
-    """summary.csv and a printed table of the final return and normalized score over seeds;
-    learning curves, and final score against the first swept value."""
-    names = [n for n, _ in axes]
-    groups: Dict[tuple, List[RunSpec]] = {}
-    for r in runs:
-        groups.setdefault(tuple(r.swept[n] for n in names), []).append(r)
-    rows, curves = [], {}
-    for values, members in groups.items():
-        metrics = [runlog.read_metrics(root / "runs" / r.name) for r in members]
-        ret = stats.mean_ci([m[-1]["eval_return"] for m in metrics])
-        score = stats.mean_ci([m[-1]["normalized_score"] for m in metrics])
-        row = dict(zip(names, values), seeds=ret["n"], return_mean=ret["mean"],
-                   return_ci95=ret["ci95"], score_mean=score["mean"], score_ci95=score["ci95"])
-        rows.append(row)
-        y = "normalized_score" if np.isfinite(score["mean"]) else "eval_return"
-        label = ", ".join(f"{n}={v:g}" for n, v in zip(names, values)) or config.algo
-        curves[label] = {"x": [line["updates"] for line in metrics[0]],
-                         "runs": [[line[y] for line in m] for m in metrics], "y": y}
-    with open(root / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print_fn(f"final evaluation, {config.algo} on {config.env} (mean ± 95% CI over seeds):")
-    for row in rows:
-        setting = ", ".join(f"{n}={row[n]:g}" for n in names) or config.algo
-        print_fn(f"  {setting}: return {row['return_mean']:.2f} ± {row['return_ci95']:.2f}, "
-                 f"normalized score {row['score_mean']:.1f} ± {row['score_ci95']:.1f} "
-                 f"({row['seeds']} seeds)")
-    title = f"{config.algo} on {config.env} (offline)"
-    y = next(iter(curves.values()))["y"]
-    stats.plot_curves(root / "curves.png", {k: {"x": v["x"], "runs": v["runs"]}
-                                            for k, v in curves.items()}, title,
-                      xlabel="updates", ylabel=y.replace("_", " "))
-    if names:
-        key = "score_mean" if y == "normalized_score" else "return_mean"
-        ci = "score_ci95" if y == "normalized_score" else "return_ci95"
-        by_rest: Dict[str, Dict[float, dict]] = {}
-        for row in rows:
-            label = ", ".join(f"{n}={row[n]:g}" for n in names[1:])
-            by_rest.setdefault(label, {})[row[names[0]]] = {"mean": row[key], "ci95": row[ci]}
-        stats.plot_final_vs_param(root / f"{y}_vs_{names[0]}.png", names[0], by_rest, title)
-    return rows
