@@ -231,7 +231,7 @@ def parse(argv: Optional[List[str]] = None):
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
     if args.runs_per_batch is not None and args.runs_per_batch <= 0:
         raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
-    axes = parse_axes(args.sweep, config.algo)
+    axes = parse_axes(args.sweep, config.algo, settings=dataclasses.asdict(config))
     is_sweep = bool(axes) or args.seeds > 1
     if is_sweep and config.devices != 1:
         raise ConfigError("a sweep spreads its runs over the local devices by itself; "

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import jax
-import numpy as np
+import jax.numpy as jnp
 
 from gnc_brax import distributed
 from gnc_brax.summary import summarize
@@ -19,9 +19,10 @@ from gnc_brax.batches import Job, RunSpec, run_batches, run_status  # noqa: F401
 from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
                              resolved_config)
 
-def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig) -> List[Tuple[str, List[float]]]:
+def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
+               settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
     """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``;
-    only traced hyperparameters that ``algo`` reads."""
+    only traced hyperparameters that ``algo`` reads with ``settings`` (the run's config)."""
     static = {f.name for f in dataclasses.fields(config_cls)}
     sweepable = ", ".join(default_hyper(algo))
     axes, seen = [], set()
@@ -34,7 +35,7 @@ def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig) -> List[
             raise ConfigError(
                 f"--sweep {name}: can't be swept, it is static (it fixes array shapes or the "
                 f"program, which all runs of a sweep share); sweepable: {sweepable}")
-        check_read(config_cls, algo, [name], {})
+        check_read(config_cls, algo, [name], settings or {})
         if name not in default_hyper(algo):
             raise ConfigError(f"--sweep {name}: unknown hyperparameter; sweepable: {sweepable}")
         if name in seen:
@@ -65,8 +66,10 @@ def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) 
 
 
 def stack_hypers(algo: str, runs: Sequence[RunSpec]):
-    return make_hyper(algo, {k: np.array([r.hyper[k] for r in runs], np.float32)
-                             for k in runs[0].hyper})
+    """Every run's full ``Hyper`` (the fields the algorithm does not read too), stacked: each
+    field gets the run axis that the vmap maps over."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                  *[make_hyper(algo, r.hyper) for r in runs])
 
 
 def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int],

@@ -100,7 +100,8 @@ def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, caps
     info = json.loads((foreign / "config.json").read_text())
     info["config"]["hidden_size"] = 48
     (foreign / "config.json").write_text(json.dumps(info))
-    cases[foreign] = "does not match this run's config"  # the stored shapes are not its own
+    # The stored shapes are not its own: refused before the restore is tried.
+    cases[foreign] = "holds a state of another structure than this run's"
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "config.json").write_text('{"hello": 1}')

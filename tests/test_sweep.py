@@ -200,8 +200,9 @@ def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, 
                                "--seeds", "2", "--out", str(out), "--compile_cache", ""])
     printed = capsys.readouterr()
     assert code == 3
-    assert printed.err.count("\n") == 1 and "2 runs of the sweep diverged" in printed.err
-    assert "sweep finished: 4 runs, 2 diverged" in printed.out
+    assert printed.err.count("\n") == 1 and "2 runs diverged" in printed.err
+    assert all(f"beta=0.2_lr_critic=1e+09_seed={s}" in printed.err for s in (0, 1))
+    assert "sweep of gnc on point_mass finished: 4 runs, 2 diverged" in printed.out
     for seed in (0, 1):
         bad = out / "runs" / f"beta=0.2_lr_critic=1e+09_seed={seed}"
         status = runlog.read_json(bad / "status.json")

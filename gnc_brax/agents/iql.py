@@ -6,6 +6,7 @@ actor (with the new value), critic (with the new value), soft target update. The
 learning rate decays to 0 on IQL's cosine schedule over ``num_updates``.
 """
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,7 @@ DEFAULTS = {"iql": dict(reward_scale="auto")}
 REQUIRES = {}
 
 MAX_WEIGHT = 100.0  # IQL's clip of the exponentiated advantage
-STD_RANGE = (float(jnp.exp(-5.0)), float(jnp.exp(2.0)))  # IQL clips its policy log std to [-5, 2]
+STD_RANGE = (math.exp(-5.0), math.exp(2.0))  # IQL clips its policy log std to [-5, 2]
 
 
 def make(algo: str, config, obs_size: int, action_size: int) -> Agent:

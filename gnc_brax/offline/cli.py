@@ -72,7 +72,8 @@ def resolve(args, data: datasets.Dataset):
     validate_hyper(algo, hyper)
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
-    return config, hyper, parse_axes(args.sweep, algo, OfflineConfig)
+    return config, hyper, parse_axes(args.sweep, algo, OfflineConfig,
+                                      settings=dataclasses.asdict(config))
 
 
 def iql_reward_scale(data: datasets.Dataset) -> float:
