@@ -82,7 +82,9 @@ def _mjx_on_local_devices() -> None:
     traced resets). Each process keeps its own copy of the model on its own first device."""
     import functools
 
-    from mujoco import mjx
+    from envs.quiet import quiet_imports
+    with quiet_imports():  # this may be MJX's first import: without its start-up noise
+        from mujoco import mjx
 
     local = jax.local_devices()[0]
     for name in ("put_model", "make_data"):
