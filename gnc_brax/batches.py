@@ -74,10 +74,12 @@ def describe(info: dict) -> str:
 
 
 def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
-                root_info: dict, checkpoints: checkpoint.Schedule, resume: bool = False,
+                root_info: dict, checkpoints: Optional[checkpoint.Schedule] = None,
+                resume: bool = False,
                 overwrite: bool = False, stop_after: Optional[int] = None,
                 print_fn: Callable[[str], None] = print) -> dict:
     start = time.perf_counter()
+    checkpoints = checkpoints or checkpoint.Schedule()  # every 10 minutes, at the end, on a stop
     num_devices = distributed.device_count()
     sharding = run_sharding(num_devices)
     chunks = [list(runs[i:i + batch]) for i in range(0, len(runs), batch)]

@@ -52,7 +52,7 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
 def collect(out: Path, envs, algos):
     """Per (env, algo): final returns over all seeds (a diverged seed scores its last finite
     evaluation), how many diverged, and the curves, from the runs' folders."""
-    from gnc_brax.sweep import run_status
+    from gnc_brax.batches import run_status
     cells = {}
     for env in envs:
         for algo in algos:

@@ -158,11 +158,7 @@ def check_read(config_cls, algo: str, given: Iterable[str], settings: dict) -> N
 def validate_fields(config) -> None:
     """Each field within its range and choices."""
     for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        if f.metadata.get("range") is POSITIVE_INT and value is not None and not (
-                isinstance(value, int) and not isinstance(value, bool)):
-            raise ConfigError(f"--{f.name} must be a positive integer, got {value!r}")
-        check_value(f, value)
+        check_value(f, getattr(config, f.name))
 
 
 def validate_config(config) -> None:

@@ -15,7 +15,7 @@ from gnc_brax import distributed
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.batches import Job, RunSpec, run_batches, run_status  # noqa: F401 (re-exported)
+from gnc_brax.batches import Job, RunSpec, run_batches
 from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
                              resolved_config)
 
@@ -110,7 +110,6 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
     there, for tests."""
-    from gnc_brax import checkpoint
     from gnc_brax.loop import make_train
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = distributed.device_count()
@@ -141,7 +140,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs per run; folder {out}")
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,
-                         checkpoints=checkpoints or checkpoint.Schedule(), resume=resume,
+                         checkpoints=checkpoints, resume=resume,
                          overwrite=overwrite, stop_after=stop_after_epochs, print_fn=print_fn)
     return {**result, "sweep_dir": result["root"]}
 

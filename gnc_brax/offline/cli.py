@@ -24,7 +24,7 @@ from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, check_algo, validate_config
+from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
 from gnc_brax.runner import device_description, versions
 from gnc_brax.batches import Job, run_batches
 from gnc_brax.summary import summarize
@@ -116,7 +116,6 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     def body():
         args = build_parser().parse_args(argv)
-        check_algo(args.algo)
         data, env_name = load_for_env(args.offline, args.env)
         args.env = env_name
         config, hyper, axes = resolve(args, data)
@@ -198,7 +197,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,
-                         checkpoints=checkpoints or checkpoint.Schedule(), resume=resume,
+                         checkpoints=checkpoints, resume=resume,
                          overwrite=overwrite, stop_after=stop_after_epochs, print_fn=print_fn)
     root = Path(result["root"])
     run_dirs = [root] if single else [root / "runs" / r.name for r in runs]
