@@ -106,7 +106,7 @@ def main():
         run(mode)
     template = jax.eval_shape(lambda: state)
     t = time.perf_counter()
-    restored, _, _ = checkpoint.restore(root / "async", template)
+    restored, _, _ = checkpoint.restore(root / "async", template, {})
     jax.block_until_ready(restored)
     results["restore_s"] = time.perf_counter() - t
     results["size_on_disk_gib"] = results["modes"]["async"]["size_on_disk_gib"]

@@ -16,9 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from gnc_brax import checkpoint, distributed, runlog
-from gnc_brax.driver import RunDriver, truncate_metrics
-from gnc_brax.runner import prepare_run_dir
+from gnc_brax import checkpoint, distributed, runfolder, runlog
+from gnc_brax.driver import RunDriver, kept_metrics, too_many_skipped, truncate_metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +45,8 @@ class Job:
     record: Callable = lambda record: record  # the job's own fields of a record
     final: Callable = lambda record: {}  # a finished run's status fields, from its last record
     lone: bool = False  # one run, not a sweep: it writes into the root folder itself
+    update_field: str = "grad_steps"  # the record's count of updates
+    max_skipped: Optional[float] = None  # under --on_nonfinite skip: the epoch's limit
 
 
 def run_index(tree, i):
@@ -78,6 +79,31 @@ def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
                 resume: bool = False,
                 overwrite: bool = False, stop_after: Optional[int] = None,
                 print_fn: Callable[[str], None] = print) -> dict:
+    """The job's runs in batches of ``batch`` into ``root``, which is claimed (``runfolder``)
+    for the job's life."""
+    with runfolder.claim(root, fresh=not resume, overwrite=overwrite) as root:
+        return _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_after,
+                            print_fn)
+
+
+def job_identity(root_info: dict) -> dict:
+    """What the job's checkpoints record of it (``checkpoint.py``): its config and values,
+    its sweep (the device count aside, which a resume may change), its dataset."""
+    sweep = {k: v for k, v in (root_info.get("sweep") or {}).items() if k != "devices"}
+    return runlog.identity(root_info["config"], root_info["hyper"], sweep=sweep,
+                           dataset=(root_info.get("dataset") or {}).get("sha256"))
+
+
+def _member_folder(path: Path) -> Path:
+    """A sweep member's folder inside the claimed root: made, or emptied of a discarded try."""
+    path.mkdir(parents=True, exist_ok=True)
+    for name in (runlog.METRICS, runlog.STATUS, runlog.PARAMS, runlog.CONFIG):
+        (path / name).unlink(missing_ok=True)
+    return path
+
+
+def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_after,
+                 print_fn) -> dict:
     start = time.perf_counter()
     checkpoints = checkpoints or checkpoint.Schedule()  # every 10 minutes, at the end, on a stop
     num_devices = distributed.device_count()
@@ -111,13 +137,16 @@ def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
     if resume:
         template = jax.eval_shape(job.init, *inputs(chunks[0], placed=False))
         state, progress, done = checkpoint.restore(
-            root, template, shardings=None if sharding is None else
+            root, template, job_identity(root_info), shardings=None if sharding is None else
             jax.tree_util.tree_map(lambda _: sharding, template))
         wall_offset = float(progress.get("wall_s", 0.0))
         c_done, e_done = divmod(done - 1, job.num_epochs)
         steps = np.asarray(distributed.to_host(state.nonfinite_step))
-        for j, r in enumerate(chunks[c_done]):
-            truncate_metrics(folder(r), e_done + 1)
+        kept = [kept_metrics(folder(r), e_done + 1, complete=False) for r in chunks[c_done]]
+        for j, r in enumerate(chunks[c_done]):  # every check above, before these writes
+            truncate_metrics(folder(r), e_done + 1, kept[j])
+            if kept[j]:
+                last[r.name] = kept[j][-1]
             status = run_status(folder(r))
             if steps[j] >= 0 and status.get("status") == "diverged":
                 diverged[r.name] = {k: status[k] for k in (step_key, "epoch", "quantity")}
@@ -128,13 +157,13 @@ def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
             state, diverged = None, {}
         print_fn(f"resuming {root} after {done} epochs")
     else:
-        root = prepare_run_dir(root, overwrite)
         runlog.write_json(root / runlog.CONFIG, {**root_info,
                                                  "run": {"checkpoint": checkpoints.as_dict()}})
         runlog.write_json(root / runlog.STATUS, {"finished": False})
 
     driver = RunDriver(root, checkpoints, wall_offset=wall_offset, stop_after=stop_after,
-                       start=start, resume_hint=f"python train.py --resume {root}")
+                       start=start, identity=job_identity(root_info),
+                       resume_hint=f"python train.py --resume {root}")
     last_state, compiled = state, False
     with driver:
         for c, chunk in enumerate(chunks, 1):
@@ -145,7 +174,7 @@ def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
             if state is None:
                 for r in chunk:
                     if not job.lone:
-                        prepare_run_dir(folder(r), overwrite=True)
+                        _member_folder(folder(r))
                         runlog.write_json(folder(r) / runlog.CONFIG, job.run_info(r))
                 t0 = time.perf_counter()
                 state = job.prefill(job.init(*inputs(chunk)))
@@ -163,11 +192,17 @@ def run_batches(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
                     record.update(epoch=e, **{job.step_field: int(metrics[job.step_field][j])},
                                   **rates)
                     record = job.record(record)
-                    if int(metrics["nonfinite_step"][j]) >= 0:
+                    skipped = too_many_skipped(last.get(r.name, {}), record, job.max_skipped,
+                                               job.update_field)
+                    if skipped:
+                        diverged[r.name] = {step_key: int(record[job.step_field]), "epoch": e,
+                                            "quantity": f"updates ({skipped})"}
+                    elif int(metrics["nonfinite_step"][j]) >= 0:
                         # Its last line: the evaluation of its last finite parameters.
                         diverged[r.name] = {step_key: int(metrics["nonfinite_step"][j]),
                                             "epoch": e, "quantity": job.describe_nonfinite(
                                                 int(metrics["nonfinite_what"][j]))}
+                    if r.name in diverged:
                         record["diverged"] = True
                         runlog.write_json(folder(r) / runlog.STATUS, {
                             "finished": False, "status": "diverged", **diverged[r.name]})

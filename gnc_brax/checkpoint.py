@@ -6,8 +6,16 @@ epoch donates the device buffers) and a background thread writes it while traini
 during a write leaves the previous checkpoint whole; ``latest`` ignores unfinished folders.
 ``Schedule`` says when to write: by wall clock (default every 10 minutes) or every N epochs,
 and always after the last epoch and on a stop.
+
+Every checkpoint is verified on restore against what it records: its epoch (against the name of
+its folder), the identity of its run (every static setting and traced value that fixes what the
+run computes, against the run's config: another algo, an edited beta, a copied folder are
+refused), the structure of its state, and a sha256 of each array (a flipped bit is refused).
+A refusal is one line naming what differs.
 """
 import dataclasses
+import hashlib
+import json
 import threading
 import time
 from pathlib import Path
@@ -59,10 +67,47 @@ def structure(tree) -> str:
     """sha256 of the state's tree: every leaf's path, shape and dtype. A checkpoint records it,
     and a restore into a state of another structure (another version of the code, another
     algorithm or config) is refused instead of filling leaves by position."""
-    import hashlib
     lines = [f"{jax.tree_util.keystr(path)} {tuple(x.shape)} {np.dtype(x.dtype)}"
              for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
+
+
+def system_reason(error: BaseException) -> str:
+    """What the system said, in its words ('No space left on device'), where the error of a
+    write carries it (an OSError, or tensorstore's os_error_code); else its first line."""
+    import os
+    import re
+    if isinstance(error, OSError) and error.strerror:
+        return error.strerror
+    code = re.search(r"os_error_code='?(\d+)", str(error))
+    if code:
+        return os.strerror(int(code.group(1)))
+    text = str(error).strip().splitlines()
+    return text[0][:200] if text else type(error).__name__
+
+
+def checksums(payload: dict) -> dict:
+    """sha256 of every array's bytes (host copies), by payload key."""
+    return {k: hashlib.sha256(np.ascontiguousarray(x).reshape(-1).view(np.uint8)).hexdigest()
+            for k, x in payload.items()}
+
+
+def plain_identity(identity: dict) -> dict:
+    """The identity as JSON gives it back (tuples as lists, floats as written)."""
+    from gnc_brax.runlog import _plain
+    return json.loads(json.dumps(_plain(identity), sort_keys=True))
+
+
+def differences(recorded: dict, expected: dict, prefix: str = "") -> list:
+    """'beta: 0.1 in the checkpoint, 0.2 in this run' for every value that differs."""
+    out = []
+    for k in sorted(set(recorded) | set(expected)):
+        a, b = recorded.get(k, "(none)"), expected.get(k, "(none)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} in the checkpoint, {b!r} in this run")
+    return out
 
 
 def host_copy(payload: dict) -> Optional[dict]:
@@ -83,8 +128,9 @@ class Writer:
     context manager: leaving it, normally or by an exception, waits for the write in flight.
     With several processes each holds only its shards: those writes are synchronous."""
 
-    def __init__(self, run_dir: Path, keep: int = 2):
+    def __init__(self, run_dir: Path, keep: int = 2, identity: Optional[dict] = None):
         self.run_dir = Path(run_dir)
+        self.identity = plain_identity(identity or {})
         self._manager = _manager(run_dir, keep)
         self.last_epoch = self._manager.latest_step()  # the newest complete checkpoint
         self._thread: Optional[threading.Thread] = None
@@ -95,11 +141,13 @@ class Writer:
         wait for the previous write, the host copy)."""
         start = time.perf_counter()
         self.wait()  # one write in flight at a time
-        progress = {**progress, "structure": structure(state)}
+        progress = {**progress, "epoch": epoch, "structure": structure(state),
+                    "identity": self.identity}
         payload = _payload(state)
+        self.check_space(payload)
         copy = host_copy(payload)
-        if copy is None:
-            self._write(epoch, payload, progress)
+        if copy is None:  # shards of several processes: no host copy to hash
+            self._write(epoch, payload, {**progress, "checksums": None})
         else:
             self._thread = threading.Thread(target=self._write_or_keep_error,
                                             args=(epoch, copy, progress),
@@ -107,8 +155,22 @@ class Writer:
             self._thread.start()
         return time.perf_counter() - start
 
+    def check_space(self, payload: dict) -> None:
+        """A disk without room for the checkpoint is one line before the write starts (a
+        write that runs out of room midway fails in orbax's threads, noisily)."""
+        import errno
+        import shutil
+        need = sum(x.nbytes for x in payload.values())
+        free = shutil.disk_usage(self.run_dir).free
+        if need * 1.05 + 2**20 > free:
+            raise OSError(errno.ENOSPC, f"no room for a checkpoint of {need / 2**30:.2f} GiB "
+                                        f"({free / 2**30:.2f} GiB free on its disk); the "
+                                        f"previous checkpoint is kept", str(self.run_dir / FOLDER))
+
     def _write(self, epoch: int, payload: dict, progress: dict) -> None:
         import orbax.checkpoint as ocp
+        if "checksums" not in progress:  # in the writing thread, from the host copy
+            progress = {**progress, "checksums": checksums(payload)}
         self._manager.save(epoch, args=ocp.args.Composite(
             state=ocp.args.StandardSave(payload), progress=ocp.args.JsonSave(progress)))
         self._manager.wait_until_finished()
@@ -130,7 +192,7 @@ class Writer:
         if self._error is not None:
             error, self._error = self._error, None
             raise OSError(f"writing a checkpoint to {self.run_dir / FOLDER} failed: "
-                          f"{str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__}")
+                          f"{system_reason(error)}; the previous checkpoint is kept")
 
     def path(self, epoch: int) -> Path:
         return self.run_dir / FOLDER / str(epoch)
@@ -157,41 +219,68 @@ def latest(run_dir: Path) -> Optional[int]:
     return step
 
 
-def restore(run_dir: Path, template: Any, epoch: Optional[int] = None,
+def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] = None,
             shardings: Any = None) -> Tuple[Any, dict, int]:
-    """-> (state, progress, epoch). ``template`` is a pytree of ShapeDtypeStructs (eval_shape of
-    init); ``shardings``, a matching pytree, places each leaf (data parallel: every process
-    reads only its own shards). A corrupt or foreign checkpoint is a ConfigError, one line."""
+    """-> (state, progress, epoch), verified. ``template`` is a pytree of ShapeDtypeStructs
+    (eval_shape of init); ``identity`` is the run's, as the Writer was given it; ``shardings``,
+    a matching pytree, places each leaf (data parallel: every process reads only its own
+    shards). A corrupt, foreign or renamed checkpoint is a ConfigError, one line."""
     import orbax.checkpoint as ocp
     epoch = latest(run_dir) if epoch is None else epoch
     if epoch is None:
         raise ConfigError(f"{run_dir} has no checkpoint to resume from")
+    where = Path(run_dir) / FOLDER / str(epoch)
     manager = _manager(run_dir, create=False)
     if shardings is not None:
         template = jax.tree_util.tree_map(
             lambda t, s: jax.ShapeDtypeStruct(t.shape, t.dtype, sharding=s), template, shardings)
     abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for k, x in _payload(template).items()}
+
+    def read(**items):
+        try:
+            return manager.restore(epoch, args=ocp.args.Composite(**items))
+        except Exception as e:  # orbax raises many kinds; all mean "not our checkpoint"
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"checkpoint {where} can't be read ({first})") from None
+
     try:
-        restored = manager.restore(epoch, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), progress=ocp.args.JsonRestore()))
-    except Exception as e:  # orbax raises many kinds; all mean "this is not our checkpoint"
-        first_line = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise ConfigError(f"checkpoint {Path(run_dir) / FOLDER / str(epoch)} can't be read "
-                          f"({first_line})") from None
+        # What it records first: a foreign checkpoint is refused before its arrays are read.
+        progress = dict(read(progress=ocp.args.JsonRestore())["progress"])
+        if "identity" not in progress or "structure" not in progress:
+            raise ConfigError(f"checkpoint {where} was written by an older version of "
+                              f"gnc_brax; it can't be resumed (the run still evaluates with "
+                              f"--eval)")
+        if progress.get("epoch") != epoch:
+            raise ConfigError(f"checkpoint {where} records epoch {progress.get('epoch')}, not "
+                              f"{epoch}: its folder was renamed or copied; refusing it")
+        differ = differences(progress["identity"], plain_identity(identity))
+        if differ:
+            raise ConfigError(f"checkpoint {where} belongs to another run than this config "
+                              f"describes ({'; '.join(differ[:3])}"
+                              f"{f'; {len(differ) - 3} more' if len(differ) > 3 else ''})")
+        if progress["structure"] != structure(template):
+            raise ConfigError(f"checkpoint {where} holds a state of another structure than "
+                              f"this run's (another version of gnc_brax); it can't be resumed "
+                              f"(the run still evaluates with --eval)")
+        restored = read(state=ocp.args.StandardRestore(abstract))
     finally:
         manager.close()
-    progress = dict(restored["progress"])
-    if progress.get("structure") != structure(template):
-        raise ConfigError(
-            f"checkpoint {Path(run_dir) / FOLDER / str(epoch)} holds a state of another "
-            f"structure than this run's ({'written by an older version of gnc_brax' if 'structure' not in progress else 'another version, algorithm or config'}); "
-            f"it can't be resumed (the run still evaluates with --eval)")
     payload = restored["state"]
     leaves, treedef = jax.tree_util.tree_flatten(template)
     if set(payload) != set(abstract) or any(
             payload[k].shape != abstract[k].shape for k in abstract):
         raise ConfigError(f"checkpoint {epoch} in {run_dir} does not match this run's config")
+    if progress.get("checksums") is not None:
+        names = {f"leaf{i:05d}": jax.tree_util.keystr(p) for i, (p, _) in
+                 enumerate(jax.tree_util.tree_flatten_with_path(template)[0])}
+        found = checksums({k: np.asarray(v) for k, v in payload.items()})
+        bad = [names[k] for k in sorted(found) if found[k] != progress["checksums"].get(k)]
+        if bad:
+            raise ConfigError(f"checkpoint {where} is damaged: the data of {len(bad)} "
+                              f"arrays ({', '.join(bad[:3])}) differ from their recorded "
+                              f"sha256; refusing it (delete that folder to resume from an "
+                              f"older checkpoint)")
     import jax.numpy as jnp
     values = [payload.get(f"leaf{i:05d}", None) for i in range(len(leaves))]
 

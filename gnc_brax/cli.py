@@ -229,6 +229,9 @@ def parse(argv: Optional[List[str]] = None):
     config, hyper = resolve(args)
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
+    if config.seed + args.seeds > 2 ** 32:
+        raise ConfigError(f"--seed {config.seed} with --seeds {args.seeds} runs past the "
+                          f"largest seed, 2^32 - 1")
     if args.runs_per_batch is not None and args.runs_per_batch <= 0:
         raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
     axes = parse_axes(args.sweep, config.algo, settings=dataclasses.asdict(config))

@@ -14,7 +14,8 @@ from typing import Dict, Iterable, Optional, Tuple
 import jax.numpy as jnp
 
 from gnc_brax import agents
-from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE_INT, check_value, readers, setting
+from gnc_brax.agents.base import (CLOSED_UNIT, NON_NEGATIVE, POSITIVE_INT, SEED, check_value,
+                                  readers, setting)
 from gnc_brax.errors import ConfigError  # noqa: F401  (re-exported: the one bad-input error)
 
 ALGOS = agents.ONLINE_ALGOS
@@ -49,6 +50,9 @@ class RunFields:
     on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the env "
                                    "step, the quantity and the last good checkpoint) or skip "
                                    "such updates and count them", choices=("stop", "skip"))
+    max_skipped: float = _f(0.1, "with --on_nonfinite skip: the largest fraction of an epoch's "
+                                 "updates that may be skipped; more stops the run as a NaN "
+                                 "does without skip (exit 3)", range=CLOSED_UNIT)
     steps_per_epoch: Optional[int] = _f(None, "vectorized env steps per epoch (default: from "
                                               "num_timesteps and num_evals; fixed on --resume)",
                                         range=POSITIVE_INT)
@@ -60,7 +64,7 @@ class RunFields:
                                             "per device); a 1-device run with the shards of an "
                                             "N-device run draws the same batches",
                                       range=POSITIVE_INT)
-    seed: int = _f(0, "random seed")
+    seed: int = _f(0, "random seed", range=SEED)
 
 
 def compose(name: str, run_fields, families) -> type:
@@ -134,6 +138,10 @@ def validate_hyper(algo: str, values: Dict[str, float]) -> None:
         check_value(fields[name][0], value)
 
 
+# Run fields read only beside another setting's value.
+RUN_REQUIRES = {"max_skipped": ("on_nonfinite", "skip")}
+
+
 def check_read(config_cls, algo: str, given: Iterable[str], settings: dict) -> None:
     """Refuses a given flag (static or traced) that ``algo`` does not read, naming those that
     do; and a traced one read only beside a setting that is off (``REQUIRES``)."""
@@ -149,6 +157,10 @@ def check_read(config_cls, algo: str, given: Iterable[str], settings: dict) -> N
         if algo not in who:
             raise ConfigError(f"--{name} is not read by {algo}, so it would change nothing; "
                               f"it is read by {', '.join(who)}")
+        if name in RUN_REQUIRES and settings.get(RUN_REQUIRES[name][0]) != RUN_REQUIRES[name][1]:
+            setting_, value = RUN_REQUIRES[name]
+            raise ConfigError(f"--{name} is read only with --{setting_} {value}, so it would "
+                              f"change nothing here")
         needs = agents.family(algo).REQUIRES.get(name)
         if needs and not settings.get(needs):
             raise ConfigError(f"--{name} is read only with --{needs}, so it would change "

@@ -15,6 +15,7 @@ programs, run axis and devices, and hand the driver each epoch's state and recor
 """
 import json
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -22,6 +23,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from gnc_brax import checkpoint, distributed, runlog
+from gnc_brax.errors import ConfigError
 
 
 class NonFiniteError(RuntimeError):
@@ -59,11 +61,61 @@ class StopSignals:
             signal.signal(sig, handler)
 
 
-def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
-    """Drops metric lines written after the checkpoint that a resume starts from."""
-    lines = [m for m in runlog.read_metrics(run_dir) if m["epoch"] <= last_epoch]
+def kept_metrics(run_dir: Path, last_epoch: int, complete: bool = True) -> list:
+    """The records a resume from ``last_epoch``'s checkpoint keeps (later ones, and a torn
+    last line, are dropped); with ``complete`` (not for a sweep's member, whose records stop
+    where it diverged) a ConfigError, before anything is written, if one is missing."""
+    lines = [m for m in runlog.read_metrics(run_dir) if m.get("epoch", 0) <= last_epoch]
+    if complete and [m["epoch"] for m in lines] != list(range(1, last_epoch + 1)):
+        raise ConfigError(f"{Path(run_dir) / runlog.METRICS} does not hold the records of "
+                          f"epochs 1 to {last_epoch} that its checkpoint follows; refusing to "
+                          f"resume")
+    return lines
+
+
+class QuietThreads:
+    """While a run drives: an exception that ends a helper thread (orbax's and tensorstore's
+    writers, when a disk fills) is kept, not printed as a traceback, since the write that failed
+    is reported once, as one line, by ``checkpoint.Writer``. The first few are kept in
+    ``errors`` for a debugger."""
+
+    def __enter__(self):
+        import threading
+        self.errors = []
+        self._old = threading.excepthook, sys.unraisablehook
+        threading.excepthook = lambda args: self._keep(args.exc_value)
+        sys.unraisablehook = lambda args: self._keep(args.exc_value)
+        return self
+
+    def _keep(self, error):
+        if len(self.errors) < 10:
+            self.errors.append(error)
+
+    def __exit__(self, *exc):
+        import threading
+        threading.excepthook, sys.unraisablehook = self._old
+
+
+def truncate_metrics(run_dir: Path, last_epoch: int, lines: Optional[list] = None,
+                     complete: bool = True) -> None:
+    """Rewrites metrics.jsonl as ``kept_metrics`` says."""
+    lines = kept_metrics(run_dir, last_epoch, complete) if lines is None else lines
     data = "".join(json.dumps(m, sort_keys=True) + "\n" for m in lines)
     runlog.atomic_write(Path(run_dir) / runlog.METRICS, data.encode())
+
+
+def too_many_skipped(before: dict, after: dict, limit: Optional[float], update_field: str
+                     ) -> Optional[str]:
+    """Under --on_nonfinite skip: words for an epoch (between records ``before`` and ``after``)
+    that skipped more than ``limit`` of its updates, else None."""
+    if limit is None:
+        return None
+    skipped = int(after["nonfinite_updates"]) - int(before.get("nonfinite_updates", 0))
+    updates = int(after[update_field]) - int(before.get(update_field, 0))
+    if updates > 0 and skipped > limit * updates:
+        return (f"{skipped} of the epoch's {updates} updates were skipped for NaN/inf "
+                f"(more than --max_skipped {limit:g})")
+    return None
 
 
 class RunDriver:
@@ -73,9 +125,10 @@ class RunDriver:
     carries a resumed run's earlier wall clock."""
 
     def __init__(self, run_dir: Path, schedule: checkpoint.Schedule, *, resume_hint: str,
-                 wall_offset: float = 0.0, stop_after: Optional[int] = None,
+                 identity: dict, wall_offset: float = 0.0, stop_after: Optional[int] = None,
                  start: Optional[float] = None):
         self.run_dir = Path(run_dir)
+        self.identity = identity  # what every checkpoint records of its run (checkpoint.py)
         self.schedule = schedule
         self.resume_hint = resume_hint
         self.stop_after = stop_after
@@ -85,8 +138,10 @@ class RunDriver:
         self.intervals = []  # wall seconds between consecutive epoch ends
 
     def __enter__(self):
+        self.quiet = QuietThreads().__enter__()
         self.signals = StopSignals().__enter__()
-        self.writer = checkpoint.Writer(self.run_dir, self.schedule.keep).__enter__()
+        self.writer = checkpoint.Writer(self.run_dir, self.schedule.keep,
+                                        self.identity).__enter__()
         self._last_write = self._mark = time.perf_counter()
         return self
 
@@ -95,6 +150,7 @@ class RunDriver:
             self.writer.__exit__(*exc)
         finally:
             self.signals.__exit__(*exc)
+            self.quiet.__exit__(*exc)
 
     def wall(self) -> float:
         """The run's wall clock, earlier sessions of a resumed run included."""
@@ -127,17 +183,22 @@ class RunDriver:
     def seconds_left(self, epochs_left: int) -> float:
         return float(np.mean(self.intervals[-3:])) * epochs_left
 
-    def nonfinite(self, status_dir: Path, what: str) -> None:
-        """Stops the run: its status says why and where the last good checkpoint is."""
+    def nonfinite(self, status_dir: Path, what: str, skipping: bool = False) -> None:
+        """Stops the run: its status says why and where the last good checkpoint is (written
+        from finite epochs only, with its checksums)."""
         self.writer.wait()
         good = (f"the last good checkpoint is {self.writer.path(self.writer.last_epoch)}"
                 if self.writer.last_epoch is not None else "no checkpoint was written yet")
-        message = f"{what}; {good}; --on_nonfinite skip skips such updates"
+        hint = ("lower the learning rates or --reward_scale of a new run, or allow more with "
+                "its --max_skipped" if skipping else
+                "a new run with --on_nonfinite skip would skip such updates")
+        message = f"{what}; {good}; {hint}"
         runlog.write_json(Path(status_dir) / runlog.STATUS, {"finished": False, "error": message})
         raise NonFiniteError(message)
 
     def end_epoch(self, index: int, state: Any, final: bool,
-                  on_stop: Callable[[], None] = lambda: None) -> None:
+                  on_stop: Callable[[], None] = lambda: None, counts: Optional[dict] = None
+                  ) -> None:
         """After epoch ``index``'s records: one stops, all stop; a due checkpoint is written
         (in the background); a stop before the end raises ``Interrupted``."""
         signum = distributed.agree_max(self.signals.received or 0)
@@ -145,7 +206,7 @@ class RunDriver:
         due = self.schedule.due(index, time.perf_counter() - self._last_write,
                                 final=final or stopping)
         if distributed.agree_max(int(due)):  # the processes' clocks may disagree
-            self.held = self.writer.save(index, state, {"wall_s": self.wall(), "epoch": index})
+            self.held = self.writer.save(index, state, {"wall_s": self.wall(), **(counts or {})})
             self._last_write = time.perf_counter()
         if stopping and not final:
             self.writer.wait()

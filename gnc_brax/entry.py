@@ -1,7 +1,8 @@
 """What the three entry points (``train.py``, ``train.py --offline``, ``train.py --eval``) share:
 one error line and its exit code, Ctrl-C, and the compile cache.
 
-Exit codes: 0 done; 2 bad input (one line, before anything long starts); 3 a run stopped on a
+Exit codes: 0 done; 2 bad input (one line, before anything long starts), or the system
+refused a write (a full disk, say: one line); 3 a run stopped on a
 NaN/inf, or runs of a sweep diverged; 128 + N stopped by signal N after a checkpoint; 130
 Ctrl-C before the loop could stop cleanly.
 """
@@ -28,6 +29,11 @@ def run_entry(prog: str, body: Callable[[], int]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:  # a full disk, a folder that vanished: what the system said, once
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        text = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
+        print(f"{prog}: error: {text}{where}", file=sys.stderr)
+        return 2
 
 
 def use_compile_cache(folder: str) -> None:

@@ -11,11 +11,25 @@ from typing import Any, Dict
 import numpy as np
 
 from gnc_brax.distributed import is_primary
+from gnc_brax.errors import ConfigError
 
 STATUS = "status.json"
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 PARAMS = "params.msgpack"
+
+
+# Budget fields: a resume may raise them, so they are not part of a run's identity.
+BUDGET = ("num_timesteps", "num_evals", "steps_per_epoch")
+_UMASK = os.umask(0o22)
+os.umask(_UMASK)
+
+
+def identity(config: Dict[str, Any], hyper: Dict[str, Any], **more) -> Dict[str, Any]:
+    """What fixes the computation of a run, for its checkpoints to record: every static setting
+    but the budget, every traced value, and e.g. a sweep's axes."""
+    return {"config": {k: v for k, v in config.items() if k not in BUDGET}, "hyper": hyper,
+            **more}
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -24,6 +38,7 @@ def atomic_write(path: Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would make it (mkstemp makes 0600)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -67,10 +82,21 @@ def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
 
 
 def read_metrics(run_dir: Path):
+    """The records of metrics.jsonl. A torn last line (a crash in mid-write, or a run still
+    writing it) is left out; a damaged line before it is a ConfigError."""
     path = Path(run_dir) / METRICS
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    out = []
+    for i, line in enumerate(lines):
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            if i == len(lines) - 1:
+                break
+            raise ConfigError(f"{path}: line {i + 1} is damaged (not JSON)") from None
+    return out
 
 
 def is_finished(run_dir: Path) -> bool:

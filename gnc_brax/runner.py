@@ -15,7 +15,7 @@ from envs import get_spec
 from gnc_brax import LAUNCHED_AT, distributed, replay, runlog
 from gnc_brax.config import ConfigError, TrainConfig, schedule
 from gnc_brax.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
-                             truncate_metrics)
+                             kept_metrics, too_many_skipped, truncate_metrics)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -41,14 +41,26 @@ def estimate_buffer_bytes(config: TrainConfig, num_runs: int = 1) -> int:
                                           spec.action_size)
 
 
-def check_memory(config: TrainConfig, num_runs: int = 1) -> None:
-    need = estimate_buffer_bytes(config, num_runs)
+def tree_bytes(tree) -> int:
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+               for x in jax.tree_util.tree_leaves(tree))
+
+
+def check_memory(config: TrainConfig, num_runs: int = 1, state_bytes: Optional[int] = None
+                 ) -> None:
+    """The run's state (``state_bytes``: its replay buffer, networks, optimizer states, envs),
+    or its replay buffer alone, against the device's free memory, before anything compiles."""
+    buffer = estimate_buffer_bytes(config, num_runs)
+    need = max(buffer, (state_bytes or 0) * num_runs)
     have = device_memory_bytes()
     if have is not None and need > MEMORY_FRACTION * have:
         runs = f" for {num_runs} runs" if num_runs > 1 else ""
+        rest = need - buffer
+        lower = "--buffer_size" if buffer >= rest else "--hidden_size (or the layer counts)"
         raise ConfigError(
-            f"the replay buffer needs {need / 2**30:.2f} GiB{runs} but the device has "
-            f"{have / 2**30:.2f} GiB free; lower --buffer_size")
+            f"the run's state needs {need / 2**30:.2f} GiB{runs} (replay buffer "
+            f"{buffer / 2**30:.2f} GiB, networks, optimizers and envs {rest / 2**30:.2f} GiB) "
+            f"but the device has {have / 2**30:.2f} GiB free; lower {lower}")
 
 
 def resolve_devices(config: TrainConfig) -> int:
@@ -150,27 +162,14 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
     }
 
 
-def prepare_run_dir(out: Path, overwrite: bool) -> Path:
-    """Every process checks (so all of them fail alike), then process 0 alone writes."""
-    out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        what = "a finished run" if runlog.is_finished(out) else "files of another run"
-        raise ConfigError(f"--out {out} already holds {what}; pass --overwrite to replace it")
-    distributed.barrier(f"checked {out}")
-    if distributed.is_primary():
-        if out.exists() and overwrite:
-            for name in (runlog.METRICS, runlog.STATUS, runlog.PARAMS, runlog.CONFIG):
-                if (out / name).exists():
-                    (out / name).unlink()
-        out.mkdir(parents=True, exist_ok=True)
-    distributed.barrier(f"made {out}")
-    return out
-
-
 def final_params(trainer, state) -> bytes:
     """params.msgpack: what the agent keeps of a run (``Trainer.saved``), as a state dict."""
     return serialization.msgpack_serialize(serialization.to_state_dict(distributed.to_host(
         trainer.saved(state))))
+
+
+def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
+    return runlog.identity(dataclasses.asdict(config), hyper_values)
 
 
 def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: bool = False,
@@ -180,40 +179,51 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     """One run from the resolved settings to a finished run folder, or from its latest
     checkpoint with ``resume``. ``checkpoints`` says when to write (default: every 10 minutes
     of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
-    SIGTERM there (for tests)."""
-    from gnc_brax import checkpoint
-    checkpoints = checkpoints or checkpoint.Schedule()
-    from gnc_brax.config import make_hyper
+    SIGTERM there (for tests). The folder is claimed (``runfolder``) for the run's life."""
+    from gnc_brax import checkpoint, runfolder
     from gnc_brax.loop import make_train
-
     start = time.perf_counter()
-    check_memory(config)
+    from gnc_brax.config import make_hyper
     num_devices = resolve_devices(config)
     trainer = make_train(config, env=env)
     hyper = make_hyper(config.algo, hyper_values)
     key = jax.random.PRNGKey(config.seed)
-    run_dir = Path(out)
-    # The state's shapes, traced only where a restore or a device mesh needs them.
-    template = (jax.eval_shape(trainer.init, key, hyper) if resume or num_devices > 1
-                else None)
+    template = jax.eval_shape(trainer.init, key, hyper)  # the state's shapes, nothing allocated
+    check_memory(config, state_bytes=tree_bytes(template))
+    with runfolder.claim(out, fresh=not resume, overwrite=overwrite) as run_dir:
+        return _train_run(config, hyper_values, hyper, key, template, run_dir, trainer,
+                          num_devices, start, print_fn, checkpoints or checkpoint.Schedule(),
+                          resume, stop_after_epochs)
+
+
+def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num_devices,
+               start, print_fn, checkpoints, resume, stop_after_epochs) -> dict:
+    from gnc_brax import checkpoint
+    identity = run_identity(config, hyper_values)
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
         t = time.perf_counter()
-        state, progress, done_epochs = checkpoint.restore(run_dir, template, shardings=shardings)
+        state, progress, done_epochs = checkpoint.restore(run_dir, template, identity,
+                                                          shardings=shardings)
+        expected = trainer.schedule.env_steps_after(config, done_epochs)
+        if progress.get("env_steps", expected) != expected:
+            raise ConfigError(f"checkpoint {done_epochs} records {progress['env_steps']} env "
+                              f"steps where its run has {expected}; refusing it")
+        kept = kept_metrics(run_dir, done_epochs)  # every check before anything is rewritten
         jax.block_until_ready(state)
         restore_s = time.perf_counter() - t
         wall_offset = float(progress.get("wall_s", 0.0))
         info = runlog.read_json(run_dir / runlog.CONFIG)
         info["config"] = dataclasses.asdict(config)
         runlog.write_json(run_dir / runlog.CONFIG, info)
-        truncate_metrics(run_dir, done_epochs)
+        truncate_metrics(run_dir, done_epochs, kept)
+        runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs} "
                  f"({checkpoint.size_on_disk(run_dir, done_epochs) / 2**30:.2f} GiB, read in "
                  f"{restore_s:.1f}s)")
     r = resolved_config(config, hyper_values, trainer)
     if not resume:
-        run_dir = prepare_run_dir(out, overwrite)
         r["run"] = {"checkpoint": checkpoints.as_dict()}
         runlog.write_json(run_dir / runlog.CONFIG, r)
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
@@ -247,9 +257,10 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
         return state, {**metrics, **programs.get("evaluate")(state)}
 
     steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    record = {}
+    record = kept[-1] if resume and kept else {}
+    limit = config.max_skipped if config.on_nonfinite == "skip" else None
     driver = RunDriver(run_dir, checkpoints, wall_offset=wall_offset, start=start,
-                       stop_after=stop_after_epochs,
+                       stop_after=stop_after_epochs, identity=identity,
                        resume_hint=f"python train.py --resume {run_dir}")
     with driver:
         for i in range(done_epochs + 1, config.num_evals + 1):
@@ -258,6 +269,10 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
                 driver.nonfinite(run_dir, f"non-finite "
                                  f"{trainer.describe_nonfinite(int(metrics['nonfinite_what']))} "
                                  f"at env step {int(metrics['nonfinite_step'])} (epoch {i})")
+            skipped = too_many_skipped(record, metrics, limit, "grad_steps")
+            if skipped:
+                driver.nonfinite(run_dir, f"{skipped} at env step "
+                                 f"{int(metrics['env_steps'])} (epoch {i})", skipping=True)
             # The record is written before the checkpoint, so a checkpoint never runs ahead of
             # the metrics.
             record = {k: float(v) for k, v in metrics.items()}
@@ -267,7 +282,8 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
             runlog.append_metrics(run_dir, record)
             print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
                                           driver.seconds_left(config.num_evals - i)))
-            driver.end_epoch(i, state, final=i == config.num_evals)
+            driver.end_epoch(i, state, final=i == config.num_evals,
+                             counts={"env_steps": record["env_steps"]})
 
     runlog.atomic_write(run_dir / runlog.PARAMS, final_params(trainer, state))
     summary = {"finished": True, "final_eval_return": record.get("eval_return"),
@@ -294,10 +310,12 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
         config = TrainConfig(**info["config"])
         hyper = dict(info["hyper"])
         validate_config(config)
-        if set(hyper) != set(default_hyper(config.algo)):  # the traced values of another version
-            raise ConfigError(f"--resume {run_dir}: written by an older version of gnc_brax "
-                              f"(its traced values are {', '.join(sorted(hyper))}); its "
-                              f"checkpoint can't be resumed (the run still evaluates with --eval)")
+        if set(hyper) != set(default_hyper(config.algo)):  # another algo's or version's
+            raise ConfigError(f"--resume {run_dir}: its config.json's traced values "
+                              f"({', '.join(sorted(hyper))}) are not those of its algo "
+                              f"{config.algo}: the file was edited, or written by an older "
+                              f"version of gnc_brax; its checkpoint can't be resumed (the run "
+                              f"still evaluates with --eval)")
         validate_hyper(config.algo, hyper)
     except ConfigError:
         raise
@@ -307,6 +325,12 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     from gnc_brax import checkpoint
     if checkpoint.latest(run_dir) is None:
         raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
+    if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
+                                        or "sweep" in info):
+        raise ConfigError(f"--resume {run_dir}: the {'sweep' if 'sweep' in info else 'run'} "
+                          f"is finished, nothing to resume"
+                          + ("" if "sweep" in info else "; a raised --num_timesteps trains it "
+                             "further"))
     sched = schedule(config)
     config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
     if num_timesteps is not None and num_timesteps != config.num_timesteps:

@@ -10,6 +10,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gnc_brax import distributed
 from gnc_brax.summary import summarize
@@ -48,9 +49,22 @@ def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
             except ValueError:
                 raise ConfigError(f"--sweep {name}: not a number: {text!r}") from None
             validate_hyper(algo, {name: value})
+            twin = [v for v in parsed if np.float32(v) == np.float32(value)]
+            if twin:
+                same = "the same value" if twin[0] == value else \
+                    "the same value in float32, the precision runs use"
+                raise ConfigError(f"--sweep {name}: {twin[0]!r} and {value!r} are {same}; "
+                                  f"each value once")
             parsed.append(value)
         axes.append((name, parsed))
     return axes
+
+
+def exact_text(value: float) -> str:
+    """'0.1', '1e+09', '0.1000001': short where that reads back as the value, else repr (which
+    always does), so that two values never share a run name."""
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
 
 
 def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) -> List[RunSpec]:
@@ -59,7 +73,7 @@ def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) 
     for values in itertools.product(*[v for _, v in axes]):
         swept = dict(zip(names, values))
         for seed in range(first_seed, first_seed + num_seeds):
-            label = "_".join(f"{k}={v:g}" for k, v in swept.items())
+            label = "_".join(f"{k}={exact_text(v)}" for k, v in swept.items())
             name = f"{label}_seed={seed}" if label else f"seed={seed}"
             runs.append(RunSpec(name, seed, {**base_hyper, **swept}, swept))
     return runs
@@ -134,6 +148,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               saved=jax.vmap(trainer.saved), describe_nonfinite=trainer.describe_nonfinite,
               run_info=run_info,
               record=lambda record: {**record, "grad_steps": int(record["grad_steps"])},
+              max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None,
               summarize=lambda root, runs, print_fn: summarize(
                   root, runs, axes, f"{config.algo} on {config.env}", print_fn=print_fn))
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"

@@ -1,7 +1,27 @@
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+# One XLA compilation cache for the whole test session, shared by the xdist workers and the
+# subprocesses they start (they inherit the environment; JAX reads it at import): most of the
+# suite's time is compiling the tiny env's programs, and many tests compile the same ones (a
+# run, its resume, the uninterrupted run it is compared with). A cached program is the same
+# executable, so results are unchanged. The process that made the folder (the controller)
+# removes it at the end. GNC_BRAX_TEST_CACHE=0 compiles everything afresh.
+OWNS_CACHE = "GNC_BRAX_TEST_XLA_CACHE" not in os.environ
+if OWNS_CACHE:
+    os.environ["GNC_BRAX_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="gnc_brax_test_xla_")
+if os.environ.get("GNC_BRAX_TEST_CACHE", "1") != "0":
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["GNC_BRAX_TEST_XLA_CACHE"])
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if OWNS_CACHE:
+        shutil.rmtree(os.environ["GNC_BRAX_TEST_XLA_CACHE"], ignore_errors=True)

@@ -32,7 +32,7 @@ TIMING = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "compile_s"
 def _folder_digest(path: Path) -> str:
     h = hashlib.sha256()
     for p in sorted(path.rglob("*")):
-        if p.is_file():
+        if p.is_file() and p.name != ".lock":  # the run folder's lock file holds no data
             h.update(str(p.relative_to(path)).encode())
             h.update(p.read_bytes())
     return h.hexdigest()
@@ -81,7 +81,8 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     from gnc_brax.config import make_hyper
     trainer = make_train(config)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, hyper))
-    state, progress, epoch = checkpoint.restore(run, template)
+    from gnc_brax.runner import run_identity
+    state, progress, epoch = checkpoint.restore(run, template, run_identity(config, hyper))
     assert epoch == 4 and int(state.epochs) == 4 and progress["epoch"] == 4
     assert int(state.replay.size) > 0  # the replay buffer came back too
 
@@ -101,7 +102,7 @@ def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, caps
     info["config"]["hidden_size"] = 48
     (foreign / "config.json").write_text(json.dumps(info))
     # The stored shapes are not its own: refused before the restore is tried.
-    cases[foreign] = "holds a state of another structure than this run's"
+    cases[foreign] = "belongs to another run than this config describes (config.hidden_size: 32 in the checkpoint, 48 in this run)"
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "config.json").write_text('{"hello": 1}')

@@ -160,7 +160,8 @@ def _bad(data: Dataset, **changes):
      "next_observations has shape [12, 3] but observations [12, 4]"),
     ("nan", lambda d: _bad(d, observations=np.where(np.arange(12)[:, None] == 7, np.nan,
                                                     d.observations)),
-     "observations holds NaN or inf (1 rows, the first is row 7)"),
+     "observations holds NaN or inf in float32, the precision training reads (1 rows, the "
+     "first is row 7"),
     ("inf_reward", lambda d: _bad(d, rewards=np.full(12, np.inf, np.float32)),
      "rewards holds NaN or inf"),
     ("flags", lambda d: _bad(d, terminals=np.full(12, 2, np.int8)), "terminals must be 0 or 1"),
@@ -170,6 +171,14 @@ def _bad(data: Dataset, **changes):
      "observation size 5 does not match env point_mass's 4"),
     ("other_actions", lambda d: _bad(d, actions=np.zeros((12, 3), np.float32)),
      "action size 3 does not match env point_mass's 2"),
+    # Finite in float64, inf in the float32 that training reads.
+    ("overflow", lambda d: _bad(d, observations=np.where(np.arange(12)[:, None] == 3, 1e300,
+                                                         d.observations.astype(np.float64))),
+     "observations holds NaN or inf in float32, the precision training reads (1 rows, the "
+     "first is row 3"),
+    ("out_of_bounds", lambda d: _bad(d, actions=np.where(np.arange(12)[:, None] == 5, 3.0,
+                                                         d.actions)),
+     "1 rows have actions outside env point_mass's bounds [-1, 1] (row 5 reaches 3)"),
 ])
 def test_malformed_file_is_one_line_and_exit_2(name, make_fields, message, tmp_path, capsys):
     path = write_raw(tmp_path / f"{name}.hdf5", **make_fields(toy()))
@@ -177,6 +186,22 @@ def test_malformed_file_is_one_line_and_exit_2(name, make_fields, message, tmp_p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("train.py: error: "), err
     assert message in err, err
+
+
+def test_a_forged_size_is_refused_before_it_is_allocated(tmp_path, capsys):
+    """A 3 KB file whose header declares 2e9 rows (30 GiB): refused from the header, with
+    nothing read (an allocation of that size would fail or swap)."""
+    path = tmp_path / "forged.hdf5"
+    with h5py.File(path, "w") as f:
+        for name, width in (("observations", 4), ("actions", 2), ("next_observations", 4),
+                            ("rewards", 0), ("terminals", 0)):
+            f.create_dataset(name, shape=(2_000_000_000, width) if width else (2_000_000_000,),
+                             dtype="float32")
+        f.attrs["env"] = "point_mass"
+    assert path.stat().st_size < 10_000
+    assert cli.main(["--offline", str(path), "--algo", "td3-bc"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "declares 2000000000 rows" in err, err
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -97,3 +97,14 @@ def test_a_nan_is_a_diverged_run(dataset, tmp_path):
     status = runlog.read_json(out / runlog.STATUS)
     assert status["status"] == "diverged" and status["update"] >= 0, status
     assert "loss" in status["quantity"] or "parameters" in status["quantity"], status
+
+
+def test_skipping_every_update_is_a_diverged_run_not_a_success(dataset, tmp_path):
+    """Under --on_nonfinite skip an overflowing learning rate skips every update: past
+    --max_skipped of an epoch the run is counted as diverged (exit 3), not "finished"."""
+    out = tmp_path / "skipall"
+    argv = ["--offline", str(dataset), "--algo", "td3-bc", "--lr_critic", "1e30",
+            "--on_nonfinite", "skip"] + FLAGS
+    assert train.main(argv + ["--out", str(out)]) == 3
+    status = runlog.read_json(out / runlog.STATUS)
+    assert status["status"] == "diverged" and "updates were skipped" in status["quantity"], status

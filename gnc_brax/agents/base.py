@@ -21,6 +21,9 @@ from gnc_brax.errors import ConfigError
 # Ranges: (test, words for the error line).
 POSITIVE = (lambda v: v > 0, "> 0")
 NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+FLOAT32_MAX = 3.4028234663852886e38
+SEED = (lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2 ** 32,
+        "an integer in [0, 2^32)")
 UNIT = (lambda v: 0 < v <= 1, "in (0, 1]")
 DISCOUNT = (lambda v: 0 <= v < 1, "in [0, 1)")
 OPEN_UNIT = (lambda v: 0 < v < 1, "in (0, 1)")
@@ -53,6 +56,9 @@ def check_value(f: dataclasses.Field, value) -> None:
     if f.metadata.get("choices") and value not in f.metadata["choices"]:
         raise ConfigError(f"--{f.name} must be one of {', '.join(f.metadata['choices'])}, "
                           f"got {value!r}")
+    if isinstance(value, float) and math.isfinite(value) and abs(value) > FLOAT32_MAX:
+        raise ConfigError(f"--{f.name} {value!r} overflows float32, the precision training "
+                          f"computes in (largest {FLOAT32_MAX:.3g})")
     span = f.metadata.get("range")
     if span is None:
         return

@@ -14,6 +14,7 @@ episode (``observations`` [T+1, S], ``actions`` [T, A], ``rewards``, ``terminati
 ``truncations`` [T]) and ``data/metadata.json``; ``load`` flattens it to the same arrays.
 """
 import dataclasses
+import os
 import json
 import re
 from pathlib import Path
@@ -154,7 +155,31 @@ def _read_array(f, name: str, where: str) -> np.ndarray:
     if not isinstance(item, h5py.Dataset):
         raise DatasetError(f"{where}: '{name}' is a group, not an array (dict observation or "
                            f"action spaces are not supported)")
+    check_declared_size(item, f"{where}: '{name}'")
     return np.asarray(item[()])
+
+
+MEMORY_FRACTION = 0.8  # of the host's available memory that one array may take
+
+
+def check_declared_size(item, where: str) -> None:
+    """Before an array is read: the size its header declares against what the file holds (an
+    uncompressed array's bytes are all in the file) and against the memory free, so that a
+    damaged or forged header is one line, not an allocation of many GiB."""
+    need = int(np.prod(item.shape, dtype=np.float64)) * item.dtype.itemsize
+    stored = item.id.get_storage_size()
+    rows = item.shape[0] if item.shape else 1
+    filters = item.id.get_create_plist().get_nfilters()  # compression of any kind
+    if filters == 0 and need > 0 and stored < need:
+        raise DatasetError(f"{where} declares {rows} rows ({need / 2**20:.1f} MiB) but the file "
+                           f"holds {stored / 2**20:.1f} MiB of it: truncated or damaged")
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return
+    if need > MEMORY_FRACTION * free:
+        raise DatasetError(f"{where} declares {rows} rows ({need / 2**30:.2f} GiB), more than "
+                           f"the {free / 2**30:.2f} GiB of memory free")
 
 
 def _metadata_group(group) -> dict:
@@ -309,12 +334,15 @@ def validate(data: Dataset, where: str) -> None:
                            f"{list(data.next_observations.shape)} but observations "
                            f"{list(data.observations.shape)}")
     for name in FLOAT_FIELDS:
-        value = getattr(data, name)
+        # Checked after the cast to the float32 that training reads: 1e300 becomes inf there.
+        with np.errstate(over="ignore"):
+            value = getattr(data, name).astype(np.float32, copy=False)
         bad = ~np.isfinite(value.reshape(n, -1)).all(axis=1)
         if bad.any():
-            raise DatasetError(f"{where}: {name} holds NaN or inf ({int(bad.sum())} rows, the "
-                               f"first is row {int(np.argmax(bad))})")
-        setattr(data, name, value.astype(np.float32, copy=False))
+            raise DatasetError(f"{where}: {name} holds NaN or inf in float32, the precision "
+                               f"training reads ({int(bad.sum())} rows, the first is row "
+                               f"{int(np.argmax(bad))}; beyond ±3.4e38 a value overflows)")
+        setattr(data, name, value)
     for name in FLAG_FIELDS:
         value = getattr(data, name)
         if value.dtype != bool:
@@ -323,14 +351,28 @@ def validate(data: Dataset, where: str) -> None:
             setattr(data, name, value.astype(bool))
 
 
+ACTION_BOUND = 1.0  # every env's actions lie in [-1, 1] (Brax's convention)
+
+
 def check_env(data: Dataset, where: str, obs_size: Optional[int], action_size: Optional[int],
               env: Optional[str] = None) -> None:
+    """The dataset against the env it trains for: the sizes, and actions within the env's
+    bounds (refused, not clipped: a dataset with larger actions was recorded in other units,
+    and training on it clipped would learn from actions that were never taken)."""
     label = f"env {env}" if env else "the env"
     for what, have, want in (("observation", data.obs_size, obs_size),
                              ("action", data.action_size, action_size)):
         if want is not None and have != want:
             raise DatasetError(f"dataset {where}: {what} size {have} does not match {label}'s "
                                f"{want}; pass --env with the dataset's env")
+    if action_size is not None:
+        outside = np.abs(data.actions).max(axis=1) > ACTION_BOUND * (1 + 1e-6)
+        if outside.any():
+            first = int(np.argmax(outside))
+            raise DatasetError(f"dataset {where}: {int(outside.sum())} rows have actions outside "
+                               f"{label}'s bounds [-1, 1] (row {first} reaches "
+                               f"{float(np.abs(data.actions[first]).max()):.4g}); rescale or "
+                               f"clip them into the bounds before training")
 
 
 def summary(data: Dataset) -> str:

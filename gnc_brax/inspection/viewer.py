@@ -60,15 +60,28 @@ def page_template() -> str:
 
 def viewer_page(scene: dict) -> bytes:
     data = json.dumps(scene, separators=(",", ":"), allow_nan=False)
-    data = data.replace("</", "<\\/")  # no text in the data can close the script element
+    # JSON inside a <script> element: with <, > and & as JSON escapes no text in the data (a
+    # run named "</script>" or "<!--<script>") can close or comment out the element.
+    data = data.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
     return page_template().replace(SCENE_PLACEHOLDER, data).encode()
 
 
-def serve_page(page: bytes, port: int) -> None:
-    """Serves the page on localhost only, until Ctrl-C."""
+IDLE_S = 10.0  # seconds an idle connection may hold its thread
+
+
+def page_server(page: bytes, port: int) -> http.server.ThreadingHTTPServer:
+    """A server of the page on 127.0.0.1 only, answering only requests that name this host as
+    127.0.0.1 or localhost (a page elsewhere that rebinds its own DNS name to 127.0.0.1 gets
+    403); an idle connection is closed after ``IDLE_S``."""
 
     class Handler(http.server.BaseHTTPRequestHandler):
+        timeout = IDLE_S
+
         def do_GET(self):
+            host = (self.headers.get("Host") or "").rsplit(":", 1)[0]
+            if host not in ("127.0.0.1", "localhost"):
+                self.send_error(403)
+                return
             if self.path.split("?")[0] not in ("/", "/index.html"):
                 self.send_error(404)
                 return
@@ -85,6 +98,13 @@ def serve_page(page: bytes, port: int) -> None:
         server = http.server.ThreadingHTTPServer(("127.0.0.1", port), Handler)
     except OSError as e:
         raise InspectError(f"--port {port}: {e.strerror or e}; pick another with --port")
+    server.daemon_threads = True  # a connection left open never holds up Ctrl-C
+    return server
+
+
+def serve_page(page: bytes, port: int) -> None:
+    """Serves the page (``page_server``) until Ctrl-C."""
+    server = page_server(page, port)
     url = f"http://127.0.0.1:{server.server_address[1]}/"
     print(f"serving the episode viewer at {url} (Ctrl-C to stop)", flush=True)
     try:

@@ -192,7 +192,8 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   root, runs, axes, f"{config.algo} on {config.env} (offline)",
                   x_field="updates", scores=("eval_return", "normalized_score"),
                   print_fn=print_fn),
-              record=record, final=final, lone=single)
+              record=record, final=final, lone=single, update_field="updates",
+              max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
@@ -215,6 +216,8 @@ def resume_offline(run_dir: Path, print_fn=print) -> dict:
         ds = info["dataset"]
     except (KeyError, TypeError):
         raise ConfigError(f"--resume {run_dir}: not an offline run folder of this version") from None
+    if runlog.is_finished(run_dir):
+        raise ConfigError(f"--resume {run_dir}: the run is finished, nothing to resume")
     data, _ = load_for_env(ds["path"], config.env)
     if len(data) != ds["transitions"] or datasets.checksum(data) != ds.get("sha256"):
         raise ConfigError(f"--resume {run_dir}: its dataset {ds['path']} has changed since the "

@@ -8,7 +8,7 @@ import dataclasses
 from typing import Optional
 
 from gnc_brax import agents
-from gnc_brax.agents.base import POSITIVE_INT, setting as _f
+from gnc_brax.agents.base import CLOSED_UNIT, POSITIVE_INT, SEED, setting as _f
 from gnc_brax.config import compose, validate_fields
 from gnc_brax.errors import ConfigError
 
@@ -32,7 +32,10 @@ class OfflineRunFields:
     on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the "
                                    "update and the quantity) or skip such updates and count "
                                    "them", choices=("stop", "skip"))
-    seed: int = _f(0, "first random seed")
+    max_skipped: float = _f(0.1, "with --on_nonfinite skip: the largest fraction of an epoch's "
+                                 "updates that may be skipped; more stops the run as a NaN "
+                                 "does without skip (exit 3)", range=CLOSED_UNIT)
+    seed: int = _f(0, "first random seed", range=SEED)
 
 
 OfflineConfig = compose("OfflineConfig", OfflineRunFields,

@@ -1,0 +1,250 @@
+"""Runs that never resume the wrong thing: --overwrite replaces a whole run (and only ours),
+checkpoints are verified against their run, a run folder is locked, sweep names are exact, a torn
+metrics line is survived, and bad input or a full disk is one line."""
+import hashlib
+import json
+import os
+import shutil
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import train
+from gnc_brax import checkpoint, runfolder, runlog
+from gnc_brax.config import ConfigError, TrainConfig, default_hyper
+from gnc_brax.runner import Interrupted, resume_config, train_run
+
+TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
+            hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,
+            normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4)
+FLAGS = [f"--{k}={v}" for k, v in TINY.items()] + ["--compile_cache", "",
+                                                    "--checkpoint_every", "1"]
+EVERY = dict(checkpoints=checkpoint.Schedule(every=1))
+QUIET = dict(print_fn=lambda _: None)
+
+
+def digest(path: Path) -> str:
+    """Every file's name and bytes (the lock file aside: it holds no data)."""
+    h = hashlib.sha256()
+    for p in sorted(Path(path).rglob("*")):
+        if p.is_file() and p.name != runfolder.LOCK:
+            h.update(str(p.relative_to(path)).encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """A run stopped after epoch 2 of 4, a checkpoint after each epoch."""
+    out = tmp_path_factory.mktemp("safety") / "stopped"
+    with pytest.raises(Interrupted):
+        train_run(TrainConfig(**TINY), default_hyper("gnc"), out, stop_after_epochs=2,
+                  **EVERY, **QUIET)
+    return out
+
+
+def copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def refused(folder: Path, capsys, *message: str) -> str:
+    """``--resume folder``: exit 2, one line holding every part of ``message``, nothing
+    changed."""
+    before = digest(folder)
+    assert train.main(["--resume", str(folder), "--compile_cache", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and all(m in err for m in message), err
+    assert digest(folder) == before
+    return err
+
+
+def test_overwrite_replaces_the_whole_run_and_only_a_run(stopped, tmp_path, capsys):
+    run = copy(stopped, tmp_path / "run")
+    # A seed-7 run over the seed-0 one, stopped after its epoch 1, then resumed: it continues
+    # the seed-7 run (the old run's checkpoint of epoch 2 is gone) and ends as a seed-7 run
+    # that was never stopped.
+    with pytest.raises(Interrupted):
+        train_run(TrainConfig(**{**TINY, "seed": 7}), default_hyper("gnc"), run, overwrite=True,
+                  stop_after_epochs=1, **EVERY, **QUIET)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["1"]
+    assert train.main(["--resume", str(run), "--compile_cache", ""]) == 0
+    whole = tmp_path / "whole7"
+    train_run(TrainConfig(**{**TINY, "seed": 7}), default_hyper("gnc"), whole, **QUIET)
+    assert (run / "params.msgpack").read_bytes() == (whole / "params.msgpack").read_bytes()
+    assert [m["epoch"] for m in runlog.read_metrics(run)] == [1, 2, 3, 4]
+    capsys.readouterr()
+    # A folder that is not ours is never emptied, with or without --overwrite.
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("years of work")
+    assert train.main(FLAGS + ["--out", str(foreign), "--overwrite"]) == 2
+    assert "not a gnc_brax run (thesis.tex)" in capsys.readouterr().err
+    assert sorted(p.name for p in foreign.iterdir()) == ["thesis.tex"]  # no lock file either
+
+
+def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
+    # A flipped bit in the array data.
+    flipped = copy(stopped, tmp_path / "flipped")
+    data = [p for p in (flipped / "checkpoints" / "2" / "state").rglob("*")
+            if p.is_file() and p.parent.name == "d"]
+    biggest = max(data, key=lambda p: p.stat().st_size)
+    raw = bytearray(biggest.read_bytes())
+    raw[len(raw) // 2] ^= 0x10
+    biggest.write_bytes(bytes(raw))
+    refused(flipped, capsys, "checkpoints/2 is damaged", "sha256")
+    # A checkpoint folder renamed from 2 to 26.
+    renamed = copy(stopped, tmp_path / "renamed")
+    (renamed / "checkpoints" / "2").rename(renamed / "checkpoints" / "26")
+    refused(renamed, capsys, "records epoch 2, not 26")
+    # config.json edited: another algo of the same family, another beta, another algo family.
+    for key, value, message in (("algo", "gnc-vp", "config.algo: 'gnc' in the checkpoint, "
+                                                   "'gnc-vp' in this run"),
+                                ("beta", 0.2, "hyper.beta: 0.05 in the checkpoint, 0.2 in this run"),
+                                ("algo", "sac", "are not those of its algo sac")):
+        edited = copy(stopped, tmp_path / f"edited_{key}_{value}")
+        info = json.loads((edited / "config.json").read_text())
+        info["config" if key == "algo" else "hyper"][key] = value
+        (edited / "config.json").write_text(json.dumps(info))
+        refused(edited, capsys, message)
+    # A finished run: nothing to resume (status.json is not rewritten with nulls).
+    finished = copy(stopped, tmp_path / "finished")
+    (finished / "status.json").write_text('{"finished": true}')
+    refused(finished, capsys, "is finished, nothing to resume")
+
+
+def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
+    run = copy(stopped, tmp_path / "run")
+    before = digest(run)
+    with runfolder.claim(run, fresh=False):  # another run holds it
+        assert train.main(["--resume", str(run), "--compile_cache", ""]) == 2
+        assert "is in use by another run (pid " in capsys.readouterr().err
+        assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
+        assert "is in use by another run" in capsys.readouterr().err
+    assert digest(run) == before
+    # A lock file left by a killed process holds no lock: the next run takes it over.
+    (run / runfolder.LOCK).write_text("pid 999999 on elsewhere since long ago\n")
+    assert train.main(["--resume", str(run), "--compile_cache", ""]) == 0
+    assert [m["epoch"] for m in runlog.read_metrics(run)] == [1, 2, 3, 4]
+    assert f"pid {os.getpid()}" in (run / runfolder.LOCK).read_text()
+
+
+def test_a_torn_metrics_line_is_dropped_and_damage_before_it_refused(stopped, tmp_path, capsys):
+    torn = copy(stopped, tmp_path / "torn")
+    with open(torn / "metrics.jsonl", "a") as f:
+        f.write('{"epoch": 3, "eval_ret')  # a crash in mid-write of epoch 3's line
+    assert train.main(["--resume", str(torn), "--compile_cache", ""]) == 0
+    assert [m["epoch"] for m in runlog.read_metrics(torn)] == [1, 2, 3, 4]
+    damaged = copy(stopped, tmp_path / "damaged")
+    lines = (damaged / "metrics.jsonl").read_text().splitlines()
+    (damaged / "metrics.jsonl").write_text(lines[0][:20] + "\n" + lines[1] + "\n")
+    refused(damaged, capsys, "line 1 is damaged")
+
+
+def test_sweep_names_are_exact_and_duplicates_refused(capsys):
+    from gnc_brax.sweep import exact_text, expand, parse_axes
+    for axis, message in (("beta=0.1,0.1", "0.1 and 0.1 are the same value"),
+                          ("beta=0.1,0.1000000001", "the same value in float32")):
+        with pytest.raises(ConfigError, match=message):
+            parse_axes([axis], "gnc")
+        assert train.main(FLAGS + ["--sweep", axis]) == 2
+        assert message in capsys.readouterr().err
+    # 0.1000001 had the name of 0.1 (6 digits); now every name is its value, exactly.
+    names = [r.name for r in expand(parse_axes(["beta=0.1,0.1000001,1e9"], "gnc"), 1, 0, {})]
+    assert names == ["beta=0.1_seed=0", "beta=0.1000001_seed=0", "beta=1e+09_seed=0"]
+    for value in (0.1, 0.1000001, 1 / 3, 123456789.0, 1e-7):
+        assert float(exact_text(value)) == value  # reads back as the value
+
+
+def test_skip_mode_stops_when_most_updates_are_skipped(tmp_path, capsys):
+    # Every update's critic loss overflows: under skip, all would be skipped and the run would
+    # report success; past --max_skipped it stops like a NaN under stop.
+    out = tmp_path / "skipall"
+    code = train.main(FLAGS + ["--out", str(out), "--on_nonfinite", "skip", "--reward_scale",
+                               "1e30"])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "updates were skipped for NaN/inf (more than --max_skipped 0.1)" in err
+    assert not runlog.is_finished(out)
+    # The hint names only flags a user can apply (a new run's), and --max_skipped alone is
+    # refused as a flag that would change nothing.
+    assert "--max_skipped" in err and "--resume" not in err.split(";")[-1]
+    assert train.main(FLAGS + ["--max_skipped", "0.5"]) == 2
+    assert "--max_skipped is read only with --on_nonfinite skip" in capsys.readouterr().err
+
+
+def test_bad_paths_and_values_are_one_line_exit_2(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    cases = [(["--out", str(afile)], "a file, not a folder"),
+             (["--out", str(afile / "sub")], "can't make the run folder there (Not a directory)"),
+             (["--out", "/proc/gnc_brax_run"], "can't make the run folder there"),
+             (["--seed", "1e30"], "--seed must be an integer in [0, 2^32)"),
+             (["--seed", "4294967295", "--seeds", "2"], "runs past the largest seed"),
+             (["--lr_critic", "1e300"], "--lr_critic 1e+300 overflows float32"),
+             (["--reward_scale", "1e39"], "--reward_scale 1e+39 overflows float32"),
+             (["--hidden_size", "1e9"], "lower --hidden_size"),
+             (["--replay_shards", "0"], "--replay_shards must be")]
+    for extra, message in cases:
+        assert train.main(FLAGS + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (extra, err)
+
+
+def test_a_full_disk_is_one_line_and_the_previous_checkpoint_stays(stopped, tmp_path, capsys,
+                                                                      monkeypatch):
+    run = copy(stopped, tmp_path / "run")
+    real = shutil.disk_usage
+
+    def full(path):  # room for the first checkpoint of the resumed run, not the next
+        usage = real(path)
+        full.calls += 1
+        return usage._replace(free=usage.free if full.calls == 1 else 1000)
+    full.calls = 0
+    monkeypatch.setattr(shutil, "disk_usage", full)
+    assert train.main(["--resume", str(run), "--compile_cache", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no room for a checkpoint" in err and \
+        "the previous checkpoint is kept" in err, err
+    assert checkpoint.latest(run) == 3
+
+
+def test_run_files_are_created_as_open_would(stopped):
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("config.json", "status.json", "metrics.jsonl"):
+        assert stat.S_IMODE((stopped / name).stat().st_mode) == 0o666 & ~mask, name
+
+
+def test_the_viewer_page_and_server_resist_hostile_names_and_hosts(monkeypatch):
+    import http.client
+    import re
+    import socket
+    import threading
+    import time
+    from gnc_brax.inspection import viewer
+    hostile = "<!--<script>&</script>"
+    page = viewer.viewer_page({"title": hostile}).decode()
+    data = re.search(r'<script id="scene" type="application/json">(.*?)</script>', page,
+                     re.S).group(1)
+    assert "<" not in data and ">" not in data and "&" not in data
+    assert json.loads(data)["title"] == hostile
+    monkeypatch.setattr(viewer, "IDLE_S", 0.5)
+    server = viewer.page_server(b"<html>ok</html>", 0)
+    port = server.server_address[1]
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        for host, status in ((f"127.0.0.1:{port}", 200), (f"localhost:{port}", 200),
+                             ("attacker.example", 403)):
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+            conn.request("GET", "/", headers={"Host": host})
+            assert conn.getresponse().status == status, host
+            conn.close()
+        idle = socket.create_connection(("127.0.0.1", port), timeout=5)
+        t = time.time()
+        assert idle.recv(1) == b""  # the server closed the idle connection
+        assert time.time() - t < 4
+    finally:
+        server.shutdown()
+        server.server_close()
