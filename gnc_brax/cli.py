@@ -128,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None,
                         help="run folder [default: runs/ENV-ALGO-TIMESTAMP]")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace what --out holds")
+                        help="replace the run in --out, checkpoints included (only a folder "
+                             "that one of our runs wrote; anything else is refused)")
     parser.add_argument("--eval", metavar="RUN_DIR",
                         help="evaluate/render/view a finished run instead of training "
                              "(train.py --eval RUN_DIR --help)")

@@ -25,3 +25,17 @@ if os.environ.get("GNC_BRAX_TEST_CACHE", "1") != "0":
 def pytest_sessionfinish(session, exitstatus):
     if OWNS_CACHE:
         shutil.rmtree(os.environ["GNC_BRAX_TEST_XLA_CACHE"], ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``slow`` (multi-device and multi-process runs, a SAC training) run only
+    with GNC_BRAX_SLOW=1: ``GNC_BRAX_SLOW=1 python -m pytest -m slow``, which CI runs after the
+    default suite."""
+    import pytest
+    if os.environ.get("GNC_BRAX_SLOW"):
+        return
+    skip = pytest.mark.skip(reason="slow (multi-device, multi-process or long); set "
+                                   "GNC_BRAX_SLOW=1")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

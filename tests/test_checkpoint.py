@@ -70,11 +70,14 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     import shutil
     run = tmp_path / "run"
     shutil.copytree(runs / "whole", run)
-    # What a SIGKILL in the middle of orbax's write leaves: a temporary, unfinished step folder.
-    partial = run / "checkpoints" / "5.orbax-checkpoint-tmp-1234567"
+    # What a SIGKILL in the middle of orbax's write of epoch 4 leaves: the run unfinished, a
+    # temporary, unfinished step folder beside epoch 3's.
+    shutil.rmtree(run / "checkpoints" / "4")
+    (run / "status.json").write_text('{"finished": false}')
+    partial = run / "checkpoints" / "4.orbax-checkpoint-tmp-1234567"
     (partial / "state").mkdir(parents=True)
     (partial / "state" / "half_written").write_bytes(b"\0" * 100)
-    assert checkpoint.latest(run) == 4
+    assert checkpoint.latest(run) == 3
     config, hyper, _ = resume_config(run)
     from gnc_brax.loop import make_train
     import jax
@@ -83,7 +86,7 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, hyper))
     from gnc_brax.runner import run_identity
     state, progress, epoch = checkpoint.restore(run, template, run_identity(config, hyper))
-    assert epoch == 4 and int(state.epochs) == 4 and progress["epoch"] == 4
+    assert epoch == 3 and int(state.epochs) == 3 and progress["epoch"] == 3
     assert int(state.replay.size) > 0  # the replay buffer came back too
 
 
@@ -92,12 +95,14 @@ def test_bad_resumes_are_one_line_exit_2_and_change_nothing(runs, tmp_path, caps
     cases = {}
     corrupt = tmp_path / "corrupt"
     shutil.copytree(runs / "whole", corrupt)
+    (corrupt / "status.json").write_text('{"finished": false}')  # as if stopped at epoch 4
     for f in (corrupt / "checkpoints" / "4").rglob("*"):
         if f.is_file() and f.stat().st_size > 0:
             f.write_bytes(b"garbage")
     cases[corrupt] = "can't be read"
     foreign = tmp_path / "foreign"
     shutil.copytree(runs / "whole", foreign)
+    (foreign / "status.json").write_text('{"finished": false}')
     info = json.loads((foreign / "config.json").read_text())
     info["config"]["hidden_size"] = 48
     (foreign / "config.json").write_text(json.dumps(info))
@@ -164,8 +169,13 @@ def test_raising_the_budget_adds_epochs(runs):
 
 def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "train.py", "--env", "point_mass", "--num_timesteps", "60000",
-           "--num_evals", "30", "--out", str(out), "--compile_cache", ""]
+    # Small networks, epochs of 800 updates (about half a second each on a CPU): the signal
+    # lands within the run's first few of 30 epochs.
+    cmd = [sys.executable, "train.py", "--env", "point_mass", "--num_envs", "16",
+           "--batch_size", "64", "--hidden_size", "32", "--num_eval_envs", "8",
+           "--buffer_size", "4000", "--learning_starts", "160", "--grad_updates_per_step", "8",
+           "--num_timesteps", str(160 + 30 * 16 * 100), "--num_evals", "30", "--out", str(out),
+           "--compile_cache", ""]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.time() + 300
@@ -189,7 +199,9 @@ def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
 
 @pytest.mark.parametrize("mode", ["stop", "skip"])
 def test_an_injected_nan_reward_stops_or_is_skipped(mode, tmp_path):
-    config = TrainConfig(**{**TINY, "on_nonfinite": mode, "normalize_obs": False})
+    # Skip may skip every update of an epoch here (--max_skipped 1): what it counts is checked.
+    config = TrainConfig(**{**TINY, "on_nonfinite": mode, "normalize_obs": False,
+                            **({"max_skipped": 1.0} if mode == "skip" else {})})
     env = PointMass(nan_reward_at=30)  # every episode's rewards turn NaN from step 30 on
     if mode == "stop":
         with pytest.raises(NonFiniteError) as err:
@@ -198,7 +210,7 @@ def test_an_injected_nan_reward_stops_or_is_skipped(mode, tmp_path):
         assert "non-finite critic loss" in message and "at env step" in message
         # The NaN rewards start at episode step 30, in epoch 2: epoch 1's checkpoint is good.
         assert "(epoch 2)" in message and "last good checkpoint is" in message
-        assert message.endswith("--on_nonfinite skip skips such updates")
+        assert message.endswith("a new run with --on_nonfinite skip would skip such updates")
         assert checkpoint.latest(tmp_path / "run") == 1
         assert not runlog.is_finished(tmp_path / "run")
     else:

@@ -142,7 +142,7 @@ def test_smoke_run_through_a_subprocess(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "train.py", "--env", "point_mass", "--num_timesteps", "3000",
-         "--num_evals", "3", "--out", str(out), "--compile_cache", ""],
+         "--num_evals", "2", "--out", str(out), "--compile_cache", ""],  # test_inspect's run
         cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "eval" in proc.stdout and "done: eval return" in proc.stdout
@@ -151,7 +151,7 @@ def test_smoke_run_through_a_subprocess(tmp_path):
     assert config["resolved"]["updates_per_transition"] == pytest.approx(8 / 16)
     assert config["versions"]["jax"] and config["device"]["platform"] == "cpu"
     lines = runlog.read_metrics(out)
-    assert [m["epoch"] for m in lines] == [1, 2, 3]
+    assert [m["epoch"] for m in lines] == [1, 2]
     for key in ("env_steps", "wall_s", "eval_return", "eval_return_std", "sps", "critic_loss",
                 "actor_loss", "q_mean", "grad_a_q_norm"):
         assert all(m[key] is not None for m in lines), key

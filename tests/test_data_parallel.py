@@ -7,12 +7,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import train
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_four_devices_match_one_and_learn():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     proc = subprocess.run([sys.executable, str(ROOT / "tests" / "data_parallel_probe.py")],
@@ -53,6 +55,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_are_one_run(tmp_path):
     """jax.distributed on localhost: 2 CPU processes of one device each train the tiny env,
     write one run folder, resume it from their joint checkpoint, and run a 2-seed sweep."""

@@ -224,7 +224,7 @@ def test_viewer_page_is_package_data_with_the_scene_placeholder():
     assert template.startswith("<!doctype html>") and template.rstrip().endswith("</html>")
     assert template.count(viewer.SCENE_PLACEHOLDER) == 1
     page = viewer.viewer_page({"title": "</script>"}).decode()
-    assert viewer.SCENE_PLACEHOLDER not in page and '{"title":"<\\/script>"}' in page
+    assert viewer.SCENE_PLACEHOLDER not in page and '{"title":"\\u003c/script\\u003e"}' in page
     # A non-editable install ships only the package data that pyproject.toml names.
     tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][

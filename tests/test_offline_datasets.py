@@ -311,9 +311,7 @@ def test_replay_history_rebuilds_the_ring_at_an_epoch():
         ReplayHistory(4, 2).add(ring, 14)
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("GNC_BRAX_SLOW"),
-                    reason="trains SAC (about a minute on a CPU); set GNC_BRAX_SLOW=1")
+@pytest.mark.slow  # trains SAC (about a minute on a CPU)
 def test_make_writes_every_kind(tmp_path):
     argv = ["make", "--env", "point_mass", "--kind", "all", "--size", "2000",
             "--collect_envs", "16", "--out", str(tmp_path), "--num_timesteps", "6400",

@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 
 import train
-from gnc_brax import checkpoint, runfolder, runlog
+from gnc_brax import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.runner import Interrupted, resume_config, train_run
+from gnc_brax.runner import Interrupted, train_run
 
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
             hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,
-            normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4)
+            normalize_obs=True, num_timesteps=160 + 4 * 16 * 10, num_evals=4,
+            episode_length=15)  # test_checkpoint's runs: the session's compile cache serves both
 FLAGS = [f"--{k}={v}" for k, v in TINY.items()] + ["--compile_cache", "",
                                                     "--checkpoint_every", "1"]
 EVERY = dict(checkpoints=checkpoint.Schedule(every=1))
@@ -29,7 +30,7 @@ def digest(path: Path) -> str:
     """Every file's name and bytes (the lock file aside: it holds no data)."""
     h = hashlib.sha256()
     for p in sorted(Path(path).rglob("*")):
-        if p.is_file() and p.name != runfolder.LOCK:
+        if p.is_file() and p.name != ".lock":
             h.update(str(p.relative_to(path)).encode() + p.read_bytes())
     return h.hexdigest()
 
@@ -115,6 +116,7 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
 
 
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
+    from gnc_brax import runfolder
     run = copy(stopped, tmp_path / "run")
     before = digest(run)
     with runfolder.claim(run, fresh=False):  # another run holds it

@@ -145,6 +145,7 @@ def test_memory_plan_suggests_a_batch_that_fits(monkeypatch):
     assert plan_batch(config, 25, 5, 1) == 5
 
 
+@pytest.mark.slow
 def test_sweep_sharded_over_four_cpu_devices(tmp_path):
     """The run axis spread over 4 (forced) host devices, through the CLI."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")

@@ -49,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert_return", type=parse_float, default=None,
                    help="reference return of an expert policy [default: the dataset's]")
     p.add_argument("--out", default=None, help="run folder [default: runs/offline-ENV-ALGO-TIME]")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out, checkpoints included (only a folder that "
+                        "one of our runs wrote)")
     p.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
                    help="persistent XLA compilation cache folder; '' turns it off")
     return p
