@@ -146,8 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="processes in the run [env GNC_NUM_PROCESSES]")
     launch.add_argument("--process_id", type=parse_int, default=None, metavar="I",
                         help="this process's index, 0 to N-1 [env GNC_PROCESS_ID]")
-    parser.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
-                        help="persistent XLA compilation cache folder; '' turns it off")
+    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
+    parser.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     parser.argument_default = None
     return parser
 

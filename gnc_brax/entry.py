@@ -36,6 +36,16 @@ def run_entry(prog: str, body: Callable[[], int]) -> int:
         return 2
 
 
+def default_compile_cache() -> str:
+    """GNC_BRAX_COMPILE_CACHE if set ('' turns the cache off), else ~/.cache/gnc_brax/xla."""
+    return os.environ.get("GNC_BRAX_COMPILE_CACHE", "~/.cache/gnc_brax/xla")
+
+
+COMPILE_CACHE_HELP = ("persistent XLA compilation cache folder, shared by every run of this user "
+                      "(it grows by a few MB per distinct program; delete it freely); '' turns "
+                      "it off [default: $GNC_BRAX_COMPILE_CACHE, else ~/.cache/gnc_brax/xla]")
+
+
 def use_compile_cache(folder: str) -> None:
     """XLA's persistent compilation cache in ``folder`` ('' turns it off)."""
     if folder:

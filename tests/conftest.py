@@ -20,6 +20,10 @@ if OWNS_CACHE:
 if os.environ.get("GNC_BRAX_TEST_CACHE", "1") != "0":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["GNC_BRAX_TEST_XLA_CACHE"])
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# train.py's own default cache is the same folder (never the user's ~/.cache): where a test
+# passes --compile_cache '' the environment's cache above still serves it.
+os.environ.setdefault("GNC_BRAX_COMPILE_CACHE", os.environ["GNC_BRAX_TEST_XLA_CACHE"]
+                      if os.environ.get("GNC_BRAX_TEST_CACHE", "1") != "0" else "")
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -1,6 +1,5 @@
 """train.py: every bad input is one line on stderr and exit code 2; a smoke run writes its folder."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -1,7 +1,6 @@
 """Offline datasets: the D4RL layout round-trips, Minari folders load, bad files are one line and
 exit code 2, and the pieces of ``make`` (collection order, medium choice, replay history)."""
 import json
-import os
 
 import h5py
 import jax

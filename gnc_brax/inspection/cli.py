@@ -50,8 +50,8 @@ def build_parser() -> OneLineParser:
                         help="serve that viewer on localhost until Ctrl-C")
     parser.add_argument("--port", type=parse_int, default=None, metavar="P",
                         help=f"port for --serve; 0 picks a free one [default: {DEFAULT_PORT}]")
-    parser.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
-                        help="persistent XLA compilation cache folder; '' turns it off")
+    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
+    parser.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     return parser
 
 

@@ -52,8 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out, checkpoints included (only a folder that "
                         "one of our runs wrote)")
-    p.add_argument("--compile_cache", default="~/.cache/gnc_brax/xla",
-                   help="persistent XLA compilation cache folder; '' turns it off")
+    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
+    p.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     return p
 
 
