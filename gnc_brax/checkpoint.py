@@ -94,8 +94,8 @@ def checksums(payload: dict) -> dict:
 
 def plain_identity(identity: dict) -> dict:
     """The identity as JSON gives it back (tuples as lists, floats as written)."""
-    from gnc_brax.runlog import _plain
-    return json.loads(json.dumps(_plain(identity), sort_keys=True))
+    from gnc_brax.runlog import plain
+    return json.loads(json.dumps(plain(identity), sort_keys=True))
 
 
 def differences(recorded: dict, expected: dict, prefix: str = "") -> list:

@@ -50,22 +50,22 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
-def _plain(value):
+def plain(value):
     """JSON-ready: numpy scalars to Python numbers, NaN/inf to null."""
     if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
+        return {k: plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     if isinstance(value, (np.generic, np.ndarray)):
         value = value.item() if np.ndim(value) == 0 else value.tolist()
-        return _plain(value)
+        return plain(value)
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
 
 
 def write_json(path: Path, obj: Dict[str, Any]) -> None:
-    atomic_write(path, (json.dumps(_plain(obj), indent=2, sort_keys=True) + "\n").encode())
+    atomic_write(path, (json.dumps(plain(obj), indent=2, sort_keys=True) + "\n").encode())
 
 
 def read_json(path: Path) -> Dict[str, Any]:
@@ -76,7 +76,7 @@ def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
     if not is_primary():
         return
     with open(Path(run_dir) / METRICS, "a") as f:
-        f.write(json.dumps(_plain(record), sort_keys=True) + "\n")
+        f.write(json.dumps(plain(record), sort_keys=True) + "\n")
         f.flush()
         os.fsync(f.fileno())
 

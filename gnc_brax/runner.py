@@ -51,7 +51,7 @@ def check_memory(config: TrainConfig, num_runs: int = 1, state_bytes: Optional[i
     """The run's state (``state_bytes``: its replay buffer, networks, optimizer states, envs),
     or its replay buffer alone, against the device's free memory, before anything compiles."""
     buffer = estimate_buffer_bytes(config, num_runs)
-    need = max(buffer, (state_bytes or 0) * num_runs)
+    need = state_bytes * num_runs if state_bytes else buffer  # the state holds the buffer
     have = device_memory_bytes()
     if have is not None and need > MEMORY_FRACTION * have:
         runs = f" for {num_runs} runs" if num_runs > 1 else ""
@@ -181,9 +181,9 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
     SIGTERM there (for tests). The folder is claimed (``runfolder``) for the run's life."""
     from gnc_brax import checkpoint, runfolder
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
     start = time.perf_counter()
-    from gnc_brax.config import make_hyper
     num_devices = resolve_devices(config)
     trainer = make_train(config, env=env)
     hyper = make_hyper(config.algo, hyper_values)
