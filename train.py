@@ -20,8 +20,7 @@ def main(argv=None) -> int:
 
 
 def train(argv, diverged_exit, use_compile_cache) -> int:
-    from gnc_brax.cli import checkpoint_schedule, default_out, parse
-    from gnc_brax.config import ConfigError
+    from gnc_brax.cli import parse
     args, config, hyper, axes = parse(argv)
     from gnc_brax import distributed
     distributed.initialize(distributed.launch_settings(
@@ -32,8 +31,17 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
         return 0
     use_compile_cache(args.compile_cache)
     # Process 0 speaks for a multi-process run.
-    print_fn = ((lambda line: print(line, flush=True)) if distributed.is_primary()
-                else (lambda line: None))
+    from gnc_brax.console import Console
+    print_fn = Console() if distributed.is_primary() else (lambda line: None)
+    try:
+        return train_or_resume(args, config, hyper, axes, print_fn, diverged_exit)
+    finally:
+        getattr(print_fn, "close", lambda: None)()
+
+
+def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
+    from gnc_brax.cli import checkpoint_schedule, default_out
+    from gnc_brax.config import ConfigError
     if args.resume is not None:
         from gnc_brax import runlog
         from gnc_brax.runner import resume_config
@@ -70,4 +78,6 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from gnc_brax import interrupts  # first: Ctrl-C is safe from the imports on
+    interrupts.install("train.py")
+    sys.exit(interrupts.finish(main()))

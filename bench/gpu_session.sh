@@ -6,6 +6,8 @@
 #                                       # (STEPS=10000000 EVALS=10 for a shorter call)
 #   bash bench/gpu_session.sh hopper    # our gnc, hopper, 5M steps via train.py
 #   bash bench/gpu_session.sh sweep     # 8 hopper seeds in one program against one run
+#   bash bench/gpu_session.sh offline   # updates/s of each offline algorithm at its defaults
+#                                       # (a 1e6-row hopper dataset of random actions)
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -38,4 +40,13 @@ case "${1:-bench}" in
   sweep)
     timeout 540 python bench/sweep_bench.py --env hopper --num_envs 1024 --runs 8 \
       --num_timesteps 1000000 2>&1 | tee "$OUT/sweep.log" ;;
+  offline)
+    timeout 150 python -m gnc_brax.datasets make --env hopper --kind random --size 1000000 \
+      --out /tmp/ds --overwrite 2>&1 | tee "$OUT/offline_make.log"
+    for algo in gnc-bc td3-bc iql bcq; do
+      timeout 90 python train.py --offline /tmp/ds/hopper-random.hdf5 --algo $algo \
+        --num_updates 40000 --eval_every 10000 --out /tmp/off_$algo --overwrite \
+        --compile_cache "" 2>&1 | tee "$OUT/offline_$algo.log"
+      cp /tmp/off_$algo/metrics.jsonl "$OUT/offline_${algo}_metrics.jsonl" 2>/dev/null
+    done ;;
 esac

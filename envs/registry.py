@@ -23,6 +23,7 @@ class EnvSpec:
     description: str
     # Defaults for the env's training run; a flag given on the command line overrides them.
     train_defaults: Dict[str, object] = dataclasses.field(default_factory=dict)
+    cpu_sized: bool = False  # compiles in seconds and trains in minutes on a CPU
 
 
 def _brax(name: str) -> Callable[..., Env]:
@@ -57,7 +58,7 @@ _SPECS = [
             train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
                                 grad_updates_per_step=8, hidden_size=64, num_evals=4,
                                 num_eval_envs=16, buffer_size=20000, learning_starts=400,
-                                normalize_obs=False)),
+                                normalize_obs=False), cpu_sized=True),
 ]
 REGISTRY: Dict[str, EnvSpec] = {spec.name: spec for spec in _SPECS}
 

@@ -17,6 +17,7 @@ import numpy as np
 from flax import serialization
 
 from gnc_brax import checkpoint, distributed, runfolder, runlog
+from gnc_brax.console import show_progress
 from gnc_brax.driver import RunDriver, kept_metrics, too_many_skipped, truncate_metrics
 
 
@@ -47,6 +48,9 @@ class Job:
     lone: bool = False  # one run, not a sweep: it writes into the root folder itself
     update_field: str = "grad_steps"  # the record's count of updates
     max_skipped: Optional[float] = None  # under --on_nonfinite skip: the epoch's limit
+    # state -> (steps, seconds) of a short timed run on a copy, before a long first epoch:
+    # its rate and the ETA come at once, not after the first evaluation.
+    probe: Optional[Callable] = None
 
 
 def run_index(tree, i):
@@ -165,6 +169,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                        start=start, identity=job_identity(root_info),
                        resume_hint=f"python train.py --resume {root}")
     last_state, compiled = state, False
+    total_epochs = len(chunks) * job.num_epochs
     with driver:
         for c, chunk in enumerate(chunks, 1):
             first_epoch = done - (c - 1) * job.num_epochs + 1
@@ -177,13 +182,24 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                         _member_folder(folder(r))
                         runlog.write_json(folder(r) / runlog.CONFIG, job.run_info(r))
                 t0 = time.perf_counter()
+                if not compiled:
+                    print_fn(f"{tag}{' ' if tag else ''}compiling init and prefill")
                 state = job.prefill(job.init(*inputs(chunk)))
                 jax.block_until_ready(state)
                 print_fn(f"{tag}{' ' if tag else ''}started in {time.perf_counter() - t0:.1f}s"
-                         f"{'' if compiled else ' (the first epoch compiles)'}")
+                         f"{'' if compiled else '; compiling the training epoch (the first epoch waits for it)'}")
+                driver.restart_clock()
+            if job.probe is not None and not compiled:
+                steps, seconds = job.probe(state)
+                rate = steps / seconds
+                left = (total_epochs - done) * job.steps_per_epoch / rate
+                print_fn(f"{tag}{' ' if tag else ''}first {steps} "
+                         f"{job.step_field.replace('_', ' ')} (timed on a copy): "
+                         f"{runlog.format_count(rate)}/s per run; ~"
+                         f"{runlog.format_duration(left)} to go, evaluations aside")
                 driver.restart_clock()
             for e in range(first_epoch, job.num_epochs + 1):
-                state, metrics = driver.timed(job.epoch, state)
+                state, metrics = driver.timed(job.epoch, state, compiling=not compiled)
                 rates = driver.rates(job.steps_per_epoch * len(chunk))  # real runs, no padding
                 for j, r in enumerate(chunk):
                     if r.name in diverged:
@@ -212,14 +228,21 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     last[r.name] = record
                 alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
                 returns = np.asarray(metrics["eval_return"])[alive]
-                print_fn(f"{tag}[{e}/{job.num_epochs}] {job.step_field.replace('_', ' ')} "
-                         f"{runlog.format_count(int(metrics[job.step_field][0]))} per run, "
-                         f"{runlog.format_count(rates['sps'])}/s in all"
-                         f"{'' if compiled else ' (this epoch compiled the program)'}, eval "
-                         f"mean {np.mean(returns) if alive else np.nan:.2f} best "
-                         f"{np.max(returns) if alive else np.nan:.2f}"
-                         + (f" ({len(chunk) - len(alive)} diverged)" if diverged else ""))
+                # The compiling epoch's rate would be the compiler's: its seconds instead.
+                speed = (f"{runlog.format_count(rates['sps'])}/s in all" if compiled else
+                         f"compiled and ran in {driver.interval_s:.1f}s")
+                left = total_epochs - done - 1
+                show_progress(print_fn, (
+                    f"{tag}[{e}/{job.num_epochs}] {job.step_field.replace('_', ' ')} "
+                    f"{runlog.format_count(int(metrics[job.step_field][0]))} per run, {speed}, "
+                    f"eval mean {np.mean(returns) if alive else np.nan:.2f} best "
+                    f"{np.max(returns) if alive else np.nan:.2f}"
+                    + (f" ({len(chunk) - len(alive)} diverged)" if diverged else "")
+                    + (f", left ~{runlog.format_duration(driver.seconds_left(left))}"
+                       if driver.intervals else "")),
+                    (done + 1) / total_epochs)
                 compiled = True
+                driver.arm()  # compiled: a signal stops at an epoch's end, with a checkpoint
                 done += 1
 
                 def stopped():

@@ -16,6 +16,7 @@ A refusal is one line naming what differs.
 import dataclasses
 import hashlib
 import json
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -131,6 +132,9 @@ class Writer:
     def __init__(self, run_dir: Path, keep: int = 2, identity: Optional[dict] = None):
         self.run_dir = Path(run_dir)
         self.identity = plain_identity(identity or {})
+        if jax.process_index() == 0:  # a write that a kill cut short: never committed, gone
+            for torn in (self.run_dir / FOLDER).glob("*.orbax-checkpoint-tmp*"):
+                shutil.rmtree(torn, ignore_errors=True)
         self._manager = _manager(run_dir, keep)
         self.last_epoch = self._manager.latest_step()  # the newest complete checkpoint
         self._thread: Optional[threading.Thread] = None
@@ -219,6 +223,9 @@ def latest(run_dir: Path) -> Optional[int]:
     return step
 
 
+OLDER = " (delete that folder to resume from an older checkpoint)"
+
+
 def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] = None,
             shardings: Any = None) -> Tuple[Any, dict, int]:
     """-> (state, progress, epoch), verified. ``template`` is a pytree of ShapeDtypeStructs
@@ -237,11 +244,14 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
     abstract = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
                 for k, x in _payload(template).items()}
 
-    def read(**items):
+    def read(ours: bool = False, **items):
         try:
             return manager.restore(epoch, args=ocp.args.Composite(**items))
         except Exception as e:  # orbax raises many kinds; all mean "not our checkpoint"
             first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            if ours:  # its progress said it is this run's: unreadable arrays are damage
+                raise ConfigError(f"checkpoint {where} is damaged: its arrays can't be read "
+                                  f"({first}); refusing it{OLDER}") from None
             raise ConfigError(f"checkpoint {where} can't be read ({first})") from None
 
     try:
@@ -263,7 +273,7 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
             raise ConfigError(f"checkpoint {where} holds a state of another structure than "
                               f"this run's (another version of gnc_brax); it can't be resumed "
                               f"(the run still evaluates with --eval)")
-        restored = read(state=ocp.args.StandardRestore(abstract))
+        restored = read(ours=True, state=ocp.args.StandardRestore(abstract))
     finally:
         manager.close()
     payload = restored["state"]
@@ -279,8 +289,7 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
         if bad:
             raise ConfigError(f"checkpoint {where} is damaged: the data of {len(bad)} "
                               f"arrays ({', '.join(bad[:3])}) differ from their recorded "
-                              f"sha256; refusing it (delete that folder to resume from an "
-                              f"older checkpoint)")
+                              f"sha256; refusing it{OLDER}")
     import jax.numpy as jnp
     values = [payload.get(f"leaf{i:05d}", None) for i in range(len(leaves))]
 

@@ -59,24 +59,51 @@ def _base_type(annotation):
     return args[0] if args else annotation
 
 
-def defaults_text(name: str, default, algos) -> str:
-    """'[default: 2; ddpg: 1]': the field's default, then the algorithms that change it."""
+def env_default(spec, name: str, training: bool = True):
+    """The env's own value of a setting (None: the field's default applies); ``training``:
+    its online training defaults count (offline runs take only the env's own facts)."""
+    if training and name in spec.train_defaults:
+        return spec.train_defaults[name]
+    return {"episode_length": spec.episode_length, "action_cube": spec.action_cube}.get(name)
+
+
+def defaults_text(name: str, default, algos, training: bool = True) -> str:
+    """'[default: 2; ddpg: 1; point_mass: 64]': the field's default (or, where the env decides,
+    most envs' value), then the algorithms and the envs that change it."""
+    from envs.registry import REGISTRY
+    per_env = {n: env_default(spec, name, training) for n, spec in REGISTRY.items()}
+    if default is None:  # the env's: say the most common value, then the others
+        values = [v for v in per_env.values() if v is not None]
+        default = max(values, key=values.count) if values else None
     own = [f"{a}: {algo_defaults(a)[name]}" for a in algos if name in algo_defaults(a)]
-    return f"[default: {default}" + (f"; {', '.join(own)}" if own else "") + "]"
+    own += [f"{n}: {v}" for n, v in per_env.items() if v is not None and v != default]
+    return f"[default: {default}" + (f"; {'; '.join(own)}" if own else "") + "]"
 
 
-def add_config_flags(parser, config_cls, algos) -> None:
+def _own_default(help_text: str):
+    """A help's own '(default: ...)' words, taken out of it: (the rest, the words or None)."""
+    import re
+    found = re.search(r" ?\(default: ([^()]*(?:\([^()]*\)[^()]*)*)\)", help_text)
+    if not found:
+        return help_text, None
+    return help_text[:found.start()] + help_text[found.end():], found.group(1)
+
+
+def add_config_flags(parser, config_cls, algos, training: bool = True) -> None:
     """A flag per static field of ``config_cls`` and per traced field of ``algos``' families,
-    with the field's help, the algorithms that read it, and its defaults."""
+    with the field's help, the algorithms that read it, and its defaults (``training``: the
+    envs' online training defaults among them)."""
     everyone = set(algos)
     for f in dataclasses.fields(config_cls):
         if f.name in {a.dest for a in parser._actions}:  # the entry point's own, e.g. --env
             continue
         kind = _base_type(f.type if not isinstance(f.type, str) else eval(f.type, vars(typing)))
         who = f.metadata["readers"]
-        help_text = (f.metadata["help"] + ("" if set(who) == everyone else
-                                           f" (read by {', '.join(who)})")
-                     + " " + defaults_text(f.name, f.default, algos))
+        words, said = _own_default(f.metadata["help"])
+        default = defaults_text(f.name, f.default, algos, training)
+        help_text = (words + ("" if set(who) == everyone else f" (read by {', '.join(who)})")
+                     + " " + (f"[default: {said}]" if said and "default: None" in default
+                              else default))
         kwargs = dict(default=None, help=help_text, dest=f.name)
         if kind is bool:
             parser.add_argument(f"--{f.name}", type=parse_bool, metavar="BOOL", **kwargs)
@@ -84,13 +111,15 @@ def add_config_flags(parser, config_cls, algos) -> None:
             parser.add_argument(f"--{f.name}", type=parse_devices, metavar="N|all", **kwargs)
         elif kind is int:
             parser.add_argument(f"--{f.name}", type=parse_int, metavar="N", **kwargs)
+        elif kind is float:
+            parser.add_argument(f"--{f.name}", type=parse_float, metavar="X", **kwargs)
         else:
             parser.add_argument(f"--{f.name}", choices=f.metadata.get("choices"), **kwargs)
     for name, (f, who) in hyper_fields(algos).items():
         parser.add_argument(f"--{name}", type=parse_hyper, default=None, metavar="X",
                             help=f.metadata["help"] + ("" if set(who) == everyone else
                                                        f" (read by {', '.join(who)})")
-                            + " " + defaults_text(name, f.default, who))
+                            + " " + defaults_text(name, f.default, who, training))
 
 
 def parse_hyper(text: str):
@@ -104,8 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
         allow_abbrev=False)
     add_config_flags(parser, TrainConfig, ALGOS)
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
-                        help="sweep a traced hyperparameter that the algorithm reads (beta, "
-                             "alpha, lr_actor, ...) in one compiled program; repeat for a grid")
+                        help="sweep a traced hyperparameter that the algorithm reads ("
+                             + ", ".join(hyper_fields(ALGOS)) + ") in one compiled program; "
+                             "repeat for a grid")
     parser.add_argument("--seeds", type=parse_int, default=1, metavar="N",
                         help="seeds per setting (seed, seed+1, ...), vmapped with the sweep")
     parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",

@@ -136,7 +136,7 @@ def main(argv=None, print_fn=print) -> int:
         for env in envs:
             stats.plot_curves(out / f"curves_{env}.png",
                               {a: {"x": cells[env, a]["x"], "runs": cells[env, a]["curves"]}
-                               for a in algos}, f"{env}: eval return, mean and 95% CI")
+                               for a in algos}, f"{env}: eval return")
         print_fn(f"results in {out}")
         lost = {k: c["diverged"] for k, c in cells.items() if c["diverged"]}
         if lost:  # as train.py's sweeps: 3 when a run diverged
@@ -150,4 +150,7 @@ def main(argv=None, print_fn=print) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from gnc_brax import interrupts
+    interrupts.install("compare")
+    interrupts.keeping("finished cells are kept; the same command runs the others again")
+    sys.exit(interrupts.finish(main()))

@@ -40,7 +40,7 @@ class RunFields:
                         range=POSITIVE_INT)
     num_eval_envs: int = _f(128, "parallel deterministic evaluation episodes",
                             range=POSITIVE_INT)
-    episode_length: Optional[int] = _f(None, "time limit per episode (default: the env's)",
+    episode_length: Optional[int] = _f(None, "time limit per episode (the env's)",
                                        range=POSITIVE_INT)
     buffer_size: int = _f(1_000_000, "replay capacity in transitions (Table 1: 1e6); rounded "
                                      "down to a multiple of num_envs", range=POSITIVE_INT)

@@ -14,6 +14,7 @@ programs, run axis and devices, and hand the driver each epoch's state and recor
             driver.end_epoch(i, state, final=i == last)
 """
 import json
+import math
 import signal
 import sys
 import time
@@ -22,7 +23,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from gnc_brax import checkpoint, distributed, runlog
+from gnc_brax import checkpoint, distributed, interrupts, runlog
 from gnc_brax.errors import ConfigError
 
 
@@ -39,13 +40,21 @@ class Interrupted(RuntimeError):
 
 
 class StopSignals:
-    """Turns SIGINT/SIGTERM into a flag that the epoch loop reads at its next safe point."""
+    """Turns SIGINT/SIGTERM into a flag that the epoch loop reads at its next safe point: through
+    a command's ``interrupts`` guard once ``arm``ed (before, as while the first epoch compiles, a
+    signal stops at once; after, a second one does), else, in a library caller, through Python
+    handlers of its own."""
 
-    def __init__(self):
+    def __init__(self, kept: Callable[[], str]):
         self.received = None
+        self._kept = kept
+        self._deferred = None
 
     def __enter__(self):
         self._old = {}
+        if interrupts.installed():
+            interrupts.keeping(self._kept)
+            return self
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 self._old[sig] = signal.signal(sig, self._handle)
@@ -53,10 +62,20 @@ class StopSignals:
                 pass
         return self
 
+    def arm(self) -> None:
+        if interrupts.installed() and self._deferred is None:
+            self._deferred = interrupts.deferred(self._handle_stop, self._kept).__enter__()
+
     def _handle(self, signum, frame):
         self.received = signum
 
+    def _handle_stop(self, signum):
+        self.received = signum
+
     def __exit__(self, *exc):
+        if self._deferred is not None:
+            self._deferred.__exit__(*exc)
+        interrupts.keeping(self._kept)  # what the rest of the command (the final save) keeps
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
 
@@ -139,9 +158,9 @@ class RunDriver:
 
     def __enter__(self):
         self.quiet = QuietThreads().__enter__()
-        self.signals = StopSignals().__enter__()
         self.writer = checkpoint.Writer(self.run_dir, self.schedule.keep,
                                         self.identity).__enter__()
+        self.signals = StopSignals(self.kept).__enter__()
         self._last_write = self._mark = time.perf_counter()
         return self
 
@@ -152,6 +171,18 @@ class RunDriver:
             self.signals.__exit__(*exc)
             self.quiet.__exit__(*exc)
 
+    def arm(self) -> None:
+        """From now on a signal stops the loop at its next epoch's end (a second one at once);
+        before, it ends the command at once, keeping what ``kept`` says."""
+        self.signals.arm()
+
+    def kept(self) -> str:
+        """What stopping now keeps: the last committed checkpoint, and how to go on."""
+        epoch = self.writer.last_epoch
+        if epoch is None:
+            return f"no checkpoint was written yet ({self.run_dir})"
+        return f"checkpoint {self.writer.path(epoch)} is kept; continue with: {self.resume_hint}"
+
     def wall(self) -> float:
         """The run's wall clock, earlier sessions of a resumed run included."""
         return self._offset + time.perf_counter() - self._start
@@ -160,15 +191,17 @@ class RunDriver:
         """The next interval starts now (after a batch's set-up, say)."""
         self._mark = time.perf_counter()
 
-    def timed(self, fn: Callable, *args):
+    def timed(self, fn: Callable, *args, compiling: bool = False):
         """``fn(*args)`` with its results fetched to the host: -> (state, host metrics); sets
-        ``epoch_s`` (compute) and ``interval_s`` (wall clock since the previous epoch's end)."""
+        ``epoch_s`` (compute) and ``interval_s`` (wall clock since the previous epoch's end).
+        An epoch that ``compiling`` its program is left out of the ETA."""
         t = time.perf_counter()
         state, metrics = fn(*args)
         metrics = distributed.to_host(metrics)
         now = time.perf_counter()
         self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now
-        self.intervals.append(self.interval_s)
+        if not compiling:
+            self.intervals.append(self.interval_s)
         return state, metrics
 
     def rates(self, steps: float) -> dict:
@@ -181,7 +214,10 @@ class RunDriver:
         return out
 
     def seconds_left(self, epochs_left: int) -> float:
-        return float(np.mean(self.intervals[-3:])) * epochs_left
+        """From the wall clock of the last three epochs that did not compile (NaN before one)."""
+        if not epochs_left:
+            return 0.0
+        return float(np.mean(self.intervals[-3:])) * epochs_left if self.intervals else math.nan
 
     def nonfinite(self, status_dir: Path, what: str, skipping: bool = False) -> None:
         """Stops the run: its status says why and where the last good checkpoint is (written

@@ -23,7 +23,7 @@ import socket
 import time
 from pathlib import Path
 
-from gnc_brax import distributed
+from gnc_brax import distributed, interrupts
 from gnc_brax.errors import ConfigError
 
 LOCK = ".lock"
@@ -128,6 +128,8 @@ def claim(out, fresh: bool, overwrite: bool = False):
         if fd is not None:
             os.close(fd)
         raise ConfigError(error or f"process 0 could not claim {out}")
+    interrupts.keeping(f"nothing was trained yet ({out})" if fresh else
+                       f"{out} is as it was: the same --resume continues it")
     try:
         yield out
     finally:

@@ -127,8 +127,10 @@ def format_count(n: float) -> str:
 
 def progress_line(epoch: int, num_epochs: int, record: Dict[str, Any], total_steps: int,
                   seconds_left: float) -> str:
+    """An epoch's line: env steps/s by wall clock (checkpoint writes included), the ETA from
+    the wall clock of the last epochs."""
     return (f"[{epoch:>{len(str(num_epochs))}}/{num_epochs}] "
             f"steps {format_count(record['env_steps'])}/{format_count(total_steps)}  "
-            f"sps {format_count(record['sps'])}  "
+            f"{format_count(record['sps'])} steps/s  "
             f"eval {record['eval_return']:.1f} ± {record['eval_return_std']:.1f}  "
             f"wall {format_duration(record['wall_s'])}  left ~{format_duration(seconds_left)}")

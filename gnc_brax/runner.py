@@ -13,6 +13,7 @@ from flax import serialization
 
 from envs import get_spec
 from gnc_brax import LAUNCHED_AT, distributed, replay, runlog
+from gnc_brax.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
 from gnc_brax.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
                              kept_metrics, too_many_skipped, truncate_metrics)
@@ -168,6 +169,15 @@ def final_params(trainer, state) -> bytes:
         trainer.saved(state))))
 
 
+def cpu_hint(env: str, print_fn: Callable[[str], None]) -> None:
+    """One line where a GPU-sized env is about to compile on a CPU: what to expect (XLA's own
+    'Very slow compile?' alarm among it) and a job that suits this machine."""
+    if jax.default_backend() == "cpu" and not get_spec(env).cpu_sized:
+        print_fn(f"note: {env} is a GPU-sized job: on this CPU its programs take minutes to "
+                 f"compile (XLA may print 'Very slow compile?': that is this) and training is "
+                 f"slow; to try the project here: python train.py --env point_mass")
+
+
 def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
     return runlog.identity(dataclasses.asdict(config), hyper_values)
 
@@ -235,6 +245,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
              f"{r['resolved']['buffer_bytes'] / 2**30:.2f} GiB, device {r['device']['kind']}"
              + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
     print_fn(f"run folder: {run_dir}")
+    cpu_hint(config.env, print_fn)
 
     from gnc_brax.programs import Programs
     t0 = time.perf_counter()
@@ -263,6 +274,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
                        stop_after=stop_after_epochs, identity=identity,
                        resume_hint=f"python train.py --resume {run_dir}")
     with driver:
+        driver.arm()  # compiled: a signal stops at an epoch's end, with a checkpoint
         for i in range(done_epochs + 1, config.num_evals + 1):
             state, metrics = driver.timed(one_epoch, state)
             if int(metrics["nonfinite_step"]) >= 0:
@@ -280,8 +292,9 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
                           grad_steps=int(metrics["grad_steps"]), compile_s=compile_s,
                           **driver.rates(steps_per_epoch))
             runlog.append_metrics(run_dir, record)
-            print_fn(runlog.progress_line(i, config.num_evals, record, config.num_timesteps,
-                                          driver.seconds_left(config.num_evals - i)))
+            show_progress(print_fn, runlog.progress_line(
+                i, config.num_evals, record, config.num_timesteps,
+                driver.seconds_left(config.num_evals - i)), i / config.num_evals)
             driver.end_epoch(i, state, final=i == config.num_evals,
                              counts={"env_steps": record["env_steps"]})
 

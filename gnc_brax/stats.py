@@ -48,9 +48,42 @@ def curve_band(curves: List[List[float]]):
     return np.array([s["mean"] for s in stats]), np.array([s["ci95"] for s in stats])
 
 
+MIN_SEEDS_FOR_BAND = 3  # below, a 95% CI is wider than the data (t = 12.7 for 2 seeds)
+
+
+def _limits(ax, values) -> None:
+    """The y-axis spans the data (every seed's values), not the bands drawn around them."""
+    flat = [float(x) for run in values for x in np.atleast_1d(run)]  # runs of any length
+    v = np.asarray([x for x in flat if np.isfinite(x)], np.float64)
+    if v.size:
+        pad = 0.05 * (v.max() - v.min()) or 0.05 * max(abs(v.max()), 1.0)
+        ax.set_ylim(v.min() - pad, v.max() + pad)
+
+
+def spread_words(counts) -> str:
+    """What a plot draws around its means, for its labels."""
+    if min(counts) >= MIN_SEEDS_FOR_BAND:
+        return "mean and 95% CI"
+    if max(counts) == 1:
+        return "one seed"
+    return f"mean and each seed (95% CI from {MIN_SEEDS_FOR_BAND} seeds)"
+
+
+def drawn(fig, ax, path) -> dict:
+    """Saves and closes the figure; -> what it shows (for the tests): bands, lines, labels."""
+    import matplotlib.pyplot as plt
+    out = {"bands": len(ax.collections), "lines": len(ax.lines), "ylim": ax.get_ylim(),
+           "ylabel": ax.get_ylabel(), "title": ax.get_title()}
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return out
+
+
 def plot_curves(path, series: Dict[str, Dict[str, list]], title: str, xlabel="env steps",
-                ylabel="eval return") -> None:
-    """``series[label] = {"x": [...], "runs": [[y per x] per seed]}``: mean line, CI band."""
+                ylabel="eval return") -> dict:
+    """``series[label] = {"x": [...], "runs": [[y per x] per seed]}``: the mean line, with a
+    95% CI band from 3 seeds, else every seed's own thin line."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -58,37 +91,47 @@ def plot_curves(path, series: Dict[str, Dict[str, list]], title: str, xlabel="en
     for label, s in series.items():
         mean, ci = curve_band(s["runs"])
         x = np.asarray(s["x"])
-        ax.plot(x, mean, label=label)
-        if len(s["runs"]) > 1:
-            ax.fill_between(x, mean - ci, mean + ci, alpha=0.2)
+        line, = ax.plot(x, mean, label=label)
+        if len(s["runs"]) >= MIN_SEEDS_FOR_BAND:
+            ax.fill_between(x, mean - ci, mean + ci, alpha=0.2, color=line.get_color())
+        elif len(s["runs"]) > 1:
+            for run in s["runs"]:
+                ax.plot(x, run, lw=0.7, alpha=0.5, color=line.get_color())
+    _limits(ax, [run for s in series.values() for run in s["runs"]])
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    ax.set_title(f"{title}: {spread_words([len(s['runs']) for s in series.values()])}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return drawn(fig, ax, path)
 
 
-def plot_final_vs_param(path, name: str, groups: Dict[str, Dict[float, Dict[str, float]]],
-                        title: str, ylabel: str = "final eval return (mean ± 95% CI)") -> None:
-    """Final return against one swept value; one line per value of a second swept value."""
+def plot_final_vs_param(path, name: str, groups: Dict[str, Dict[float, List[float]]],
+                        title: str, quantity: str = "final eval return") -> dict:
+    """Final scores (``groups[label][value]``: every seed's) against one swept value, one line
+    per value of a second swept value: mean ± 95% CI from 3 seeds, else every seed's point."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=100)
+    counts = [len(v) for points in groups.values() for v in points.values()]
     for label, points in groups.items():
         xs = sorted(points)
-        means = np.array([points[x]["mean"] for x in xs])
-        ci = np.nan_to_num(np.array([points[x]["ci95"] for x in xs]))
-        ax.errorbar(xs, means, yerr=ci, marker="o", capsize=4, label=label or None)
+        stats = [mean_ci(points[x]) for x in xs]
+        means = np.array([st["mean"] for st in stats])
+        if min(len(points[x]) for x in xs) >= MIN_SEEDS_FOR_BAND:
+            ax.errorbar(xs, means, yerr=[st["ci95"] for st in stats], marker="o", capsize=4,
+                        label=label or None)
+        else:
+            line, = ax.plot(xs, means, marker="o", label=label or None)
+            for x in xs:
+                ax.plot([x] * len(points[x]), points[x], ".", alpha=0.6,
+                        color=line.get_color())
+    _limits(ax, [v for points in groups.values() for vs in points.values() for v in vs])
     ax.set_xlabel(name)
-    ax.set_ylabel(ylabel)
+    ax.set_ylabel(f"{quantity} ({spread_words(counts)})")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     if any(groups):
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return drawn(fig, ax, path)

@@ -65,13 +65,11 @@ def summarize(root: Path, runs: Sequence, axes, title: str, *, x_field: str = "e
     stats.plot_curves(Path(root) / "curves.png", curves, title,
                       xlabel=x_field.replace("_", " "), ylabel=LABELS.get(y, y))
     if names:
-        p = PREFIX.get(y, y + "_")
-        by_rest: Dict[str, Dict[float, dict]] = {}
-        for row in rows:
-            label = ", ".join(f"{n}={row[n]:g}" for n in names[1:])
-            by_rest.setdefault(label, {})[row[names[0]]] = {
-                "mean": row[p + "mean"], "ci95": row[p + "mean"] - row[p + "ci95_low"]}
+        by_rest: Dict[str, Dict[float, List[float]]] = {}
+        for values, members in groups.items():
+            label = ", ".join(f"{n}={v:g}" for n, v in zip(names[1:], values[1:]))
+            by_rest.setdefault(label, {})[values[0]] = [stats.run_score(metrics[r.name], y)
+                                                        for r in members]
         stats.plot_final_vs_param(Path(root) / f"{PLOT_NAME.get(y, y)}_vs_{names[0]}.png",
-                                  names[0], by_rest, title,
-                                  ylabel=f"final {LABELS.get(y, y)} (mean ± 95% CI)")
+                                  names[0], by_rest, title, quantity=f"final {LABELS.get(y, y)}")
     return rows

@@ -17,8 +17,8 @@ from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.batches import Job, RunSpec, run_batches
-from gnc_brax.runner import (MEMORY_FRACTION, device_memory_bytes, estimate_buffer_bytes,
-                             resolved_config)
+from gnc_brax.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
+                             estimate_buffer_bytes, resolved_config)
 
 def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
                settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
@@ -154,6 +154,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs per run; folder {out}")
+    cpu_hint(config.env, print_fn)
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,
                          checkpoints=checkpoints, resume=resume,
                          overwrite=overwrite, stop_after=stop_after_epochs, print_fn=print_fn)

@@ -8,6 +8,22 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+# XLA's CPU fusion emitters off: the tiny env's programs compile in about 60% of the time (the
+# suite is mostly compiling), and every test that compares runs compares them under the same
+# flags. The numbers differ from XLA's defaults in the last bits, so the golden records exist
+# for both (tests/test_golden.py); GNC_BRAX_XLA_DEFAULTS=1 runs the suite as users' runs
+# compile (CI does, for the golden runs). Checked once: XLA aborts on a flag it doesn't know.
+FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("GNC_BRAX_XLA_DEFAULTS") != "1" and FAST_COMPILE not in os.environ.get(
+        "XLA_FLAGS", ""):
+    import subprocess
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"],
+                           env=dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu"),
+                           capture_output=True)
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = flags
+
 # One XLA compilation cache for the whole test session, shared by the xdist workers and the
 # subprocesses they start (they inherit the environment; JAX reads it at import): most of the
 # suite's time is compiling the tiny env's programs, and many tests compile the same ones (a

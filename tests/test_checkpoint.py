@@ -18,6 +18,7 @@ from envs.tiny import PointMass
 from gnc_brax import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
 from gnc_brax.runner import Interrupted, NonFiniteError, resume_config, train_run
+from tests.test_golden import LONG_ONLINE
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
@@ -169,13 +170,9 @@ def test_raising_the_budget_adds_epochs(runs):
 
 def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
     out = tmp_path / "run"
-    # Small networks, epochs of 800 updates (about half a second each on a CPU): the signal
-    # lands within the run's first few of 30 epochs.
-    cmd = [sys.executable, "train.py", "--env", "point_mass", "--num_envs", "16",
-           "--batch_size", "64", "--hidden_size", "32", "--num_eval_envs", "8",
-           "--buffer_size", "4000", "--learning_starts", "160", "--grad_updates_per_step", "8",
-           "--num_timesteps", str(160 + 30 * 16 * 100), "--num_evals", "30", "--out", str(out),
-           "--compile_cache", ""]
+    # The golden gnc run's programs (the session's cache serves them) over 400 short epochs:
+    # the signal lands within the run's first few.
+    cmd = [sys.executable, "train.py", *LONG_ONLINE, "--algo", "gnc", "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.time() + 300
@@ -186,14 +183,14 @@ def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "checkpoint in" in err and "--resume" in err
     stopped_at = checkpoint.latest(out)
-    assert stopped_at is not None and stopped_at < 30
+    assert stopped_at is not None and stopped_at < 400
     # The default schedule writes by wall clock (every 10 minutes) and on a stop: here, once.
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [str(stopped_at)]
     assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, stopped_at + 1))
     done = subprocess.run([sys.executable, "train.py", "--resume", str(out), "--compile_cache",
                            ""], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, 31))
+    assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, 401))
     assert runlog.is_finished(out)
 
 

@@ -9,8 +9,12 @@ from gnc_brax import compare, runlog
 
 def test_compare_two_algos_two_seeds_and_resume(tmp_path):
     out = tmp_path / "results"
+    # Small networks and batches: the table and plots are under test, not the learning.
     argv = ["--envs", "point_mass", "--algos", "sac,td3", "--seeds", "2", "--num_timesteps",
-            "1200", "--out", str(out), "--flags", "--num_evals 2 --compile_cache ''"]
+            "416", "--out", str(out), "--flags",
+            "--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
+            "--learning_starts 16 --hidden_size 16 --critic_layers 1 --policy_layers 1 "
+            "--num_eval_envs 2 --episode_length 10 --buffer_size 64 --compile_cache ''"]
     lines = []
     assert compare.main(argv, print_fn=lines.append) == 0
     with open(out / "table.csv") as f:

@@ -9,9 +9,16 @@ parameters. Recorded on CPU (x86-64, XLA's CPU backend) with
     python tests/test_golden.py --record
 
 Only rerecord for a change that is meant to change the numbers, and say so in the commit.
+
+The suite compiles with XLA's CPU fusion emitters off (``tests/conftest.py``), which rounds a
+few operations differently: ``tiny_runs.json`` holds the runs under XLA's defaults (recorded
+before the issue-13 redesign; CI checks it with GNC_BRAX_XLA_DEFAULTS=1) and
+``tiny_runs.fast_compile.json`` the same runs under the suite's flag (recorded at a commit
+that passed the first).
 """
 import hashlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -19,7 +26,10 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-GOLDEN = Path(__file__).parent / "golden" / "tiny_runs.json"
+FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+GOLDEN = Path(__file__).parent / "golden" / (
+    "tiny_runs.fast_compile.json" if FAST_COMPILE in os.environ.get("XLA_FLAGS", "")
+    else "tiny_runs.json")
 CLOCK = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "compile_s",
          "updates_per_s"}
 ONLINE = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "--num_evals", "2",
@@ -30,6 +40,20 @@ ONLINE = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "--
 OFFLINE = ["--env", "point_mass", "--num_updates", "8", "--eval_every", "4", "--batch_size", "8",
            "--hidden_size", "16", "--num_eval_envs", "2", "--episode_length", "10",
            "--compile_cache", ""]
+
+
+def replaced(argv, **values):
+    """``argv`` with the values of the named flags replaced."""
+    argv = list(argv)
+    for name, value in values.items():
+        argv[argv.index(f"--{name}") + 1] = str(value)
+    return argv
+
+
+# The same programs with many more epochs (the epoch's length is unchanged, so the session's
+# compile cache serves them): runs long enough to be signalled mid-training.
+LONG_ONLINE = replaced(ONLINE, num_timesteps=16 + 40 * 400, num_evals=400)
+LONG_OFFLINE = replaced(OFFLINE, num_updates=40000)
 RUNS = {
     "gnc": ["--algo", "gnc"],
     "gnc-vp": ["--algo", "gnc-vp", "--normalize_obs", "true"],

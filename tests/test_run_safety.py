@@ -93,7 +93,16 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     raw = bytearray(biggest.read_bytes())
     raw[len(raw) // 2] ^= 0x10
     biggest.write_bytes(bytes(raw))
-    refused(flipped, capsys, "checkpoints/2 is damaged", "sha256")
+    # (Where the bit lands in a compressed block, the read itself fails: damage either way.)
+    refused(flipped, capsys, "checkpoints/2 is damaged", "refusing it")
+    # One array's recorded sha256 altered: the data no longer matches its record.
+    altered = copy(stopped, tmp_path / "altered")
+    record = altered / "checkpoints" / "2" / "progress" / "metadata"
+    progress = json.loads(record.read_text())
+    first = sorted(progress["checksums"])[0]
+    progress["checksums"][first] = "0" * 64
+    record.write_text(json.dumps(progress))
+    refused(altered, capsys, "checkpoints/2 is damaged", "differ from their recorded sha256")
     # A checkpoint folder renamed from 2 to 26.
     renamed = copy(stopped, tmp_path / "renamed")
     (renamed / "checkpoints" / "2").rename(renamed / "checkpoints" / "26")

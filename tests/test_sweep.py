@@ -34,9 +34,10 @@ def fns(trainer):
 @pytest.fixture(scope="module")
 def sweep(trainer, fns, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
+    printed = []
     result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"], "gnc"), 2, out,
-                       trainer=trainer, fns=fns, print_fn=lambda _: None)
-    return out, result
+                       trainer=trainer, fns=fns, print_fn=printed.append)
+    return out, {**result, "printed": printed}
 
 
 def test_run_k_equals_the_single_run(trainer, sweep):
@@ -56,6 +57,17 @@ def test_run_k_equals_the_single_run(trainer, sweep):
         for key in ("eval_return", "critic_loss", "actor_loss", "q_mean"):
             np.testing.assert_allclose(float(a[key]), b[key], rtol=1e-5, atol=1e-6)
         assert int(a["env_steps"]) == b["env_steps"]
+
+
+def test_the_compiling_epoch_shows_seconds_not_a_rate(sweep):
+    """Issue 18: the first epoch's wall clock is mostly compiling; its line says so instead of
+    printing it as throughput, and the ETA leaves it out."""
+    lines = sweep[1]["printed"]
+    first = next(line for line in lines if line.startswith("[1/2]"))
+    second = next(line for line in lines if line.startswith("[2/2]"))
+    assert "compiled and ran in" in first and "/s in all" not in first and "left" not in first
+    assert "/s in all" in second and "left ~0s" in second
+    assert any(line.startswith("compiling init and prefill") for line in lines)
 
 
 def test_seeds_differ_and_the_summary_holds_the_runs(sweep):
@@ -148,7 +160,8 @@ def test_memory_plan_suggests_a_batch_that_fits(monkeypatch):
 @pytest.mark.slow
 def test_sweep_sharded_over_four_cpu_devices(tmp_path):
     """The run axis spread over 4 (forced) host devices, through the CLI."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")  # the suite's own
+               + " --xla_force_host_platform_device_count=4")
     out = tmp_path / "sharded"
     proc = subprocess.run(
         [sys.executable, "train.py", "--env", "point_mass", "--sweep", "beta=0,0.1",

@@ -20,8 +20,8 @@ class NetworkSettings:
     num_critics: int = setting(2, "critics; the target and the actor use their minimum (td3: "
                                   "the actor uses the first). 1 is the paper's single critic "
                                   "[ddpg: 1]", range=POSITIVE_INT)
-    action_cube: bool = setting(None, "critic input [s, a, a^3] (default: the env's; off on "
-                                      "humanoid as in the paper)")
+    action_cube: bool = setting(None, "critic input [s, a, a^3] (the env decides: off on humanoid "
+                                      "as in the paper)")
     q_relu: bool = setting(False, "ReLU on the critic's output as in eq. (25)")
     layer_norm: bool = setting(False, "LayerNorm after each hidden layer of the critic")
 

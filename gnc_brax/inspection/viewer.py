@@ -8,9 +8,11 @@ import http.server
 import importlib.resources
 import json
 import math
+import threading
 
 import numpy as np
 
+from gnc_brax import interrupts
 from gnc_brax.inspection.episodes import Episode
 from gnc_brax.inspection.meshes import geom_mesh
 from gnc_brax.inspection.run import InspectError
@@ -107,9 +109,13 @@ def serve_page(page: bytes, port: int) -> None:
     server = page_server(page, port)
     url = f"http://127.0.0.1:{server.server_address[1]}/"
     print(f"serving the episode viewer at {url} (Ctrl-C to stop)", flush=True)
+    def stop(signum):  # from the signal watcher: serve_forever's own thread can't shut it down
+        threading.Thread(target=server.shutdown, daemon=True).start()
+
     try:
-        server.serve_forever()
-    except KeyboardInterrupt:
+        with interrupts.deferred(stop, lambda: "the viewer is stopped", "stopping the viewer"):
+            server.serve_forever()
+    except KeyboardInterrupt:  # a library caller, without the command's guard
         pass
     finally:
         server.server_close()

@@ -10,6 +10,7 @@ one line on stderr and exit code 2, before anything is compiled.
 import argparse
 import dataclasses
 import sys
+import time
 from datetime import datetime
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -20,6 +21,7 @@ import numpy as np
 
 from envs import UnknownEnvError, get_spec, make as make_env
 from gnc_brax import checkpoint, datasets, runlog
+from gnc_brax.console import Console
 from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
@@ -40,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="D4RL-layout .hdf5 file, or a Minari dataset folder")
     p.add_argument("--algo", default="gnc-bc", choices=ALGOS, help="offline algorithm")
     p.add_argument("--env", default=None, help="env name [default: the dataset's]")
-    add_config_flags(p, OfflineConfig, ALGOS)
+    add_config_flags(p, OfflineConfig, ALGOS, training=False)
     p.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                    help="sweep a traced hyperparameter in one vmapped program; repeat for a grid")
     p.add_argument("--seeds", type=parse_int, default=1, help="seeds per setting, vmapped")
@@ -125,12 +127,37 @@ def main(argv: Optional[List[str]] = None) -> int:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = args.out or f"runs/offline-{config.env}-{config.algo}-{stamp}"
         random_ref, expert_ref = references(args, data)
-        return diverged_exit(train_offline(
-            config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,
-            random_return=random_ref, expert_return=expert_ref, overwrite=args.overwrite,
-            print_fn=lambda line: print(line, flush=True)))
+        console = Console()
+        try:
+            return diverged_exit(train_offline(
+                config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,
+                random_return=random_ref, expert_return=expert_ref, overwrite=args.overwrite,
+                print_fn=console))
+        finally:
+            console.close()
 
     return run_entry(PROG, body)
+
+
+PROBE_UPDATES = 100
+
+
+def probe_fn(trainer, device_data, config):
+    """Where the first evaluation is far off (``eval_every`` over 10 x PROBE_UPDATES): the
+    timing of PROBE_UPDATES updates on a copy of the state (its own small program), so the
+    rate and ETA come at once; the run itself is untouched."""
+    if config.eval_every < 10 * PROBE_UPDATES:
+        return None
+    run = jax.jit(jax.vmap(lambda s: trainer.updates(s, device_data, PROBE_UPDATES)))
+
+    def probe(state):
+        compiled = run.lower(state).compile()
+        jax.block_until_ready(compiled(state))  # the first call also sets the program up
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(state))
+        return PROBE_UPDATES, time.perf_counter() - t
+
+    return probe
 
 
 def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seeds: int,
@@ -145,6 +172,8 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
+    from gnc_brax.runner import cpu_hint
+    cpu_hint(config.env, print_fn)  # its evaluation steps the env
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
     trainer = trainer or make_offline_train(config, make_env(config.env), data.obs_size,
@@ -196,6 +225,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   print_fn=print_fn),
               record=record, final=final, lone=single, update_field="updates",
               max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
+    job = dataclasses.replace(job, probe=probe_fn(trainer, device_data, config))
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")

@@ -104,6 +104,39 @@ class ReplayHistory:
             lambda x: x[start:env_steps].reshape((-1, self.num_envs) + x.shape[1:]), rows)
 
 
+COLLECT_ENVS = 256
+
+
+def whole_episode_envs(size: int, episode_length: int, given, print_fn) -> int:
+    """Collecting envs: ``given``, else as many as leave each env whole episodes of the
+    ``size`` rows (at most COLLECT_ENVS); a given count that cuts every episode short is said."""
+    whole = max(1, size // episode_length)
+    if given is None:
+        return min(COLLECT_ENVS, whole)
+    steps = -(-size // given)
+    if steps < episode_length:
+        print_fn(f"note: {given} collecting envs take {steps} steps each for {size} rows, less "
+                 f"than one episode ({episode_length} steps): the dataset holds fragments and "
+                 f"no policy return; --collect_envs {whole} gives whole episodes")
+    return given
+
+
+def finished_return(first_returns) -> tuple:
+    """(mean return of the episodes that finished, how many finished); NaN where none did."""
+    first = np.asarray(first_returns, np.float64)
+    done = np.isfinite(first)
+    return (float(first[done].mean()) if done.any() else float("nan")), int(done.sum())
+
+
+def policy_words(meta: dict) -> str:
+    """The policy's return as a dataset's line says it: over finished episodes only."""
+    n = meta.get("policy_episodes")
+    if n == 0:
+        return "policy return unknown (no episode finished within the rows)"
+    over = f" over {n} finished episodes" if n is not None else ""
+    return f"policy return {meta['policy_return']:.2f}{over}"
+
+
 def env_version(env_name: str, episode_length: int) -> str:
     import importlib.metadata as md
     return (f"{env_name} (brax {md.version('brax')}, mujoco-mjx {md.version('mujoco-mjx')}, "
@@ -129,8 +162,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="transitions of each collected dataset (medium-expert: of each half; "
                         "medium-replay: the replay buffer's)")
     p.add_argument("--out", default="datasets", help="folder for ENV-KIND.hdf5")
-    p.add_argument("--collect_envs", type=parse_int, default=256,
-                   help="parallel envs that collect")
+    p.add_argument("--collect_envs", type=parse_int, default=None,
+                   help=f"parallel envs that collect [default: {COLLECT_ENVS}, fewer where "
+                        f"--size holds fewer whole episodes]")
     p.add_argument("--medium_fraction", type=parse_float, default=1 / 3,
                    help="medium: this far from the random to the expert return")
     p.add_argument("--overwrite", action="store_true")
@@ -141,7 +175,7 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
     from gnc_brax import cli as online_cli
     args, rest = build_parser(prog).parse_known_args(argv)
     kinds = parse_kinds(args.kind)
-    if args.size <= 0 or args.collect_envs <= 0:
+    if args.size <= 0 or (args.collect_envs is not None and args.collect_envs <= 0):
         raise ConfigError("--size and --collect_envs must be positive integers")
     if not 0 < args.medium_fraction < 1:
         raise ConfigError(f"--medium_fraction must be in (0, 1), got {args.medium_fraction}")
@@ -158,8 +192,7 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
                          args.medium_fraction, print_fn)
     for kind, data in made.items():
         datasets.save(paths[kind], data)
-        print_fn(f"wrote {paths[kind]}: {len(data)} transitions, policy return "
-                 f"{data.metadata['policy_return']:.2f}")
+        print_fn(f"wrote {paths[kind]}: {len(data)} transitions, {policy_words(data.metadata)}")
     return 0
 
 
@@ -169,8 +202,11 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     from gnc_brax.config import make_hyper, resolve_episode_length
     from gnc_brax.loop import make_train
 
+    from gnc_brax.runner import cpu_hint
+    cpu_hint(config.env, print_fn)
     env = make_env(config.env)
     episode_length = resolve_episode_length(config)
+    collect_envs = whole_episode_envs(size, episode_length, collect_envs, print_fn)
     venv = VecEnv(env, collect_envs, episode_length)
     key = jax.random.PRNGKey(config.seed)
     k_random, k_train, k_medium, k_expert = jax.random.split(key, 4)
@@ -182,13 +218,17 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
                 created_by="python -m gnc_brax.datasets make")
 
     # The random reference: first episodes of uniform actions (all of them end in time).
+    t0 = time.perf_counter()
+    print_fn(f"collecting uniform random actions in {collect_envs} envs (compiling first)")
     random_rows, random_returns = collect_fn(uniform_actions(env.action_size), None, k_random,
                                              max(steps, episode_length))
-    random_return = float(np.nanmean(random_returns))
+    print_fn(f"collected in {time.perf_counter() - t0:.1f}s")
+    random_return, random_episodes = finished_return(random_returns)  # all ran one whole
     made = {}
     if "random" in kinds:
         made["random"] = as_dataset(random_rows, size, dict(
-            base, kind="random", policy="uniform random actions", policy_return=random_return))
+            base, kind="random", policy="uniform random actions", policy_return=random_return,
+            policy_episodes=random_episodes))
     if not set(kinds) & set(TRAINED_KINDS):
         for data in made.values():
             data.metadata.update(ref_random_return=random_return,
@@ -199,6 +239,8 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
                if "medium-replay" in kinds else None)
     t0 = time.perf_counter()
+    print_fn(f"training the behaviour policy ({config.algo}, {config.num_evals} epochs): "
+             f"compiling its programs")
     state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(k_train, make_hyper(config.algo, hyper)))
     epoch = jax.jit(trainer.epoch)
     if history:
@@ -229,10 +271,12 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
 
     def policy_dataset(kind, index, key):
         rows, first = collect_fn(act, snapshots[index], key, steps)
+        policy_return, finished = finished_return(first)
         return as_dataset(rows, size, dict(
             base, kind=kind, policy=f"{config.algo} after {env_steps[index]} env steps "
                                     f"(epoch {index + 1} of {config.num_evals}), stochastic",
-            policy_return=float(np.nanmean(first)), policy_eval_return=returns[index]))
+            policy_return=policy_return, policy_episodes=finished,
+            policy_eval_return=returns[index]))
 
     if {"medium", "medium-expert"} & set(kinds):
         made["medium"] = policy_dataset("medium", medium, k_medium)

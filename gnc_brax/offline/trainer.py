@@ -73,6 +73,7 @@ class OfflineTrainer:
     health_names: Tuple[str, ...]  # the non-finite quantities, in the order of the mask's bits
     init: Callable  # (key, hyper) -> OfflineState; key = PRNGKey(seed)
     epoch: Callable  # (state, data) -> (state, metrics)
+    updates: Callable  # (state, data, n) -> state after n updates, no evaluation (a timing)
     policy_fn: Callable  # (state, data, obs, key) -> action
     trace_counts: Dict[str, int]
 
@@ -132,5 +133,8 @@ def make_offline_train(config: OfflineConfig, env, obs_size: int,
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(epochs=epochs), out
 
+    def updates(state, data, n):
+        return jax.lax.scan(lambda s, _: update(s, data), state, None, length=n)[0]
+
     return OfflineTrainer(config=config, agent=agent, env=env, health_names=names, init=init,
-                          epoch=epoch, policy_fn=policy_fn, trace_counts=trace_counts)
+                          epoch=epoch, updates=updates, policy_fn=policy_fn, trace_counts=trace_counts)

@@ -1,0 +1,130 @@
+"""Ctrl-C and SIGTERM at any moment of a command: exit 128 + N within a second or two, one line
+saying what was kept, never a crash.
+
+Python's own SIGINT raises KeyboardInterrupt wherever the main thread is, inside JAX's tracing
+say, while XLA compiles on helper threads; unwinding from there and then finalizing the
+interpreter under running compiler threads crashed (SIGSEGV), or waited for the compiles to end
+(an offline run exited 90 s after "interrupted"). Here a signal never raises:
+
+- its C-level handler writes the signal's number to a pipe (``signal.set_wakeup_fd``), even while
+  the main thread is inside a long XLA call, and a watcher thread reads it;
+- inside a run's epoch loop (``deferred``, held by ``driver.RunDriver``) the first signal asks for
+  a stop at the epoch's end, with a checkpoint (the loop's own exit, 128 + N); a second one ends
+  the process at once, keeping the last checkpoint;
+- anywhere else (imports, compiling, prefill, evaluation, making a dataset, between a sweep's
+  batches) the process ends at once.
+
+It ends with ``os._exit``: no finalization, so nothing waits for a compile or races one. Nothing
+is torn by that: run files are written to a temporary name and renamed, a checkpoint counts only
+once committed, and a torn last metrics line is dropped on resume.
+
+Only commands install it (``install``, from their ``__main__``); a library caller keeps Python's
+KeyboardInterrupt, and ``driver.StopSignals`` its in-process stop.
+"""
+import os
+import signal
+import sys
+import threading
+from typing import Callable, Optional, Union
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class _Guard:
+    def __init__(self, prog: str):
+        self.prog = prog
+        self.kept: Callable[[], str] = lambda: "nothing was written"
+        self.stop: Optional[Callable[[int], None]] = None  # a loop's stop request, while held
+        self.notice = ""  # what the loop does on it
+        self.asked = False  # the loop was asked to stop once already
+        self._read, write = os.pipe()
+        os.set_blocking(write, False)
+        signal.set_wakeup_fd(write, warn_on_full_buffer=False)
+        for sig in SIGNALS:  # the C handler wakes the pipe; this one only keeps Python from raising
+            signal.signal(sig, lambda signum, frame: None)
+        threading.Thread(target=self._watch, name="interrupts", daemon=True).start()
+
+    def _watch(self) -> None:
+        while True:
+            data = os.read(self._read, 1)
+            if data:
+                self.on_signal(data[0])
+
+    def on_signal(self, signum: int) -> None:
+        if self.stop is not None and not self.asked:
+            self.asked = True
+            say(f"{self.prog}: signal {signum}: {self.notice} (again to stop at once)")
+            self.stop(signum)
+            return
+        try:
+            kept = self.kept()
+        except Exception:  # what was kept can't be told: say so, still exit at once
+            kept = "see the run folder"
+        say(f"{self.prog}: stopped by signal {signum}; {kept}")
+        end(128 + signum)
+
+
+_guard: Optional[_Guard] = None
+
+
+def say(line: str) -> None:
+    """One line on stderr, unbuffered (safe from the watcher thread)."""
+    try:
+        os.write(2, (line + "\n").encode())
+    except OSError:
+        pass
+
+
+def end(code: int) -> None:
+    """Flushes what was printed and ends the process now, whatever its threads are doing."""
+    flusher = threading.Thread(target=lambda: (sys.stdout.flush(), sys.stderr.flush()),
+                               daemon=True)
+    flusher.start()
+    flusher.join(1.0)  # never wait on a stream the main thread holds
+    os._exit(code)
+
+
+def install(prog: str) -> None:
+    """A command's handling of SIGINT/SIGTERM, from here to its exit (main thread only)."""
+    global _guard
+    if _guard is None:
+        _guard = _Guard(prog)
+
+
+def installed() -> bool:
+    return _guard is not None
+
+
+def keeping(what: Union[str, Callable[[], str]]) -> None:
+    """What an immediate stop keeps, from now on: words, or a function that gives them."""
+    if _guard is not None:
+        _guard.kept = what if callable(what) else (lambda: what)
+
+
+class deferred:
+    """While held: the first signal says ``notice`` and calls ``stop(signum)`` (the loop stops
+    at its next safe point); a second one ends the process at once, saying ``kept()``. The
+    words before are restored after."""
+
+    def __init__(self, stop: Callable[[int], None], kept: Callable[[], str],
+                 notice: str = "stopping at the end of this epoch, with a checkpoint"):
+        self._stop, self._kept, self._notice = stop, kept, notice
+
+    def __enter__(self):
+        if _guard is not None:
+            self._before = _guard.kept
+            _guard.kept, _guard.stop, _guard.asked = self._kept, self._stop, False
+            _guard.notice = self._notice
+        return self
+
+    def __exit__(self, *exc):
+        if _guard is not None:
+            _guard.kept, _guard.stop = self._before, None
+
+
+def finish(code: int) -> int:
+    """A command's exit: at once where compile threads still run (an error before training:
+    nothing waits for them); else the normal exit, ``code``."""
+    if any(t.name.startswith("compile") and t.is_alive() for t in threading.enumerate()):
+        end(code)
+    return code

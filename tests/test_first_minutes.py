@@ -1,0 +1,159 @@
+"""What a user sees in the first minutes (issue 18): compile lines and the CPU note, rates and
+ETA, the terminal's progress bar, plots that say what they draw, --help's defaults, datasets of
+whole episodes. (Ctrl-C at any moment: tests/test_interrupts.py.)"""
+import io
+import re
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import train
+from gnc_brax import stats
+from gnc_brax.console import CLEAR, Console, show_progress
+from tests.test_golden import ONLINE
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_a_run_says_what_it_compiles_then_its_wall_clock_rate_and_eta(tmp_path, capsys):
+    assert train.main(ONLINE + ["--algo", "gnc", "--out", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "compiling init, prefill, the start-state redraw, the training epoch and the " \
+           "evaluation side by side" in out
+    for program in ("init", "prefill", "training epoch", "evaluation"):
+        assert re.search(rf"compiled the {program} \(\d+\.\ds after compilation started\)", out)
+    epochs = [line for line in out.splitlines() if line.startswith("[")]
+    assert len(epochs) == 2 and all(" steps/s " in line and "left ~" in line for line in epochs)
+    assert "GPU-sized" not in out  # point_mass suits a CPU
+
+
+def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
+    from gnc_brax.runner import cpu_hint
+    assert jax.default_backend() == "cpu"
+    lines = []
+    cpu_hint("humanoid", lines.append)
+    cpu_hint("point_mass", lines.append)
+    assert len(lines) == 1
+    assert "humanoid is a GPU-sized job" in lines[0] and "Very slow compile" in lines[0]
+    assert "python train.py --env point_mass" in lines[0]
+
+
+class FakeTerminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_the_progress_bar_is_redrawn_in_place_on_a_terminal_and_plain_in_a_log():
+    log = io.StringIO()
+    console = Console(log)
+    show_progress(console, "[1/2] epoch", 0.5)
+    console("a line")
+    show_progress(console, "[2/2] epoch", 1.0)
+    assert log.getvalue() == "[1/2] epoch\na line\n[2/2] epoch\n"
+
+    tty = FakeTerminal()
+    console = Console(tty)
+    show_progress(console, "[1/2] epoch", 0.5)
+    console("a line")
+    show_progress(console, "[2/2] epoch", 1.0)
+    console("done")
+    bar = "[##########..........] [1/2] epoch"
+    assert tty.getvalue() == (CLEAR + bar + CLEAR + "a line\n" + bar + CLEAR
+                              + "[####################] [2/2] epoch\n" + "done\n")
+    # A library caller's plain function gets plain lines.
+    lines = []
+    show_progress(lines.append, "[1/2] epoch", 0.5)
+    assert lines == ["[1/2] epoch"]
+
+
+def test_plots_draw_ci_bands_only_from_three_seeds_and_span_the_data(tmp_path):
+    x = [1, 2, 3]
+    two = {"sac": {"x": x, "runs": [[0.0, 50.0, 90.0], [10.0, 60.0, 100.0]]}}
+    shown = stats.plot_curves(tmp_path / "two.png", two, "point_mass")
+    assert shown["bands"] == 0 and shown["lines"] == 3  # the mean and each seed, thin
+    assert "each seed" in shown["title"] and "95% CI" in shown["title"]
+    lo, hi = shown["ylim"]
+    assert -10 < lo <= 0 and 100 <= hi < 110  # the data's range, not t(1) = 12.7 CIs
+    three = {"sac": {"x": x, "runs": [[0.0, 50.0, 90.0], [10.0, 60.0, 100.0],
+                                      [5.0, 55.0, 95.0]]}}
+    shown = stats.plot_curves(tmp_path / "three.png", three, "point_mass")
+    assert shown["bands"] == 1 and shown["title"] == "point_mass: mean and 95% CI"
+    final = stats.plot_final_vs_param(tmp_path / "beta.png", "beta",
+                                      {"": {0.0: [80.0, 90.0], 0.1: [85.0, 95.0]}}, "hopper",
+                                      quantity="final normalized score")
+    assert final["bands"] == 0 and final["ylabel"].startswith("final normalized score (")
+    assert "each seed" in final["ylabel"]
+
+
+def test_help_shows_every_default_and_every_sweepable_name(capsys):
+    from gnc_brax.config import ALGOS, hyper_fields
+    for argv in (["--help"], ["--offline", "x.hdf5", "--help"]):
+        with pytest.raises(SystemExit):
+            train.main(argv)
+        text = " ".join(capsys.readouterr().out.split())
+        assert "[default: None]" not in text and "default: the env's" not in text
+    with pytest.raises(SystemExit):
+        train.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split()).split("show this help message")[1]
+    names = list(hyper_fields(ALGOS))
+    assert f"({', '.join(names)})" in text  # --sweep's list, from the fields themselves
+    assert "--episode_length N time limit per episode (the env's) [default: 1000; point_mass: " \
+           "100]" in text
+    assert "[default: 0.005]" in text.split("--tau_actor")[1].split("--")[0]
+    for flag in ("--checkpoint_every", "--keep_checkpoints", "--compile_cache"):
+        assert "default" in text.split(flag + " ")[1].split(" --")[0], flag
+    # The README's list of sweepable names is the same set.
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    listed = readme.split("All runs are one vmapped program: ")[1].split(" are traced")[0]
+    assert set(re.findall(r"`(\w+)`", listed)) == set(names)
+
+
+def test_datasets_collect_whole_episodes_and_report_finished_ones_only():
+    from gnc_brax.offline.collect import finished_return, policy_words, whole_episode_envs
+    notes = []
+    assert whole_episode_envs(2000, 100, None, notes.append) == 20  # not 256 8-step fragments
+    assert whole_episode_envs(10**6, 1000, None, notes.append) == 256
+    assert not notes
+    assert whole_episode_envs(2000, 100, 256, notes.append) == 256  # as asked, but said
+    assert len(notes) == 1 and "8 steps each" in notes[0] and "--collect_envs 20" in notes[0]
+    mean, n = finished_return(np.array([10.0, np.nan, 20.0]))
+    assert (mean, n) == (15.0, 2)
+    with np.errstate(all="raise"):  # no "Mean of empty slice"
+        mean, n = finished_return(np.array([np.nan, np.nan]))
+    assert np.isnan(mean) and n == 0
+    assert "unknown (no episode finished" in policy_words({"policy_return": mean,
+                                                           "policy_episodes": 0})
+    assert policy_words({"policy_return": 15.0, "policy_episodes": 2}) == \
+        "policy return 15.00 over 2 finished episodes"
+
+
+def test_an_offline_run_times_its_first_updates_on_a_copy():
+    """Where the first evaluation is far off, 100 updates on a copy give the rate at once; the
+    state handed in is not changed."""
+    from envs import make as make_env
+    from gnc_brax.config import default_hyper, make_hyper
+    from gnc_brax.offline.cli import PROBE_UPDATES, probe_fn
+    from gnc_brax.offline.config import OfflineConfig
+    from gnc_brax.offline.trainer import make_offline_train, to_device
+    from gnc_brax import datasets
+    from tests.test_golden import tiny_dataset
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        data = datasets.load(tiny_dataset(Path(tmp) / "tiny.hdf5"))
+    config = OfflineConfig(algo="td3-bc", env="point_mass", batch_size=8, hidden_size=16,
+                           num_eval_envs=2, episode_length=10, num_updates=4000,
+                           eval_every=2000)
+    trainer = make_offline_train(config, make_env("point_mass"), data.obs_size,
+                                 data.action_size)
+    device_data = to_device(data, config.normalize_obs)
+    hyper = jax.tree_util.tree_map(lambda x: x[None], make_hyper("td3-bc",
+                                                                 default_hyper("td3-bc")))
+    state = jax.vmap(trainer.init)(jax.random.PRNGKey(0)[None], hyper)
+    before = jax.device_get(state)
+    steps, seconds = probe_fn(trainer, device_data, config)(state)
+    assert steps == PROBE_UPDATES and seconds > 0
+    jax.tree_util.tree_map(np.testing.assert_array_equal, before, jax.device_get(state))
+    short = OfflineConfig(algo="td3-bc", env="point_mass", eval_every=500, num_updates=1000)
+    assert probe_fn(trainer, device_data, short) is None  # its first line comes soon anyway

@@ -1,0 +1,164 @@
+"""Ctrl-C and SIGTERM at any moment of a command (issue 18): during the imports, compiling,
+training (once and twice), a sweep's first epoch, an offline run and making a dataset. Each exits
+128 + N within seconds (not a SIGSEGV, not a traceback, not after the compiles finish) with one
+last line saying what was kept.
+
+GNC_BRAX_INTERRUPT_TRIES=10 repeats every moment ten times (CI's slow step does)."""
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_golden import LONG_OFFLINE, LONG_ONLINE, tiny_dataset
+
+ROOT = Path(__file__).resolve().parent.parent
+TRIES = int(os.environ.get("GNC_BRAX_INTERRUPT_TRIES", "1"))
+EXIT_WITHIN_S = 20  # a generous bound: the old crash came at once, the old wait after 90 s
+
+
+class Command:
+    """A command started in its own process, its output read as it comes."""
+
+    def __init__(self, argv, cache: bool = True):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if not cache:  # a real compile to interrupt
+            env.pop("JAX_COMPILATION_CACHE_DIR", None)
+            env["GNC_BRAX_COMPILE_CACHE"] = ""
+        self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True)
+        self.lines, self._seen, self.done = [], threading.Condition(), False
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            with self._seen:
+                self.lines.append(line.rstrip("\n"))
+                self._seen.notify_all()
+        with self._seen:
+            self.done = True
+            self._seen.notify_all()
+
+    def wait_for(self, text: str, timeout: float = 300) -> None:
+        with self._seen:
+            ok = self._seen.wait_for(lambda: any(text in line for line in self.lines)
+                                     or self.done, timeout)
+        assert ok and any(text in line for line in self.lines), \
+            f"no line with {text!r}:\n" + "\n".join(self.lines[-20:])
+
+    def send(self, sig=signal.SIGINT, after: float = 0.0) -> None:
+        time.sleep(after)
+        assert self.proc.poll() is None, "ended before the signal:\n" + "\n".join(self.lines)
+        self.proc.send_signal(sig)
+        self.sent = time.perf_counter()
+
+    def ended(self, sig=signal.SIGINT) -> str:
+        """Waits for the exit; checks its code, that it came soon, and its output; -> last line."""
+        try:
+            code = self.proc.wait(timeout=EXIT_WITHIN_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            pytest.fail(f"still running {EXIT_WITHIN_S}s after signal {sig}:\n"
+                        + "\n".join(self.lines[-20:]))
+        time.sleep(0.2)  # the reader's last lines
+        text = "\n".join(self.lines)
+        assert code == 128 + sig, f"exit {code} (negative: killed by that signal):\n{text}"
+        assert "Traceback" not in text and "Segmentation" not in text, text
+        return self.lines[-1]
+
+
+TRAIN = [sys.executable, str(ROOT / "train.py")]
+
+
+def online(tmp_path, *flags):
+    return TRAIN + LONG_ONLINE + ["--algo", "gnc", "--out", str(tmp_path / "run"), *flags]
+
+
+def while_importing(tmp_path):
+    c = Command(online(tmp_path))
+    c.send(after=1.0)  # importing jax and brax takes longer than this
+    assert "stopped by signal 2; nothing was written" in c.ended()
+
+
+def while_compiling(tmp_path, sig=signal.SIGINT):
+    c = Command(online(tmp_path), cache=False)
+    c.wait_for("compiling init")
+    c.send(sig, after=1.0)
+    assert f"stopped by signal {sig}; nothing was trained yet" in c.ended(sig)
+
+
+def while_training(tmp_path):
+    c = Command(online(tmp_path, "--checkpoint_every", "1"))
+    c.wait_for("2/400]")
+    c.send()
+    last = c.ended()
+    assert "stopped by signal 2 after epoch" in last and "--resume" in last, last
+
+
+def twice_while_training(tmp_path):
+    """The second signal does not wait for the epoch's end: the last checkpoint is kept."""
+    c = Command(online(tmp_path, "--checkpoint_every", "1"))
+    c.wait_for("2/400]")
+    c.send()
+    c.send()
+    last = c.ended()
+    # The background write of a checkpoint may not have committed yet: either is the truth.
+    assert "stopped by signal 2; " in last, last
+    if "is kept" in last:
+        kept = Path(last.split("checkpoint ")[1].split(" is kept")[0])
+        assert (kept / "progress").is_dir(), last
+    else:
+        assert "no checkpoint was written yet" in last, last
+
+
+def sweep_first_epoch(tmp_path):
+    c = Command(online(tmp_path, "--sweep", "beta=0.05,0.1"), cache=False)
+    c.wait_for("started in")
+    c.send(after=0.5)
+    assert "stopped by signal 2; no checkpoint was written yet" in c.ended()
+
+
+def offline_run(tmp_path, moment):
+    data = tiny_dataset(tmp_path / "tiny.hdf5")
+    c = Command(TRAIN + ["--offline", str(data), *LONG_OFFLINE, "--algo", "gnc-bc", "--out",
+                         str(tmp_path / "off")], cache=moment != "compile")
+    if moment == "compile":
+        c.wait_for("compiling init")
+        c.send(after=2.0)
+        assert "stopped by signal 2" in c.ended()
+    else:
+        c.wait_for("[2/")
+        c.send()
+        assert "stopped by signal 2 after epoch" in c.ended()
+
+
+def making_a_dataset(tmp_path):
+    c = Command([sys.executable, "-m", "gnc_brax.datasets", "make", "--env", "point_mass",
+                 "--kind", "random", "--size", "4000", "--out", str(tmp_path)], cache=False)
+    c.wait_for("collecting")
+    c.send(after=0.5)
+    assert "stopped by signal 2; no dataset was written" in c.ended()
+    assert not list(tmp_path.glob("*.hdf5"))
+
+
+MOMENTS = {
+    "importing": while_importing,
+    "compiling": while_compiling,
+    "compiling, SIGTERM": lambda p: while_compiling(p, signal.SIGTERM),
+    "training": while_training,
+    "training, twice": twice_while_training,
+    "a sweep's first epoch": sweep_first_epoch,
+    "offline, compiling": lambda p: offline_run(p, "compile"),
+    "offline, training": lambda p: offline_run(p, "train"),
+    "making a dataset": making_a_dataset,
+}
+
+
+@pytest.mark.parametrize("moment", list(MOMENTS))
+@pytest.mark.parametrize("attempt", range(TRIES))
+def test_a_signal_at_any_moment_exits_cleanly(moment, attempt, tmp_path):
+    MOMENTS[moment](tmp_path)
