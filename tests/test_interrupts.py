@@ -99,20 +99,26 @@ def while_training(tmp_path):
     assert "stopped by signal 2 after epoch" in last and "--resume" in last, last
 
 
-def twice_while_training(tmp_path):
-    """The second signal does not wait for the epoch's end: the last checkpoint is kept."""
-    c = Command(online(tmp_path, "--checkpoint_every", "1"))
-    c.wait_for("2/400]")
+LONG_EPOCH = """
+import time
+from gnc_brax import interrupts
+interrupts.install("probe")
+with interrupts.deferred(lambda signum: print("stop asked", flush=True), lambda: "epoch 5 kept"):
+    print("in the loop", flush=True)
+    time.sleep(120)  # an epoch far longer than the test waits
+"""
+
+
+def twice_in_a_long_epoch(tmp_path):
+    """The first signal asks the loop to stop at the epoch's end; a second one does not wait
+    for it. (A real epoch of the tiny env ends before the second signal could come.)"""
+    c = Command([sys.executable, "-c", LONG_EPOCH])
+    c.wait_for("in the loop")
     c.send()
+    c.wait_for("again to stop at once")
+    c.wait_for("stop asked")
     c.send()
-    last = c.ended()
-    # The background write of a checkpoint may not have committed yet: either is the truth.
-    assert "stopped by signal 2; " in last, last
-    if "is kept" in last:
-        kept = Path(last.split("checkpoint ")[1].split(" is kept")[0])
-        assert (kept / "progress").is_dir(), last
-    else:
-        assert "no checkpoint was written yet" in last, last
+    assert c.ended() == "probe: stopped by signal 2; epoch 5 kept"
 
 
 def sweep_first_epoch(tmp_path):
@@ -150,7 +156,7 @@ MOMENTS = {
     "compiling": while_compiling,
     "compiling, SIGTERM": lambda p: while_compiling(p, signal.SIGTERM),
     "training": while_training,
-    "training, twice": twice_while_training,
+    "training, twice": twice_in_a_long_epoch,
     "a sweep's first epoch": sweep_first_epoch,
     "offline, compiling": lambda p: offline_run(p, "compile"),
     "offline, training": lambda p: offline_run(p, "train"),
