@@ -186,8 +186,10 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     print_fn(f"{tag}{' ' if tag else ''}compiling init and prefill")
                 state = job.prefill(job.init(*inputs(chunk)))
                 jax.block_until_ready(state)
+                then = ("" if compiled else
+                        "; compiling the training epoch (the first epoch waits for it)")
                 print_fn(f"{tag}{' ' if tag else ''}started in {time.perf_counter() - t0:.1f}s"
-                         f"{'' if compiled else '; compiling the training epoch (the first epoch waits for it)'}")
+                         f"{then}")
                 driver.restart_clock()
             if job.probe is not None and not compiled:
                 steps, seconds = job.probe(state)

@@ -64,12 +64,9 @@ class StopSignals:
 
     def arm(self) -> None:
         if interrupts.installed() and self._deferred is None:
-            self._deferred = interrupts.deferred(self._handle_stop, self._kept).__enter__()
+            self._deferred = interrupts.deferred(self._handle, self._kept).__enter__()
 
-    def _handle(self, signum, frame):
-        self.received = signum
-
-    def _handle_stop(self, signum):
+    def _handle(self, signum, frame=None):
         self.received = signum
 
     def __exit__(self, *exc):

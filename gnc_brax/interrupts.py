@@ -28,6 +28,7 @@ import threading
 from typing import Callable, Optional, Union
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
 
 
 class _Guard:
@@ -125,6 +126,6 @@ class deferred:
 def finish(code: int) -> int:
     """A command's exit: at once where compile threads still run (an error before training:
     nothing waits for them); else the normal exit, ``code``."""
-    if any(t.name.startswith("compile") and t.is_alive() for t in threading.enumerate()):
+    if any(t.name.startswith(COMPILE_THREADS) and t.is_alive() for t in threading.enumerate()):
         end(code)
     return code

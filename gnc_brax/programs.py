@@ -12,6 +12,8 @@ from typing import Callable, Dict
 
 import jax
 
+from gnc_brax import interrupts
+
 NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
 LABELS = {"init": "init", "prefill": "prefill", "redraw_starts": "start-state redraw",
           "train_epoch": "training epoch", "evaluate": "evaluation"}
@@ -28,7 +30,7 @@ class Programs:
         self.seconds: Dict[str, float] = {}
         self._futures: Dict[str, Future] = {}
         self._reported: set = set()
-        self._pool = ThreadPoolExecutor(max_workers=len(NAMES), thread_name_prefix="compile")
+        self._pool = ThreadPoolExecutor(max_workers=len(NAMES), thread_name_prefix=interrupts.COMPILE_THREADS)
         placed = shardings is not None
         jits = {
             "init": jax.jit(trainer.init, **({"out_shardings": shardings} if placed else {})),

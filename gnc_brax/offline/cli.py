@@ -151,10 +151,9 @@ def probe_fn(trainer, device_data, config):
     run = jax.jit(jax.vmap(lambda s: trainer.updates(s, device_data, PROBE_UPDATES)))
 
     def probe(state):
-        compiled = run.lower(state).compile()
-        jax.block_until_ready(compiled(state))  # the first call also sets the program up
+        jax.block_until_ready(run(state))  # the first call compiles and sets the program up
         t = time.perf_counter()
-        jax.block_until_ready(compiled(state))
+        jax.block_until_ready(run(state))
         return PROBE_UPDATES, time.perf_counter() - t
 
     return probe

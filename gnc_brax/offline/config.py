@@ -25,7 +25,8 @@ class OfflineRunFields:
     batch_size: int = _f(256, "transitions per update", range=POSITIVE_INT)
     num_eval_envs: int = _f(10, "parallel deterministic evaluation episodes (App. G: 10)",
                             range=POSITIVE_INT)
-    episode_length: Optional[int] = _f(None, "time limit of evaluation episodes (the env's)", range=POSITIVE_INT)
+    episode_length: Optional[int] = _f(None, "time limit of evaluation episodes (the env's)",
+                                       range=POSITIVE_INT)
     hidden_size: int = _f(256, "units per hidden layer", range=POSITIVE_INT)
     normalize_obs: bool = _f(False, "normalize states by the dataset's mean and std")
     on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the "

@@ -137,4 +137,5 @@ def make_offline_train(config: OfflineConfig, env, obs_size: int,
         return jax.lax.scan(lambda s, _: update(s, data), state, None, length=n)[0]
 
     return OfflineTrainer(config=config, agent=agent, env=env, health_names=names, init=init,
-                          epoch=epoch, updates=updates, policy_fn=policy_fn, trace_counts=trace_counts)
+                          epoch=epoch, updates=updates, policy_fn=policy_fn,
+                          trace_counts=trace_counts)
