@@ -35,13 +35,20 @@ def _brax(name: str) -> Callable[..., Env]:
     return make
 
 
-def _point_mass(**kwargs) -> Env:
-    with quiet_imports():
-        from envs.tiny import PointMass
-        return PointMass(**kwargs)
+def _point_mass(pipeline: str) -> Callable[..., Env]:
+    def make(**kwargs) -> Env:
+        with quiet_imports():
+            from envs.tiny import PointMass
+            return PointMass(pipeline=pipeline, **kwargs)
+    return make
 
 
 _MUJOCO = dict(episode_length=1000)
+_POINT_MASS = dict(episode_length=100, action_cube=True, obs_size=4, action_size=2,
+                   train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
+                                       grad_updates_per_step=8, hidden_size=64, num_evals=4,
+                                       num_eval_envs=16, buffer_size=20000, learning_starts=400,
+                                       normalize_obs=False), cpu_sized=True)
 _SPECS = [
     EnvSpec("ant", _brax("ant"), action_cube=True, obs_size=27, action_size=8,
             description="Brax Ant on MJX", **_MUJOCO),
@@ -54,12 +61,10 @@ _SPECS = [
     EnvSpec("humanoid", _brax("humanoid"), action_cube=False, obs_size=244, action_size=17,
             description="Brax Humanoid on MJX (no a^3 critic feature, as in the paper)",
             **_MUJOCO),
-    EnvSpec("point_mass", _point_mass, episode_length=100, action_cube=True, obs_size=4,
-            action_size=2, description="tiny: push a point mass to the origin (tests, CI)",
-            train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
-                                grad_updates_per_step=8, hidden_size=64, num_evals=4,
-                                num_eval_envs=16, buffer_size=20000, learning_starts=400,
-                                normalize_obs=False), cpu_sized=True),
+    EnvSpec("point_mass", _point_mass("closed_form"), description="tiny: push a point mass to "
+            "the origin (tests, CI); MuJoCo's step in closed form", **_POINT_MASS),
+    EnvSpec("point_mass_mjx", _point_mass("mjx"), description="point_mass through MJX's "
+            "general pipeline: the same numbers, slower to compile", **_POINT_MASS),
 ]
 
 

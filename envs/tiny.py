@@ -1,10 +1,18 @@
 """Tiny MJX tasks of our own: they compile in seconds on a CPU, and a correct agent learns them
-in a few thousand env steps. Tests and CI smoke runs use them."""
+in a few thousand env steps. Tests and CI smoke runs use them.
+
+The point mass's physics is MuJoCo's Euler step of its model (``assets/point_mass.xml``). MJX's
+general pipeline traces some 3,700 operations per step for it (kinematics, inertia, actuation,
+a Cholesky solve); ``pipeline="closed_form"`` does only the operations that touch its two slide
+joints, the same ones in MJX's order, so its states equal MJX's bit for bit
+(``tests/test_envs.py`` holds that) and the suite's programs compile in about half the time.
+"""
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
+from flax import struct
 
 from envs.quiet import quiet_imports
 
@@ -13,6 +21,22 @@ with quiet_imports():
     from brax.io import mjcf
 
 ASSETS = Path(__file__).parent / "assets"
+
+
+@struct.dataclass
+class SlideState:
+    """The point mass's physics state: positions and velocities of its two slide joints, under
+    Brax's names (``q``, ``qd``) and MJX's (``qpos``, ``qvel``, which the episode viewer reads)."""
+    q: jax.Array
+    qd: jax.Array
+
+    @property
+    def qpos(self) -> jax.Array:
+        return self.q
+
+    @property
+    def qvel(self) -> jax.Array:
+        return self.qd
 
 
 class PointMass(PipelineEnv):
@@ -28,14 +52,42 @@ class PointMass(PipelineEnv):
     """
 
     def __init__(self, bound: float = 1.5, start_radius: tuple = (0.7, 1.0),
-                 nan_reward_at: int = -1, **kwargs):
+                 nan_reward_at: int = -1, pipeline: str = "closed_form", **kwargs):
+        if pipeline not in ("closed_form", "mjx"):
+            raise ValueError(f"pipeline {pipeline!r}: closed_form or mjx")
         model = mujoco.MjModel.from_xml_path(str(ASSETS / "point_mass.xml"))
         kwargs.setdefault("n_frames", 2)
         super().__init__(mjcf.load_model(model), backend="mjx", **kwargs)
+        self._closed_form = pipeline == "closed_form"
+        if self._closed_form:
+            # What MJX's Euler step solves with, from the model: the inertia matrix (the
+            # body's mass on both slide joints) plus timestep x damping, Cholesky-factored.
+            timestep = jnp.float32(model.opt.timestep)
+            damping = jnp.asarray(model.dof_damping, jnp.float32)
+            inertia = jnp.diag(jnp.full((2,), model.body_mass[1], jnp.float32))
+            self._damping, self._timestep = damping, timestep
+            self._factor = jax.scipy.linalg.cho_factor(inertia + jnp.diag(timestep * damping))
         self._bound = bound
         self._start_radius = start_radius
         # For the non-finite tests: the reward turns NaN from this env step of an episode on.
         self._nan_reward_at = nan_reward_at
+
+    def pipeline_init(self, q: jax.Array, qd: jax.Array):
+        if not self._closed_form:
+            return super().pipeline_init(q, qd)
+        return SlideState(q=q, qd=qd)
+
+    def pipeline_step(self, pipeline_state, action: jax.Array):
+        if not self._closed_form:
+            return super().pipeline_step(pipeline_state, action)
+        q, qd = pipeline_state.q, pipeline_state.qd
+        for _ in range(self._n_frames):
+            # MJX's euler(): qfrc_smooth = passive (-damping qvel) + actuator (gear 1), the
+            # damping implicit through the factor; then qvel, then qpos with the new qvel.
+            force = -self._damping * qd + jnp.clip(action, -1.0, 1.0)
+            qd = qd + jax.scipy.linalg.cho_solve(self._factor, force) * self._timestep
+            q = q + qd * self._timestep
+        return SlideState(q=q, qd=qd)
 
     def reset(self, rng: jax.Array) -> State:
         k_radius, k_angle = jax.random.split(rng)

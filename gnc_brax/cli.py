@@ -69,7 +69,7 @@ def env_default(spec, name: str, training: bool = True):
 
 
 def defaults_text(name: str, default, algos, training: bool = True) -> str:
-    """'[default: 2; ddpg: 1; point_mass: 64]': the field's default (or, where the env decides,
+    """'[default: 2; ddpg: 1; point_mass, point_mass_mjx: 64]': the field's default (or, where the env decides,
     most envs' value), then the algorithms and the envs that change it."""
     from envs.registry import REGISTRY
     per_env = {n: env_default(spec, name, training) for n, spec in REGISTRY.items()}
@@ -77,7 +77,11 @@ def defaults_text(name: str, default, algos, training: bool = True) -> str:
         values = [v for v in per_env.values() if v is not None]
         default = max(values, key=values.count) if values else None
     own = [f"{a}: {algo_defaults(a)[name]}" for a in algos if name in algo_defaults(a)]
-    own += [f"{n}: {v}" for n, v in per_env.items() if v is not None and v != default]
+    by_value = {}  # envs that share a value are named together
+    for n, v in per_env.items():
+        if v is not None and v != default:
+            by_value.setdefault(repr(v), (v, []))[1].append(n)
+    own += [f"{', '.join(names)}: {v}" for v, names in by_value.values()]
     return f"[default: {default}" + (f"; {'; '.join(own)}" if own else "") + "]"
 
 

@@ -57,6 +57,9 @@ def check_memory(config: TrainConfig, num_runs: int = 1, state_bytes: Optional[i
     have = device_memory_bytes()
     if have is not None and need > MEMORY_FRACTION * have:
         runs = f" for {num_runs} runs" if num_runs > 1 else ""
+        if not state_bytes:
+            raise ConfigError(f"the run's replay buffer needs {buffer / 2**30:.2f} GiB{runs} but "
+                              f"the device has {have / 2**30:.2f} GiB free; lower --buffer_size")
         rest = need - buffer
         lower = "--buffer_size" if buffer >= rest else "--hidden_size (or the layer counts)"
         raise ConfigError(
@@ -198,6 +201,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     from gnc_brax.loop import make_train
     start = time.perf_counter()
     num_devices = resolve_devices(config)
+    check_memory(config)  # the replay buffer alone: refused before the env is even built
     trainer = make_train(config, env=env)
     hyper = make_hyper(config.algo, hyper_values)
     key = jax.random.PRNGKey(config.seed)

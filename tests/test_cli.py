@@ -1,4 +1,5 @@
-"""train.py: every bad input is one line on stderr and exit code 2; a smoke run writes its folder."""
+"""train.py: every bad input is one line on stderr and exit code 2 (the smoke run through a
+subprocess is tests/test_inspect.py's run)."""
 import json
 import subprocess
 import sys
@@ -141,26 +142,3 @@ def test_a_sweep_of_lr_alpha_with_learn_alpha():
     _, _, _, axes = parse(["--env", "point_mass", "--algo", "sac", "--learn_alpha", "true",
                            "--sweep", "lr_alpha=1e-4,3e-4"])
     assert axes == [("lr_alpha", [1e-4, 3e-4])]
-
-
-def test_smoke_run_through_a_subprocess(tmp_path):
-    out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "train.py", "--env", "point_mass", "--num_timesteps", "3000",
-         "--num_evals", "2", "--out", str(out), "--compile_cache", ""],  # test_inspect's run
-        cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    assert "eval" in proc.stdout and "done: eval return" in proc.stdout
-    config = json.loads((out / "config.json").read_text())
-    assert config["config"]["env"] == "point_mass" and config["config"]["algo"] == "gnc"
-    assert config["resolved"]["updates_per_transition"] == pytest.approx(8 / 16)
-    assert config["versions"]["jax"] and config["device"]["platform"] == "cpu"
-    lines = runlog.read_metrics(out)
-    assert [m["epoch"] for m in lines] == [1, 2]
-    for key in ("env_steps", "wall_s", "eval_return", "eval_return_std", "sps", "critic_loss",
-                "actor_loss", "q_mean", "grad_a_q_norm"):
-        assert all(m[key] is not None for m in lines), key
-    assert lines[-1]["env_steps"] <= 3000
-    assert (out / "params.msgpack").stat().st_size > 0
-    status = json.loads((out / "status.json").read_text())
-    assert status["finished"] and status["final_eval_return"] == lines[-1]["eval_return"]

@@ -46,6 +46,33 @@ def test_every_playground_dm_control_task_is_listed():
                for t in playground.SIZES)
 
 
+@pytest.mark.parametrize("n_frames", [2, 3])
+def test_point_mass_closed_form_is_mjx_bit_for_bit(n_frames):
+    """The closed-form point mass against MJX's general pipeline on the same model: 64 envs,
+    80 steps of random actions, some outside the control range, many leaving the disc."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    def trajectory(env, key):
+        def one_env(key):
+            def step(state, k):
+                state = env.step(state, jax.random.uniform(k, (2,), minval=-1.5, maxval=1.5))
+                return state, (state.pipeline_state.qpos, state.pipeline_state.qvel, state.obs,
+                               state.reward, state.done)
+            first = env.reset(key)
+            return first.obs, jax.lax.scan(step, first, jax.random.split(key, 80))[1]
+        return jax.device_get(jax.jit(jax.vmap(one_env))(jax.random.split(key, 64)))
+
+    key = jax.random.PRNGKey(3)
+    closed = trajectory(envs.make("point_mass", n_frames=n_frames), key)
+    mjx = trajectory(envs.make("point_mass_mjx", n_frames=n_frames), key)
+    for got, want in zip(jax.tree_util.tree_leaves(closed), jax.tree_util.tree_leaves(mjx)):
+        np.testing.assert_array_equal(got, want)
+    done = mjx[1][4]
+    assert 0.1 < done.any(axis=1).mean() < 0.9  # some leave the disc (terminate), some don't
+    assert np.abs(mjx[1][1]).max() > 1.0  # and they move
+
+
 def test_humanoid_drops_the_cube_feature():
     assert get_spec("humanoid").action_cube is False
     assert all(get_spec(n).action_cube for n in ("ant", "halfcheetah", "hopper", "walker2d"))

@@ -1,5 +1,7 @@
 """The paper's two terms: against finite differences, and the losses and the policy gradient
 against eqs. (12) and (14) written from scratch, all in float64."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,9 +50,10 @@ def _fd_action_grad(q_one, obs, action, eps=1e-6):
 def test_value_penalty_matches_finite_differences(x64, action_cube):
     nets, critic, _, obs, action = _setup(action_cube=action_cube)
     first = jax.tree_util.tree_map(lambda x: x[0], critic)
-    q_one = lambda o, a: nets.critic_apply_one(first, o, a)
+    q_one = jax.jit(lambda o, a: nets.critic_apply_one(first, o, a))
     beta = 0.3
-    penalized, norm = gnc.penalized_target(nets.critic_apply_one, first, obs, action, beta)
+    penalized, norm = jax.jit(lambda o, a: gnc.penalized_target(
+        nets.critic_apply_one, first, o, a, beta))(obs, action)
     fd_norm = jnp.linalg.norm(_fd_action_grad(q_one, obs, action), axis=-1)
     np.testing.assert_allclose(norm, fd_norm, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(penalized, q_one(obs, action) - beta * fd_norm, rtol=1e-6,
@@ -60,9 +63,10 @@ def test_value_penalty_matches_finite_differences(x64, action_cube):
 def test_gradient_sum_matches_finite_differences(x64):
     nets, critic, _, obs, action = _setup()
     first = jax.tree_util.tree_map(lambda x: x[0], critic)
-    q_one = lambda o, a: nets.critic_apply_one(first, o, a)
+    q_one = jax.jit(lambda o, a: nets.critic_apply_one(first, o, a))
     beta = 0.2
-    value, q = gnc.regularized_value(nets.critic_apply_one, first, obs, action, beta)
+    value, q = jax.jit(lambda o, a: gnc.regularized_value(
+        nets.critic_apply_one, first, o, a, beta))(obs, action)
     fd_sum = jnp.sum(_fd_action_grad(q_one, obs, action), axis=-1)
     np.testing.assert_allclose(value, q - beta / np.sqrt(ACT) * fd_sum, rtol=1e-6, atol=1e-9)
 
@@ -192,14 +196,16 @@ def _check_against_reference(layer_norm, action_cube, beta_sign=1.0, alpha_sign=
     ours_c = lambda c: critic_loss(c, target, policy, alpha_sign * alpha, hyper, batch, key)
     ref_c = lambda c: _ref_critic_loss(c, target, policy, batch, eps, alpha, beta, gamma,
                                        action_cube, layer_norm)
-    np.testing.assert_allclose(ours_c(critic), ref_c(critic), rtol=1e-9)
-    for x, y in zip(jax.tree_util.tree_leaves(jax.grad(ours_c)(critic)),
-                    jax.tree_util.tree_leaves(jax.grad(ref_c)(critic))):
+    # Each side compiled as one program (eagerly, its thousands of small ops cost more).
+    ours_value, ours_grads = jax.jit(jax.value_and_grad(ours_c))(critic)
+    ref_value, ref_grads = jax.jit(jax.value_and_grad(ref_c))(critic)
+    np.testing.assert_allclose(ours_value, ref_value, rtol=1e-9)
+    for x, y in zip(jax.tree_util.tree_leaves(ours_grads), jax.tree_util.tree_leaves(ref_grads)):
         np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-12)
-    (loss, _), grads = jax.value_and_grad(actor_loss, has_aux=True)(
+    (loss, _), grads = jax.jit(jax.value_and_grad(actor_loss, has_aux=True))(
         policy, critic, alpha_sign * alpha, hyper, obs, key)
-    ref_loss, ref_grads = _ref_actor(policy, critic, obs, eps, alpha, beta, action_cube,
-                                     layer_norm)
+    ref_loss, ref_grads = jax.jit(lambda p, c: _ref_actor(p, c, obs, eps, alpha, beta,
+                                                          action_cube, layer_norm))(policy, critic)
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-9)
     for x, y in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref_grads)):
         np.testing.assert_allclose(x, y, rtol=1e-7, atol=1e-11)
@@ -229,13 +235,14 @@ def test_diag_mode_keeps_only_the_hessian_diagonal(x64, layer_norm):
     beta = 0.4
     c = beta / np.sqrt(ACT)
     per_sample_q = lambda a, o: nets.critic_apply_one(first, o[None], a[None])[0]
-    hess = jax.vmap(jax.hessian(per_sample_q))(action, obs)  # [B, A, A]
-    dq = jax.vmap(jax.grad(per_sample_q))(action, obs)
+    hess = jax.jit(jax.vmap(jax.hessian(per_sample_q)))(action, obs)  # [B, A, A]
+    dq = jax.jit(jax.vmap(jax.grad(per_sample_q)))(action, obs)
 
+    @functools.cache
     def surrogate_grad(mode):
         f = lambda a: jnp.sum(gnc.regularized_value(nets.critic_apply_one, first, obs, a, beta,
                                                     mode)[0])
-        return jax.grad(f)(action)
+        return jax.jit(jax.grad(f))(action)
 
     diag = jnp.diagonal(hess, axis1=-2, axis2=-1)
     np.testing.assert_allclose(surrogate_grad("diag"), dq - c * diag, rtol=1e-6, atol=1e-9)
@@ -270,5 +277,5 @@ def test_relu_critic_penalty_stays_finite():
     def f(params):
         return jnp.sum(gnc.penalized_target(nets.critic_apply_one, params, obs, action, 0.1)[0])
 
-    grads = jax.grad(f)(first)
+    grads = jax.jit(jax.grad(f))(first)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))

@@ -1,7 +1,8 @@
 """train.py --eval (gnc_brax.inspection) and gnc_brax.plot on one tiny training run.
 
-The run, and one inspect command that evaluates it, renders its MP4, writes its HTML page and
-serves that page, are made once for the module: the tests then check what came out.
+The run (a smoke run of ``train.py`` through a subprocess, the env's defaults), and one inspect
+command that evaluates it, renders its MP4, writes its HTML page and serves that page, are made
+once for the module: the tests then check what came out.
 """
 import fnmatch
 import json
@@ -27,14 +28,37 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("inspect") / "run"
     proc = subprocess.run(
         [sys.executable, "train.py", "--env", "point_mass", "--num_timesteps", "3000",
          "--num_evals", "2", "--out", str(out), "--compile_cache", ""],
         cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    return out
+    return out, proc.stdout
+
+
+@pytest.fixture(scope="module")
+def run_dir(smoke_run):
+    return smoke_run[0]
+
+
+def test_smoke_run_through_a_subprocess_writes_its_folder(smoke_run):
+    out, stdout = smoke_run
+    assert "eval" in stdout and "done: eval return" in stdout
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["env"] == "point_mass" and config["config"]["algo"] == "gnc"
+    assert config["resolved"]["updates_per_transition"] == pytest.approx(8 / 16)
+    assert config["versions"]["jax"] and config["device"]["platform"] == "cpu"
+    lines = runlog.read_metrics(out)
+    assert [m["epoch"] for m in lines] == [1, 2]
+    for key in ("env_steps", "wall_s", "eval_return", "eval_return_std", "sps", "critic_loss",
+                "actor_loss", "q_mean", "grad_a_q_norm"):
+        assert all(m[key] is not None for m in lines), key
+    assert lines[-1]["env_steps"] <= 3000
+    assert (out / "params.msgpack").stat().st_size > 0
+    status = json.loads((out / "status.json").read_text())
+    assert status["finished"] and status["final_eval_return"] == lines[-1]["eval_return"]
 
 
 @pytest.fixture(scope="module")

@@ -50,7 +50,7 @@ def test_critic_target_on_hand_made_transitions(algo):
 
 
 def test_vec_env_keeps_the_true_final_observation():
-    env = PointMass(start_radius=(0.1, 0.2))
+    env = PointMass(start_radius=(0.1, 0.2), pipeline="mjx")  # MJX's own state through the wrapper
     venv = VecEnv(env, num_envs=2, episode_length=5)
     state = jax.jit(venv.reset)(jax.random.PRNGKey(0))
     first_obs = np.asarray(state.starts.obs[:, 0])  # each env's start slot for its next episode
