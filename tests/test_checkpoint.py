@@ -21,6 +21,9 @@ from gnc_brax.runner import Interrupted, NonFiniteError, resume_config, train_ru
 from tests.test_golden import LONG_ONLINE
 from tests.test_loggers import assert_events_match_metrics
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_checkpoint")
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
             hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,

@@ -50,7 +50,6 @@ def test_every_playground_dm_control_task_is_listed():
 def test_point_mass_closed_form_is_mjx_bit_for_bit(n_frames):
     """The closed-form point mass against MJX's general pipeline on the same model: 64 envs,
     80 steps of random actions, some outside the control range, many leaving the disc."""
-    import jax.numpy as jnp
     import numpy as np
 
     def trajectory(env, key):

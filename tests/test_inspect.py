@@ -22,6 +22,9 @@ from gnc_brax import plot, runlog
 from gnc_brax.inspection import main as inspect_main, render, viewer
 from gnc_brax.inspection.run import InspectError, code_changed
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_inspect")
+
 ROOT = Path(__file__).resolve().parent.parent
 INSPECT = [sys.executable, "train.py"]  # train.py --eval hands over to gnc_brax.inspection
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

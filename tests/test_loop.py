@@ -8,6 +8,9 @@ from gnc_brax.acting import evaluate
 from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.loop import make_train
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_loop")
+
 TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=32, buffer_size=20000, learning_starts=400,
             normalize_obs=False)

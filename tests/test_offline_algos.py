@@ -21,6 +21,9 @@ from gnc_brax.networks import make_networks
 from gnc_brax.offline import cli
 from gnc_brax.offline.collect import as_dataset, collect
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_offline_algos")
+
 K, NOISE = 1.0, 0.5
 ENVS, STEPS = 64, 200  # 12,800 transitions
 COMMON = ["--num_updates", "3000", "--eval_every", "1000", "--num_eval_envs", "32",

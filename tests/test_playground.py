@@ -9,9 +9,10 @@ import pytest
 import train
 from envs import playground
 
-pytestmark = pytest.mark.skipif(not playground.installed(),
-                                reason="MuJoCo Playground is not installed (the playground "
-                                       "extra: pip install -e \".[test,playground]\")")
+pytestmark = [pytest.mark.skipif(not playground.installed(),
+                                 reason="MuJoCo Playground is not installed (the playground "
+                                        "extra: pip install -e \".[test,playground]\")"),
+              pytest.mark.xdist_group("test_playground")]  # its trained run: made once
 TASK = "dmc/CartpoleBalance"
 HORIZON = 200  # a shorter time limit than the task's 1000 steps: a CPU learns it in a minute
 SMALL = dict(env=TASK, num_envs=16, batch_size=128, hidden_size=64, num_eval_envs=16,

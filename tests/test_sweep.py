@@ -15,6 +15,9 @@ from gnc_brax.loop import make_train
 from gnc_brax.sweep import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
 from tests.test_loggers import assert_events_match_metrics
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_sweep")
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,

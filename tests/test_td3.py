@@ -10,6 +10,9 @@ from gnc_brax.config import TrainConfig, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.types import Transition
 
+# Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
+pytestmark = pytest.mark.xdist_group("test_td3")
+
 TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=32, buffer_size=20000, learning_starts=400,
             normalize_obs=False)
@@ -33,9 +36,10 @@ def test_td3_target_uses_the_smoothed_target_action_and_min_of_critics():
                          action_cube=True)
     agent = agents.family("td3").make("td3", config, 4, 2)
     nets, critic_loss = agent.extra["networks"], agent.extra["critic_loss"]
-    critic = nets.critic_init(jax.random.PRNGKey(0))
-    target_critic = nets.critic_init(jax.random.PRNGKey(1))
-    target_policy = nets.policy_init(jax.random.PRNGKey(2))
+    critic_init, policy_init = jax.jit(nets.critic_init), jax.jit(nets.policy_init)
+    critic = critic_init(jax.random.PRNGKey(0))
+    target_critic = critic_init(jax.random.PRNGKey(1))
+    target_policy = policy_init(jax.random.PRNGKey(2))
     hyper = make_hyper("td3", {"gamma": 0.9, "target_noise": 0.3, "target_noise_clip": 0.4})
     obs = jax.random.normal(jax.random.PRNGKey(3), (5, 4))
     next_obs = jax.random.normal(jax.random.PRNGKey(4), (5, 4))
@@ -49,7 +53,7 @@ def test_td3_target_uses_the_smoothed_target_action_and_min_of_critics():
     target = batch.reward + 0.9 * (1 - batch.terminated) * q_next
     q = nets.critic_apply(critic, obs, batch.action)
     expected = 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0))
-    got = critic_loss(critic, target_critic, target_policy, hyper, batch, key)
+    got = jax.jit(critic_loss)(critic, target_critic, target_policy, hyper, batch, key)
     np.testing.assert_allclose(got, expected, rtol=1e-5)
 
 
