@@ -18,6 +18,7 @@ import numpy as np
 
 from gnc_brax import runlog, stats
 from gnc_brax.config import ALGOS, ConfigError
+from gnc_brax.errors import one_line
 
 
 def parse_args(argv: List[str]):
@@ -145,7 +146,7 @@ def main(argv=None, print_fn=print) -> int:
             return 3
         return 0
     except ConfigError as e:
-        print(f"compare: error: {e}", file=sys.stderr)
+        print(f"compare: error: {one_line(e)}", file=sys.stderr)
         return 2
 
 

@@ -11,20 +11,20 @@ import sys
 from typing import Callable
 
 from gnc_brax.driver import Interrupted, NonFiniteError
-from gnc_brax.errors import ConfigError
+from gnc_brax.errors import ConfigError, one_line
 
 
 def run_entry(prog: str, body: Callable[[], int]) -> int:
     try:
         return body()
     except ConfigError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         return getattr(e, "exit_code", 2)
     except NonFiniteError as e:
-        print(f"{prog}: stopped: {e}", file=sys.stderr)
+        print(f"{prog}: stopped: {one_line(e)}", file=sys.stderr)
         return 3
     except Interrupted as e:
-        print(f"{prog}: {e}", file=sys.stderr)
+        print(f"{prog}: {one_line(e)}", file=sys.stderr)
         return e.code
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
@@ -32,7 +32,7 @@ def run_entry(prog: str, body: Callable[[], int]) -> int:
     except OSError as e:  # a full disk, a folder that vanished: what the system said, once
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         text = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
-        print(f"{prog}: error: {text}{where}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(text + where)}", file=sys.stderr)
         return 2
 
 

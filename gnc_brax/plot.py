@@ -14,6 +14,7 @@ from typing import List, Optional
 import numpy as np
 
 from gnc_brax import runlog
+from gnc_brax.errors import one_line
 
 FIGSIZE = (12.0, 4.5)  # inches; at DPI the PNG is 1200 x 450 pixels
 DPI = 100
@@ -144,7 +145,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         curves = [read_curve(f, label) for f, label in zip(folders, labels_for(folders))]
         plot(curves, out, title=_title(folders))
     except PlotError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        print(f"{parser.prog}: error: {one_line(e)}", file=sys.stderr)
         return 2
     print(f"wrote {out} ({len(curves)} run{'s' if len(curves) > 1 else ''})")
     return 0

@@ -16,6 +16,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.mark.parametrize("argv, message", [
     (["--env", "nope"], "unknown env 'nope'; available: ant"),
+    (["--resume", "no\nsuch"], "--resume no\\nsuch: no such folder"),  # a newline stays escaped
+    (["--env", "bad\tname"], "unknown env 'bad\\tname'"),
     (["--algo", "ppo"], "invalid choice: 'ppo'"),
     (["--num_envs", "0"], "--num_envs must be a positive integer"),
     (["--batch_size", "-3"], "--batch_size must be a positive integer"),

@@ -4,7 +4,7 @@ import sys
 from typing import List, Optional
 
 from gnc_brax import datasets
-from gnc_brax.errors import ConfigError
+from gnc_brax.errors import ConfigError, one_line
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -23,7 +23,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             return 0
         raise ConfigError(f"usage: {prog} {{make ...|info DATASET}}; got {' '.join(argv)!r}")
     except ConfigError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         return 2
 
 
