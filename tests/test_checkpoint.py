@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 import train
 from envs.tiny import PointMass
@@ -241,6 +241,7 @@ VALUES = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "1e9", "abc", "", "
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                    HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(FLAG_NAMES), VALUES), max_size=5))
+@example(pairs=[("--resume", "\n")])  # found on CI: the error line held the newline
 def test_no_command_line_crashes_with_a_traceback(monkeypatch, capsys, pairs):
     """Whatever the flags, train.py exits 0 or 2 with one line; training itself is stubbed."""
     import gnc_brax.runner as runner_mod
