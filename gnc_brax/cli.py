@@ -69,8 +69,8 @@ def env_default(spec, name: str, training: bool = True):
 
 
 def defaults_text(name: str, default, algos, training: bool = True) -> str:
-    """'[default: 2; ddpg: 1; point_mass, point_mass_mjx: 64]': the field's default (or, where the env decides,
-    most envs' value), then the algorithms and the envs that change it."""
+    """'[default: 2; ddpg: 1; point_mass, point_mass_mjx: 64]': the field's default (or, where
+    the env decides, most envs' value), then the algorithms and the envs that change it."""
     from envs.registry import REGISTRY
     per_env = {n: env_default(spec, name, training) for n, spec in REGISTRY.items()}
     if default is None:  # the env's: say the most common value, then the others
@@ -80,8 +80,8 @@ def defaults_text(name: str, default, algos, training: bool = True) -> str:
     by_value = {}  # envs that share a value are named together
     for n, v in per_env.items():
         if v is not None and v != default:
-            by_value.setdefault(repr(v), (v, []))[1].append(n)
-    own += [f"{', '.join(names)}: {v}" for v, names in by_value.values()]
+            by_value.setdefault(v, []).append(n)
+    own += [f"{', '.join(names)}: {v}" for v, names in by_value.items()]
     return f"[default: {default}" + (f"; {'; '.join(own)}" if own else "") + "]"
 
 
