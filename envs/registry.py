@@ -35,11 +35,11 @@ def _brax(name: str) -> Callable[..., Env]:
     return make
 
 
-def _point_mass(pipeline: str) -> Callable[..., Env]:
+def _point_mass(pipeline: str, **defaults) -> Callable[..., Env]:
     def make(**kwargs) -> Env:
         with quiet_imports():
             from envs.tiny import PointMass
-            return PointMass(pipeline=pipeline, **kwargs)
+            return PointMass(pipeline=pipeline, **{**defaults, **kwargs})
     return make
 
 
@@ -65,6 +65,11 @@ _SPECS = [
             "the origin (tests, CI); MuJoCo's step in closed form", **_POINT_MASS),
     EnvSpec("point_mass_mjx", _point_mass("mjx"), description="point_mass through MJX's "
             "general pipeline: the same numbers, slower to compile", **_POINT_MASS),
+    # Starts just inside the disc, so episodes terminate within a few steps: the golden runs
+    # train on it, so that a dropped terminal mask changes their numbers.
+    EnvSpec("point_mass_edge", _point_mass("closed_form", start_radius=(1.4, 1.5)),
+            description="point_mass started at the edge of its disc: frequent terminations "
+            "(tests of the terminal mask)", **_POINT_MASS),
 ]
 
 

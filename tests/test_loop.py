@@ -54,6 +54,25 @@ def sac_trainer():
 
 @pytest.mark.parametrize("algo", ["gnc", "sac"])
 def test_learns_the_tiny_env(algo, random_return, gnc_trainer, sac_trainer):
+    """GNC and SAC learn point_mass: the final evaluation far above a random policy's.
+
+    Measured on CPU (XLA's fusion emitters off, as conftest.py sets), seeds 0 to 5: final
+    returns 77.4 to 89.3 for gnc (seed 0, this test's: 88.8) and 89.6 to 90.7 for sac (seed 0:
+    90.6); random actions 18 to 21 over evaluation keys. The bar, 70 and 2.5x random, is 7
+    below gnc's worst seed and about 50 above random.
+
+    What this test cannot see, measured by planting each bug and rerunning seeds 0 to 3 (final
+    returns): eq. (12)'s penalty with +β for -β (gnc 82.1 to 88.7: at Table 1's β = 0.05 it
+    moves the target by 0.1 ‖∇_a Q‖); the max of the twin critics in the actor for the min
+    (gnc 87.8 to 90.3, sac 89.4 to 91.0: overestimation costs nothing on this task); a target
+    that bootstraps through terminations (gnc 84.6 to 88.8, sac 89.7 to 90.6: 1 to 9 of the
+    replay's 16,000 transitions are terminal). Where they fail: tests/test_gnc.py's
+    ``test_value_penalty_matches_finite_differences`` (the sign) and
+    ``test_losses_and_policy_gradient_match_the_paper_from_scratch`` (all three, gnc),
+    tests/test_targets.py's ``test_critic_target_on_hand_made_transitions`` (the sign for gnc,
+    the mask for sac and gnc) and tests/test_agents_reference.py's
+    ``test_sac_family_actor_takes_the_min_of_the_critics`` (the min, for sac, gnc-vp and gnc).
+    """
     _, history, _ = run(gnc_trainer if algo == "gnc" else sac_trainer)
     final = float(history[-1]["eval_return"])
     # The best possible is 100 (the mass at the origin from the first step).

@@ -123,20 +123,52 @@ def test_bc_alone_recovers_the_behaviour_actions(tiny, runs):
     assert error.mean() < 0.05 and np.quantile(error, 0.9) < 0.1, (error.mean(), error.max())
 
 
-def test_gnc_bc_targets_are_hard_copies(runs):
-    """App. G: ω' ← ω and θ' ← θ every 100 updates; 3000 is a multiple, so they agree exactly
-    at the end. TD3+BC's soft targets never do."""
-    def leaves(run_dir, name):
-        saved = serialization.msgpack_restore((run_dir / runlog.PARAMS).read_bytes())
-        return jax.tree_util.tree_leaves(saved["params"][name])
-
-    gnc_run = runs("gnc-bc") / "runs" / "beta=0.05_seed=0"
-    for online, target in (("critic", "target_critic"), ("policy", "target_policy")):
-        for a, b in zip(leaves(gnc_run, online), leaves(gnc_run, target)):
-            np.testing.assert_array_equal(a, b)
-    td3_run = runs("td3-bc") / "runs" / "alpha=2.5_seed=0"
-    assert any(not np.array_equal(a, b) for a, b in zip(leaves(td3_run, "critic"),
-                                                        leaves(td3_run, "target_critic")))
+def test_gnc_bc_targets_are_hard_copies():
+    """App. G: ω' ← ω and θ' ← θ every 100 updates, and only then. Through the trainer's own
+    update counter with GNC-BC's defaults (τ = 1, target_period = 100): between copies the
+    targets stay exactly as they were while the online networks move; on updates 100 and 200
+    they become the online networks exactly. Copying every update, or at another period or
+    phase, fails."""
+    from gnc_brax.config import algo_defaults, make_hyper
+    from gnc_brax.offline.config import OfflineConfig
+    from gnc_brax.offline.trainer import OfflineData, make_offline_train
+    from gnc_brax.types import Transition
+    from gnc_brax.updates import adam_init
+    rng = np.random.default_rng(0)
+    n, f32 = 64, lambda x: jnp.asarray(x, jnp.float32)
+    batch = Transition(obs=f32(rng.normal(size=(n, 4))), action=f32(rng.uniform(-1, 1, (n, 2))),
+                       reward=f32(rng.normal(size=n)), next_obs=f32(rng.normal(size=(n, 4))),
+                       terminated=jnp.zeros(n), truncated=jnp.zeros(n))
+    data = OfflineData(batch, jnp.zeros(4), jnp.ones(4))
+    static = set(OfflineConfig.__dataclass_fields__)
+    config = OfflineConfig(**{k: v for k, v in algo_defaults("gnc-bc").items() if k in static},
+                           algo="gnc-bc", env="point_mass", hidden_size=8, batch_size=16)
+    trainer = make_offline_train(config, None, 4, 2)  # updates only: no env
+    hyper = make_hyper("gnc-bc", {})
+    # The trainer's state around networks drawn here (compiling flax's initializers would cost
+    # seconds), the targets starting as copies as agent.init makes them.
+    shapes = jax.eval_shape(trainer.agent.init, jax.random.PRNGKey(0), hyper)
+    policy, critic = (jax.tree_util.tree_map(lambda x: f32(rng.normal(scale=0.5, size=x.shape)),
+                                             shapes[name]) for name in ("policy", "critic"))
+    nets = dict(policy=policy, target_policy=policy, critic=critic, target_critic=critic)
+    state = jax.jit(lambda key, hyper, nets: trainer.init(key, hyper).replace(agent=dict(
+        nets, policy_opt=adam_init(nets["policy"], hyper.lr_actor),
+        critic_opt=adam_init(nets["critic"], hyper.lr_critic))))(
+        jax.random.PRNGKey(0), hyper, nets)
+    assert set(state.agent) == set(shapes)
+    one_update = jax.jit(lambda s: trainer.updates(s, data, 1))
+    leaves = lambda s, name: [np.asarray(x) for x in jax.tree_util.tree_leaves(s.agent[name])]
+    same = lambda xs, ys: all(np.array_equal(x, y) for x, y in zip(xs, ys))
+    for u in range(1, 201):
+        before, state = state, one_update(state)
+        assert int(state.updates) == u
+        for online, target in (("critic", "target_critic"), ("policy", "target_policy")):
+            now = leaves(state, target)
+            copied, kept = same(now, leaves(state, online)), same(now, leaves(before, target))
+            if u % 100 == 0:
+                assert copied and not kept, f"update {u}: {target} is not a copy of {online}"
+            else:
+                assert kept and not copied, f"update {u}: {target} moved off the period 100"
 
 
 def test_sweep_writes_runs_and_summary(runs):

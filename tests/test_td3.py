@@ -117,18 +117,38 @@ def test_td3_delays_the_actor_and_the_targets(td3):
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
 def test_learns_the_tiny_env(algo):
-    trainer = make_train(TrainConfig(**TINY, algo=algo, num_timesteps=20000, num_evals=5,
+    """Both learn point_mass: the final evaluation far above a random policy's return.
+
+    Random actions score about 21 here (18 to 21 over evaluation keys; tests/test_loop.py
+    measures it), holding still 22, the best is 100. The test's settings are not Table 1's:
+    2000 random-action transitions first and learning rates of 1e-3. With TD3's usual 400 and
+    3e-4, the tanh of the deterministic actor saturates within the first epoch on some seeds
+    (pre-tanh means of 10 to 17), into a bang-bang policy that overshoots out of the disc, and
+    stays there: 2 seeds of 10 ended near 5 for each algorithm. With these settings, on CPU
+    (XLA's fusion emitters off, as conftest.py sets), the final evaluations of seeds 0 to 9
+    were 84.0 to 90.4 for td3 (seed 0: 89.9) and 75.2 to 90.6 for ddpg (seed 0: 86.6, DDPG's
+    exploration noise 0.3); the bar of 60 is about 3x random and 15 below the worst seed.
+
+    What this test cannot see, measured by planting each bug and rerunning seeds 0 to 4:
+    a critic target that bootstraps through terminations (no ``1 - terminated``) learns as
+    well or better here (final td3 85.5 to 90.3, ddpg 86.4 to 89.9): under 2% of the replay's
+    transitions are terminal, and a learned actor stays in the disc, where bootstrapping past
+    its edge changes no choice it makes. It fails
+    ``test_td3_target_uses_the_smoothed_target_action_and_min_of_critics`` above (td3) and
+    tests/test_agents_reference.py's ``test_deterministic_critic_target`` (td3, ddpg);
+    which critic the actor ascends (TD3's first), that file's
+    ``test_deterministic_actor_ascends_the_first_critic``.
+    """
+    trainer = make_train(TrainConfig(**{**TINY, "learning_starts": 2000}, algo=algo,
+                                     num_timesteps=20000, num_evals=5,
                                      num_critics=1 if algo == "ddpg" else 2))
     # DDPG explores only through its action noise: it needs more of it on this task.
     hyper = make_hyper(algo, {"expl_noise": 0.3 if algo == "ddpg" else 0.2,
-                              "tau_actor": 0.005})
+                              "tau_actor": 0.005, "lr_actor": 1e-3, "lr_critic": 1e-3})
     state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0), hyper))
     epoch = jax.jit(trainer.epoch)
     returns = []
     for _ in range(5):
         state, m = epoch(state)
         returns.append(float(m["eval_return"]))
-    # A random policy scores about 21 here (tests/test_loop.py measures it); the best is 100.
-    # DDPG is slow and unstable here (its returns rise and fall), so its bar is lower and the
-    # best evaluation is checked.
-    assert max(returns) > (32 if algo == "ddpg" else 45), returns
+    assert returns[-1] > 60, returns
