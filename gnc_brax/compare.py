@@ -1,100 +1,185 @@
-"""The paper's online comparison as one rerunnable command.
+"""The paper's online comparison (Fig. 2) as one rerunnable command.
 
-    python -m gnc_brax.compare --envs hopper,halfcheetah --algos gnc,gnc-vp,gnc-pr,sac,td3,ddpg \
-        --seeds 5 --num_timesteps 1000000 --out results/online
+    python -m gnc_brax.compare --envs hopper,walker2d --algos gnc,td3,ddpg \
+        --sweep beta=0,0.05 --seeds 5 --num_timesteps 3000000 --out bench/results/compare
 
-For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweep``). The folder
-gets ``table.md`` / ``table.csv`` (final eval return, mean ± 95% CI over seeds, the best per env
-in bold), ``curves_ENV.png`` (one line per algo with a confidence band), and each cell's configs
-and metrics under ``cells/ENV/ALGO``. Run again with the same folder to resume: finished cells
-are kept.
+For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweep``); with
+``--sweep`` an algo that reads the swept values runs them in the same program (``beta=0`` is
+SAC in our loop, bit for bit), one table row per value. Each env gets a table (mean, 95% CI,
+std and range over seeds, diverged seeds counted, never dropped) and the paper's claim stated
+as held or not held: GNC's mean above, and its 95% CI narrower than, every other row's.
+``table.md``/``table.csv``, ``curves_ENV.png`` and each cell's runs under ``cells/ENV/ALGO``.
+Run it again with the same folder and settings to resume: finished cells are kept, a cell cut
+short continues from its checkpoint; other settings for the same folder are refused.
 """
 import csv
+import shlex
 import sys
 from pathlib import Path
-from typing import List
+from typing import Dict, List
 
 import numpy as np
 
 from gnc_brax import runlog, stats
-from gnc_brax.config import ALGOS, ConfigError
+from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
+
+SETTINGS = ("seeds", "num_timesteps", "flags", "sweep")  # what a folder's cells were run with
+CLAIMED = "gnc"  # the row whose claim is checked: gnc at its own (Table 1's) traced values
 
 
 def parse_args(argv: List[str]):
     from gnc_brax.cli import OneLineParser, parse_int
     p = OneLineParser(prog="python -m gnc_brax.compare", description=__doc__.split("\n")[0])
-    p.add_argument("--envs", required=True, help="comma-separated env names")
-    p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated algos")
-    p.add_argument("--seeds", type=parse_int, default=5, help="seeds per cell")
+    p.add_argument("--envs", required=True, help="comma-separated env names (required)")
+    p.add_argument("--algos", default=",".join(ALGOS),
+                   help=f"comma-separated algos [default: {','.join(ALGOS)}]")
+    p.add_argument("--seeds", type=parse_int, default=5, help="seeds per cell [default: 5]")
+    p.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2",
+                   help="traced values run in the same program by the algos that read NAME "
+                        "(repeatable), one row each; other algos run their defaults "
+                        "[default: none]")
     p.add_argument("--num_timesteps", type=parse_int, default=None,
                    help="env steps per run [default: each env's own]")
-    p.add_argument("--out", default="results/online", help="results folder")
+    p.add_argument("--out", default="results/online", help="results folder "
+                                                           "[default: results/online]")
     p.add_argument("--flags", default="",
-                   help="extra train.py flags for every cell, e.g. '--num_envs 512'")
+                   help="extra train.py flags for every cell, e.g. '--num_envs 512' "
+                        "[default: none]")
     return p.parse_args(argv)
+
+
+def swept_by(algo: str, sweep: List[str]) -> List[str]:
+    """The ``--sweep`` items ``algo`` reads (all or none: a grid is the algo's whole grid)."""
+    names = [item.partition("=")[0].strip() for item in sweep]
+    return sweep if sweep and all(n in default_hyper(algo) for n in names) else []
 
 
 def cell_argv(env: str, algo: str, args) -> List[str]:
     argv = ["--env", env, "--algo", algo, "--seeds", str(args.seeds)]
+    for item in swept_by(algo, args.sweep):
+        argv += ["--sweep", item]
     if args.num_timesteps:
         argv += ["--num_timesteps", str(args.num_timesteps)]
-    return argv + args.flags.split()
+    return argv + shlex.split(args.flags)
 
 
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
+    from gnc_brax import checkpoint
     from gnc_brax.cli import parse
-    from gnc_brax.sweep import run_sweep
-    parsed, config, hyper, _ = parse(cell_argv(env, algo, args))
-    run_sweep(config, hyper, [], parsed.seeds, cell_dir, overwrite=True, print_fn=print_fn,
+    from gnc_brax.sweep import resume_sweep_args, run_sweep
+    if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
+        from gnc_brax.runner import resume_config
+        config, hyper, checkpoints = resume_config(cell_dir)
+        axes, seeds, per_batch = resume_sweep_args(runlog.read_json(cell_dir / runlog.CONFIG))
+        print_fn(f"{env}/{algo}: resuming from its checkpoint")
+        run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch, resume=True,
+                  checkpoints=checkpoints, print_fn=print_fn)
+        return
+    parsed, config, hyper, axes = parse(cell_argv(env, algo, args))
+    run_sweep(config, hyper, axes or [], parsed.seeds, cell_dir, overwrite=True, print_fn=print_fn,
               runs_per_batch=parsed.runs_per_batch)
 
 
+def variant(algo: str, swept: Dict[str, float]) -> str:
+    """A table row's name: the algo and its swept values; β = 0 of the gnc family says sac."""
+    from gnc_brax.sweep import exact_text
+    label = " ".join([algo] + [f"{k}={exact_text(v)}" for k, v in sorted(swept.items())])
+    if algo == "gnc" and swept and set(swept) == {"beta"} and swept["beta"] == 0:
+        label += " (= sac)"
+    return label
+
+
 def collect(out: Path, envs, algos):
-    """Per (env, algo): final returns over all seeds (a diverged seed scores its last finite
-    evaluation), how many diverged, and the curves, from the runs' folders."""
+    """Per env, per row: final returns over all seeds (a diverged seed scores its last finite
+    evaluation), how many diverged, the curves and whether it is the claim's GNC row."""
     from gnc_brax.batches import run_status
     cells = {}
     for env in envs:
+        rows = {}
         for algo in algos:
-            run_dirs = sorted((out / "cells" / env / algo / "runs").iterdir())
-            metrics = [runlog.read_metrics(d) for d in run_dirs]
-            longest = max(metrics, key=len)
-            cells[env, algo] = {
-                "final": [stats.run_score(m) for m in metrics],
-                "diverged": sum(run_status(d).get("status") == "diverged" for d in run_dirs),
-                "x": [line["env_steps"] for line in longest],
-                "curves": [stats.padded_curve(m, len(longest)) for m in metrics]}
+            root = out / "cells" / env / algo
+            for d in sorted((root / "runs").iterdir()):
+                info = runlog.read_json(d / runlog.CONFIG) if (d / runlog.CONFIG).exists() else {}
+                swept = info.get("sweep_run", {}).get("swept", {})
+                own = info.get("hyper") == default_hyper(algo) if info else not swept
+                row = rows.setdefault(variant(algo, swept), {
+                    "algo": algo, "claimed": algo == CLAIMED and own, "metrics": [],
+                    "diverged": 0})
+                row["metrics"].append(runlog.read_metrics(d))
+                row["diverged"] += run_status(d).get("status") == "diverged"
+        for row in rows.values():
+            longest = max(row["metrics"], key=len)
+            row["final"] = [stats.run_score(m) for m in row["metrics"]]
+            row["x"] = [line["env_steps"] for line in longest]
+            row["curves"] = [stats.padded_curve(m, len(longest)) for m in row.pop("metrics")]
+        cells[env] = rows
     return cells
 
 
-def write_tables(out: Path, envs, algos, cells) -> str:
-    rows = []
-    lines = ["| algo | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
-    summary = {(e, a): stats.mean_ci(cells[e, a]["final"]) for e in envs for a in algos}
-    best = {e: max(algos, key=lambda a: np.nan_to_num(summary[e, a]["mean"], nan=-np.inf))
-            for e in envs}
-    for algo in algos:
-        cols = []
-        for env in envs:
-            s = summary[env, algo]
-            lost = cells[env, algo]["diverged"]
-            text = f"{s['mean']:.1f} ± {s['ci95']:.1f}"
-            text = f"**{text}**" if best[env] == algo else text
-            cols.append(text + (f" ({lost}/{s['n']} diverged)" if lost else ""))
-            rows.append({"env": env, "algo": algo, "seeds": s["n"], "diverged": lost,
-                         "mean": s["mean"], "std": s["std"], "ci95": s["ci95"]})
-        lines.append(f"| {algo} | " + " | ".join(cols) + " |")
+def claim(rows: dict) -> str:
+    """Fig. 2's claim on one env: GNC's mean above every other row's and its CI narrower."""
+    gnc = [name for name, r in rows.items() if r["claimed"]]
+    if len(gnc) != 1 or len(rows) < 2:
+        return "claim not checked (needs gnc at its own values and a baseline)"
+    g = stats.mean_ci(rows[gnc[0]]["final"])
+    lower, wider = [], []
+    for name, r in rows.items():
+        if name == gnc[0]:
+            continue
+        s = stats.mean_ci(r["final"])
+        if not g["mean"] > s["mean"]:
+            lower.append(name)
+        if not g["ci95"] < s["ci95"]:
+            wider.append(name)
+    if not lower and not wider:
+        return f"claim **held**: {gnc[0]} has the highest mean and the narrowest 95% CI"
+    why = ([f"mean not above {', '.join(lower)}"] if lower else []) + (
+        [f"CI not narrower than {', '.join(wider)}"] if wider else [])
+    return f"claim **not held**: {gnc[0]}'s " + "; ".join(why)
+
+
+def write_tables(out: Path, cells) -> str:
+    csv_rows, parts = [], []
+    for env, rows in cells.items():
+        summary = {name: stats.mean_ci(r["final"]) for name, r in rows.items()}
+        best = max(summary, key=lambda n: np.nan_to_num(summary[n]["mean"], nan=-np.inf))
+        lines = [f"### {env}", "", "| row | seeds | diverged | mean | 95% CI of the mean | std "
+                 "| min | max |", "|---|---|---|---|---|---|---|---|"]
+        for name, r in rows.items():
+            s, final = summary[name], np.asarray(r["final"], np.float64)
+            label = f"**{name}**" if name == best else name
+            lines.append(f"| {label} | {s['n']} | {r['diverged']} | {s['mean']:.1f} | "
+                         f"[{s['mean'] - s['ci95']:.1f}, {s['mean'] + s['ci95']:.1f}] | "
+                         f"{s['std']:.1f} | {np.min(final):.1f} | {np.max(final):.1f} |")
+            csv_rows.append({"env": env, "row": name, "algo": r["algo"], "seeds": s["n"],
+                             "diverged": r["diverged"], "mean": s["mean"], "ci95": s["ci95"],
+                             "std": s["std"], "min": float(np.min(final)),
+                             "max": float(np.max(final))})
+        parts.append("\n".join(lines + ["", claim(rows), ""]))
     with open(out / "table.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["env", "algo", "seeds", "diverged", "mean", "std",
-                                               "ci95"])
+        writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
         writer.writeheader()
-        writer.writerows(rows)
-    table = "\n".join(lines) + "\n"
-    (out / "table.md").write_text(
-        "Final eval return, mean ± 95% CI over all seeds (best per env in bold); a diverged "
-        "seed is scored as its last finite evaluation and counted.\n\n" + table)
+        writer.writerows(csv_rows)
+    table = "\n".join(parts)
+    runlog.atomic_write(out / "table.md", (
+        "Final eval return over seeds (the highest mean in bold); a diverged seed is scored as "
+        "its last finite evaluation and counted. ± and CI: the 95% confidence interval of the "
+        "mean (Student's t); std: the spread between seeds.\n\n" + table).encode())
     return table
+
+
+def check_settings(out: Path, args) -> None:
+    """A folder's cells were run with one set of settings; others would mix two experiments."""
+    path = out / "compare.json"
+    if path.exists():
+        before = runlog.read_json(path)
+        now = {k: getattr(args, k) for k in SETTINGS}
+        changed = [k for k in SETTINGS if before.get(k) != now[k]]
+        if changed:
+            raise ConfigError(f"--out {out} holds a comparison made with other settings "
+                              f"({', '.join(f'--{k} {before.get(k)!r}' for k in changed)}); "
+                              f"give those, or another --out")
 
 
 def main(argv=None, print_fn=print) -> int:
@@ -114,16 +199,23 @@ def main(argv=None, print_fn=print) -> int:
         if args.seeds <= 0:
             raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
         from gnc_brax.cli import parse
+        if args.sweep and not any(swept_by(a, args.sweep) for a in algos):
+            raise ConfigError(f"--sweep {' '.join(args.sweep)}: no algo of {','.join(algos)} "
+                              f"reads it, so it would change nothing")
         for env in envs:  # every cell's flags are checked before anything runs
             for algo in algos:
                 parse(cell_argv(env, algo, args))
         out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is a file, not a folder")
+        check_settings(out, args)
         out.mkdir(parents=True, exist_ok=True)
-        runlog.write_json(out / "compare.json", {"argv": argv if argv is not None else sys.argv,
-                                                 "envs": envs, "algos": algos,
-                                                 "seeds": args.seeds,
-                                                 "num_timesteps": args.num_timesteps,
-                                                 "flags": args.flags})
+        known = runlog.read_json(out / "compare.json") if (out / "compare.json").exists() else {}
+        runlog.write_json(out / "compare.json", {
+            "argv": argv if argv is not None else sys.argv,
+            "envs": sorted(set(known.get("envs", [])) | set(envs)),
+            "algos": sorted(set(known.get("algos", [])) | set(algos)),
+            **{k: getattr(args, k) for k in SETTINGS}})
         for env in envs:
             for algo in algos:
                 cell_dir = out / "cells" / env / algo
@@ -133,16 +225,17 @@ def main(argv=None, print_fn=print) -> int:
                 print_fn(f"{env}/{algo}: {args.seeds} seeds")
                 run_cell(env, algo, args, cell_dir, print_fn)
         cells = collect(out, envs, algos)
-        print_fn(write_tables(out, envs, algos, cells))
-        for env in envs:
+        print_fn(write_tables(out, cells))
+        for env, rows in cells.items():
             stats.plot_curves(out / f"curves_{env}.png",
-                              {a: {"x": cells[env, a]["x"], "runs": cells[env, a]["curves"]}
-                               for a in algos}, f"{env}: eval return")
+                              {name: {"x": r["x"], "runs": r["curves"]}
+                               for name, r in rows.items()}, f"{env}: eval return")
         print_fn(f"results in {out}")
-        lost = {k: c["diverged"] for k, c in cells.items() if c["diverged"]}
+        lost = {(e, name): r["diverged"] for e, rows in cells.items()
+                for name, r in rows.items() if r["diverged"]}
         if lost:  # as train.py's sweeps: 3 when a run diverged
             print("compare: diverged runs in " + ", ".join(
-                f"{e}/{a} ({n})" for (e, a), n in lost.items()), file=sys.stderr)
+                f"{e}/{name} ({n})" for (e, name), n in lost.items()), file=sys.stderr)
             return 3
         return 0
     except ConfigError as e:

@@ -7,34 +7,85 @@ import pytest
 from gnc_brax import compare, runlog
 
 
-def test_compare_two_algos_two_seeds_and_resume(tmp_path):
+TINY = ("--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
+        "--learning_starts 16 --hidden_size 16 --critic_layers 1 --policy_layers 1 "
+        "--num_eval_envs 2 --episode_length 10 --buffer_size 64 --compile_cache ''")
+
+
+def test_compare_with_a_beta_sweep_and_resume(tmp_path):
+    """gnc's cell runs β = 0 and 0.05 in one program, td3's its defaults: three rows, each
+    row's numbers its runs' own, the claim decided from them; a second call keeps the cells."""
     out = tmp_path / "results"
     # Small networks and batches: the table and plots are under test, not the learning.
-    argv = ["--envs", "point_mass", "--algos", "sac,td3", "--seeds", "2", "--num_timesteps",
-            "416", "--out", str(out), "--flags",
-            "--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
-            "--learning_starts 16 --hidden_size 16 --critic_layers 1 --policy_layers 1 "
-            "--num_eval_envs 2 --episode_length 10 --buffer_size 64 --compile_cache ''"]
+    argv = ["--envs", "point_mass", "--algos", "gnc,td3", "--sweep", "beta=0,0.05", "--seeds",
+            "2", "--num_timesteps", "416", "--out", str(out), "--flags", TINY]
     lines = []
-    assert compare.main(argv, print_fn=lines.append) == 0
+    assert compare.main(argv, print_fn=lines.append) in (0, 3)
     with open(out / "table.csv") as f:
-        rows = {r["algo"]: r for r in csv.DictReader(f)}
-    for algo in ("sac", "td3"):
-        finals = [runlog.read_metrics(d)[-1]["eval_return"]
-                  for d in sorted((out / "cells" / "point_mass" / algo / "runs").iterdir())]
-        assert len(finals) == 2
-        np.testing.assert_allclose(float(rows[algo]["mean"]), np.mean(finals), rtol=1e-6)
+        rows = {r["row"]: r for r in csv.DictReader(f)}
+    assert set(rows) == {"gnc beta=0 (= sac)", "gnc beta=0.05", "td3"}
+    runs = out / "cells" / "point_mass"
+    members = {"gnc beta=0 (= sac)": sorted((runs / "gnc" / "runs").glob("beta=0_seed=*")),
+               "gnc beta=0.05": sorted((runs / "gnc" / "runs").glob("beta=0.05_seed=*")),
+               "td3": sorted((runs / "td3" / "runs").iterdir())}
+    finals = {}
+    for row, dirs in members.items():
+        finals[row] = [runlog.read_metrics(d)[-1]["eval_return"] for d in dirs]
+        assert len(finals[row]) == 2 and int(rows[row]["seeds"]) == 2
+        np.testing.assert_allclose(float(rows[row]["mean"]), np.mean(finals[row]), rtol=1e-6)
+        np.testing.assert_allclose(float(rows[row]["std"]), np.std(finals[row], ddof=1),
+                                   rtol=1e-6)
+        assert float(rows[row]["min"]) == min(finals[row])
+    # The claim, decided here from the runs' numbers (t of 1 degree of freedom: 12.706).
+    mean = {r: np.mean(v) for r, v in finals.items()}
+    ci = {r: 12.706 * np.std(v, ddof=1) / np.sqrt(2) for r, v in finals.items()}
+    held = all(mean["gnc beta=0.05"] > mean[r] and ci["gnc beta=0.05"] < ci[r]
+               for r in ("gnc beta=0 (= sac)", "td3"))
     table = (out / "table.md").read_text()
-    best = max(("sac", "td3"), key=lambda a: float(rows[a]["mean"]))
-    assert f"| {best} | **" in table
+    assert ("claim **held**" if held else "claim **not held**") in table, table
+    best = max(mean, key=mean.get)
+    assert f"| **{best}** |" in table
     assert (out / "curves_point_mass.png").stat().st_size > 5000
     # Again with the same folder: both cells are kept, nothing reruns.
-    before = (out / "cells" / "point_mass" / "sac" / "runs" / "seed=0" / "metrics.jsonl").read_text()
+    before = (members["td3"][0] / "metrics.jsonl").read_text()
+    lines = []
+    assert compare.main(argv, print_fn=lines.append) in (0, 3)
+    assert sum("finished earlier, kept" in line for line in lines) == 2
+    assert (members["td3"][0] / "metrics.jsonl").read_text() == before
+    # Other settings for this folder would mix two experiments: refused, nothing run.
+    lines = []
+    assert compare.main(replaced_flag(argv, "--seeds", "3"), print_fn=lines.append) == 2
+    assert not lines
+
+
+def replaced_flag(argv, flag, value):
+    argv = list(argv)
+    argv[argv.index(flag) + 1] = value
+    return argv
+
+
+def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
+    """A cell stopped after its first epoch (as a GPU call's time limit stops it) is resumed
+    by the next call, not rerun: it ends with both epochs and the first one kept."""
+    from gnc_brax.cli import parse
+    from gnc_brax.sweep import run_sweep
+    out = tmp_path / "results"
+    argv = ["--envs", "point_mass", "--algos", "sac", "--seeds", "2", "--num_timesteps", "416",
+            "--out", str(out), "--flags", TINY]
+    cell = out / "cells" / "point_mass" / "sac"
+    args = compare.parse_args(argv)
+    parsed, config, hyper, axes = parse(compare.cell_argv("point_mass", "sac", args))
+    from gnc_brax.driver import Interrupted
+    with pytest.raises(Interrupted):  # as a SIGTERM after epoch 1 stops it
+        run_sweep(config, hyper, axes or [], parsed.seeds, cell, stop_after_epochs=1,
+                  print_fn=lambda *_: None)
+    first = (cell / "runs" / "seed=0" / "metrics.jsonl").read_text()
+    assert len(first.splitlines()) == 1 and not runlog.is_finished(cell)
     lines = []
     assert compare.main(argv, print_fn=lines.append) == 0
-    assert sum("finished earlier, kept" in line for line in lines) == 2
-    after = (out / "cells" / "point_mass" / "sac" / "runs" / "seed=0" / "metrics.jsonl").read_text()
-    assert before == after
+    assert any("resuming from its checkpoint" in line for line in lines), lines
+    metrics = (cell / "runs" / "seed=0" / "metrics.jsonl").read_text()
+    assert metrics.startswith(first) and len(metrics.splitlines()) == 2
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -42,6 +93,8 @@ def test_compare_two_algos_two_seeds_and_resume(tmp_path):
     (["--envs", "point_mass", "--algos", "ppo"], "unknown algo"),
     (["--envs", "point_mass", "--seeds", "0"], "--seeds must be a positive integer"),
     (["--envs", "point_mass", "--flags", "--beta nan"], "finite"),
+    (["--envs", "point_mass", "--algos", "td3", "--sweep", "beta=0,0.1"], "no algo of td3"),
+    (["--envs", "point_mass", "--algos", "gnc", "--sweep", "beta=0,nan"], "finite"),
 ])
 def test_bad_input(argv, message, capsys, tmp_path):
     assert compare.main(argv + ["--out", str(tmp_path / "x")]) == 2
@@ -63,11 +116,24 @@ def test_the_table_counts_diverged_seeds_and_scores_them(tmp_path):
                                           "eval_return": r})
             runlog.write_json(d / runlog.STATUS, {"status": status})
     cells = compare.collect(tmp_path, ["point_mass"], ["sac", "td3"])
-    table = compare.write_tables(tmp_path, ["point_mass"], ["sac", "td3"], cells)
+    table = compare.write_tables(tmp_path, cells)
     with open(tmp_path / "table.csv") as f:
         rows = {r["algo"]: r for r in csv.DictReader(f)}
     assert int(rows["td3"]["seeds"]) == 2 and int(rows["td3"]["diverged"]) == 1
     np.testing.assert_allclose(float(rows["td3"]["mean"]), (85.0 + 9.0) / 2)
+    assert float(rows["td3"]["min"]) == 9.0
     assert int(rows["sac"]["diverged"]) == 0
-    assert "(1/2 diverged)" in table and "| sac | **85.0" in table
-    assert cells["point_mass", "td3"]["curves"][1] == [9.0, 9.0]  # held at its score
+    assert "| td3 | 2 | 1 | 47.0 |" in table and "| **sac** | 2 | 0 | 85.0 |" in table
+    assert "claim not checked" in table  # no gnc row
+    assert cells["point_mass"]["td3"]["curves"][1] == [9.0, 9.0]  # held at its score
+
+
+def test_the_claim_is_stated_either_way():
+    def rows(gnc, sac):
+        return {"gnc": {"claimed": True, "final": gnc}, "sac": {"claimed": False, "final": sac}}
+    assert "claim **held**" in compare.claim(rows([10, 11, 10.5], [5, 9, 2]))
+    assert "mean not above sac" in compare.claim(rows([1, 2, 1.5], [5, 9, 2]))
+    said = compare.claim(rows([10, 30, 20], [5, 5.1, 5.2]))
+    assert "claim **not held**" in said and "CI not narrower than sac" in said
+    assert "mean not above" not in said
+    assert "not checked" in compare.claim({"sac": {"claimed": False, "final": [1, 2]}})
