@@ -54,7 +54,7 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
             return diverged_exit(resume_offline(args.resume, print_fn=print_fn))
         config, hyper, checkpoints = resume_config(args.resume, args.num_timesteps)
         if "sweep" in info:
-            from gnc_brax.sweep import resume_sweep_args, run_sweep
+            from gnc_brax.sweeps import resume_sweep_args, run_sweep
             if args.num_timesteps is not None:
                 raise ConfigError("a sweep's budget can't be raised on --resume")
             axes, seeds, per_batch = resume_sweep_args(info)
@@ -66,7 +66,7 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
                   print_fn=print_fn)
         return 0
     if axes is not None:
-        from gnc_brax.sweep import run_sweep
+        from gnc_brax.sweeps import run_sweep
         return diverged_exit(run_sweep(
             config, hyper, axes, args.seeds, args.out or default_out(config, True),
             runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,

@@ -3,7 +3,7 @@
     python bench/sweep_bench.py --env hopper --num_envs 1024 --runs 8 --num_timesteps 1000000
 
 Times one run and a sweep of ``--runs`` seeds of the same settings, each as one vmapped program
-(``gnc_brax.sweep``), and prints the ratio of wall times (total, and steady per epoch).
+(``gnc_brax.sweeps``), and prints the ratio of wall times (total, and steady per epoch).
 """
 import argparse
 import json
@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 def timed_sweep(config, hyper, runs: int, out: Path) -> dict:
     from gnc_brax import runlog
-    from gnc_brax.sweep import run_sweep
+    from gnc_brax.sweeps import run_sweep
     start = time.perf_counter()
     run_sweep(config, hyper, [], runs, out, print_fn=lambda line: print(line, flush=True))
     total = time.perf_counter() - start

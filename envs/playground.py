@@ -41,13 +41,17 @@ def installed() -> bool:
 class PlaygroundEnv:
     """One Playground DM Control task; ``overrides`` go to its config (e.g. ``ctrl_dt``)."""
 
-    def __init__(self, name: str, **overrides):
+    def __init__(self, name: str, env=None, **overrides):
+        """``env``: a Playground ``MjxEnv`` built by the user (a locomotion task, their own
+        subclass) instead of the named DM Control task."""
         with quiet_imports():
             from brax.envs.base import State
-            from mujoco_playground import dm_control_suite
             from mujoco_playground._src.mjx_env import State as PlaygroundState
+            if env is None:
+                from mujoco_playground import dm_control_suite
+                env = dm_control_suite.load(name, config_overrides={"impl": "jax", **overrides})
         self._brax_state, self._playground_state = State, PlaygroundState
-        self._env = dm_control_suite.load(name, config_overrides={"impl": "jax", **overrides})
+        self._env = env
         self.sys = types.SimpleNamespace(mj_model=self._env.mj_model)  # what inspect draws
         self.name = name
 

@@ -88,17 +88,78 @@ _SPECS += [EnvSpec(playground.PREFIX + task, _dmc(task), episode_length=length,
 REGISTRY: Dict[str, EnvSpec] = {spec.name: spec for spec in _SPECS}
 
 
+PYTHON_PREFIX = "python:"  # an env object handed over in this process (gnc_brax.train)
+
+
+def adapt(env) -> Env:
+    """A user's env as Brax's ``Env``: a Brax env as it is, a MuJoCo Playground ``MjxEnv``
+    through the adapter ``dmc/`` tasks use."""
+    if type(env).__module__.split(".")[0] != "brax" and playground.installed():
+        with quiet_imports():
+            from mujoco_playground._src.mjx_env import MjxEnv
+        if isinstance(env, MjxEnv):
+            from envs.playground import PlaygroundEnv
+            return PlaygroundEnv(type(env).__name__, env=env)
+    for need in ("reset", "step", "observation_size", "action_size"):
+        if not hasattr(env, need):
+            raise TypeError(f"environment {type(env).__name__} has no {need}: pass a "
+                            f"brax.envs.Env or a MuJoCo Playground MjxEnv")
+    return env
+
+
+def register(env, name: str, *, episode_length: int = 1000, action_cube: bool = True,
+             description: str = "") -> EnvSpec:
+    """Puts an env of the user's under ``name`` for this process: ``make(name)`` returns it
+    (``env`` an object) or calls it (a factory), and every check that reads the registry works."""
+    factory = callable(env) and (isinstance(env, type) or not hasattr(env, "reset"))
+    built = adapt(env() if factory else env)
+    obs = built.observation_size
+    if not isinstance(obs, int):
+        raise TypeError(f"environment {type(built).__name__}: observation_size {obs!r}; "
+                        f"only flat observations (an int size) are supported")
+    make_env = (lambda **kw: adapt(env(**kw))) if factory else (lambda **kw: built)
+    spec = EnvSpec(name, make_env, episode_length=episode_length, action_cube=action_cube,
+                   obs_size=int(obs), action_size=int(built.action_size),
+                   description=description or f"{type(built).__name__} (the user's)")
+    REGISTRY[name] = spec
+    return spec
+
+
+def _factory(name: str) -> EnvSpec:
+    """``package.module:function``: the function is imported and called to build the env."""
+    import importlib
+    module, _, attr = name.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise UnknownEnvError(f"env {name!r}: can't import {attr} from {module} "
+                              f"({type(e).__name__}: {e})") from None
+    if not callable(factory):
+        raise UnknownEnvError(f"env {name!r}: {attr} is not callable")
+    try:
+        return register(factory, name, description=f"{name}() (the user's factory)")
+    except TypeError as e:
+        raise UnknownEnvError(f"env {name!r}: {e}") from None
+
+
 def get_spec(name: str) -> EnvSpec:
     if name.startswith(playground.PREFIX) and name in REGISTRY and not playground.installed():
         raise UnknownEnvError(f"env {name} is MuJoCo Playground's: install its extra with "
                               f"{playground.EXTRA}")
+    if name not in REGISTRY and ":" in name and not name.startswith(
+            (playground.PREFIX, PYTHON_PREFIX)):
+        return _factory(name)
+    if name.startswith(PYTHON_PREFIX) and name not in REGISTRY:
+        raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "
+                              f"again: gnc_brax.train(env, resume=RUN_DIR)")
     try:
         return REGISTRY[name]
     except KeyError:
-        ours = sorted(n for n in REGISTRY if not n.startswith(playground.PREFIX))
+        ours = sorted(n for n in REGISTRY if not n.startswith((playground.PREFIX, PYTHON_PREFIX)))
         raise UnknownEnvError(
             f"unknown env {name!r}; available: {', '.join(ours)}, and "
-            f"{playground.PREFIX}TASK for the DM Control tasks (see --list_envs)") from None
+            f"{playground.PREFIX}TASK for the DM Control tasks (see --list_envs), or "
+            f"package.module:function for an env of yours") from None
 
 
 def make(name: str, **kwargs) -> Env:

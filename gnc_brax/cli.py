@@ -237,7 +237,7 @@ def default_out(config: TrainConfig, sweep: bool = False) -> str:
 
 def parse(argv: Optional[List[str]] = None):
     """-> (args, config, hyper, sweep axes or None)."""
-    from gnc_brax.sweep import parse_axes
+    from gnc_brax.sweeps import parse_axes
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.list_envs:

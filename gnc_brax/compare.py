@@ -3,7 +3,7 @@
     python -m gnc_brax.compare --envs hopper,walker2d --algos gnc,td3,ddpg \
         --sweep beta=0,0.05 --seeds 5 --num_timesteps 3000000 --out bench/results/compare
 
-For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweep``); with
+For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweeps``); with
 ``--sweep`` an algo that reads the swept values runs them in the same program (``beta=0`` is
 SAC in our loop, bit for bit), one table row per value. Each env gets a table (mean, 95% CI,
 std and range over seeds, diverged seeds counted, never dropped) and the paper's claim stated
@@ -67,7 +67,7 @@ def cell_argv(env: str, algo: str, args) -> List[str]:
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
     from gnc_brax import checkpoint
     from gnc_brax.cli import parse
-    from gnc_brax.sweep import resume_sweep_args, run_sweep
+    from gnc_brax.sweeps import resume_sweep_args, run_sweep
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
         from gnc_brax.runner import resume_config
         config, hyper, checkpoints = resume_config(cell_dir)
@@ -82,12 +82,9 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
 
 
 def variant(algo: str, swept: Dict[str, float]) -> str:
-    """A table row's name: the algo and its swept values; β = 0 of the gnc family says sac."""
-    from gnc_brax.sweep import exact_text
-    label = " ".join([algo] + [f"{k}={exact_text(v)}" for k, v in sorted(swept.items())])
-    if algo == "gnc" and swept and set(swept) == {"beta"} and swept["beta"] == 0:
-        label += " (= sac)"
-    return label
+    """A table row's name: the algo and its swept values (gnc beta=0 is SAC in our loop)."""
+    from gnc_brax.sweeps import exact_text
+    return " ".join([algo] + [f"{k}={exact_text(v)}" for k, v in sorted(swept.items())])
 
 
 def collect(out: Path, envs, algos):
@@ -164,8 +161,9 @@ def write_tables(out: Path, cells) -> str:
     table = "\n".join(parts)
     runlog.atomic_write(out / "table.md", (
         "Final eval return over seeds (the highest mean in bold); a diverged seed is scored as "
-        "its last finite evaluation and counted. ± and CI: the 95% confidence interval of the "
-        "mean (Student's t); std: the spread between seeds.\n\n" + table).encode())
+        "its last finite evaluation and counted. CI: the 95% confidence interval of the mean "
+        "(Student's t); std: the spread between seeds. gnc beta=0 is SAC in our loop, bit for "
+        "bit.\n\n" + table).encode())
     return table
 
 

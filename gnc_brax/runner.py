@@ -190,12 +190,14 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               print_fn: Callable[[str], None] = print, env=None,
               checkpoints: Optional["checkpoint.Schedule"] = None, resume: bool = False,
               stop_after_epochs: Optional[int] = None,
-              loggers: Sequence[str] = logs.DEFAULT) -> dict:
+              loggers: Sequence[str] = logs.DEFAULT,
+              on_record: Optional[Callable[[dict], None]] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
     checkpoint with ``resume``. ``checkpoints`` says when to write (default: every 10 minutes
     of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
     SIGTERM there (for tests). ``loggers``: where the records go beside metrics.jsonl (a
-    resume keeps the run's own). The folder is claimed (``runfolder``) for the run's life."""
+    resume keeps the run's own); ``on_record`` is called with each epoch's record once it is
+    written. The folder is claimed (``runfolder``) for the run's life."""
     from gnc_brax import checkpoint, runfolder
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
@@ -210,11 +212,12 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     with runfolder.claim(out, fresh=not resume, overwrite=overwrite) as run_dir:
         return _train_run(config, hyper_values, hyper, key, template, run_dir, trainer,
                           num_devices, start, print_fn, checkpoints or checkpoint.Schedule(),
-                          resume, stop_after_epochs, tuple(loggers))
+                          resume, stop_after_epochs, tuple(loggers), on_record)
 
 
 def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num_devices,
-               start, print_fn, checkpoints, resume, stop_after_epochs, loggers) -> dict:
+               start, print_fn, checkpoints, resume, stop_after_epochs, loggers,
+               on_record=None) -> dict:
     from gnc_brax import checkpoint
     identity = run_identity(config, hyper_values)
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
@@ -302,6 +305,8 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
                           **driver.rates(steps_per_epoch))
             runlog.append_metrics(run_dir, record)
             run_logs.write(record)
+            if on_record is not None:
+                on_record(dict(record))
             show_progress(print_fn, runlog.progress_line(
                 i, config.num_evals, record, config.num_timesteps,
                 driver.seconds_left(config.num_evals - i)), i / config.num_evals)

@@ -46,7 +46,7 @@ def main():
     with contextlib.redirect_stdout(printed):
         code = train.main(FLAGS + launch + ["--out", str(out / "run")])
     from gnc_brax.runner import resume_config, train_run
-    from gnc_brax.sweep import run_sweep
+    from gnc_brax.sweeps import run_sweep
 
     config, hyper, checkpoints = resume_config(out / "run", 200 + 3 * 5 * 8)
     resumed = train_run(config, hyper, out / "run", resume=True, checkpoints=checkpoints,

@@ -245,7 +245,7 @@ VALUES = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "1e9", "abc", "", "
 def test_no_command_line_crashes_with_a_traceback(monkeypatch, capsys, pairs):
     """Whatever the flags, train.py exits 0 or 2 with one line; training itself is stubbed."""
     import gnc_brax.runner as runner_mod
-    import gnc_brax.sweep as sweep_mod
+    import gnc_brax.sweeps as sweep_mod
     monkeypatch.setattr(runner_mod, "train_run", lambda *a, **k: None)
     monkeypatch.setattr(sweep_mod, "run_sweep", lambda *a, **k: None)
     argv = [x for pair in pairs for x in pair]

@@ -23,9 +23,9 @@ def test_compare_with_a_beta_sweep_and_resume(tmp_path):
     assert compare.main(argv, print_fn=lines.append) in (0, 3)
     with open(out / "table.csv") as f:
         rows = {r["row"]: r for r in csv.DictReader(f)}
-    assert set(rows) == {"gnc beta=0 (= sac)", "gnc beta=0.05", "td3"}
+    assert set(rows) == {"gnc beta=0", "gnc beta=0.05", "td3"}
     runs = out / "cells" / "point_mass"
-    members = {"gnc beta=0 (= sac)": sorted((runs / "gnc" / "runs").glob("beta=0_seed=*")),
+    members = {"gnc beta=0": sorted((runs / "gnc" / "runs").glob("beta=0_seed=*")),
                "gnc beta=0.05": sorted((runs / "gnc" / "runs").glob("beta=0.05_seed=*")),
                "td3": sorted((runs / "td3" / "runs").iterdir())}
     finals = {}
@@ -40,7 +40,7 @@ def test_compare_with_a_beta_sweep_and_resume(tmp_path):
     mean = {r: np.mean(v) for r, v in finals.items()}
     ci = {r: 12.706 * np.std(v, ddof=1) / np.sqrt(2) for r, v in finals.items()}
     held = all(mean["gnc beta=0.05"] > mean[r] and ci["gnc beta=0.05"] < ci[r]
-               for r in ("gnc beta=0 (= sac)", "td3"))
+               for r in ("gnc beta=0", "td3"))
     table = (out / "table.md").read_text()
     assert ("claim **held**" if held else "claim **not held**") in table, table
     best = max(mean, key=mean.get)
@@ -68,7 +68,7 @@ def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
     """A cell stopped after its first epoch (as a GPU call's time limit stops it) is resumed
     by the next call, not rerun: it ends with both epochs and the first one kept."""
     from gnc_brax.cli import parse
-    from gnc_brax.sweep import run_sweep
+    from gnc_brax.sweeps import run_sweep
     out = tmp_path / "results"
     argv = ["--envs", "point_mass", "--algos", "sac", "--seeds", "2", "--num_timesteps", "416",
             "--out", str(out), "--flags", TINY]

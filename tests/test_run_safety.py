@@ -153,7 +153,7 @@ def test_a_torn_metrics_line_is_dropped_and_damage_before_it_refused(stopped, tm
 
 
 def test_sweep_names_are_exact_and_duplicates_refused(capsys):
-    from gnc_brax.sweep import exact_text, expand, parse_axes
+    from gnc_brax.sweeps import exact_text, expand, parse_axes
     for axis, message in (("beta=0.1,0.1", "0.1 and 0.1 are the same value"),
                           ("beta=0.1,0.1000000001", "the same value in float32")):
         with pytest.raises(ConfigError, match=message):

@@ -12,7 +12,7 @@ import pytest
 from gnc_brax import runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
-from gnc_brax.sweep import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
+from gnc_brax.sweeps import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
 from tests.test_loggers import assert_events_match_metrics
 
 # Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
@@ -138,7 +138,7 @@ def test_bad_sweeps_are_refused(item, message, algo):
 def test_stacked_hypers_carry_the_run_axis_in_every_field(algo):
     """The sweep vmaps the whole Hyper over its leading axis, so every field must have it,
     those the algorithm does not read too (sac: beta; ddpg: target_noise, target_noise_clip)."""
-    from gnc_brax.sweep import stack_hypers
+    from gnc_brax.sweeps import stack_hypers
     hyper = stack_hypers(algo, expand([], 3, 0, default_hyper(algo)))
     assert {k: v.shape for k, v in vars(hyper).items()} == {k: (3,) for k in vars(hyper)}
 
@@ -151,7 +151,7 @@ def test_a_sweep_axis_of_td3():
 
 
 def test_memory_plan_suggests_a_batch_that_fits(monkeypatch):
-    import gnc_brax.sweep as sweep_mod
+    import gnc_brax.sweeps as sweep_mod
     config = TrainConfig(**{**TINY, "buffer_size": 16000})
     per_run = sweep_mod.estimate_buffer_bytes(config)
     monkeypatch.setattr(sweep_mod, "device_memory_bytes", lambda: int(per_run * 5 / 0.8))
@@ -214,7 +214,7 @@ def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, 
     """lr_critic 1e9 turns the critic loss to inf within a few updates; through train.py's
     command line (the module's compiled program serves it: same config, same 4-run shape)."""
     import train
-    import gnc_brax.sweep as sweep_mod
+    import gnc_brax.sweeps as sweep_mod
     real = sweep_mod.run_sweep
     monkeypatch.setattr(sweep_mod, "run_sweep",
                         lambda *a, **k: real(*a, trainer=trainer, fns=fns, **k))

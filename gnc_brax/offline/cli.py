@@ -30,7 +30,7 @@ from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
 from gnc_brax.runner import device_description, versions
 from gnc_brax.batches import Job, run_batches
 from gnc_brax.summary import summarize
-from gnc_brax.sweep import expand, parse_axes
+from gnc_brax.sweeps import expand, parse_axes
 
 PROG = "train.py"
 

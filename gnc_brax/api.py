@@ -1,0 +1,179 @@
+"""gnc_brax from Python, in the call shape of Brax's ``train`` functions:
+
+    make_policy, params, metrics = gnc_brax.train(environment=env, num_timesteps=1_000_000,
+                                                  progress_fn=lambda step, m: print(step, m))
+    policy = jax.jit(make_policy(params))          # (obs, key) -> (action, extras)
+
+The same flags, checks, loop and run folder as ``train.py`` (the arguments become its flags and
+go through its parser, so a bad one raises the ``ValueError`` the CLI would print).
+"""
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+from gnc_brax.errors import ConfigError
+
+# Brax's SAC argument -> ours. Where Brax's default differs from Table 1's, ours stands.
+BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma",),
+              "normalize_observations": ("normalize_obs",), "min_replay_size": ("learning_starts",),
+              "max_replay_size": ("buffer_size",), "reward_scaling": ("reward_scale",)}
+
+
+def env_name(environment) -> tuple:
+    """-> (name recorded in config.json, env object or None). A string is a registry name or
+    ``package.module:function``; an object is registered for this process."""
+    from envs import registry
+    if isinstance(environment, str):
+        return environment, None
+    cls = type(environment)
+    name = f"{registry.PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
+    registry.register(environment, name)
+    return name, registry.REGISTRY[name].make()
+
+
+def flags(**values) -> list:
+    out = []
+    for name, value in values.items():
+        if value is None:
+            continue
+        for ours in BRAX_NAMES.get(name, (name,)):
+            text = ("true" if value else "false") if isinstance(value, bool) else str(value)
+            out += [f"--{ours}", text]
+    return out
+
+
+def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None,
+          episode_length: Optional[int] = None, num_envs: Optional[int] = None,
+          num_eval_envs: Optional[int] = None, learning_rate: Optional[float] = None,
+          discounting: Optional[float] = None, seed: int = 0, batch_size: Optional[int] = None,
+          num_evals: Optional[int] = None, normalize_observations: Optional[bool] = None,
+          tau: Optional[float] = None, min_replay_size: Optional[int] = None,
+          max_replay_size: Optional[int] = None, grad_updates_per_step: Optional[int] = None,
+          progress_fn: Callable[[int, dict], None] = lambda *args: None,
+          out: Optional[str] = None, resume: Optional[str] = None,
+          print_fn: Optional[Callable[[str], None]] = print, **fields: Any):
+    """Trains ``algo`` on ``environment`` -> ``(make_policy, params, metrics)``.
+
+    ``environment``: a ``brax.envs.Env`` (``brax.envs.get_environment("ant")``, your own
+    ``PipelineEnv`` subclass), a MuJoCo Playground ``MjxEnv`` (adapted as ``--env dmc/...``),
+    a registry name (``"hopper"``) or an importable ``"package.module:function"``.
+    Brax's arguments keep Brax's names and meaning: ``learning_rate`` sets the actor's and the
+    critic's, ``discounting`` is γ, ``min_replay_size`` the random-action prefill,
+    ``max_replay_size`` the buffer; left as None they take Table 1's values (``train.py
+    --help``), not Brax's. ``fields``: any other flag of ``train.py`` by its name (``beta``,
+    ``alpha``, ``hidden_size``, ``policy``, ...). ``progress_fn(num_steps, metrics)`` after
+    every evaluation, with the epoch's record. ``out``: the run folder (``--eval``,
+    ``--render``, ``--resume`` work on it; None: a temporary folder, removed on return).
+    ``resume``: a run folder to continue (pass the same env object again for an env the
+    registry does not know). ``metrics``: the last evaluation's record. ``params``: what the
+    run saves (policy, critics, normalizer). ``make_policy(params, deterministic=True)`` ->
+    a jittable ``policy(obs, key) -> (action, {})`` with the normalizer inside.
+    """
+    from gnc_brax import runlog
+    from gnc_brax.cli import parse
+    from gnc_brax.runner import resume_config, train_run
+    name, env = env_name(environment)
+    if resume is not None:
+        config, hyper, checkpoints = resume_config(resume, num_timesteps)
+        if config.env != name:
+            raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
+        args, out = None, Path(resume)
+    else:
+        argv = ["--env", name, "--algo", algo] + flags(
+            num_timesteps=num_timesteps, episode_length=episode_length, num_envs=num_envs,
+            num_eval_envs=num_eval_envs, learning_rate=learning_rate, discounting=discounting,
+            seed=seed, batch_size=batch_size, num_evals=num_evals,
+            normalize_observations=normalize_observations, tau=tau,
+            min_replay_size=min_replay_size, max_replay_size=max_replay_size,
+            grad_updates_per_step=grad_updates_per_step, **fields)
+        args, config, hyper, axes = parse(argv)
+        if axes:
+            raise ConfigError("gnc_brax.train is one run; gnc_brax.sweep runs several")
+        checkpoints = None
+    temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
+    try:
+        run_dir = Path(temporary.name) / "run" if temporary else Path(out)
+        result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+                           checkpoints=checkpoints, print_fn=print_fn or (lambda *_: None),
+                           on_record=lambda record: progress_fn(record["env_steps"], record))
+        params = result["trainer"].saved(result["state"])
+        trainer = result["trainer"]
+    finally:
+        if temporary:
+            temporary.cleanup()
+    return make_policy_fn(trainer, hyper), params, runlog.plain(result["metrics"][-1])
+
+
+def sweep(environment, *, algo: str = "gnc", seeds: int = 1, out: Optional[str] = None,
+          print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
+    """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
+    swept traced value, ``seeds`` seeds each, all runs one program; the other arguments as
+    ``train``'s. -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary":
+    [one row per setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a
+    diverged member is counted and scored by its last finite evaluation, never dropped."""
+    from gnc_brax import runlog
+    from gnc_brax.batches import run_status
+    from gnc_brax.cli import parse
+    from gnc_brax.loop import make_train
+    from gnc_brax.sweeps import run_sweep
+    name, env = env_name(environment)
+    swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
+    fixed = {k: v for k, v in values.items() if k not in swept}
+    argv = ["--env", name, "--algo", algo, "--seeds", str(seeds)] + flags(**fixed)
+    for k, v in swept.items():
+        argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
+    args, config, hyper, axes = parse(argv)
+    temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
+    try:
+        root = Path(temporary.name) / "sweep" if temporary else Path(out)
+        result = run_sweep(config, hyper, axes or [], args.seeds, root, print_fn=print_fn or (
+            lambda *_: None), runs_per_batch=args.runs_per_batch, trainer=make_train(
+            config, env=env))
+        members = {}
+        for d in sorted((Path(result["root"]) / "runs").iterdir()):
+            info = runlog.read_json(d / runlog.CONFIG)["sweep_run"]
+            members[d.name] = {"swept": info["swept"], "seed": info["seed"],
+                               "status": run_status(d).get("status"),
+                               "metrics": runlog.read_metrics(d)}
+    finally:
+        if temporary:
+            temporary.cleanup()
+    return {"members": members, "summary": runlog.plain(result["table"]),
+            "diverged": list(result["diverged"])}
+
+
+def make_policy_fn(trainer, hyper_values: dict):
+    """Brax's ``make_policy``: ``(params, deterministic=True) -> policy(obs, key)``."""
+    from gnc_brax import normalizer
+    from gnc_brax.config import make_hyper
+    hyper = make_hyper(trainer.config.algo, hyper_values)
+    norm_on = trainer.config.normalize_obs
+
+    def make_policy(params, deterministic: bool = True):
+        def policy(obs, key=None):
+            x = normalizer.apply(params["normalizer"], obs, norm_on)
+            if deterministic:
+                return trainer.agent.act(params, hyper, x, None), {}
+            return trainer.agent.explore(params, hyper, x, key), {}
+        return policy
+    return make_policy
+
+
+def load_policy(run_dir, environment=None):
+    """A finished run's ``(make_policy, params)``, read from its folder; ``environment`` for an
+    env the registry does not know (an object that ``gnc_brax.train`` was given)."""
+    from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
+    if environment is not None and not isinstance(environment, str):
+        env_name(environment)
+    try:
+        run = open_run(run_dir)
+        trainer, params = restore(run, load_params(run))
+    except InspectError as e:
+        raise ValueError(str(e)) from None
+    from gnc_brax.config import default_hyper
+    own = default_hyper(run.config.algo)
+    hyper = {k: v for k, v in run.info.get("hyper", {}).items() if k in own}
+    return make_policy_fn(trainer, hyper), params
+
+
+__all__ = ["train", "sweep", "load_policy", "BRAX_NAMES"]

@@ -1,0 +1,171 @@
+"""gnc_brax from Python (gnc_brax/api.py): an env class that only this file defines trains,
+resumes and is evaluated through the policy it returns and the one read back from its folder;
+bad arguments raise before anything compiles; ``--env package.module:function`` on the CLI."""
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State
+
+import gnc_brax
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = dict(num_envs=4, num_timesteps=96, num_evals=2, batch_size=16, grad_updates_per_step=2,
+            min_replay_size=16, num_eval_envs=2, episode_length=10, max_replay_size=64,
+            hidden_size=16, critic_layers=1, policy_layers=1, print_fn=None)
+
+
+class Drift(Env):
+    """A point on a line pushed towards 0 (reward 1 - |x|): the registry does not know it."""
+
+    def reset(self, rng):
+        x = jax.random.uniform(rng, (1,), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros(())
+        return State(pipeline_state=x, obs=jnp.concatenate([x, jnp.ones(1)]), reward=zero,
+                     done=zero, metrics={}, info={})
+
+    def step(self, state, action):
+        x = jnp.clip(state.pipeline_state + 0.2 * jnp.clip(action, -1, 1), -2.0, 2.0)
+        return state.replace(pipeline_state=x, obs=jnp.concatenate([x, jnp.ones(1)]),
+                             reward=1.0 - jnp.abs(x[0]), done=jnp.zeros(()))
+
+    @property
+    def observation_size(self):
+        return 2
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "none"
+
+
+def make_drift():
+    return Drift()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("api") / "run"
+    seen = []
+    make_policy, params, metrics = gnc_brax.train(
+        Drift(), out=str(out), progress_fn=lambda step, m: seen.append((step, m)), **TINY)
+    return out, make_policy, params, metrics, seen
+
+
+def test_an_env_of_the_test_file_trains(trained):
+    out, make_policy, params, metrics, seen = trained
+    assert [m["epoch"] for _, m in seen] == [1, 2]  # progress_fn after every evaluation
+    assert [step for step, _ in seen] == [56, 96] and seen[-1][1] == metrics
+    info = json.loads((out / "config.json").read_text())
+    assert info["config"]["env"] == f"python:{Drift.__module__}.Drift"
+    assert np.isfinite(metrics["eval_return"])
+    assert {"policy", "critic", "normalizer"} <= set(params)
+
+
+def test_the_policy_is_the_one_the_run_saved_and_evaluated(trained):
+    out, make_policy, params, _, _ = trained
+    obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
+    action, extras = jax.jit(make_policy(params))(obs, None)
+    assert action.shape == (64, 1) and extras == {} and bool(jnp.all(jnp.abs(action) <= 1))
+    loaded_policy, loaded = gnc_brax.load_policy(out, environment=Drift())
+    np.testing.assert_array_equal(loaded_policy(loaded)(obs, None)[0], action)
+    # The deterministic policy is the evaluation's: the run's own policy_fn on its saved parts.
+    from gnc_brax.inspection.run import policy_of
+    from gnc_brax.loop import make_train
+    from gnc_brax.runner import resume_config
+    config, _, _ = resume_config(out, config_num_timesteps(out) * 2)
+    np.testing.assert_array_equal(policy_of(make_train(config, env=Drift()), loaded)(obs), action)
+    # Sampling: the key decides, and differs from the mean.
+    sample = make_policy(params, deterministic=False)
+    a1, a2 = (sample(obs, jax.random.PRNGKey(k))[0] for k in (2, 3))
+    assert not np.array_equal(a1, a2) and not np.array_equal(a1, action)
+
+
+def config_num_timesteps(out):
+    return json.loads((out / "config.json").read_text())["config"]["num_timesteps"]
+
+
+def test_a_run_of_the_test_files_env_resumes(trained, tmp_path):
+    import shutil
+    out = tmp_path / "run"
+    shutil.copytree(trained[0], out)
+    before = (out / "metrics.jsonl").read_text().splitlines()
+    _, _, metrics = gnc_brax.train(Drift(), resume=str(out), num_timesteps=136, print_fn=None)
+    after = (out / "metrics.jsonl").read_text().splitlines()
+    assert after[:2] == before and len(after) == 3 and metrics["epoch"] == 3
+    # Another process (the CLI) cannot rebuild an env object: one line saying to pass it
+    # again, exit 2, nothing written.
+    import subprocess
+    done = subprocess.run([sys.executable, "train.py", "--resume", str(out), "--num_timesteps",
+                           "176"], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "pass it again: gnc_brax.train(env, resume=RUN_DIR)" in done.stderr
+    assert (out / "metrics.jsonl").read_text().splitlines() == after
+
+
+@pytest.mark.parametrize("kwargs, error, says", [
+    (dict(num_envs=0), ValueError, "--num_envs"),
+    (dict(beta=float("nan")), ValueError, "--beta"),
+    (dict(algo="td3", alpha=0.2), ValueError, "--alpha is not read by td3"),
+    (dict(learning_rate=-1.0), ValueError, "--lr_actor"),
+    (dict(no_such_flag=1), ValueError, "no_such_flag"),
+])
+def test_bad_arguments_raise_before_anything_compiles(kwargs, error, says):
+    with pytest.raises(error, match=says):
+        gnc_brax.train(Drift(), **{**TINY, **kwargs})
+
+
+def test_not_an_env_is_a_type_error():
+    with pytest.raises(TypeError, match="brax.envs.Env or a MuJoCo Playground MjxEnv"):
+        gnc_brax.train(object(), **TINY)
+
+
+def test_the_cli_takes_an_importable_env_factory(tmp_path, capsys):
+    sys.path.insert(0, str(ROOT))
+    import train
+    argv = ["--env", "tests.test_api:make_drift", "--num_envs", "4", "--num_timesteps", "96",
+            "--num_evals", "2", "--batch_size", "16", "--grad_updates_per_step", "2",
+            "--learning_starts", "16", "--num_eval_envs", "2", "--episode_length", "10",
+            "--buffer_size", "64", "--hidden_size", "16", "--out", str(tmp_path / "run")]
+    assert train.main(argv) == 0
+    info = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert info["config"]["env"] == "tests.test_api:make_drift"
+    assert train.main(["--env", "tests.test_api:no_such", "--out", str(tmp_path / "x")]) == 2
+    assert "can't import no_such from tests.test_api" in capsys.readouterr().err
+
+
+def test_a_sweep_returns_every_member_and_the_summary():
+    result = gnc_brax.sweep(Drift(), beta=[0.0, 0.05], seeds=2, **TINY)
+    assert sorted(result["members"]) == ["beta=0.05_seed=0", "beta=0.05_seed=1",
+                                         "beta=0_seed=0", "beta=0_seed=1"]
+    assert result["diverged"] == []
+    for row in result["summary"]:
+        finals = [m["metrics"][-1]["eval_return"] for m in result["members"].values()
+                  if m["swept"]["beta"] == row["beta"]]
+        assert row["seeds"] == 2 and row["diverged"] == 0
+        np.testing.assert_allclose(row["mean"], np.mean(finals), rtol=1e-6)
+        np.testing.assert_allclose(row["std"], np.std(finals, ddof=1), rtol=1e-6)
+    assert {row["beta"] for row in result["summary"]} == {0.0, 0.05}
+    with pytest.raises(ValueError, match="--sweep beta"):
+        gnc_brax.sweep(Drift(), beta=[0.0, 0.0], **TINY)
+
+
+def test_the_readmes_example_runs_as_written(tmp_path, monkeypatch):
+    text = (ROOT / "README.md").read_text().split("## From Python", 1)[1]
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(tmp_path)
+    printed = []
+    monkeypatch.setattr("builtins.print", lambda *a, **k: printed.append(" ".join(map(str, a))))
+    scope = {"__name__": "readme"}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert (tmp_path / "drift.png").stat().st_size > 5000
+    assert len(scope["history"]) == 4 and printed[-1].startswith("eval return")
+    # It learned: 50 steps of reward 1 - |x| from |x| up to 1; standing still scores about 25.
+    assert scope["metrics"]["eval_return"] > 35, scope["history"]
