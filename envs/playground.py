@@ -86,3 +86,7 @@ class PlaygroundEnv:
     @property
     def unwrapped(self):
         return self
+
+    def physics_home(self):
+        """Where the task keeps the ``mjx.Model`` its step reads (``randomization_fn``)."""
+        return getattr(self._env, "unwrapped", self._env), "_mjx_model"

@@ -86,6 +86,7 @@ _SPECS += [EnvSpec(playground.PREFIX + task, _dmc(task), episode_length=length,
                    description=f"DM Control {task} (MuJoCo Playground {playground.VERSION})")
            for task, (obs, act, length) in playground.SIZES.items()]
 REGISTRY: Dict[str, EnvSpec] = {spec.name: spec for spec in _SPECS}
+USERS: Dict[str, EnvSpec] = {}  # envs of the user's, this process only (not listed)
 
 
 PYTHON_PREFIX = "python:"  # an env object handed over in this process (gnc_brax.train)
@@ -121,7 +122,7 @@ def register(env, name: str, *, episode_length: int = 1000, action_cube: bool = 
     spec = EnvSpec(name, make_env, episode_length=episode_length, action_cube=action_cube,
                    obs_size=int(obs), action_size=int(built.action_size),
                    description=description or f"{type(built).__name__} (the user's)")
-    REGISTRY[name] = spec
+    USERS[name] = spec
     return spec
 
 
@@ -146,16 +147,18 @@ def get_spec(name: str) -> EnvSpec:
     if name.startswith(playground.PREFIX) and name in REGISTRY and not playground.installed():
         raise UnknownEnvError(f"env {name} is MuJoCo Playground's: install its extra with "
                               f"{playground.EXTRA}")
+    if name in USERS:
+        return USERS[name]
     if name not in REGISTRY and ":" in name and not name.startswith(
             (playground.PREFIX, PYTHON_PREFIX)):
         return _factory(name)
-    if name.startswith(PYTHON_PREFIX) and name not in REGISTRY:
+    if name.startswith(PYTHON_PREFIX):
         raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "
                               f"again: gnc_brax.train(env, resume=RUN_DIR)")
     try:
         return REGISTRY[name]
     except KeyError:
-        ours = sorted(n for n in REGISTRY if not n.startswith((playground.PREFIX, PYTHON_PREFIX)))
+        ours = sorted(n for n in REGISTRY if not n.startswith(playground.PREFIX))
         raise UnknownEnvError(
             f"unknown env {name!r}; available: {', '.join(ours)}, and "
             f"{playground.PREFIX}TASK for the DM Control tasks (see --list_envs), or "

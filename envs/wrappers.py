@@ -12,13 +12,14 @@ its successive episodes take them in turn. A reset per finished episode would co
 reset every step.
 """
 import functools
-from typing import Tuple
+from typing import Any, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from envs.quiet import quiet_imports
+from envs.randomization import Physics, batched
 from gnc_brax.types import Transition
 
 with quiet_imports():
@@ -32,6 +33,7 @@ class VecEnvState:
     next_start: jax.Array  # int32 [num_envs]: episodes begun since the draw (slot = mod slots)
     steps: jax.Array  # env steps into the current episode, int32 [num_envs]
     episode_return: jax.Array  # undiscounted return of the running episode [num_envs]
+    physics: Any = None  # each env's randomized physics (envs.randomization), else None
 
 
 def with_structure(reset_state: State, stepped_state: State) -> State:
@@ -63,25 +65,40 @@ def _select(mask: jax.Array, on_true, on_false):
 
 
 START_STREAM = 0x5EED
+PHYSICS_STREAM = 0x5E75  # randomization_fn's key: from the reset's, apart from the starts'
 
 
 class VecEnv:
     """``num_envs`` copies of a Brax env, stepped in lockstep on the device."""
 
-    def __init__(self, env: Env, num_envs: int, episode_length: int, start_slots: int = 2):
+    def __init__(self, env: Env, num_envs: int, episode_length: int, start_slots: int = 2,
+                 physics: Optional[Physics] = None):
         self.env = env
         self.num_envs = num_envs
         self.episode_length = episode_length
         self.action_size = env.action_size
         self.start_slots = start_slots
+        self.physics = physics  # randomization_fn's per-env physics, drawn at reset
 
-    def _draw(self, key: jax.Array, count: int) -> State:
-        return jax.vmap(self.env.reset)(jax.random.split(key, count))
+    def _draw(self, key: jax.Array, count: int, drawn=None) -> State:
+        keys = jax.random.split(key, count)
+        if self.physics is None:
+            return jax.vmap(self.env.reset)(keys)
+        # env i's count // num_envs states, all with env i's physics
+        per_env = keys.reshape((self.num_envs, count // self.num_envs) + keys.shape[1:])
+        reset = lambda ks: jax.vmap(self.env.reset)(ks)
+        states = self.physics.per_env(reset, 1)(drawn, per_env)
+        return jax.tree_util.tree_map(lambda x: x.reshape((count,) + x.shape[2:]), states)
+
+    def _step(self, drawn, core: State, action: jax.Array) -> State:
+        return batched(self.env, self.physics, self.env.step, 2, drawn)(core, action)
 
     def reset(self, key: jax.Array) -> VecEnvState:
         k_core, k_starts = jax.random.split(key)
-        state = self._draw(k_core, self.num_envs)
-        probe = jax.vmap(self.env.step)(state, jnp.zeros((self.num_envs, self.action_size)))
+        drawn = (None if self.physics is None
+                 else self.physics.draw(jax.random.fold_in(key, PHYSICS_STREAM)))
+        state = self._draw(k_core, self.num_envs, drawn)
+        probe = self._step(drawn, state, jnp.zeros((self.num_envs, self.action_size)))
         state = with_structure(state, probe)
         slots = jax.tree_util.tree_map(
             lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], self.start_slots) + x.shape[1:]),
@@ -89,14 +106,14 @@ class VecEnv:
         env_state = VecEnvState(core=state, starts=slots,
                                 next_start=jnp.zeros((self.num_envs,), jnp.int32),
                                 steps=jnp.zeros((self.num_envs,), jnp.int32),
-                                episode_return=jnp.zeros((self.num_envs,)))
+                                episode_return=jnp.zeros((self.num_envs,)), physics=drawn)
         return self.redraw_starts(env_state, k_starts)
 
     def redraw_starts(self, state: VecEnvState, key: jax.Array) -> VecEnvState:
         """New start states for every env's next episodes; the running episodes go on."""
         n, k = self.num_envs, self.start_slots
         drawn = jax.tree_util.tree_map(lambda x: x.reshape((n, k) + x.shape[1:]),
-                                       self._draw(key, n * k))
+                                       self._draw(key, n * k, state.physics))
         return state.replace(starts=with_structure(drawn, state.starts),
                              next_start=jnp.zeros_like(state.next_start))
 
@@ -108,7 +125,7 @@ class VecEnv:
     def step(self, state: VecEnvState, action: jax.Array
              ) -> Tuple[VecEnvState, Transition, jax.Array, jax.Array]:
         """Returns the new state, the transition, and per env (done, return of the finished episode)."""
-        nxt = jax.vmap(self.env.step)(state.core, action)
+        nxt = self._step(state.physics, state.core, action)
         steps = state.steps + 1
         terminated = (nxt.done > 0).astype(jnp.float32)
         truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
@@ -120,7 +137,8 @@ class VecEnv:
         new_state = VecEnvState(core=core, starts=state.starts,
                                 next_start=state.next_start + done.astype(jnp.int32),
                                 steps=jnp.where(done, 0, steps),
-                                episode_return=jnp.where(done, 0.0, episode_return))
+                                episode_return=jnp.where(done, 0.0, episode_return),
+                                physics=state.physics)
         return new_state, transition, done, episode_return
 
 

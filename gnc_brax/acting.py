@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.quiet import quiet_imports
+from envs.randomization import batched
 from envs.wrappers import VecEnv, with_structure
 
 with quiet_imports():
@@ -20,14 +21,18 @@ def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(seed_key, EVAL_STREAM), epoch)
 
 
-def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int):
+def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int,
+             physics=None, drawn=None):
     """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
 
     Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
-    ``policy(obs) -> action``. Returns per-episode (returns, lengths).
+    ``policy(obs) -> action``; ``physics``, ``drawn``: each env's own physics
+    (``envs.randomization``). Returns per-episode (returns, lengths).
     """
-    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-    probe = jax.vmap(env.step)(state, jnp.zeros((num_envs, env.action_size)))
+    reset = batched(env, physics, env.reset, 1, drawn)
+    step = batched(env, physics, env.step, 2, drawn)
+    state = reset(jax.random.split(key, num_envs))
+    probe = step(state, jnp.zeros((num_envs, env.action_size)))
     state = with_structure(state, probe)
 
     def cond(carry):
@@ -36,7 +41,7 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
 
     def body(carry):
         t, s, ret, alive, length = carry
-        s = jax.vmap(env.step)(s, policy(s.obs))
+        s = step(s, policy(s.obs))
         ret = ret + alive * s.reward
         length = length + alive
         alive = alive * (1.0 - (s.done > 0))

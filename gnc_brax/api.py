@@ -28,7 +28,7 @@ def env_name(environment) -> tuple:
     cls = type(environment)
     name = f"{registry.PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
     registry.register(environment, name)
-    return name, registry.REGISTRY[name].make()
+    return name, registry.USERS[name].make()
 
 
 def flags(**values) -> list:
@@ -50,6 +50,7 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
           tau: Optional[float] = None, min_replay_size: Optional[int] = None,
           max_replay_size: Optional[int] = None, grad_updates_per_step: Optional[int] = None,
           progress_fn: Callable[[int, dict], None] = lambda *args: None,
+          eval_env=None, randomization_fn: Optional[Callable] = None,
           out: Optional[str] = None, resume: Optional[str] = None,
           print_fn: Optional[Callable[[str], None]] = print, **fields: Any):
     """Trains ``algo`` on ``environment`` -> ``(make_policy, params, metrics)``.
@@ -62,7 +63,10 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     ``max_replay_size`` the buffer; left as None they take Table 1's values (``train.py
     --help``), not Brax's. ``fields``: any other flag of ``train.py`` by its name (``beta``,
     ``alpha``, ``hidden_size``, ``policy``, ...). ``progress_fn(num_steps, metrics)`` after
-    every evaluation, with the epoch's record. ``out``: the run folder (``--eval``,
+    every evaluation, with the epoch's record. ``eval_env``: the env the evaluations run in
+    (default ``environment``). ``randomization_fn(sys, rng) -> (sys, in_axes)``, as Brax's and
+    Playground's: ``rng`` holds one key per env and each training and evaluation env gets its
+    own physics, drawn from the seed (``envs/randomization.py``). ``out``: the run folder (``--eval``,
     ``--render``, ``--resume`` work on it; None: a temporary folder, removed on return).
     ``resume``: a run folder to continue (pass the same env object again for an env the
     registry does not know). ``metrics``: the last evaluation's record. ``params``: what the
@@ -73,6 +77,14 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     from gnc_brax.cli import parse
     from gnc_brax.runner import resume_config, train_run
     name, env = env_name(environment)
+    if eval_env is not None:
+        from envs import registry
+        try:
+            eval_env = registry.adapt(eval_env)
+        except TypeError as e:
+            raise TypeError(f"eval_env: {e}") from None
+    if randomization_fn is not None and not callable(randomization_fn):
+        raise TypeError(f"randomization_fn: {randomization_fn!r} is not callable")
     if resume is not None:
         config, hyper, checkpoints = resume_config(resume, num_timesteps)
         if config.env != name:
@@ -94,6 +106,7 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
         result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+                           eval_env=eval_env, randomization_fn=randomization_fn,
                            checkpoints=checkpoints, print_fn=print_fn or (lambda *_: None),
                            on_record=lambda record: progress_fn(record["env_steps"], record))
         params = result["trainer"].saved(result["state"])
@@ -160,20 +173,51 @@ def make_policy_fn(trainer, hyper_values: dict):
 
 
 def load_policy(run_dir, environment=None):
-    """A finished run's ``(make_policy, params)``, read from its folder; ``environment`` for an
-    env the registry does not know (an object that ``gnc_brax.train`` was given)."""
+    """A run's ``(make_policy, params)``, read from its folder: a finished run's final
+    parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
+    running run). ``environment``: for an env the registry does not know, the object that
+    ``gnc_brax.train`` was given."""
+    from gnc_brax import runlog
+    from gnc_brax.config import default_hyper
     from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
     if environment is not None and not isinstance(environment, str):
         env_name(environment)
     try:
         run = open_run(run_dir)
-        trainer, params = restore(run, load_params(run))
+        own = default_hyper(run.config.algo)
+        hyper = {k: v for k, v in run.info.get("hyper", {}).items() if k in own}
+        if (run.path / runlog.PARAMS).exists() or not _has_checkpoint(run.path):
+            trainer, params = restore(run, load_params(run))
+        else:
+            trainer, params = _from_checkpoint(run, hyper)
     except InspectError as e:
         raise ValueError(str(e)) from None
-    from gnc_brax.config import default_hyper
-    own = default_hyper(run.config.algo)
-    hyper = {k: v for k, v in run.info.get("hyper", {}).items() if k in own}
     return make_policy_fn(trainer, hyper), params
 
 
-__all__ = ["train", "sweep", "load_policy", "BRAX_NAMES"]
+def _has_checkpoint(run_dir: Path) -> bool:
+    from gnc_brax import checkpoint
+    return checkpoint.latest(run_dir) is not None
+
+
+def _from_checkpoint(run, hyper_values: dict):
+    """(trainer, saved parts) of the run's latest checkpoint, verified as a resume verifies it."""
+    import jax
+    from gnc_brax import checkpoint
+    from gnc_brax.config import make_hyper
+    from gnc_brax.loop import make_train
+    from gnc_brax.runner import run_identity
+    trainer = make_train(run.config)
+    hyper = make_hyper(run.config.algo, hyper_values)
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)
+    state, _, _ = checkpoint.restore(run.path, template, run_identity(run.config, hyper_values))
+    return trainer, trainer.saved(state)
+
+
+def export_onnx(run_dir, path, environment=None):
+    """The run's deterministic policy as an ONNX file (``gnc_brax/export.py``)."""
+    from gnc_brax.export import export_onnx as write
+    return write(run_dir, path, environment)
+
+
+__all__ = ["train", "sweep", "load_policy", "export_onnx", "BRAX_NAMES"]

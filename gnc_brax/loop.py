@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs import make as make_env
+from envs.randomization import Physics
 from envs.wrappers import VecEnv, VecEnvState
 from gnc_brax import agents, normalizer, replay
 from gnc_brax.acting import eval_key, evaluate
@@ -24,6 +25,8 @@ from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve
                              schedule)
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
+
+EVAL_PHYSICS_STREAM = 0xE75E  # the evaluation envs' randomized physics: from the seed alone
 
 
 @struct.dataclass
@@ -69,6 +72,9 @@ class Trainer:
     saved: Any  # (state) -> what params.msgpack keeps: the agent's parts and the normalizer
     sgd_step: Any  # (state, key) -> (state, metrics): one gradient update, for tests
     trace_counts: Dict[str, int]
+    eval_env: Any = None  # where the evaluations run (``env`` unless the user gave another)
+    eval_physics: Any = None  # the evaluation envs' randomized physics, or None
+    given: Dict[str, str] = dataclasses.field(default_factory=dict)  # the user's objects' names
 
     def describe_nonfinite(self, mask: int) -> str:
         return describe_nonfinite(mask, self.health_names)
@@ -84,13 +90,38 @@ def replay_shards(config: TrainConfig) -> int:
     return config.devices
 
 
-def make_train(config: TrainConfig, env=None) -> Trainer:
+def given_parts(eval_env, randomization_fn) -> Dict[str, str]:
+    """What config.json records of a run's ``eval_env`` and ``randomization_fn`` (a resume must
+    be given the same again; they are code, not settings)."""
+    out = {}
+    if eval_env:
+        out["eval_env"] = f"{type(eval_env).__module__}.{type(eval_env).__qualname__}"
+    if randomization_fn is not None:
+        out["randomization_fn"] = (f"{getattr(randomization_fn, '__module__', '?')}:"
+                                   f"{getattr(randomization_fn, '__qualname__', '?')}")
+    return out
+
+
+def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=None) -> Trainer:
+    """``eval_env``: the env the evaluations run in (default ``env``); ``randomization_fn(sys,
+    rng) -> (sys, in_axes)``: each training and evaluation env its own physics, drawn from the
+    seed (``envs.randomization``)."""
     sched = schedule(config)
     env = env if env is not None else make_env(config.env)
+    eval_env = env if eval_env is None else eval_env
     episode_length = resolve_episode_length(config)
-    venv = VecEnv(env, config.num_envs, episode_length)
+    physics = eval_physics = None
+    if randomization_fn is not None:
+        physics = Physics(env, randomization_fn, config.num_envs)
+        eval_physics = Physics(eval_env, randomization_fn, config.num_eval_envs)
+    venv = VecEnv(env, config.num_envs, episode_length, physics=physics)
     obs_size = int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
     action_size = env.action_size
+    eval_obs = int(jax.eval_shape(eval_env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+    if (eval_obs, eval_env.action_size) != (obs_size, action_size):
+        raise ValueError(f"eval_env: observations {eval_obs} and actions "
+                         f"{eval_env.action_size}, the training env's {obs_size} and "
+                         f"{action_size}")
     resolved = dataclasses.replace(config, action_cube=resolve_action_cube(config))
     agent = agents.family(config.algo).make(config.algo, resolved, obs_size, action_size)
     names = health_names(*agent.health)
@@ -212,9 +243,11 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         """The evaluation after the epoch ``state.epochs``: deterministic episodes from keys
         derived from the seed alone."""
         trace_counts["evaluate"] += 1
-        returns, lengths = evaluate(env, lambda o: policy_fn(state, o),
+        drawn = (None if eval_physics is None else eval_physics.draw(
+            jax.random.fold_in(state.seed_key, EVAL_PHYSICS_STREAM)))  # the same every epoch
+        returns, lengths = evaluate(eval_env, lambda o: policy_fn(state, o),
                                     eval_key(state.seed_key, state.epochs),
-                                    config.num_eval_envs, episode_length)
+                                    config.num_eval_envs, episode_length, eval_physics, drawn)
         return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
                 "eval_length": jnp.mean(lengths)}
 
@@ -239,4 +272,6 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                    health_names=names, init=init, prefill=prefill, epoch=epoch,
                    redraw_starts=redraw_starts, train_epoch=train_epoch,
                    evaluate=evaluate_policy, policy_fn=policy_fn, saved=saved,
-                   sgd_step=sgd_step, trace_counts=trace_counts)
+                   sgd_step=sgd_step, trace_counts=trace_counts, eval_env=eval_env,
+                   eval_physics=eval_physics, given=given_parts(eval_env is not env and eval_env,
+                                                                randomization_fn))

@@ -164,6 +164,7 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
         "code": code_version(),
         "device": device_description(),
         "command": " ".join(sys.argv),
+        **({"given": trainer.given} if trainer.given else {}),
     }
 
 
@@ -182,6 +183,16 @@ def cpu_hint(env: str, print_fn: Callable[[str], None]) -> None:
                  f"slow; to try the project here: python train.py --env point_mass")
 
 
+def check_given(recorded: dict, given: dict, run_dir) -> None:
+    """A resume gets the ``eval_env`` and ``randomization_fn`` the run had, by name."""
+    for part in ("eval_env", "randomization_fn"):
+        if recorded.get(part) != given.get(part):
+            raise ConfigError(
+                f"resume {run_dir}: the run had {part} {recorded.get(part) or 'none'}, this "
+                f"resume {given.get(part) or 'none'}; pass the run's own: gnc_brax.train(env, "
+                f"resume=RUN_DIR, {part}=...)")
+
+
 def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
     return runlog.identity(dataclasses.asdict(config), hyper_values)
 
@@ -191,20 +202,22 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               checkpoints: Optional["checkpoint.Schedule"] = None, resume: bool = False,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT,
-              on_record: Optional[Callable[[dict], None]] = None) -> dict:
+              on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
+              randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
     checkpoint with ``resume``. ``checkpoints`` says when to write (default: every 10 minutes
     of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
     SIGTERM there (for tests). ``loggers``: where the records go beside metrics.jsonl (a
     resume keeps the run's own); ``on_record`` is called with each epoch's record once it is
-    written. The folder is claimed (``runfolder``) for the run's life."""
+    written. ``eval_env``, ``randomization_fn``: as ``loop.make_train``'s. The folder is
+    claimed (``runfolder``) for the run's life."""
     from gnc_brax import checkpoint, runfolder
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
     start = time.perf_counter()
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
-    trainer = make_train(config, env=env)
+    trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
     hyper = make_hyper(config.algo, hyper_values)
     key = jax.random.PRNGKey(config.seed)
     template = jax.eval_shape(trainer.init, key, hyper)  # the state's shapes, nothing allocated
@@ -223,6 +236,8 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
+        check_given(runlog.read_json(run_dir / runlog.CONFIG).get("given", {}), trainer.given,
+                    run_dir)
         t = time.perf_counter()
         state, progress, done_epochs = checkpoint.restore(run_dir, template, identity,
                                                           shardings=shardings)

@@ -12,6 +12,7 @@ import pytest
 from brax.envs.base import Env, State
 
 import gnc_brax
+from gnc_brax import api
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(num_envs=4, num_timesteps=96, num_evals=2, batch_size=16, grad_updates_per_step=2,
@@ -125,6 +126,10 @@ def test_bad_arguments_raise_before_anything_compiles(kwargs, error, says):
 def test_not_an_env_is_a_type_error():
     with pytest.raises(TypeError, match="brax.envs.Env or a MuJoCo Playground MjxEnv"):
         gnc_brax.train(object(), **TINY)
+    with pytest.raises(TypeError, match="eval_env: environment object has no reset"):
+        gnc_brax.train(Drift(), eval_env=object(), **TINY)
+    with pytest.raises(TypeError, match="randomization_fn"):
+        gnc_brax.train(Drift(), randomization_fn=3, **TINY)
 
 
 def test_the_cli_takes_an_importable_env_factory(tmp_path, capsys):
@@ -139,6 +144,22 @@ def test_the_cli_takes_an_importable_env_factory(tmp_path, capsys):
     assert info["config"]["env"] == "tests.test_api:make_drift"
     assert train.main(["--env", "tests.test_api:no_such", "--out", str(tmp_path / "x")]) == 2
     assert "can't import no_such from tests.test_api" in capsys.readouterr().err
+    if not has_onnx():
+        return
+    # The shell's export of that folder: the same actions as the run's policy.
+    import onnxruntime
+    import subprocess
+    done = subprocess.run([sys.executable, "-m", "gnc_brax.inspection", "--onnx",
+                           str(tmp_path / "run"), str(tmp_path / "policy.onnx")], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and "wrote" in done.stdout, done.stderr
+    assert "obs [batch, 2] float32 -> action" in done.stdout
+    make_policy, params = gnc_brax.load_policy(tmp_path / "run")
+    obs = np.random.default_rng(0).normal(size=(1000, 2)).astype(np.float32) * 3
+    session = onnxruntime.InferenceSession(str(tmp_path / "policy.onnx"),
+                                           providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(session.run(["action"], {"obs": obs})[0],
+                               make_policy(params)(obs, None)[0], atol=1e-5)
 
 
 def test_a_sweep_returns_every_member_and_the_summary():
@@ -157,15 +178,59 @@ def test_a_sweep_returns_every_member_and_the_summary():
         gnc_brax.sweep(Drift(), beta=[0.0, 0.0], **TINY)
 
 
+def readme_blocks():
+    text = (ROOT / "README.md").read_text().split("## From Python", 1)[1].split("\n## ", 1)[0]
+    return [block.split("```", 1)[0] for block in text.split("```python\n")[1:]]
+
+
 def test_the_readmes_example_runs_as_written(tmp_path, monkeypatch):
-    text = (ROOT / "README.md").read_text().split("## From Python", 1)[1]
-    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    if not has_onnx():
+        pytest.skip("the README's example exports to ONNX: the onnx extra is not installed")
+    train_block, robot_block = readme_blocks()
     monkeypatch.chdir(tmp_path)
     printed = []
     monkeypatch.setattr("builtins.print", lambda *a, **k: printed.append(" ".join(map(str, a))))
     scope = {"__name__": "readme"}
-    exec(compile(code, "README.md", "exec"), scope)
+    exec(compile(train_block, "README.md", "exec"), scope)
     assert (tmp_path / "drift.png").stat().st_size > 5000
     assert len(scope["history"]) == 4 and printed[-1].startswith("eval return")
     # It learned: 50 steps of reward 1 - |x| from |x| up to 1; standing still scores about 25.
     assert scope["metrics"]["eval_return"] > 35, scope["history"]
+    assert (tmp_path / "drift.onnx").stat().st_size > 1000
+    # The robot's block, with sensors that read three observations and motors that keep the
+    # commands: the same actions as JAX's policy.
+    observations = [np.array([x, 1.0], np.float32) for x in (0.5, -1.2, 1.9)]
+    sent = []
+    robot = {"__name__": "robot", "read_sensors": lambda: observations[len(sent)],
+             "send_to_motors": sent.append, "running": lambda: len(sent) < len(observations)}
+    exec(compile(robot_block, "README.md", "exec"), robot)
+    want = scope["policy"](jnp.stack(observations), None)[0]
+    np.testing.assert_allclose(np.stack(sent), want, atol=1e-5)
+
+
+def has_onnx() -> bool:
+    import importlib.util
+    return all(importlib.util.find_spec(m) for m in ("jax2onnx", "onnxruntime"))
+
+
+def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
+    """No params.msgpack yet: load_policy reads the latest checkpoint; the policy it gives
+    scores, in the run's own evaluation episodes, what metrics.jsonl recorded for that epoch."""
+    from gnc_brax.acting import eval_key, evaluate
+    from gnc_brax.cli import parse
+    from gnc_brax.runner import train_run
+    out = tmp_path / "run"
+    name, env = api.env_name(Drift())
+    settings = {k: v for k, v in TINY.items() if k != "print_fn"}
+    _, config, hyper, _ = parse(["--env", name] + api.flags(**settings))
+    from gnc_brax.driver import Interrupted
+    with pytest.raises(Interrupted):
+        train_run(config, hyper, out, env=env, stop_after_epochs=1, print_fn=lambda _: None)
+    assert not (out / "params.msgpack").exists()
+    make_policy, params = gnc_brax.load_policy(out, environment=Drift())
+    policy = make_policy(params)
+    returns, _ = jax.jit(lambda k: evaluate(Drift(), lambda o: policy(o, None)[0], k,
+                                            config.num_eval_envs, 10))(
+        eval_key(jax.random.PRNGKey(config.seed), 1))
+    recorded = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
+    np.testing.assert_allclose(float(jnp.mean(returns)), recorded["eval_return"], rtol=1e-5)

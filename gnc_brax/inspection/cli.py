@@ -8,6 +8,7 @@ that viewer served on localhost (``--serve``):
 
     python train.py --eval runs/point_mass-gnc-... [--episodes N] [--seed S]
         [--render episode.mp4] [--html episode.html] [--serve [--port P]]
+    python -m gnc_brax.inspection --onnx RUN_DIR policy.onnx
 
 Bad input (no such folder, not a run folder, corrupt params) is one line on stderr and exit
 code 2; no OpenGL for ``--render`` is one line on stderr and exit code 1.
@@ -34,8 +35,11 @@ DEFAULT_PORT = 8000
 def build_parser() -> OneLineParser:
     parser = OneLineParser(prog=PROG, allow_abbrev=False,
                            description="Evaluate, render and view the final policy of a run.")
-    parser.add_argument("--eval", dest="run_dir", required=True, metavar="RUN_DIR",
+    parser.add_argument("--eval", dest="run_dir", default=None, metavar="RUN_DIR",
                         help="a finished run folder")
+    parser.add_argument("--onnx", nargs=2, default=None, metavar=("RUN_DIR", "OUT.onnx"),
+                        help="write the run's deterministic policy (normalizer inside) as an "
+                             "ONNX file: obs [batch, obs_size] -> action (the onnx extra)")
     parser.add_argument("--episodes", type=parse_int, default=None, metavar="N",
                         help="deterministic episodes [default: the run's num_eval_envs]")
     parser.add_argument("--seed", type=parse_int, default=None, metavar="S",
@@ -71,6 +75,14 @@ def parse_args(argv: List[str]):
         args = build_parser().parse_args(argv)
     except ConfigError as e:
         raise InspectError(str(e))
+    if (args.run_dir is None) == (args.onnx is None):
+        raise InspectError("give --eval RUN_DIR or --onnx RUN_DIR OUT.onnx")
+    if args.onnx is not None:
+        used = [f for f in ("episodes", "seed", "render", "html", "port")
+                if getattr(args, f) is not None] + (["serve"] if args.serve else [])
+        if used:
+            raise InspectError(f"--onnx writes the policy only: --{used[0]} goes with --eval")
+        return args
     if args.episodes is not None and args.episodes <= 0:
         raise InspectError(f"--episodes must be a positive integer, got {args.episodes}")
     if args.port is not None and not args.serve:
@@ -83,6 +95,12 @@ def parse_args(argv: List[str]):
     return args
 
 
+def obs_width(path: Path) -> str:
+    import onnx
+    dims = onnx.load(str(path)).graph.input[0].type.tensor_type.shape.dim
+    return str(dims[-1].dim_value)
+
+
 def describe(values: np.ndarray) -> str:
     return (f"mean {np.mean(values):.4f}  std {np.std(values):.4f}  "
             f"min {np.min(values):.4f}  max {np.max(values):.4f}")
@@ -93,7 +111,20 @@ def describe_lengths(lengths: np.ndarray) -> str:
 
 
 def run_inspect(args) -> int:
+    if args.onnx is not None:
+        from gnc_brax.export import export_onnx
+        try:
+            path = export_onnx(*args.onnx)
+        except ValueError as e:  # ConfigError, or load_policy's one line
+            raise InspectError(str(e)) from None
+        print(f"wrote {path}: obs [batch, {obs_width(path)}] float32 -> action (ONNX, "
+              f"{path.stat().st_size / 1024:.0f} KiB)")
+        return 0
     run = open_run(args.run_dir)
+    if run.info.get("given"):  # code the folder names but cannot hold
+        parts = ", ".join(f"{k} {v}" for k, v in sorted(run.info["given"].items()))
+        raise InspectError(f"{run.path} was trained from Python with {parts}: its evaluations "
+                           f"can't be replayed here; load it with gnc_brax.load_policy")
     state_dict = load_params(run)
     if args.render:  # before anything imports MuJoCo
         choose_gl_backend()

@@ -14,8 +14,8 @@ def evaluate_policy(trainer, params, key, episodes: int) -> Tuple[np.ndarray, np
 
     @jax.jit
     def run(params, key):
-        return evaluate(trainer.env, policy_of(trainer, params), key, episodes,
-                        trainer.episode_length)
+        return evaluate(trainer.eval_env or trainer.env, policy_of(trainer, params), key,
+                        episodes, trainer.episode_length)
 
     returns, lengths = jax.device_get(run(params, key))
     return np.asarray(returns), np.asarray(lengths).astype(int)
