@@ -22,7 +22,7 @@ def main(argv=None) -> int:
 def train(argv, diverged_exit, use_compile_cache) -> int:
     from gnc_brax.cli import parse
     args, config, hyper, axes = parse(argv)
-    from gnc_brax import distributed
+    from gnc_brax.run import distributed
     distributed.initialize(distributed.launch_settings(
         args.coordinator, args.num_processes, args.process_id))
     if args.list_envs:
@@ -31,7 +31,7 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
         return 0
     use_compile_cache(args.compile_cache)
     # Process 0 speaks for a multi-process run.
-    from gnc_brax.console import Console
+    from gnc_brax.run.console import Console
     print_fn = Console() if distributed.is_primary() else (lambda line: None)
     try:
         return train_or_resume(args, config, hyper, axes, print_fn, diverged_exit)
@@ -43,10 +43,10 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
     from gnc_brax.cli import checkpoint_schedule, default_out
     from gnc_brax.config import ConfigError
     if args.resume is not None:
-        from gnc_brax import runlog
-        from gnc_brax.runner import resume_config
-        info = runlog.read_json(os.path.join(args.resume, runlog.CONFIG)) if os.path.isfile(
-            os.path.join(args.resume, runlog.CONFIG)) else {}
+        from gnc_brax.run import runlog
+        from gnc_brax.run.runner import resume_config
+        from gnc_brax.run.runlog import read_run_config
+        info = read_run_config(args.resume)
         if info.get("offline"):
             if args.num_timesteps is not None:
                 raise ConfigError("an offline run's budget can't be raised on --resume")
@@ -61,7 +61,7 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
             return diverged_exit(run_sweep(
                 config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
                 resume=True, checkpoints=checkpoints, print_fn=print_fn))
-        from gnc_brax.runner import train_run
+        from gnc_brax.run.runner import train_run
         train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
                   print_fn=print_fn)
         return 0
@@ -71,13 +71,13 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
             config, hyper, axes, args.seeds, args.out or default_out(config, True),
             runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
             checkpoints=checkpoint_schedule(args), print_fn=print_fn, loggers=args.logger))
-    from gnc_brax.runner import train_run
+    from gnc_brax.run.runner import train_run
     train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
               checkpoints=checkpoint_schedule(args), print_fn=print_fn, loggers=args.logger)
     return 0
 
 
 if __name__ == "__main__":
-    from gnc_brax import interrupts  # first: Ctrl-C is safe from the imports on
+    from gnc_brax.run import interrupts  # first: Ctrl-C is safe from the imports on
     interrupts.install("train.py")
     sys.exit(interrupts.finish(main()))

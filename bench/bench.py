@@ -38,7 +38,7 @@ def time_ours(item: str, args) -> dict:
                          buffer_size=args.buffer_size, learning_starts=args.learning_starts,
                          num_critics=2, normalize_obs=True,
                          **{**json.loads(args.ours_config), **extra})
-    from gnc_brax.programs import Programs
+    from gnc_brax.run.programs import Programs
     start = time.perf_counter()
     trainer = make_train(config)
     key, hyper = jax.random.PRNGKey(0), make_hyper(config.algo, {})

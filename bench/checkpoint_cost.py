@@ -32,7 +32,8 @@ def main():
 
     import jax
     import jax.numpy as jnp
-    from gnc_brax import checkpoint, replay
+    from gnc_brax import replay
+    from gnc_brax.run import checkpoint
 
     buf = replay.init(args.capacity, args.obs_size, args.action_size)
     keys = iter(jax.random.split(jax.random.PRNGKey(0), 16))

@@ -6,7 +6,7 @@
 Each measurement is a fresh process (nothing cached in memory):
   sequential  the old start-up: init, prefill, then the epoch with the evaluation inside it,
               each compiled in turn;
-  parallel    ``gnc_brax.programs``: the programs compile side by side, training starts
+  parallel    ``gnc_brax.run.programs``: the programs compile side by side, training starts
               when init, prefill and the training epoch are ready;
   warm_cache  ``parallel`` again with the persistent compilation cache the first run filled.
 Per program it prints the seconds to trace and to compile (compile seconds overlap in the
@@ -72,7 +72,7 @@ def child(args) -> dict:
         jax.block_until_ready(state)
         out["stages"] = stages
     else:
-        from gnc_brax.programs import Programs
+        from gnc_brax.run.programs import Programs
         programs = Programs(trainer, key, hyper, print_fn=lambda _: None)
         state = programs.get("prefill")(programs.get("init")(key, hyper))
         state = programs.get("redraw_starts")(state)

@@ -1,10 +1,17 @@
 """GPU-parallel Gradient-Norm Constrained actor-critic on Brax/MJX.
 
-From Python: ``gnc_brax.train(environment, ...) -> (make_policy, params, metrics)`` and
-``gnc_brax.sweep(environment, beta=[...], seeds=N, ...)``,
-``gnc_brax.load_policy(RUN_DIR) -> (make_policy, params)``, ``gnc_brax.export_onnx(RUN_DIR, PATH)``
-(``gnc_brax/api.py``); from the shell:
-``python train.py``. Importing the package stays cheap: the names load on first use.
+The public names (each loads on first use, so importing the package stays cheap):
+
+- ``train(environment, ...) -> (make_policy, params, metrics)``: one run, in the call shape of
+  Brax's training functions, on any Brax ``Env``, Playground ``MjxEnv``, registry name or
+  ``"package.module:function"``; ``eval_env``, ``randomization_fn``, ``out``, ``resume``.
+- ``sweep(environment, beta=[...], seeds=N, ...) -> dict``: the vmapped sweep, every member's
+  metrics and the summary rows (diverged members counted).
+- ``load_policy(RUN_DIR) -> (make_policy, params)``: a finished run's policy, or its latest
+  checkpoint's.
+- ``export_onnx(RUN_DIR, PATH)``: the deterministic policy, normalizer inside, as ONNX.
+
+Their code is in ``gnc_brax/api.py``; ``python train.py`` is the same through flags.
 """
 import time as _time
 

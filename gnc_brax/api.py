@@ -73,9 +73,9 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     run saves (policy, critics, normalizer). ``make_policy(params, deterministic=True)`` ->
     a jittable ``policy(obs, key) -> (action, {})`` with the normalizer inside.
     """
-    from gnc_brax import runlog
+    from gnc_brax.run import runlog
     from gnc_brax.cli import parse
-    from gnc_brax.runner import resume_config, train_run
+    from gnc_brax.run.runner import resume_config, train_run
     name, env = env_name(environment)
     if eval_env is not None:
         from envs import registry
@@ -124,8 +124,8 @@ def sweep(environment, *, algo: str = "gnc", seeds: int = 1, out: Optional[str] 
     ``train``'s. -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary":
     [one row per setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a
     diverged member is counted and scored by its last finite evaluation, never dropped."""
-    from gnc_brax import runlog
-    from gnc_brax.batches import run_status
+    from gnc_brax.run import runlog
+    from gnc_brax.run.batches import run_status
     from gnc_brax.cli import parse
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
@@ -177,7 +177,7 @@ def load_policy(run_dir, environment=None):
     parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
     running run). ``environment``: for an env the registry does not know, the object that
     ``gnc_brax.train`` was given."""
-    from gnc_brax import runlog
+    from gnc_brax.run import runlog
     from gnc_brax.config import default_hyper
     from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
     if environment is not None and not isinstance(environment, str):
@@ -196,17 +196,17 @@ def load_policy(run_dir, environment=None):
 
 
 def _has_checkpoint(run_dir: Path) -> bool:
-    from gnc_brax import checkpoint
+    from gnc_brax.run import checkpoint
     return checkpoint.latest(run_dir) is not None
 
 
 def _from_checkpoint(run, hyper_values: dict):
     """(trainer, saved parts) of the run's latest checkpoint, verified as a resume verifies it."""
     import jax
-    from gnc_brax import checkpoint
+    from gnc_brax.run import checkpoint
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    from gnc_brax.runner import run_identity
+    from gnc_brax.run.runner import run_identity
     trainer = make_train(run.config)
     hyper = make_hyper(run.config.algo, hyper_values)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)

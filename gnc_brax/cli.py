@@ -6,8 +6,10 @@ import typing
 from datetime import datetime
 from typing import List, Optional, Tuple
 
+import numpy as np
+
 from gnc_brax import logs
-from gnc_brax.checkpoint import DEFAULT_INTERVAL_S, Schedule
+from gnc_brax.run.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
                              default_hyper, hyper_fields, validate_config, validate_hyper)
 
@@ -36,7 +38,12 @@ def parse_int(text: str) -> int:
 
 def parse_devices(text: str) -> int:
     """A device count, or 'all' (0 here, resolved to the local device count at run time)."""
-    return 0 if text.strip().lower() == "all" else parse_int(text)
+    if text.strip().lower() == "all":
+        return 0
+    value = parse_int(text)
+    if value <= 0:  # 0 is how "all" is kept: as a count it would silently mean every device
+        raise argparse.ArgumentTypeError(f"a device count is positive, or all: got {text!r}")
+    return value
 
 
 def parse_float(text: str) -> float:
@@ -175,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--list_envs", action="store_true",
                         help="print the available envs and exit")
     launch = parser.add_argument_group(
-        "multi-process launch (one command per process; see gnc_brax/distributed.py)")
+        "multi-process launch (one command per process; see gnc_brax/run/distributed.py)")
     launch.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                         help="address of process 0's coordinator [env GNC_COORDINATOR]")
     launch.add_argument("--num_processes", type=parse_int, default=None, metavar="N",
@@ -230,6 +237,17 @@ def checkpoint_schedule(args: argparse.Namespace) -> Schedule:
     return Schedule(**{k: v for k, v in given.items() if v is not None})
 
 
+def check_compile_cache(folder: str) -> None:
+    """--compile_cache: '' (off) or a folder, which may not exist yet, but not a file."""
+    import os
+    if not folder:
+        return
+    path = os.path.expanduser(folder)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ConfigError(f"--compile_cache {folder}: a file, not a folder ('' turns the cache "
+                          f"off)")
+
+
 def default_out(config: TrainConfig, sweep: bool = False) -> str:
     stamp = datetime.now().strftime('%Y%m%d-%H%M%S')
     return f"runs/{'sweep-' if sweep else ''}{config.env}-{config.algo}-{stamp}"
@@ -273,8 +291,17 @@ def parse(argv: Optional[List[str]] = None):
                           f"largest seed, 2^32 - 1")
     if args.runs_per_batch is not None and args.runs_per_batch <= 0:
         raise ConfigError(f"--runs_per_batch must be a positive integer, got {args.runs_per_batch}")
+    if args.out is not None and not args.out.strip():
+        raise ConfigError("--out '': give a folder, or leave --out out for runs/ENV-ALGO-TIME")
+    check_compile_cache(args.compile_cache)
+    tiny = [n for n, v in hyper.items() if v != 0 and np.float32(v) == 0]
+    if tiny:  # the run computes in float32: such a value would train as 0
+        raise ConfigError(f"--{tiny[0]} {hyper[tiny[0]]!r} is 0 in float32, the run's "
+                          f"precision; give 0 or a value of at least 1.2e-38")
     axes = parse_axes(args.sweep, config.algo, settings=dataclasses.asdict(config))
     is_sweep = bool(axes) or args.seeds > 1
+    if args.runs_per_batch is not None and not is_sweep:
+        raise ConfigError("--runs_per_batch splits a sweep's runs into batches; this is one run")
     if is_sweep and config.devices != 1:
         raise ConfigError("a sweep spreads its runs over the local devices by itself; "
                           "--devices is for single runs")

@@ -13,6 +13,7 @@ Run it again with the same folder and settings to resume: finished cells are kep
 short continues from its checkpoint; other settings for the same folder are refused.
 """
 import csv
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -20,7 +21,8 @@ from typing import Dict, List
 
 import numpy as np
 
-from gnc_brax import runlog, stats
+from gnc_brax import stats
+from gnc_brax.run import runlog
 from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
 
@@ -65,11 +67,11 @@ def cell_argv(env: str, algo: str, args) -> List[str]:
 
 
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
-    from gnc_brax import checkpoint
+    from gnc_brax.run import checkpoint
     from gnc_brax.cli import parse
     from gnc_brax.sweeps import resume_sweep_args, run_sweep
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
-        from gnc_brax.runner import resume_config
+        from gnc_brax.run.runner import resume_config
         config, hyper, checkpoints = resume_config(cell_dir)
         axes, seeds, per_batch = resume_sweep_args(runlog.read_json(cell_dir / runlog.CONFIG))
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
@@ -90,7 +92,7 @@ def variant(algo: str, swept: Dict[str, float]) -> str:
 def collect(out: Path, envs, algos):
     """Per env, per row: final returns over all seeds (a diverged seed scores its last finite
     evaluation), how many diverged, the curves and whether it is the claim's GNC row."""
-    from gnc_brax.batches import run_status
+    from gnc_brax.run.batches import run_status
     cells = {}
     for env in envs:
         rows = {}
@@ -207,7 +209,13 @@ def main(argv=None, print_fn=print) -> int:
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} is a file, not a folder")
         check_settings(out, args)
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            if not os.access(out, os.W_OK | os.X_OK):
+                raise PermissionError(13, "Permission denied")
+        except OSError as e:
+            raise ConfigError(f"--out {out}: can't write there "
+                              f"({e.strerror or type(e).__name__})") from None
         known = runlog.read_json(out / "compare.json") if (out / "compare.json").exists() else {}
         runlog.write_json(out / "compare.json", {
             "argv": argv if argv is not None else sys.argv,
@@ -242,7 +250,7 @@ def main(argv=None, print_fn=print) -> int:
 
 
 if __name__ == "__main__":
-    from gnc_brax import interrupts
+    from gnc_brax.run import interrupts
     interrupts.install("compare")
     interrupts.keeping("finished cells are kept; the same command runs the others again")
     sys.exit(interrupts.finish(main()))

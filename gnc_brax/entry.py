@@ -10,7 +10,7 @@ import os
 import sys
 from typing import Callable
 
-from gnc_brax.driver import Interrupted, NonFiniteError
+from gnc_brax.run.driver import Interrupted, NonFiniteError
 from gnc_brax.errors import ConfigError, one_line
 
 

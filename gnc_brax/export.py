@@ -29,7 +29,7 @@ def export_onnx(run_dir, path, environment=None) -> Path:
     checkpoint's) to ``path`` (.onnx), atomically; ``environment``: as ``load_policy``'s.
     -> the path written."""
     from gnc_brax.api import load_policy
-    from gnc_brax.runlog import atomic_write
+    from gnc_brax.run.runlog import atomic_write
     path = Path(path)
     if path.suffix.lower() != ".onnx":
         raise ConfigError(f"--onnx writes ONNX: give a path ending in .onnx, not {path}")

@@ -85,7 +85,7 @@ def replay_shards(config: TrainConfig) -> int:
     if config.replay_shards is not None:
         return config.replay_shards
     if config.devices == 0:
-        from gnc_brax.distributed import device_count
+        from gnc_brax.run.distributed import device_count
         return device_count()
     return config.devices
 

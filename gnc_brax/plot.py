@@ -13,7 +13,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from gnc_brax import runlog
+from gnc_brax.run import runlog
 from gnc_brax.errors import one_line
 
 FIGSIZE = (12.0, 4.5)  # inches; at DPI the PNG is 1200 x 450 pixels
@@ -143,7 +143,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         if not out.parent.is_dir():
             raise PlotError(f"--out {out}: no such folder {out.parent}")
         curves = [read_curve(f, label) for f, label in zip(folders, labels_for(folders))]
-        plot(curves, out, title=_title(folders))
+        try:
+            plot(curves, out, title=_title(folders))
+        except OSError as e:  # a read-only folder, a full disk
+            raise PlotError(f"--out {out}: can't write it ({e.strerror or type(e).__name__})")
     except PlotError as e:
         print(f"{parser.prog}: error: {one_line(e)}", file=sys.stderr)
         return 2

@@ -12,12 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gnc_brax import distributed, logs
+from gnc_brax import logs
+from gnc_brax.run import distributed
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.batches import Job, RunSpec, run_batches
-from gnc_brax.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
+from gnc_brax.run.batches import Job, RunSpec, run_batches
+from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
 
 def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,

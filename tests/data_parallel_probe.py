@@ -12,7 +12,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gnc_brax.config import TrainConfig, default_hyper  # noqa: E402
-from gnc_brax.runner import train_run  # noqa: E402
+from gnc_brax.run.runner import train_run  # noqa: E402
 
 TINY = dict(env="point_mass", num_envs=16, batch_size=128, grad_updates_per_step=8,
             hidden_size=64, num_eval_envs=16, buffer_size=20000, learning_starts=400,
@@ -26,7 +26,7 @@ def replay_collectives(config) -> dict:
     import re
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    from gnc_brax.runner import data_parallel_sharding
+    from gnc_brax.run.runner import data_parallel_sharding
     trainer = make_train(config)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, {}))
     shardings, same = data_parallel_sharding(template, 4)

@@ -80,7 +80,7 @@ def test_the_policy_is_the_one_the_run_saved_and_evaluated(trained):
     # The deterministic policy is the evaluation's: the run's own policy_fn on its saved parts.
     from gnc_brax.inspection.run import policy_of
     from gnc_brax.loop import make_train
-    from gnc_brax.runner import resume_config
+    from gnc_brax.run.runner import resume_config
     config, _, _ = resume_config(out, config_num_timesteps(out) * 2)
     np.testing.assert_array_equal(policy_of(make_train(config, env=Drift()), loaded)(obs), action)
     # Sampling: the key decides, and differs from the mean.
@@ -218,12 +218,12 @@ def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
     scores, in the run's own evaluation episodes, what metrics.jsonl recorded for that epoch."""
     from gnc_brax.acting import eval_key, evaluate
     from gnc_brax.cli import parse
-    from gnc_brax.runner import train_run
+    from gnc_brax.run.runner import train_run
     out = tmp_path / "run"
     name, env = api.env_name(Drift())
     settings = {k: v for k, v in TINY.items() if k != "print_fn"}
     _, config, hyper, _ = parse(["--env", name] + api.flags(**settings))
-    from gnc_brax.driver import Interrupted
+    from gnc_brax.run.driver import Interrupted
     with pytest.raises(Interrupted):
         train_run(config, hyper, out, env=env, stop_after_epochs=1, print_fn=lambda _: None)
     assert not (out / "params.msgpack").exists()

@@ -15,9 +15,9 @@ from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 import train
 from envs.tiny import PointMass
-from gnc_brax import checkpoint, runlog
+from gnc_brax.run import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.runner import Interrupted, NonFiniteError, resume_config, train_run
+from gnc_brax.run.runner import Interrupted, NonFiniteError, resume_config, train_run
 from tests.test_golden import LONG_ONLINE
 from tests.test_loggers import assert_events_match_metrics
 
@@ -91,7 +91,7 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(runs, tmp_path):
     from gnc_brax.config import make_hyper
     trainer = make_train(config)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper(config.algo, hyper))
-    from gnc_brax.runner import run_identity
+    from gnc_brax.run.runner import run_identity
     state, progress, epoch = checkpoint.restore(run, template, run_identity(config, hyper))
     assert epoch == 3 and int(state.epochs) == 3 and progress["epoch"] == 3
     assert int(state.replay.size) > 0  # the replay buffer came back too
@@ -244,7 +244,7 @@ VALUES = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "1e9", "abc", "", "
 @example(pairs=[("--resume", "\n")])  # found on CI: the error line held the newline
 def test_no_command_line_crashes_with_a_traceback(monkeypatch, capsys, pairs):
     """Whatever the flags, train.py exits 0 or 2 with one line; training itself is stubbed."""
-    import gnc_brax.runner as runner_mod
+    import gnc_brax.run.runner as runner_mod
     import gnc_brax.sweeps as sweep_mod
     monkeypatch.setattr(runner_mod, "train_run", lambda *a, **k: None)
     monkeypatch.setattr(sweep_mod, "run_sweep", lambda *a, **k: None)

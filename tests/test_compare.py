@@ -4,7 +4,8 @@ import csv
 import numpy as np
 import pytest
 
-from gnc_brax import compare, runlog
+from gnc_brax import compare
+from gnc_brax.run import runlog
 
 
 TINY = ("--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
@@ -75,7 +76,7 @@ def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
     cell = out / "cells" / "point_mass" / "sac"
     args = compare.parse_args(argv)
     parsed, config, hyper, axes = parse(compare.cell_argv("point_mass", "sac", args))
-    from gnc_brax.driver import Interrupted
+    from gnc_brax.run.driver import Interrupted
     with pytest.raises(Interrupted):  # as a SIGTERM after epoch 1 stops it
         run_sweep(config, hyper, axes or [], parsed.seeds, cell, stop_after_epochs=1,
                   print_fn=lambda *_: None)

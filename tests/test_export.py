@@ -53,11 +53,8 @@ def test_the_onnx_policy_acts_as_jax_does(algo):
     assert np.std(want) > 0.05  # actions that vary: the comparison is not of constants
 
 
-def test_an_export_to_a_bad_path_is_one_line(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-    root = Path(__file__).resolve().parent.parent
+def test_an_export_to_a_bad_path_is_one_line(tmp_path, capsys):
+    from gnc_brax.inspection.cli import main
     for argv, says in [
         (["--onnx", str(tmp_path / "none"), str(tmp_path / "p.onnx")], "no such run folder"),
         (["--onnx", str(tmp_path), str(tmp_path / "p.txt")], "ending in .onnx"),
@@ -65,8 +62,6 @@ def test_an_export_to_a_bad_path_is_one_line(tmp_path):
         (["--onnx", str(tmp_path), str(tmp_path / "p.onnx"), "--episodes", "3"],
          "--episodes goes with --eval"),
     ]:
-        done = subprocess.run([sys.executable, "-m", "gnc_brax.inspection", *argv], cwd=root,
-                              capture_output=True, text=True)
-        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
-        assert says in done.stderr, done.stderr
+        code, err = main(argv), capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and says in err, err
     assert not list(tmp_path.iterdir())

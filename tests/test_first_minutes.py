@@ -11,7 +11,7 @@ import pytest
 
 import train
 from gnc_brax import stats
-from gnc_brax.console import CLEAR, Console, show_progress
+from gnc_brax.run.console import CLEAR, Console, show_progress
 from tests.test_golden import ONLINE
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -30,7 +30,7 @@ def test_a_run_says_what_it_compiles_then_its_wall_clock_rate_and_eta(tmp_path, 
 
 
 def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
-    from gnc_brax.runner import cpu_hint
+    from gnc_brax.run.runner import cpu_hint
     assert jax.default_backend() == "cpu"
     lines = []
     cpu_hint("humanoid", lines.append)

@@ -101,7 +101,7 @@ def while_training(tmp_path):
 
 LONG_EPOCH = """
 import time
-from gnc_brax import interrupts
+from gnc_brax.run import interrupts
 interrupts.install("probe")
 with interrupts.deferred(lambda signum: print("stop asked", flush=True), lambda: "epoch 5 kept"):
     print("in the loop", flush=True)

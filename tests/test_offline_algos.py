@@ -16,7 +16,8 @@ from flax import serialization
 
 from envs import make as make_env
 from envs.wrappers import VecEnv
-from gnc_brax import datasets, runlog
+from gnc_brax import datasets
+from gnc_brax.run import runlog
 from gnc_brax.networks import make_networks
 from gnc_brax.offline import cli
 from gnc_brax.offline.collect import as_dataset, collect

@@ -38,7 +38,7 @@ def uniform_random_return(env, episodes=64):
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory):
     from gnc_brax.config import TrainConfig, default_hyper
-    from gnc_brax.runner import train_run
+    from gnc_brax.run.runner import train_run
     config = TrainConfig(**SMALL, algo="gnc", num_timesteps=32000, num_evals=4)
     result = train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
                        print_fn=lambda _: None)

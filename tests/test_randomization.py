@@ -124,7 +124,7 @@ def factory_module():
 @pytest.fixture(scope="module")
 def randomized(tmp_path_factory):
     from gnc_brax.cli import parse
-    from gnc_brax.runner import train_run
+    from gnc_brax.run.runner import train_run
     out = tmp_path_factory.mktemp("randomized") / "run"
     # By its importable name, so that another process (train.py --eval) can rebuild the env.
     _, config, hyper, _ = parse(["--env", FACTORY] + api.flags(
@@ -245,9 +245,10 @@ def random_gear(model, rng):
 
 
 @needs_playground
+@pytest.mark.slow  # an MJX model's compile: in CI's slow pass
 def test_a_playground_env_of_this_file_trains_with_a_gear_per_env(tmp_path):
     from gnc_brax.cli import parse
-    from gnc_brax.runner import train_run
+    from gnc_brax.run.runner import train_run
     name, env = api.env_name(make_slider())
     _, config, hyper, _ = parse(["--env", name] + api.flags(
         **{k: v for k, v in TINY.items() if k != "print_fn"}))

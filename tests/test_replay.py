@@ -5,7 +5,7 @@ import numpy as np
 from gnc_brax.types import Transition
 from gnc_brax import normalizer, replay
 from gnc_brax.config import TrainConfig
-from gnc_brax.runner import estimate_buffer_bytes
+from gnc_brax.run.runner import estimate_buffer_bytes
 
 
 def _batch(n, start):

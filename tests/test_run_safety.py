@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 import train
-from gnc_brax import checkpoint, runlog
+from gnc_brax.run import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.runner import Interrupted, train_run
+from gnc_brax.run.runner import Interrupted, train_run
 
 TINY = dict(env="point_mass", algo="gnc", num_envs=16, batch_size=64, grad_updates_per_step=4,
             hidden_size=32, num_eval_envs=8, buffer_size=4000, learning_starts=160,
@@ -84,6 +84,56 @@ def test_overwrite_replaces_the_whole_run_and_only_a_run(stopped, tmp_path, caps
     assert sorted(p.name for p in foreign.iterdir()) == ["thesis.tex"]  # no lock file either
 
 
+USERS_FILES = [".git/HEAD", "runs/mine/thesis_data.bin", "results_final.csv",
+               "hyperparams_notes.json", ".myenv/bin/python", "notes.json", "report.html",
+               "experiment.log", "episode.mp4", "checkpoints_backup/1.tar"]
+
+
+@pytest.mark.parametrize("user_file", USERS_FILES)
+def test_overwrite_never_removes_a_file_no_run_wrote(stopped, tmp_path, capsys, user_file):
+    """A run folder with one file of the user's beside the run's own: --overwrite is refused,
+    naming that file, and nothing in the folder changes (issue 29's cases)."""
+    run = copy(stopped, tmp_path / "run")
+    (run / user_file).parent.mkdir(parents=True, exist_ok=True)
+    (run / user_file).write_text("the user's")
+    before = digest(run)
+    assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "also holds files no run wrote" in err, err
+    assert user_file.split("/")[0] in err
+    assert digest(run) == before and (run / user_file).read_text() == "the user's"
+
+
+def test_overwrite_removes_everything_a_run_or_sweep_wrote(stopped, tmp_path):
+    """What our runs write, by name (records, checkpoints, loggers' files, a sweep's members,
+    summary and plots, a torn temporary of an atomic write), is removed; a member of runs/
+    that is not a run of ours is the user's."""
+    from gnc_brax.run import runfolder
+    root = tmp_path / "sweep"
+    root.mkdir()
+    shutil.copy(stopped / "config.json", root / "config.json")
+    for member in ("beta=0_seed=0", "beta=0.1_seed=0"):
+        copy(stopped, root / "runs" / member)
+    for name in ("summary.csv", "summary.md", "curves.png", "return_vs_beta.png",
+                 ".metrics.jsonl.k2j3l4m5", "events.out.tfevents.1.host", "wandb_run.json"):
+        (root / name).write_text("ours")
+    (root / "wandb").mkdir()
+    (root / "wandb" / "run-1.wandb").write_text("W&B's")
+    assert runfolder.is_run_folder(root)
+    with runfolder.claim(root, fresh=True, overwrite=True):
+        assert [p.name for p in root.iterdir()] == [runfolder.LOCK]
+    # A folder under runs/ without our config.json is the user's: refused, untouched.
+    shutil.copy(stopped / "config.json", root / "config.json")
+    copy(stopped, root / "runs" / "beta=0_seed=0")
+    (root / "runs" / "mine").mkdir()
+    (root / "runs" / "mine" / "data.bin").write_text("years of work")
+    with pytest.raises(ConfigError, match=r"runs/mine"):
+        with runfolder.claim(root, fresh=True, overwrite=True):
+            pass
+    assert (root / "runs" / "mine" / "data.bin").read_text() == "years of work"
+    assert (root / "runs" / "beta=0_seed=0" / "config.json").exists()
+
+
 def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     # A flipped bit in the array data.
     flipped = copy(stopped, tmp_path / "flipped")
@@ -123,8 +173,33 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     refused(finished, capsys, "is finished, nothing to resume")
 
 
+def _set(path, edit):
+    info = json.loads((path / "config.json").read_text())
+    edit(info)
+    (path / "config.json").write_text(json.dumps(info))
+
+
+@pytest.mark.parametrize("damage, says", [
+    (lambda p: _set(p, lambda i: i["run"]["checkpoint"].update(every=0)),
+     "run.checkpoint: every must be a positive integer"),
+    (lambda p: _set(p, lambda i: i["run"]["checkpoint"].update(keep=-1)),
+     "run.checkpoint: keep must be"),
+    (lambda p: (p / "config.json").write_text("{not json"), "config.json can't be read"),
+    (lambda p: (p / "config.json").write_text("[1, 2]"), "is not a run's config"),
+    # The budget lowered by hand below the checkpoint (2 epochs done): not "done".
+    (lambda p: _set(p, lambda i: i["config"].update(num_evals=1,
+                                                    num_timesteps=160 + 16 * 10)),
+     "its checkpoint is of epoch 2, past the 1 epochs"),
+])
+def test_a_damaged_config_json_is_refused_on_resume(stopped, tmp_path, capsys, damage, says):
+    """Issue 29: config.json is checked as flags are, before anything is written."""
+    run = copy(stopped, tmp_path / "run")
+    damage(run)
+    refused(run, capsys, says)
+
+
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
-    from gnc_brax import runfolder
+    from gnc_brax.run import runfolder
     run = copy(stopped, tmp_path / "run")
     before = digest(run)
     with runfolder.claim(run, fresh=False):  # another run holds it
@@ -216,8 +291,19 @@ def test_a_full_disk_is_one_line_and_the_previous_checkpoint_stays(stopped, tmp_
     assert train.main(["--resume", str(run), "--compile_cache", ""]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no room for a checkpoint" in err and \
-        "the previous checkpoint is kept" in err, err
+        "the checkpoint of epoch 3 is kept" in err, err
     assert checkpoint.latest(run) == 3
+
+
+def test_a_full_disk_before_the_first_checkpoint_says_there_is_none(tmp_path, capsys,
+                                                                      monkeypatch):
+    """Issue 29: no earlier checkpoint, so the line may not promise one."""
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
+    assert train.main(FLAGS + ["--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no room for a checkpoint" in err and \
+        "there is no earlier checkpoint" in err and "kept" not in err, err
 
 
 def test_run_files_are_created_as_open_would(stopped):

@@ -1,6 +1,7 @@
 """A sweep is one vmapped program: its runs equal single runs, and new values never recompile."""
 import csv
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from gnc_brax import runlog
+from gnc_brax.run import runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.sweeps import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
@@ -180,7 +181,7 @@ def test_sweep_sharded_over_four_cpu_devices(tmp_path):
 
 def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
     """Two batches of two runs; stopped after 3 sweep epochs (inside the second batch)."""
-    from gnc_brax.runner import Interrupted
+    from gnc_brax.run.runner import Interrupted
     axes = parse_axes(["beta=0,0.2"], "gnc")
     whole = tmp_path / "whole"
     run_sweep(TrainConfig(**TINY), BASE, axes, 2, whole, runs_per_batch=2, trainer=trainer,
@@ -268,7 +269,7 @@ def test_statistics_count_every_seed():
 
 
 def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_path):
-    from gnc_brax.runner import Interrupted
+    from gnc_brax.run.runner import Interrupted
     axes = parse_axes(["lr_critic=3e-4,1e9"], "gnc")
     quiet = dict(trainer=trainer, fns=fns, print_fn=lambda _: None)
     whole = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "whole", **quiet)
@@ -285,3 +286,80 @@ def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_pat
         assert runlog.read_json(run / "status.json") == runlog.read_json(other / "status.json")
         assert [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(run)] \
             == [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(other)]
+
+
+@pytest.fixture(scope="module")
+def stopped_sweep(trainer, fns, tmp_path_factory):
+    """Two batches of two runs, stopped after 3 sweep epochs (batch 1 finished, batch 2 at its
+    epoch 1 of 2)."""
+    from gnc_brax.run.runner import Interrupted
+    out = tmp_path_factory.mktemp("stopped_sweep") / "sweep"
+    with pytest.raises(Interrupted):
+        run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"], "gnc"), 2, out,
+                  runs_per_batch=2, trainer=trainer, fns=fns, print_fn=lambda _: None,
+                  stop_after_epochs=3)
+    return out
+
+
+def _edit_config(member):
+    info = runlog.read_json(member / "config.json")
+    info["config"]["algo"], info["hyper"]["beta"] = "gnc-vp", 0.1
+    runlog.write_json(member / "config.json", info)
+
+
+def _reorder(member):
+    lines = (member / "metrics.jsonl").read_text().splitlines()
+    (member / "metrics.jsonl").write_text("\n".join(lines[::-1] + lines) + "\n")
+
+
+@pytest.mark.parametrize("member, damage, says", [
+    ("beta=0_seed=0", lambda m: (m / "metrics.jsonl").unlink(), "holds epochs [], not 1 to 2"),
+    ("beta=0.2_seed=1", lambda m: (m / "metrics.jsonl").unlink(), "holds epochs [], not 1 to 1"),
+    ("beta=0_seed=1", _edit_config, "config.json's config is not this member's"),
+    ("beta=0_seed=0", _reorder, "not 1 to 2 in order"),
+    ("beta=0.2_seed=0", lambda m: shutil.rmtree(m), "is missing"),
+    ("beta=0_seed=1", lambda m: (m / "checkpoints").mkdir(), "holds checkpoints/"),
+    ("beta=0_seed=0", lambda m: (m / "params.msgpack").unlink(), "has no params.msgpack"),
+])
+def test_a_resume_checks_every_member_as_a_single_run_is_checked(stopped_sweep, tmp_path,
+                                                                   capsys, member, damage, says):
+    """Issue 29: a member deleted, edited, reordered or written into by another run is refused
+    in one line, exit 2, nothing changed."""
+    import train
+    from tests.test_run_safety import digest
+    root = tmp_path / "sweep"
+    shutil.copytree(stopped_sweep, root)
+    damage(root / "runs" / member)
+    before = digest(root)
+    assert train.main(["--resume", str(root), "--compile_cache", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"member {member}" in err and says in err, err
+    assert digest(root) == before
+
+
+def test_no_single_run_writes_into_a_sweep(stopped_sweep, tmp_path, capsys):
+    """Into a member's folder, idle or not, and under a folder another run holds: refused
+    before anything is written."""
+    import train
+    from gnc_brax.run import runfolder
+    from tests.test_run_safety import digest
+    root = tmp_path / "sweep"
+    shutil.copytree(stopped_sweep, root)
+    before = digest(root)
+    flags = [f"--{k}={v}" for k, v in TINY.items()] + ["--compile_cache", ""]
+    member = root / "runs" / "beta=0_seed=0"
+    assert train.main(flags + ["--out", str(member), "--overwrite"]) == 2
+    assert f"is a member of the runs in {root}" in capsys.readouterr().err
+    # The sweep, running in another process (it holds the root's lock).
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR); "
+        "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); time.sleep(120)"),
+        str(root / runfolder.LOCK)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert train.main(flags + ["--out", str(root / "notes" / "run")]) == 2
+        assert f"is inside {root}, which is in use by another run" in capsys.readouterr().err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert digest(root) == before

@@ -95,15 +95,21 @@ def save(path, data: Dataset) -> Path:
     validate(data, str(path))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with h5py.File(tmp, "w") as f:
-        for name in FLOAT_FIELDS + FLAG_FIELDS:
-            f.create_dataset(name, data=getattr(data, name), compression="gzip",
-                             compression_opts=4, chunks=True)
-        for key, value in data.metadata.items():  # HDF5 attributes: scalars and strings
-            f.attrs[key] = ("" if value is None else json.dumps(value)
-                            if isinstance(value, (dict, list)) else value)
-    tmp.replace(path)
+    import tempfile
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            for name in FLOAT_FIELDS + FLAG_FIELDS:
+                f.create_dataset(name, data=getattr(data, name), compression="gzip",
+                                 compression_opts=4, chunks=True)
+            for key, value in data.metadata.items():  # HDF5 attributes: scalars and strings
+                f.attrs[key] = ("" if value is None else json.dumps(value)
+                                if isinstance(value, (dict, list)) else value)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)  # a full disk or a stop leaves no half file
+        raise
     return path
 
 

@@ -28,7 +28,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    from gnc_brax import interrupts
+    from gnc_brax.run import interrupts
     interrupts.install("python -m gnc_brax.datasets")
     interrupts.keeping("no dataset was written (a dataset appears whole or not at all)")
     sys.exit(interrupts.finish(main()))

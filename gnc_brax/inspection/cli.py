@@ -20,7 +20,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from gnc_brax import runlog
+from gnc_brax.run import runlog
 from gnc_brax.cli import OneLineParser, parse_int
 from gnc_brax.config import ConfigError
 from gnc_brax.inspection.episodes import evaluate_policy, record_episode
@@ -83,6 +83,8 @@ def parse_args(argv: List[str]):
         if used:
             raise InspectError(f"--onnx writes the policy only: --{used[0]} goes with --eval")
         return args
+    if args.seed is not None and not 0 <= args.seed < 2 ** 32:
+        raise InspectError(f"--seed must be in 0..2^32-1, as a run's, got {args.seed}")
     if args.episodes is not None and args.episodes <= 0:
         raise InspectError(f"--episodes must be a positive integer, got {args.episodes}")
     if args.port is not None and not args.serve:

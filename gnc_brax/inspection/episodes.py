@@ -7,10 +7,28 @@ import numpy as np
 from gnc_brax.inspection.run import InspectError, policy_of
 
 
+EVAL_COPIES = 4  # env states the evaluation's loop holds at once (carry, step, probe, reset)
+
+
+def check_eval_memory(trainer, episodes: int) -> None:
+    """``episodes`` parallel envs against the device's free memory, before anything compiles."""
+    import jax
+    from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes, tree_bytes
+    env = trainer.eval_env or trainer.env
+    per_env = tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0)))
+    need, have = EVAL_COPIES * episodes * per_env, device_memory_bytes()
+    if have is not None and need > MEMORY_FRACTION * have:
+        fits = max(1, int(MEMORY_FRACTION * have // (EVAL_COPIES * per_env)))
+        raise InspectError(f"--episodes {episodes} needs about {need / 2**30:.1f} GiB for its "
+                           f"parallel envs but the device has {have / 2**30:.1f} GiB free; give "
+                           f"at most --episodes {fits}")
+
+
 def evaluate_policy(trainer, params, key, episodes: int) -> Tuple[np.ndarray, np.ndarray]:
     """Per-episode (returns, lengths), exactly as the run's evaluations compute them."""
     import jax
     from gnc_brax.acting import evaluate
+    check_eval_memory(trainer, episodes)
 
     @jax.jit
     def run(params, key):

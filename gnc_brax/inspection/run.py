@@ -10,7 +10,7 @@ from typing import List
 
 import numpy as np
 
-from gnc_brax import runlog
+from gnc_brax.run import runlog
 from gnc_brax.config import TrainConfig, validate_config
 
 PROG = "train.py --eval"
@@ -30,7 +30,7 @@ class InspectError(ConfigError):
 
 def code_changed(info: dict) -> str:
     """Why a re-evaluation may differ from the run's own: the commit it was trained at."""
-    from gnc_brax.runner import code_version
+    from gnc_brax.run.runner import code_version
     then, now = info.get("code") or {}, code_version()
     if not then.get("git_commit"):
         return "has the env's or the policy's code changed since the run?"
@@ -72,6 +72,10 @@ def open_run(run_dir) -> Run:
         values = dict(info["config"])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise InspectError(f"{config_path} is not a run's config ({type(e).__name__}: {e})")
+    if isinstance(info, dict) and info.get("offline"):
+        raise InspectError(f"{path} is an offline run ({values.get('algo')}); --eval replays "
+                           f"online runs: its evaluations and normalized scores are in "
+                           f"{path / runlog.METRICS}")
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(values) - known)
     if unknown:  # a run of another version of the code: its other settings still apply

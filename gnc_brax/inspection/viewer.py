@@ -12,7 +12,7 @@ import threading
 
 import numpy as np
 
-from gnc_brax import interrupts
+from gnc_brax.run import interrupts
 from gnc_brax.inspection.episodes import Episode
 from gnc_brax.inspection.meshes import geom_mesh
 from gnc_brax.inspection.run import InspectError

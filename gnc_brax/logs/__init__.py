@@ -5,7 +5,7 @@ them back to the records its checkpoint keeps."""
 from pathlib import Path
 from typing import Callable, Iterable, Sequence, Tuple
 
-from gnc_brax.distributed import is_primary
+from gnc_brax.run.distributed import is_primary
 from gnc_brax.errors import ConfigError
 
 CHOICES = ("tensorboard", "wandb")
@@ -16,21 +16,27 @@ HELP = ("where the records go beside metrics.jsonl: tensorboard (event files in 
 
 
 def parse_loggers(text: str) -> Tuple[str, ...]:
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    parts = [n.strip() for n in text.split(",")]
+    names = tuple(dict.fromkeys(parts))
     if names == ("none",):
         return ()
-    if not names or any(n not in CHOICES for n in names):
+    if not all(parts) or len(names) < len(parts) or any(n not in CHOICES for n in names):
         raise ConfigError(f"--logger {text!r}: give tensorboard, wandb, both comma-separated, "
                           f"or none")
     if "wandb" in names:
-        from gnc_brax.logs.weights_biases import check_installed
-        check_installed()
+        from gnc_brax.logs.weights_biases import check_ready
+        check_ready()
     return names
 
 
 def recorded(run_info: dict) -> Tuple[str, ...]:
-    """The loggers a run folder's config.json names (folders from before: TensorBoard)."""
-    return tuple(run_info.get("run", {}).get("loggers", DEFAULT))
+    """The loggers a run folder's config.json names (folders from before: TensorBoard), checked
+    as the flag is (W&B's mode and server) before a resume compiles."""
+    names = tuple(run_info.get("run", {}).get("loggers", DEFAULT))
+    if "wandb" in names:
+        from gnc_brax.logs.weights_biases import check_ready
+        check_ready()
+    return names
 
 
 def is_log_file(name: str) -> bool:

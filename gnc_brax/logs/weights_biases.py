@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 from urllib.parse import urlparse
 
-from gnc_brax import runlog
+from gnc_brax.run import runlog
 from gnc_brax.errors import ConfigError
 from gnc_brax.logs.events import scalars
 
@@ -32,6 +32,33 @@ def check_installed() -> None:
     except ImportError:
         raise ConfigError("--logger wandb needs the wandb package: pip install -e \".[wandb]\" "
                           "(or pip install wandb)") from None
+
+
+MODES = ("online", "offline", "disabled", "dryrun", "shared")  # what wandb.init accepts
+
+
+def check_ready() -> None:
+    """Before anything compiles: wandb installed, WANDB_MODE one that W&B knows, and in online
+    mode its server reachable (else the run would fail after compiling, leaving a folder that
+    could not be resumed)."""
+    check_installed()
+    chosen = mode()
+    if chosen not in MODES:
+        raise ConfigError(f"WANDB_MODE={chosen!r} is not a W&B mode: give one of "
+                          f"{', '.join(MODES)}")
+    if chosen in ("online", "shared"):
+        import socket
+        url = urlparse(os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai"))
+        port = url.port or (443 if url.scheme == "https" else 80)
+        try:
+            socket.create_connection((url.hostname, port), timeout=REACH_S).close()
+        except OSError as e:
+            raise ConfigError(f"--logger wandb is online but {url.hostname}:{port} can't be "
+                              f"reached ({e.strerror or type(e).__name__}); set "
+                              f"WANDB_MODE=offline to log locally and wandb sync later") from None
+
+
+REACH_S = 5.0  # seconds to wait for W&B's server before refusing the run
 
 
 def mode() -> str:

@@ -20,15 +20,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import UnknownEnvError, get_spec, make as make_env
-from gnc_brax import checkpoint, datasets, logs, runlog
-from gnc_brax.console import Console
+from gnc_brax import datasets, logs
+from gnc_brax.run import checkpoint, runlog
+from gnc_brax.run.console import Console
 from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
-from gnc_brax.runner import device_description, versions
-from gnc_brax.batches import Job, run_batches
+from gnc_brax.run.runner import device_description, versions
+from gnc_brax.run.batches import Job, run_batches
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes
 
@@ -103,7 +104,14 @@ def load_for_env(path: str, env_name: Optional[str]):
 
 
 def references(args, data: datasets.Dataset):
+    """(random, expert) returns of the normalized score: the flags', else the dataset's. A
+    flag that is not finite, or references that are equal, are refused (the score would be
+    NaN or infinite)."""
     meta = data.metadata
+    for name in ("random_return", "expert_return"):
+        value = getattr(args, name)
+        if value is not None and not np.isfinite(value):
+            raise ConfigError(f"--{name} must be a finite number, got {value}")
 
     def pick(flag, key):
         try:
@@ -112,8 +120,12 @@ def references(args, data: datasets.Dataset):
             return None
         return value if np.isfinite(value) else None
 
-    return (pick(args.random_return, "ref_random_return"),
-            pick(args.expert_return, "ref_expert_return"))
+    random_ref, expert_ref = (pick(args.random_return, "ref_random_return"),
+                              pick(args.expert_return, "ref_expert_return"))
+    if random_ref is not None and random_ref == expert_ref:
+        raise ConfigError(f"--expert_return {expert_ref:g} equals the random return: the "
+                          f"normalized score would divide by zero")
+    return random_ref, expert_ref
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -174,7 +186,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
-    from gnc_brax.runner import cpu_hint
+    from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn)  # its evaluation steps the env
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
@@ -244,11 +256,14 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
 def resume_offline(run_dir: Path, print_fn=print) -> dict:
     """``train.py --resume RUN_DIR`` of an offline run or sweep: its saved config and
     hyperparameters, its dataset read again from the path it names (refused if it changed)."""
-    info = runlog.read_json(Path(run_dir) / runlog.CONFIG)
+    from gnc_brax.run.runlog import read_run_config
+    info = read_run_config(run_dir)
     try:
         config = OfflineConfig(**info["config"])
         ds = info["dataset"]
-    except (KeyError, TypeError):
+        validate_config(config)  # config.json edited by hand: checked as its flags were
+        validate_hyper(config.algo, info["hyper"])
+    except (KeyError, TypeError, AttributeError):
         raise ConfigError(f"--resume {run_dir}: not an offline run folder of this version") from None
     if runlog.is_finished(run_dir):
         raise ConfigError(f"--resume {run_dir}: the run is finished, nothing to resume")
@@ -258,7 +273,11 @@ def resume_offline(run_dir: Path, print_fn=print) -> dict:
                           f"run began ({len(data)} transitions now, {ds['transitions']} then)")
     sweep = info.get("sweep", {})
     axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep.get("axes", [])]
-    schedule = checkpoint.Schedule(**info.get("run", {}).get("checkpoint", {}))
+    try:
+        schedule = checkpoint.Schedule.checked(**info.get("run", {}).get("checkpoint", {}))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
+                          f"resume") from None
     return train_offline(config, info["hyper"], axes, int(sweep.get("seeds", 1)), data,
                          Path(run_dir), dataset_path=ds["path"],
                          random_return=ds["ref_random_return"],

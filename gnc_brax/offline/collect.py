@@ -15,6 +15,8 @@ episode is contiguous; a stream cut by the collection ends in a timeout (its nex
 the true one, so bootstrapping from it is right).
 """
 import argparse
+import contextlib
+import os
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -188,12 +190,62 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
         raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
     train_argv = rest + ["--env", args.env] + ([] if "--algo" in rest else ["--algo", "sac"])
     _, config, hyper, _ = online_cli.parse(train_argv)
-    made = make_datasets(config, hyper, kinds, args.size, args.collect_envs,
-                         args.medium_fraction, print_fn)
-    for kind, data in made.items():
-        datasets.save(paths[kind], data)
-        print_fn(f"wrote {paths[kind]}: {len(data)} transitions, {policy_words(data.metadata)}")
+    check_size(args.size, config.env, len(kinds))
+    with claim_out(out, args.env):  # made, writable, and ours alone until the files are written
+        made = make_datasets(config, hyper, kinds, args.size, args.collect_envs,
+                             args.medium_fraction, print_fn)
+        for kind, data in made.items():
+            try:
+                datasets.save(paths[kind], data)
+            except OSError as e:
+                raise ConfigError(f"writing {paths[kind]} failed ({e.strerror or e}); no part "
+                                  f"of it was kept") from None
+            print_fn(f"wrote {paths[kind]}: {len(data)} transitions, "
+                     f"{policy_words(data.metadata)}")
     return 0
+
+
+ROW_COPIES = 3  # a dataset's rows held at once: the collected ones, the numpy copy, the writer's
+
+
+def check_size(size: int, env: str, kinds: int) -> None:
+    """--size against the memory its rows take, before anything compiles."""
+    from envs import get_spec
+    from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes
+    spec = get_spec(env)
+    row = 4 * (2 * spec.obs_size + spec.action_size + 3)  # obs, next_obs, action, r, flags
+    need, have = ROW_COPIES * size * row, device_memory_bytes()
+    if have is not None and need > MEMORY_FRACTION * have:
+        raise ConfigError(f"--size {size} needs about {need / 2**30:.1f} GiB of memory for its "
+                          f"rows but {have / 2**30:.1f} GiB are free; give at most --size "
+                          f"{int(MEMORY_FRACTION * have // (ROW_COPIES * row))}")
+
+
+@contextlib.contextmanager
+def claim_out(out: Path, env: str):
+    """``out`` made as a folder and locked for this env's datasets (two makes into one folder:
+    the second is refused in one line), or one line saying why it can't be."""
+    import fcntl
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise PermissionError(13, "Permission denied")
+        fd = os.open(out / f".{env}.make.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: can't write datasets there "
+                          f"({e.strerror or type(e).__name__})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise ConfigError(f"--out {out}: another make is writing {env}'s datasets there; "
+                          f"wait for it or pick another --out") from None
+    try:
+        yield out
+    finally:
+        os.close(fd)
 
 
 def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs: int,
@@ -202,7 +254,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     from gnc_brax.config import make_hyper, resolve_episode_length
     from gnc_brax.loop import make_train
 
-    from gnc_brax.runner import cpu_hint
+    from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn)
     env = make_env(config.env)
     episode_length = resolve_episode_length(config)

@@ -13,10 +13,11 @@ import numpy as np
 from flax import serialization
 
 from envs import get_spec
-from gnc_brax import LAUNCHED_AT, distributed, logs, replay, runlog
-from gnc_brax.console import show_progress
+from gnc_brax import LAUNCHED_AT, logs, replay
+from gnc_brax.run import distributed, runlog
+from gnc_brax.run.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
-from gnc_brax.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
+from gnc_brax.run.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
                              kept_metrics, too_many_skipped, truncate_metrics)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
@@ -124,7 +125,7 @@ def code_version() -> dict:
     """The git commit of this checkout, and whether it had uncommitted changes (None outside
     a git checkout): what reproduces the run."""
     import subprocess
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
 
     def git(*args):
         return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
@@ -183,16 +184,6 @@ def cpu_hint(env: str, print_fn: Callable[[str], None]) -> None:
                  f"slow; to try the project here: python train.py --env point_mass")
 
 
-def check_given(recorded: dict, given: dict, run_dir) -> None:
-    """A resume gets the ``eval_env`` and ``randomization_fn`` the run had, by name."""
-    for part in ("eval_env", "randomization_fn"):
-        if recorded.get(part) != given.get(part):
-            raise ConfigError(
-                f"resume {run_dir}: the run had {part} {recorded.get(part) or 'none'}, this "
-                f"resume {given.get(part) or 'none'}; pass the run's own: gnc_brax.train(env, "
-                f"resume=RUN_DIR, {part}=...)")
-
-
 def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
     return runlog.identity(dataclasses.asdict(config), hyper_values)
 
@@ -211,7 +202,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     resume keeps the run's own); ``on_record`` is called with each epoch's record once it is
     written. ``eval_env``, ``randomization_fn``: as ``loop.make_train``'s. The folder is
     claimed (``runfolder``) for the run's life."""
-    from gnc_brax import checkpoint, runfolder
+    from gnc_brax.run import checkpoint, runfolder
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
     start = time.perf_counter()
@@ -231,16 +222,20 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
 def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num_devices,
                start, print_fn, checkpoints, resume, stop_after_epochs, loggers,
                on_record=None) -> dict:
-    from gnc_brax import checkpoint
+    from gnc_brax.run import checkpoint
     identity = run_identity(config, hyper_values)
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
-        check_given(runlog.read_json(run_dir / runlog.CONFIG).get("given", {}), trainer.given,
-                    run_dir)
+        runlog.check_given(runlog.read_json(run_dir / runlog.CONFIG).get("given", {}),
+                           trainer.given, run_dir)
         t = time.perf_counter()
         state, progress, done_epochs = checkpoint.restore(run_dir, template, identity,
                                                           shardings=shardings)
+        if done_epochs > config.num_evals:  # config.json's budget lowered by hand
+            raise ConfigError(f"--resume {run_dir}: its checkpoint is of epoch {done_epochs}, "
+                              f"past the {config.num_evals} epochs of its config.json "
+                              f"(edited?); refusing to resume")
         expected = trainer.schedule.env_steps_after(config, done_epochs)
         if progress.get("env_steps", expected) != expected:
             raise ConfigError(f"checkpoint {done_epochs} records {progress['env_steps']} env "
@@ -273,7 +268,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     print_fn(f"run folder: {run_dir}")
     cpu_hint(config.env, print_fn)
 
-    from gnc_brax.programs import Programs
+    from gnc_brax.run.programs import Programs
     t0 = time.perf_counter()
     programs = Programs(trainer, key, hyper, shardings, same, print_fn)
     try:
@@ -365,7 +360,7 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     except Exception:
         raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
                           f"(config.json missing or foreign)") from None
-    from gnc_brax import checkpoint
+    from gnc_brax.run import checkpoint
     if checkpoint.latest(run_dir) is None:
         raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
     if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
@@ -385,9 +380,13 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
                               f"({done} env steps); it may only be raised")
         config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
     run = info.get("run", {})
-    if "checkpoint" in run:
-        schedule_ = checkpoint.Schedule(**run["checkpoint"])
-    else:  # folders written before the time-based schedule
-        schedule_ = checkpoint.Schedule(every=run.get("checkpoint_every", 1),
-                                        keep=run.get("keep_checkpoints", 2))
+    try:
+        if "checkpoint" in run:
+            schedule_ = checkpoint.Schedule.checked(**run["checkpoint"])
+        else:  # folders written before the time-based schedule
+            schedule_ = checkpoint.Schedule.checked(every=run.get("checkpoint_every", 1),
+                                                    keep=run.get("keep_checkpoints", 2))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
+                          f"resume") from None
     return config, hyper, schedule_

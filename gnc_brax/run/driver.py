@@ -23,7 +23,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from gnc_brax import checkpoint, distributed, interrupts, runlog
+from gnc_brax.run import checkpoint, distributed, interrupts, runlog
 from gnc_brax.errors import ConfigError
 
 
@@ -123,15 +123,25 @@ def truncate_metrics(run_dir: Path, last_epoch: int, lines: Optional[list] = Non
 def too_many_skipped(before: dict, after: dict, limit: Optional[float], update_field: str
                      ) -> Optional[str]:
     """Under --on_nonfinite skip: words for an epoch (between records ``before`` and ``after``)
-    that skipped more than ``limit`` of its updates, else None."""
+    that skipped more than ``limit`` of its updates, or all of them, or for a run that has
+    applied fewer than ``MIN_APPLIED`` of its updates so far (whatever the limit: a run that
+    learned nothing is no success), else None."""
     if limit is None:
         return None
     skipped = int(after["nonfinite_updates"]) - int(before.get("nonfinite_updates", 0))
     updates = int(after[update_field]) - int(before.get(update_field, 0))
-    if updates > 0 and skipped > limit * updates:
+    if updates > 0 and (skipped > limit * updates or skipped == updates):
         return (f"{skipped} of the epoch's {updates} updates were skipped for NaN/inf "
-                f"(more than --max_skipped {limit:g})")
+                + (f"(more than --max_skipped {limit:g})" if skipped > limit * updates else
+                   "(all of them)"))
+    total, skipped_all = int(after[update_field]), int(after["nonfinite_updates"])
+    if total > 0 and total - skipped_all < MIN_APPLIED * total:
+        return (f"{skipped_all} of the run's {total} updates were skipped for NaN/inf (it "
+                f"applied fewer than {MIN_APPLIED:.0%})")
     return None
+
+
+MIN_APPLIED = 0.01  # of a run's updates: fewer applied is a diverged run under any limit
 
 
 class RunDriver:

@@ -7,6 +7,7 @@ the whole batch (checkpoint index = epochs done over all batches, so a resume co
 as a whole), the summary.
 """
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Callable, Dict, Optional, Sequence
@@ -16,9 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from gnc_brax import checkpoint, distributed, logs, runfolder, runlog
-from gnc_brax.console import show_progress
-from gnc_brax.driver import RunDriver, kept_metrics, too_many_skipped, truncate_metrics
+from gnc_brax import logs
+from gnc_brax.errors import ConfigError
+from gnc_brax.run import checkpoint, distributed, runfolder, runlog
+from gnc_brax.run.console import show_progress
+from gnc_brax.run.driver import RunDriver, kept_metrics, too_many_skipped, truncate_metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +108,46 @@ def job_identity(root_info: dict) -> dict:
                            dataset=(root_info.get("dataset") or {}).get("sha256"))
 
 
+def plain_json(value):
+    return json.loads(json.dumps(value))
+
+
+def check_member(job: Job, r: RunSpec, path: Path, root_config: dict, epochs: int,
+                 finished: bool) -> None:
+    """Before a resume writes anything: ``path`` holds member ``r`` of this job (the root's
+    recorded config with the member's seed, its traced values) and nothing else, with its
+    records of epochs 1 to ``epochs`` in order (fewer where it diverged)."""
+    what = f"member {r.name} of {path.parent.parent}"
+    if not path.is_dir():
+        raise ConfigError(f"{what} is missing ({path}); it can't be resumed: start the runs "
+                          f"again with --overwrite")
+    try:
+        info = runlog.read_json(path / runlog.CONFIG)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{what}: {path / runlog.CONFIG} can't be read "
+                          f"({type(e).__name__}); refusing to resume") from None
+    want = {**plain_json(job.run_info(r)), "config": plain_json({**root_config, "seed": r.seed})}
+    for part in ("config", "hyper", "sweep_run"):
+        if plain_json(info.get(part)) != want.get(part):
+            raise ConfigError(f"{what}: its config.json's {part} is not this member's (another "
+                              f"run wrote it?); refusing to resume")
+    if (path / checkpoint.FOLDER).exists():
+        raise ConfigError(f"{what} holds {checkpoint.FOLDER}/, a single run's; another run "
+                          f"wrote into it: refusing to resume")
+    try:
+        epochs_seen = [m.get("epoch") for m in runlog.read_metrics(path)]
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{what}: {path / runlog.METRICS} can't be read ({e})") from None
+    diverged = run_status(path).get("status") == "diverged"
+    kept = [e for e in epochs_seen if isinstance(e, int) and e <= epochs]
+    if kept != list(range(1, len(kept) + 1)) or not (len(kept) == epochs or diverged and kept):
+        raise ConfigError(f"{what}: {path / runlog.METRICS} holds epochs {epochs_seen[:8]}"
+                          f"{'...' if len(epochs_seen) > 8 else ''}, not 1 to {epochs} in "
+                          f"order; refusing to resume")
+    if finished and not (path / runlog.PARAMS).is_file():
+        raise ConfigError(f"{what} finished but has no {runlog.PARAMS}; refusing to resume")
+
+
 def _member_folder(path: Path) -> Path:
     """A sweep member's folder inside the claimed root: made, or emptied of a discarded try."""
     path.mkdir(parents=True, exist_ok=True)
@@ -163,6 +206,12 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
             jax.tree_util.tree_map(lambda _: sharding, template))
         wall_offset = float(progress.get("wall_s", 0.0))
         c_done, e_done = divmod(done - 1, job.num_epochs)
+        if not job.lone:  # each member as a single run's resume checks its folder
+            recorded = runlog.read_json(root / runlog.CONFIG)["config"]
+            for c, chunk in enumerate(chunks[:c_done + 1]):
+                for r in chunk:
+                    check_member(job, r, folder(r), recorded, job.num_epochs if c < c_done
+                                 else e_done + 1, finished=c < c_done)
         steps = np.asarray(distributed.to_host(state.nonfinite_step))
         kept = [kept_metrics(folder(r), e_done + 1, complete=False) for r in chunks[c_done]]
         for j, r in enumerate(chunks[c_done]):  # every check above, before these writes

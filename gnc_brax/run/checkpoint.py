@@ -49,6 +49,19 @@ class Schedule:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def checked(cls, every=None, interval_s=DEFAULT_INTERVAL_S, keep=2) -> "Schedule":
+        """From a run's config.json: every field in its range, or a ValueError naming it."""
+        import math
+        if every is not None and (type(every) is not int or every < 1):
+            raise ValueError(f"every must be a positive integer or null, got {every!r}")
+        if isinstance(interval_s, bool) or not isinstance(interval_s, (int, float)) or \
+                not math.isfinite(interval_s) or interval_s <= 0:
+            raise ValueError(f"interval_s must be a positive number, got {interval_s!r}")
+        if type(keep) is not int or keep < 1:
+            raise ValueError(f"keep must be a positive integer, got {keep!r}")
+        return cls(every=every, interval_s=float(interval_s), keep=keep)
+
 
 def _manager(run_dir: Path, keep: int = 2, create: bool = True):
     import orbax.checkpoint as ocp
@@ -95,7 +108,7 @@ def checksums(payload: dict) -> dict:
 
 def plain_identity(identity: dict) -> dict:
     """The identity as JSON gives it back (tuples as lists, floats as written)."""
-    from gnc_brax.runlog import plain
+    from gnc_brax.run.runlog import plain
     return json.loads(json.dumps(plain(identity), sort_keys=True))
 
 
@@ -168,8 +181,8 @@ class Writer:
         free = shutil.disk_usage(self.run_dir).free
         if need * 1.05 + 2**20 > free:
             raise OSError(errno.ENOSPC, f"no room for a checkpoint of {need / 2**30:.2f} GiB "
-                                        f"({free / 2**30:.2f} GiB free on its disk); the "
-                                        f"previous checkpoint is kept", str(self.run_dir / FOLDER))
+                                        f"({free / 2**30:.2f} GiB free on its disk); "
+                                        f"{self.kept()}", str(self.run_dir / FOLDER))
 
     def _write(self, epoch: int, payload: dict, progress: dict) -> None:
         import orbax.checkpoint as ocp
@@ -196,7 +209,13 @@ class Writer:
         if self._error is not None:
             error, self._error = self._error, None
             raise OSError(f"writing a checkpoint to {self.run_dir / FOLDER} failed: "
-                          f"{system_reason(error)}; the previous checkpoint is kept")
+                          f"{system_reason(error)}; {self.kept()}")
+
+    def kept(self) -> str:
+        """What a failed write leaves to resume from, in words."""
+        last = latest(self.run_dir)
+        return (f"the checkpoint of epoch {last} is kept" if last is not None else
+                "there is no earlier checkpoint: this run can't be resumed")
 
     def path(self, epoch: int) -> Path:
         return self.run_dir / FOLDER / str(epoch)

@@ -10,7 +10,7 @@ from typing import Any, Dict
 
 import numpy as np
 
-from gnc_brax.distributed import is_primary
+from gnc_brax.run.distributed import is_primary
 from gnc_brax.errors import ConfigError
 
 STATUS = "status.json"
@@ -134,3 +134,28 @@ def progress_line(epoch: int, num_epochs: int, record: Dict[str, Any], total_ste
             f"{format_count(record['sps'])} steps/s  "
             f"eval {record['eval_return']:.1f} ± {record['eval_return_std']:.1f}  "
             f"wall {format_duration(record['wall_s'])}  left ~{format_duration(seconds_left)}")
+
+
+def read_run_config(run_dir) -> dict:
+    """``run_dir``'s config.json as a dict ({} where there is none); a damaged one is one line."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        return {}
+    try:
+        info = read_json(path)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"--resume {run_dir}: {path} can't be read ({type(e).__name__}: "
+                          f"{e}); refusing to resume") from None
+    if not isinstance(info, dict):
+        raise ConfigError(f"--resume {run_dir}: {path} is not a run's config; refusing to resume")
+    return info
+
+
+def check_given(recorded: dict, given: dict, run_dir) -> None:
+    """A resume gets the ``eval_env`` and ``randomization_fn`` the run had, by name."""
+    for part in ("eval_env", "randomization_fn"):
+        if recorded.get(part) != given.get(part):
+            raise ConfigError(
+                f"resume {run_dir}: the run had {part} {recorded.get(part) or 'none'}, this "
+                f"resume {given.get(part) or 'none'}; pass the run's own: gnc_brax.train(env, "
+                f"resume=RUN_DIR, {part}=...)")

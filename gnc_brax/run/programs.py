@@ -12,7 +12,7 @@ from typing import Callable, Dict
 
 import jax
 
-from gnc_brax import interrupts
+from gnc_brax.run import interrupts
 
 NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
 LABELS = {"init": "init", "prefill": "prefill", "redraw_starts": "start-state redraw",

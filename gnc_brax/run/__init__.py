@@ -1,0 +1,9 @@
+"""The host side of a run: what happens between the compiled programs.
+
+``runner`` (one run, data parallel), ``batches`` (runs as a vmapped axis), ``driver`` (the
+timed epochs, records, checkpoints, signals and the non-finite stop they share), ``checkpoint``
+(written in the background, verified on restore), ``runfolder`` (the folder claimed: lock,
+overwrite), ``runlog`` (config.json, metrics.jsonl and the run's identity), ``programs`` (the
+compiled programs and their timing), ``distributed`` (devices and processes), ``interrupts``
+(SIGINT/SIGTERM at any moment) and ``console`` (plain lines or a progress bar).
+"""
