@@ -50,11 +50,11 @@ def with_structure(reset_state: State, stepped_state: State) -> State:
         old = known.get(jax.tree_util.keystr(path))
         if old is not None and old.shape == leaf.shape and old.dtype == leaf.dtype:
             return old
-        return jnp.zeros_like(leaf)
+        return jnp.zeros(leaf.shape, leaf.dtype)  # ``stepped_state`` may be shapes only
 
     merged = jax.tree_util.tree_map_with_path(pick, stepped_state)
-    return merged.replace(reward=jnp.zeros_like(stepped_state.reward),
-                          done=jnp.zeros_like(stepped_state.done))
+    zeros = lambda x: jnp.zeros(x.shape, x.dtype)
+    return merged.replace(reward=zeros(stepped_state.reward), done=zeros(stepped_state.done))
 
 
 def _select(mask: jax.Array, on_true, on_false):
@@ -81,10 +81,19 @@ class VecEnv:
         self.physics = physics  # randomization_fn's per-env physics, drawn at reset
 
     def _draw(self, key: jax.Array, count: int, drawn=None) -> State:
-        keys = jax.random.split(key, count)
+        return self._draw_keys(jax.random.split(key, count), drawn)
+
+    def _draw_keys(self, keys: jax.Array, drawn=None) -> State:
+        """One reset per key; with per-env physics the keys are env 0's, env 1's, ... of the
+        first num_envs, then again for the next (the layouts ``reset`` and ``redraw_starts``
+        use), each reset with its env's physics."""
         if self.physics is None:
             return jax.vmap(self.env.reset)(keys)
-        # env i's count // num_envs states, all with env i's physics
+        count = keys.shape[0]
+        if count == self.num_envs * (1 + self.start_slots):  # reset: the cores, then the slots
+            cores = self._draw_keys(keys[:self.num_envs], drawn)
+            slots = self._draw_keys(keys[self.num_envs:], drawn)
+            return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), cores, slots)
         per_env = keys.reshape((self.num_envs, count // self.num_envs) + keys.shape[1:])
         reset = lambda ks: jax.vmap(self.env.reset)(ks)
         states = self.physics.per_env(reset, 1)(drawn, per_env)
@@ -94,20 +103,26 @@ class VecEnv:
         return batched(self.env, self.physics, self.env.step, 2, drawn)(core, action)
 
     def reset(self, key: jax.Array) -> VecEnvState:
+        """The envs' first states and their start slots, drawn as one vectorized reset (two
+        resets of different batch sizes would each be compiled). The step is only traced for
+        the structure it returns, never compiled here."""
         k_core, k_starts = jax.random.split(key)
         drawn = (None if self.physics is None
                  else self.physics.draw(jax.random.fold_in(key, PHYSICS_STREAM)))
-        state = self._draw(k_core, self.num_envs, drawn)
-        probe = self._step(drawn, state, jnp.zeros((self.num_envs, self.action_size)))
+        n, k = self.num_envs, self.start_slots
+        keys = jnp.concatenate([jax.random.split(k_core, n), jax.random.split(k_starts, n * k)])
+        both = self._draw_keys(keys, drawn)
+        state = jax.tree_util.tree_map(lambda x: x[:n], both)
+        probe = jax.eval_shape(lambda s: self._step(drawn, s, jnp.zeros((n, self.action_size))),
+                               state)
         state = with_structure(state, probe)
+        starts = jax.tree_util.tree_map(lambda x: x[n:].reshape((n, k) + x.shape[1:]), both)
         slots = jax.tree_util.tree_map(
-            lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], self.start_slots) + x.shape[1:]),
-            state)
-        env_state = VecEnvState(core=state, starts=slots,
-                                next_start=jnp.zeros((self.num_envs,), jnp.int32),
-                                steps=jnp.zeros((self.num_envs,), jnp.int32),
-                                episode_return=jnp.zeros((self.num_envs,)), physics=drawn)
-        return self.redraw_starts(env_state, k_starts)
+            lambda x: jax.ShapeDtypeStruct((n, k) + x.shape[1:], x.dtype), state)
+        return VecEnvState(core=state, starts=with_structure(starts, slots),
+                           next_start=jnp.zeros((n,), jnp.int32),
+                           steps=jnp.zeros((n,), jnp.int32),
+                           episode_return=jnp.zeros((n,)), physics=drawn)
 
     def redraw_starts(self, state: VecEnvState, key: jax.Array) -> VecEnvState:
         """New start states for every env's next episodes; the running episodes go on."""

@@ -32,7 +32,7 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     reset = batched(env, physics, env.reset, 1, drawn)
     step = batched(env, physics, env.step, 2, drawn)
     state = reset(jax.random.split(key, num_envs))
-    probe = step(state, jnp.zeros((num_envs, env.action_size)))
+    probe = jax.eval_shape(lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state)
     state = with_structure(state, probe)
 
     def cond(carry):

@@ -82,6 +82,8 @@ def stubbed(monkeypatch, tmp_path):
 @given(pairs=st.lists(st.tuples(st.integers(0, 99), VALUES), max_size=4),
        positional=st.lists(VALUES, max_size=2))
 @example(pairs=[(0, "nan")], positional=["/nonexistent"])
+@example(pairs=[(10, "tensorboard,,wandb")], positional=[])  # train.py's --logger, deep in parse
+@example(pairs=[(9, "0"), (2, "1e15")], positional=[])
 def test_no_entry_point_ends_in_a_traceback(stubbed, capsys, name, pairs, positional):
     main, lead, flags = ENTRY_POINTS[name]
     argv = list(lead) + list(positional) + [x for i, v in pairs for x in (flags[i % len(flags)], v)]

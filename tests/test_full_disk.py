@@ -57,8 +57,7 @@ def finished_files(folder):
         out[str(path.relative_to(folder))] = path.read_bytes()
     for path in sorted(folder.rglob("metrics.jsonl")):
         out[str(path.relative_to(folder))] = [
-            {k: v for k, v in m.items() if k not in ("wall_s", "epoch_s", "sps", "compute_sps",
-                                                    "checkpoint_s")}
+            {k: v for k, v in m.items() if not (k.endswith("_s") or k.endswith("sps"))}  # clocks
             for m in runlog.read_metrics(path.parent)]
     return out
 

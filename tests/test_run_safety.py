@@ -127,7 +127,7 @@ def test_overwrite_removes_everything_a_run_or_sweep_wrote(stopped, tmp_path):
     copy(stopped, root / "runs" / "beta=0_seed=0")
     (root / "runs" / "mine").mkdir()
     (root / "runs" / "mine" / "data.bin").write_text("years of work")
-    with pytest.raises(ConfigError, match=r"runs/mine"):
+    with pytest.raises(ConfigError, match=r"runs/mine/data.bin"):
         with runfolder.claim(root, fresh=True, overwrite=True):
             pass
     assert (root / "runs" / "mine" / "data.bin").read_text() == "years of work"

@@ -57,8 +57,8 @@ def foreign_entries(path: Path, prefix: str = "") -> list:
         if entry.name == MEMBERS and entry.is_dir() and not entry.is_symlink():
             for member in sorted(entry.iterdir()):
                 where = f"{prefix}{MEMBERS}/{member.name}"
-                if member.is_dir() and not member.is_symlink() and _has_our_config(member):
-                    out += foreign_entries(member, where + "/")
+                if member.is_dir() and not member.is_symlink():  # (its config.json may be
+                    out += foreign_entries(member, where + "/")  # the write a crash cut)
                 else:
                     out.append(where)
         elif not _ours(entry):
