@@ -250,7 +250,8 @@ def check_compile_cache(folder: str) -> None:
 
 def default_out(config: TrainConfig, sweep: bool = False) -> str:
     stamp = datetime.now().strftime('%Y%m%d-%H%M%S')
-    return f"runs/{'sweep-' if sweep else ''}{config.env}-{config.algo}-{stamp}"
+    env = config.env.replace("/", "_").replace(":", "_")  # dmc/Task, pkg.mod:fn: one folder
+    return f"runs/{'sweep-' if sweep else ''}{env}-{config.algo}-{stamp}"
 
 
 def parse(argv: Optional[List[str]] = None):

@@ -66,7 +66,8 @@ def spread_words(counts) -> str:
         return "mean and 95% CI"
     if max(counts) == 1:
         return "one seed"
-    return f"mean and each seed (95% CI from {MIN_SEEDS_FOR_BAND} seeds)"
+    return (f"mean and each seed of {max(counts)} (a 95% CI band needs "
+            f"{MIN_SEEDS_FOR_BAND} seeds)")
 
 
 def drawn(fig, ax, path) -> dict:

@@ -156,7 +156,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs per run; folder {out}")
-    cpu_hint(config.env, print_fn)
+    cpu_hint(config.env, print_fn, config.num_envs)
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,
                          checkpoints=checkpoints, resume=resume, overwrite=overwrite,
                          stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)

@@ -35,8 +35,10 @@ def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
     lines = []
     cpu_hint("humanoid", lines.append)
     cpu_hint("point_mass", lines.append)
+    cpu_hint("humanoid", lines.append, 16)  # a few envs, as the README's dmc example: no note
     assert len(lines) == 1
-    assert "humanoid is a GPU-sized job" in lines[0] and "Very slow compile" in lines[0]
+    assert "humanoid with 1024 envs is a GPU-sized job" in lines[0]
+    assert "Very slow compile" in lines[0]
     assert "python train.py --env point_mass" in lines[0]
 
 

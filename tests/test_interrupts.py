@@ -88,7 +88,8 @@ def while_compiling(tmp_path, sig=signal.SIGINT):
     c = Command(online(tmp_path), cache=False)
     c.wait_for("compiling init")
     c.send(sig, after=1.0)
-    assert f"stopped by signal {sig}; nothing was trained yet" in c.ended(sig)
+    assert f"stopped by signal {sig}; nothing was trained yet; removed" in c.ended(sig)
+    assert not (tmp_path / "run").exists()  # no folder that --eval or --resume can't use
 
 
 def while_training(tmp_path):

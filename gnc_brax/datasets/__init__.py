@@ -386,6 +386,6 @@ def summary(data: Dataset) -> str:
     lines = [f"{len(data)} transitions, obs {data.obs_size}, action {data.action_size}, "
              f"{int(data.terminals.sum())} terminals, {int(data.timeouts.sum())} timeouts, "
              f"{len(returns)} episodes"
-             + (f" (return {returns.mean():.2f} ± {returns.std():.2f})" if len(returns) else "")]
+             + (f" (return {returns.mean():.2f}, std {returns.std():.2f})" if len(returns) else "")]
     lines += [f"  {k}: {v}" for k, v in sorted(data.metadata.items())]
     return "\n".join(lines)

@@ -155,7 +155,7 @@ def run_inspect(args) -> int:
         matches = math.isclose(float(np.mean(returns)), last["eval_return"], rel_tol=1e-4,
                                abs_tol=1e-4)
         print(f"the run reported at evaluation {run.last_epoch}: return "
-              f"{last['eval_return']:.4f} ± {math.nan if std is None else std:.4f}"
+              f"{last['eval_return']:.4f} (std {math.nan if std is None else std:.4f})"
               + ("" if matches else " (differs: " + code_changed(run.info) + ")"))
     if not (args.render or args.html or args.serve):
         return 0

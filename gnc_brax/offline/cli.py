@@ -187,7 +187,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
     from gnc_brax.run.runner import cpu_hint
-    cpu_hint(config.env, print_fn)  # its evaluation steps the env
+    cpu_hint(config.env, print_fn)  # its evaluation steps the env, compiled whole
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
     trainer = trainer or make_offline_train(config, make_env(config.env), data.obs_size,

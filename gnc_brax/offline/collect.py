@@ -255,7 +255,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     from gnc_brax.loop import make_train
 
     from gnc_brax.run.runner import cpu_hint
-    cpu_hint(config.env, print_fn)
+    cpu_hint(config.env, print_fn, max(config.num_envs, collect_envs or 0))
     env = make_env(config.env)
     episode_length = resolve_episode_length(config)
     collect_envs = whole_episode_envs(size, episode_length, collect_envs, print_fn)

@@ -271,6 +271,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                 driver.restart_clock()
             for e in range(first_epoch, job.num_epochs + 1):
                 state, metrics = driver.timed(job.epoch, state, compiling=not compiled)
+                scores = []  # offline runs' normalized scores, for the screen
                 rates = driver.rates(job.steps_per_epoch * len(chunk))  # real runs, no padding
                 for j, r in enumerate(chunk):
                     if r.name in diverged:
@@ -298,6 +299,8 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     runlog.append_metrics(folder(r), record)
                     open_logs[r.name].write(record)
                     last[r.name] = record
+                    if "normalized_score" in record and r.name not in diverged:
+                        scores.append(record["normalized_score"])
                 alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
                 returns = np.asarray(metrics["eval_return"])[alive]
                 # The compiling epoch's rate would be the compiler's: its seconds instead.
@@ -309,6 +312,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     f"{runlog.format_count(int(metrics[job.step_field][0]))} per run, {speed}, "
                     f"eval mean {np.mean(returns) if alive else np.nan:.2f} best "
                     f"{np.max(returns) if alive else np.nan:.2f}"
+                    + (f", normalized score mean {np.nanmean(scores):.1f}" if scores else "")
                     + (f" ({len(chunk) - len(alive)} diverged)" if diverged else "")
                     + (f", left ~{runlog.format_duration(driver.seconds_left(left))}"
                        if driver.intervals else "")),

@@ -10,6 +10,11 @@ from typing import Callable, Optional, TextIO
 
 BAR_WIDTH = 20
 CLEAR = "\r\x1b[K"  # to the line's start, erase it
+_OPEN = set()  # consoles with a bar on their last line (a signal's line must start a new one)
+
+
+def bar_open() -> bool:
+    return bool(_OPEN)
 
 
 class Console:
@@ -35,14 +40,17 @@ class Console:
         bar = f"[{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {line}"[:max(columns - 1, 10)]
         if fraction >= 1:
             self._bar = ""
+            _OPEN.discard(id(self))
             self.stream.write(CLEAR + bar + "\n")
         else:
             self._bar = bar
+            _OPEN.add(id(self))
             self.stream.write(CLEAR + bar)
         self.stream.flush()
 
     def close(self) -> None:
         """Ends a bar left open (a stop before the end), so what follows starts a line."""
+        _OPEN.discard(id(self))
         if self._bar:
             self._bar = ""
             self.stream.write("\n")

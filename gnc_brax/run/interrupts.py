@@ -27,6 +27,8 @@ import sys
 import threading
 from typing import Callable, Optional, Union
 
+from gnc_brax.run.console import bar_open  # stdlib only: cheap before the heavy imports
+
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
 
@@ -69,9 +71,10 @@ _guard: Optional[_Guard] = None
 
 
 def say(line: str) -> None:
-    """One line on stderr, unbuffered (safe from the watcher thread)."""
+    """One line on stderr, unbuffered (safe from the watcher thread); below a progress bar,
+    not beside it, where one is drawn."""
     try:
-        os.write(2, (line + "\n").encode())
+        os.write(2, (("\n" if bar_open() else "") + line + "\n").encode())
     except OSError:
         pass
 

@@ -126,6 +126,24 @@ def _make(out: Path) -> None:
                           f"({e.strerror or type(e).__name__})") from None
 
 
+def discard_untrained(out: Path, created: bool) -> str:
+    """A fresh run stopped before anything was trained (compiling, prefill): what it wrote is
+    removed, by name, and the folder too where the run made it, so no folder is left that
+    ``--eval`` and ``--resume`` could not use. -> the words for the stop line."""
+    out = Path(out)
+    try:
+        if any((out / "checkpoints").glob("*")) or foreign_entries(out):
+            return f"nothing was trained yet ({out})"
+        _clear(out)
+        (out / LOCK).unlink(missing_ok=True)
+        if created:
+            out.rmdir()
+            return f"nothing was trained yet; removed {out}"
+        return f"nothing was trained yet; {out} is empty again"
+    except OSError:
+        return f"nothing was trained yet ({out})"
+
+
 _HELD = set()  # folders this process holds: a run inside one of them is its own (compare's cells)
 
 
@@ -176,6 +194,7 @@ def claim(out, fresh: bool, overwrite: bool = False):
     empty, or replaced with ``overwrite``); otherwise a resume of the run in it."""
     out = Path(out)
     fd, error = None, ""
+    created = not out.exists()
     if distributed.is_primary():
         try:
             if fresh:
@@ -195,7 +214,7 @@ def claim(out, fresh: bool, overwrite: bool = False):
         if fd is not None:
             os.close(fd)
         raise ConfigError(error or f"process 0 could not claim {out}")
-    interrupts.keeping(f"nothing was trained yet ({out})" if fresh else
+    interrupts.keeping((lambda: discard_untrained(out, created)) if fresh else
                        f"{out} is as it was: the same --resume continues it")
     held = out.resolve()
     _HELD.add(held)

@@ -118,6 +118,14 @@ def format_duration(seconds: float) -> str:
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
 
 
+def format_bytes(n: float) -> str:
+    """A size in the unit that shows it: 3.2 MiB, not 0.00 GiB."""
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= scale:
+            return f"{n / scale:.2f} {unit}" if unit == "GiB" else f"{n / scale:.1f} {unit}"
+    return f"{int(n)} B"
+
+
 def format_count(n: float) -> str:
     for unit, size in (("G", 1e9), ("M", 1e6), ("K", 1e3)):
         if abs(n) >= size:
@@ -132,7 +140,7 @@ def progress_line(epoch: int, num_epochs: int, record: Dict[str, Any], total_ste
     return (f"[{epoch:>{len(str(num_epochs))}}/{num_epochs}] "
             f"steps {format_count(record['env_steps'])}/{format_count(total_steps)}  "
             f"{format_count(record['sps'])} steps/s  "
-            f"eval {record['eval_return']:.1f} ± {record['eval_return_std']:.1f}  "
+            f"eval {record['eval_return']:.1f} (std {record['eval_return_std']:.1f})  "
             f"wall {format_duration(record['wall_s'])}  left ~{format_duration(seconds_left)}")
 
 

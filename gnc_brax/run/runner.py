@@ -175,13 +175,19 @@ def final_params(trainer, state) -> bytes:
         trainer.saved(state))))
 
 
-def cpu_hint(env: str, print_fn: Callable[[str], None]) -> None:
-    """One line where a GPU-sized env is about to compile on a CPU: what to expect (XLA's own
-    'Very slow compile?' alarm among it) and a job that suits this machine."""
-    if jax.default_backend() == "cpu" and not get_spec(env).cpu_sized:
-        print_fn(f"note: {env} is a GPU-sized job: on this CPU its programs take minutes to "
-                 f"compile (XLA may print 'Very slow compile?': that is this) and training is "
-                 f"slow; to try the project here: python train.py --env point_mass")
+CPU_SIZED_ENVS = 64  # a MuJoCo env with more parallel envs than this is a GPU-sized job
+
+
+def cpu_hint(env: str, print_fn: Callable[[str], None], num_envs: int = 1024) -> None:
+    """One line where a GPU-sized job (a MuJoCo env, many parallel envs) is about to compile
+    on a CPU: what to expect (XLA's own 'Very slow compile?' alarm among it) and a job that
+    suits this machine. A few envs of a small task (the README's dmc/CartpoleBalance) is not."""
+    if jax.default_backend() == "cpu" and not get_spec(env).cpu_sized and \
+            num_envs > CPU_SIZED_ENVS:
+        print_fn(f"note: {env} with {num_envs} envs is a GPU-sized job: on this CPU its "
+                 f"programs take minutes to compile (XLA may print 'Very slow compile?': that "
+                 f"is this) and training is slow; to try the project here: python train.py "
+                 f"--env point_mass")
 
 
 def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
@@ -251,7 +257,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         loggers = logs.recorded(info)
         print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs} "
-                 f"({checkpoint.size_on_disk(run_dir, done_epochs) / 2**30:.2f} GiB, read in "
+                 f"({runlog.format_bytes(checkpoint.size_on_disk(run_dir, done_epochs))}, read in "
                  f"{restore_s:.1f}s)")
     r = resolved_config(config, hyper_values, trainer)
     if not resume:
@@ -263,10 +269,10 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
              f"{runlog.format_count(config.num_timesteps)} steps, batch {config.batch_size}, "
              f"{config.grad_updates_per_step} updates/env step "
              f"({r['resolved']['updates_per_transition']:.4g} per transition), buffer "
-             f"{r['resolved']['buffer_bytes'] / 2**30:.2f} GiB, device {r['device']['kind']}"
+             f"{runlog.format_bytes(r['resolved']['buffer_bytes'])}, device {r['device']['kind']}"
              + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
     print_fn(f"run folder: {run_dir}")
-    cpu_hint(config.env, print_fn)
+    cpu_hint(config.env, print_fn, config.num_envs)
 
     from gnc_brax.run.programs import Programs
     t0 = time.perf_counter()

@@ -1,0 +1,119 @@
+"""A newcomer's first hour (issue 30): a long compile says it is alive, a run stopped before
+training leaves no folder, "compiled ..." lines come as each program finishes, labels say
+what their numbers are, a signal's line starts below a progress bar, run folders of
+``dmc/TASK`` do not nest. (The printed lines of a real run: test_first_minutes.py.)"""
+import io
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from gnc_brax import stats
+from gnc_brax.run import programs, runfolder, runlog
+
+
+def bare_programs(lines):
+    """A ``Programs`` without the compiling: its bookkeeping only."""
+    p = programs.Programs.__new__(programs.Programs)
+    p.print_fn, p.seconds, p._futures, p._reported = lines.append, {}, {}, set()
+    p._lock, p._done = threading.Lock(), threading.Event()
+    p._pool = ThreadPoolExecutor(max_workers=2)
+    return p
+
+
+class SlowLowered:
+    def __init__(self, seconds):
+        self.seconds = seconds
+
+    def compile(self):
+        time.sleep(self.seconds)
+        return "compiled"
+
+
+def test_a_long_compile_says_it_is_alive_every_so_often(monkeypatch):
+    monkeypatch.setattr(programs, "HEARTBEAT_FIRST_S", 0.1)
+    monkeypatch.setattr(programs, "HEARTBEAT_S", 0.1)
+    lines = []
+    p = bare_programs(lines)
+    start = time.perf_counter()
+    p._submit("train_epoch", SlowLowered(0.45), start)
+    beat = threading.Thread(target=p._heartbeat, args=(start,))
+    beat.start()
+    assert p.get("train_epoch") == "compiled"
+    beat.join(2.0)
+    alive = [line for line in lines if line.startswith("still compiling the training epoch")]
+    assert 2 <= len(alive) <= 5 and "s so far: alive" in alive[0], lines
+    assert "Very slow compile?" in alive[0]
+    assert not beat.is_alive()  # it ends with the compiles
+
+
+def test_compiled_lines_come_as_each_program_finishes():
+    lines = []
+    p = bare_programs(lines)
+    start = time.perf_counter()
+    p._submit("evaluate", SlowLowered(0.05), start)
+    p._submit("train_epoch", SlowLowered(0.3), start)
+    time.sleep(0.15)  # nobody has asked for either
+    assert lines == [f"compiled the evaluation ({p.seconds['evaluate']:.1f}s after compilation "
+                     f"started)"]
+    p.get("train_epoch")
+    p.get("evaluate")
+    assert [line.split(" (")[0] for line in lines] == ["compiled the evaluation",
+                                                       "compiled the training epoch"]
+
+
+def test_a_run_stopped_before_training_leaves_no_folder(tmp_path):
+    out = tmp_path / "run"
+    with runfolder.claim(out, fresh=True):
+        runlog.write_json(out / "config.json", {"config": {}, "hyper": {}})
+        runlog.write_json(out / "status.json", {"finished": False})
+        assert runfolder.discard_untrained(out, created=True) == \
+            f"nothing was trained yet; removed {out}"
+    assert not out.exists()
+    # A folder the user made stays (empty); one holding a file of theirs stays whole.
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    with runfolder.claim(mine, fresh=True):
+        runlog.write_json(mine / "config.json", {"config": {}, "hyper": {}})
+        assert "is empty again" in runfolder.discard_untrained(mine, created=False)
+    assert mine.is_dir() and not list(mine.iterdir())
+    (mine / "notes.txt").write_text("mine")
+    runlog.write_json(mine / "config.json", {"config": {}, "hyper": {}})
+    assert runfolder.discard_untrained(mine, created=False) == \
+        f"nothing was trained yet ({mine})"
+    assert (mine / "notes.txt").read_text() == "mine"
+
+
+def test_sizes_and_spreads_say_what_they_are():
+    assert runlog.format_bytes(3.3 * 2**20) == "3.3 MiB"
+    assert runlog.format_bytes(1.9 * 2**30) == "1.90 GiB"
+    assert runlog.format_bytes(512) == "512 B"
+    words = stats.spread_words([2, 2])
+    assert "each seed of 2" in words and "needs 3 seeds" in words and "from 3" not in words
+    line = runlog.progress_line(1, 2, {"env_steps": 10, "sps": 5.0, "eval_return": 3.0,
+                                       "eval_return_std": 1.0, "wall_s": 2.0}, 20, 2.0)
+    assert "eval 3.0 (std 1.0)" in line and "±" not in line
+
+
+def test_a_signal_line_starts_below_an_open_progress_bar(capfd):
+    from gnc_brax.run import interrupts
+    from gnc_brax.run.console import Console
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+    console = Console(Terminal())
+    console.progress("[1/4] epoch", 0.25)
+    interrupts.say("train.py: stopped by signal 2")
+    console.close()
+    interrupts.say("train.py: done")
+    assert capfd.readouterr().err == "\ntrain.py: stopped by signal 2\ntrain.py: done\n"
+
+
+@pytest.mark.parametrize("env", ["dmc/CartpoleBalance", "my_pkg.envs:make_env"])
+def test_default_run_folders_do_not_nest(env):
+    from types import SimpleNamespace
+    from gnc_brax.cli import default_out
+    out = default_out(SimpleNamespace(env=env, algo="gnc"))
+    assert out.startswith("runs/") and out.count("/") == 1 and ":" not in out, out
