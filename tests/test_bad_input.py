@@ -67,14 +67,19 @@ def test_weights_and_biases_is_checked_before_anything_compiles(tmp_path, capsys
     assert not (tmp_path / "r").exists()
 
 
-def test_an_epoch_or_a_run_that_skipped_every_update_is_not_a_success():
+def test_a_run_that_applied_almost_no_update_is_not_a_success():
     from gnc_brax.run.driver import too_many_skipped
     # The audit's case: --max_skipped 1, 3583 of 3584 updates skipped.
     assert too_many_skipped({}, {"nonfinite_updates": 3583, "grad_steps": 3584}, 1.0,
                             "grad_steps")
-    assert "all of them" in too_many_skipped(
-        {"nonfinite_updates": 10, "grad_steps": 100},
-        {"nonfinite_updates": 110, "grad_steps": 200}, 1.0, "grad_steps")
+    assert "it applied fewer than 1%" in too_many_skipped(
+        {"nonfinite_updates": 99, "grad_steps": 100},
+        {"nonfinite_updates": 199, "grad_steps": 200}, 1.0, "grad_steps")
+    # An epoch that skipped all its updates, in a run that applied half of them: the limit's
+    # call (test_checkpoint.py's injected NaN rewards go on under skip).
+    assert too_many_skipped({"nonfinite_updates": 0, "grad_steps": 100},
+                            {"nonfinite_updates": 100, "grad_steps": 200}, 1.0,
+                            "grad_steps") is None
     # Under the limit and learning: fine.
     assert too_many_skipped({}, {"nonfinite_updates": 5, "grad_steps": 100}, 0.1,
                             "grad_steps") is None

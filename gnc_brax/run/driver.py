@@ -123,17 +123,16 @@ def truncate_metrics(run_dir: Path, last_epoch: int, lines: Optional[list] = Non
 def too_many_skipped(before: dict, after: dict, limit: Optional[float], update_field: str
                      ) -> Optional[str]:
     """Under --on_nonfinite skip: words for an epoch (between records ``before`` and ``after``)
-    that skipped more than ``limit`` of its updates, or all of them, or for a run that has
-    applied fewer than ``MIN_APPLIED`` of its updates so far (whatever the limit: a run that
-    learned nothing is no success), else None."""
+    that skipped more than ``limit`` of its updates, or for a run that has applied fewer than
+    ``MIN_APPLIED`` of its updates so far (whatever the limit: a run that learned nothing is no
+    success), else None."""
     if limit is None:
         return None
     skipped = int(after["nonfinite_updates"]) - int(before.get("nonfinite_updates", 0))
     updates = int(after[update_field]) - int(before.get(update_field, 0))
-    if updates > 0 and (skipped > limit * updates or skipped == updates):
+    if updates > 0 and skipped > limit * updates:
         return (f"{skipped} of the epoch's {updates} updates were skipped for NaN/inf "
-                + (f"(more than --max_skipped {limit:g})" if skipped > limit * updates else
-                   "(all of them)"))
+                f"(more than --max_skipped {limit:g})")
     total, skipped_all = int(after[update_field]), int(after["nonfinite_updates"])
     if total > 0 and total - skipped_all < MIN_APPLIED * total:
         return (f"{skipped_all} of the run's {total} updates were skipped for NaN/inf (it "
