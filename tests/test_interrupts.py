@@ -1,5 +1,5 @@
 """Ctrl-C and SIGTERM at any moment of a command (issue 18): during the imports, compiling,
-training (once and twice), a sweep's first epoch, an offline run and making a dataset. Each exits
+training (once and twice), printing a line, a sweep's first epoch, an offline run and making a dataset. Each exits
 128 + N within seconds (not a SIGSEGV, not a traceback, not after the compiles finish) with one
 last line saying what was kept.
 
@@ -122,6 +122,30 @@ def twice_in_a_long_epoch(tmp_path):
     assert c.ended() == "probe: stopped by signal 2; epoch 5 kept"
 
 
+PRINTING = """
+from gnc_brax.run import interrupts
+from gnc_brax.run.console import Console
+interrupts.install("probe")
+console = Console()
+console("printing")
+i = 0
+while True:  # the main thread always inside a line (the heartbeat's, an epoch's)
+    console(f"line {i}")
+    i += 1
+"""
+
+
+def while_printing(tmp_path):
+    """The signal's line comes whole, last, after every whole line printed before it (CI once
+    saw it inside a line, then an empty last line: print() writes text and newline apart)."""
+    c = Command([sys.executable, "-c", PRINTING])
+    c.wait_for("printing")
+    c.send(after=0.3)
+    assert c.ended() == "probe: stopped by signal 2; nothing was written"
+    lines = c.lines[1:-1]
+    assert lines and all(line == f"line {i}" for i, line in enumerate(lines)), lines[-3:]
+
+
 def sweep_first_epoch(tmp_path):
     c = Command(online(tmp_path, "--sweep", "beta=0.05,0.1"), cache=False)
     c.wait_for("started in")
@@ -158,6 +182,7 @@ MOMENTS = {
     "compiling, SIGTERM": lambda p: while_compiling(p, signal.SIGTERM),
     "training": while_training,
     "training, twice": twice_in_a_long_epoch,
+    "printing a line": while_printing,
     "a sweep's first epoch": sweep_first_epoch,
     "offline, compiling": lambda p: offline_run(p, "compile"),
     "offline, training": lambda p: offline_run(p, "train"),

@@ -27,7 +27,7 @@ import sys
 import threading
 from typing import Callable, Optional, Union
 
-from gnc_brax.run.console import bar_open  # stdlib only: cheap before the heavy imports
+from gnc_brax.run.console import OUTPUT, bar_open  # stdlib only: cheap before the heavy imports
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
@@ -63,28 +63,40 @@ class _Guard:
             kept = self.kept()
         except Exception:  # what was kept can't be told: say so, still exit at once
             kept = "see the run folder"
-        say(f"{self.prog}: stopped by signal {signum}; {kept}")
+        say(f"{self.prog}: stopped by signal {signum}; {kept}", last=True)
         end(128 + signum)
 
 
 _guard: Optional[_Guard] = None
 
 
-def say(line: str) -> None:
-    """One line on stderr, unbuffered (safe from the watcher thread); below a progress bar,
-    not beside it, where one is drawn."""
+def say(line: str, last: bool = False) -> None:
+    """One line on stderr, unbuffered (safe from the watcher thread); on a line of its own,
+    never inside a console line being written nor beside a progress bar. ``last``: the
+    process's last line: what stdout buffered goes first, and no console line comes after
+    (the lock stays held until ``end``'s exit)."""
+    held = OUTPUT.acquire(timeout=1.0)  # never wait long on a blocked writer
     try:
+        if last:
+            _flush(sys.stdout)
         os.write(2, (("\n" if bar_open() else "") + line + "\n").encode())
     except OSError:
         pass
+    finally:
+        if held and not last:
+            OUTPUT.release()
+
+
+def _flush(stream) -> None:
+    flusher = threading.Thread(target=stream.flush, daemon=True)
+    flusher.start()
+    flusher.join(1.0)  # never wait on a stream the main thread holds
 
 
 def end(code: int) -> None:
     """Flushes what was printed and ends the process now, whatever its threads are doing."""
-    flusher = threading.Thread(target=lambda: (sys.stdout.flush(), sys.stderr.flush()),
-                               daemon=True)
-    flusher.start()
-    flusher.join(1.0)  # never wait on a stream the main thread holds
+    _flush(sys.stdout)
+    _flush(sys.stderr)
     os._exit(code)
 
 
