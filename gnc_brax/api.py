@@ -31,6 +31,19 @@ def env_name(environment) -> tuple:
     return name, registry.USERS[name].make()
 
 
+def checked_given(eval_env, randomization_fn):
+    """-> ``eval_env`` adapted as ``environment`` is; a TypeError naming the argument."""
+    if randomization_fn is not None and not callable(randomization_fn):
+        raise TypeError(f"randomization_fn: {randomization_fn!r} is not callable")
+    if eval_env is None:
+        return None
+    from envs import registry
+    try:
+        return registry.adapt(eval_env)
+    except TypeError as e:
+        raise TypeError(f"eval_env: {e}") from None
+
+
 def flags(**values) -> list:
     out = []
     for name, value in values.items():
@@ -77,14 +90,7 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     from gnc_brax.cli import parse
     from gnc_brax.run.runner import resume_config, train_run
     name, env = env_name(environment)
-    if eval_env is not None:
-        from envs import registry
-        try:
-            eval_env = registry.adapt(eval_env)
-        except TypeError as e:
-            raise TypeError(f"eval_env: {e}") from None
-    if randomization_fn is not None and not callable(randomization_fn):
-        raise TypeError(f"randomization_fn: {randomization_fn!r} is not callable")
+    eval_env = checked_given(eval_env, randomization_fn)
     if resume is not None:
         config, hyper, checkpoints = resume_config(resume, num_timesteps)
         if config.env != name:
@@ -117,31 +123,49 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     return make_policy_fn(trainer, hyper), params, runlog.plain(result["metrics"][-1])
 
 
-def sweep(environment, *, algo: str = "gnc", seeds: int = 1, out: Optional[str] = None,
+def sweep(environment, *, algo: str = "gnc", seeds: Optional[int] = None,
+          out: Optional[str] = None,
+          resume: Optional[str] = None, eval_env=None, randomization_fn: Optional[Callable] = None,
           print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
     """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
-    swept traced value, ``seeds`` seeds each, all runs one program; the other arguments as
-    ``train``'s. -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary":
-    [one row per setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a
-    diverged member is counted and scored by its last finite evaluation, never dropped."""
+    swept traced value, ``seeds`` seeds each, all runs one program; the other arguments,
+    ``eval_env`` and ``randomization_fn`` as ``train``'s (each member draws its envs' physics
+    from its own seed). ``resume``: a sweep's folder to continue as it was configured (the same
+    env, ``eval_env`` and ``randomization_fn`` again; no other argument). -> ``{"members": {name: {"swept", "seed", "status", "metrics"}},
+    "summary": [one row per setting: seeds, diverged, mean, std, 95% CI], "diverged":
+    [names]}``: a diverged member is counted and scored by its last finite evaluation, never
+    dropped."""
     from gnc_brax.run import runlog
     from gnc_brax.run.batches import run_status
     from gnc_brax.cli import parse
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
     name, env = env_name(environment)
-    swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
-    fixed = {k: v for k, v in values.items() if k not in swept}
-    argv = ["--env", name, "--algo", algo, "--seeds", str(seeds)] + flags(**fixed)
-    for k, v in swept.items():
-        argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
-    args, config, hyper, axes = parse(argv)
+    eval_env = checked_given(eval_env, randomization_fn)
+    checkpoints, again = None, resume is not None
+    if again:
+        if seeds is not None:
+            values = {**values, "seeds": seeds}
+        config, hyper, axes, seeds, per_batch, checkpoints = resumed_sweep(resume, name, values,
+                                                                          out)
+        if algo not in ("gnc", config.algo):
+            raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
+        out = resume
+    else:
+        swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
+        fixed = {k: v for k, v in values.items() if k not in swept}
+        argv = ["--env", name, "--algo", algo, "--seeds", str(seeds or 1)] + flags(**fixed)
+        for k, v in swept.items():
+            argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
+        args, config, hyper, axes = parse(argv)
+        seeds, per_batch = args.seeds, args.runs_per_batch
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
         root = Path(temporary.name) / "sweep" if temporary else Path(out)
-        result = run_sweep(config, hyper, axes or [], args.seeds, root, print_fn=print_fn or (
-            lambda *_: None), runs_per_batch=args.runs_per_batch, trainer=make_train(
-            config, env=env))
+        result = run_sweep(config, hyper, axes or [], seeds, root, print_fn=print_fn or (
+            lambda *_: None), runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
+            trainer=make_train(config, env=env, eval_env=eval_env,
+                               randomization_fn=randomization_fn))
         members = {}
         for d in sorted((Path(result["root"]) / "runs").iterdir()):
             info = runlog.read_json(d / runlog.CONFIG)["sweep_run"]
@@ -153,6 +177,25 @@ def sweep(environment, *, algo: str = "gnc", seeds: int = 1, out: Optional[str] 
             temporary.cleanup()
     return {"members": members, "summary": runlog.plain(result["table"]),
             "diverged": list(result["diverged"])}
+
+
+def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
+    """(config, hyper, axes, seeds, runs_per_batch, checkpoints) of the sweep in ``resume``."""
+    from gnc_brax.run.runlog import read_run_config
+    from gnc_brax.run.runner import resume_config
+    from gnc_brax.sweeps import resume_sweep_args
+    if values or out is not None:
+        given = sorted(values) + (["out"] if out is not None else [])
+        raise ConfigError(f"resume continues the sweep as it was configured; drop "
+                          f"{', '.join(given)}")
+    info = read_run_config(resume)
+    if "sweep" not in info:
+        raise ConfigError(f"resume {resume}: not a sweep's folder (gnc_brax.train resumes a run)")
+    config, hyper, checkpoints = resume_config(resume, None)
+    if config.env != name:
+        raise ConfigError(f"resume {resume}: the sweep trained env {config.env}, not {name}")
+    axes, seeds, per_batch = resume_sweep_args(info)
+    return config, hyper, axes, seeds, per_batch, checkpoints
 
 
 def make_policy_fn(trainer, hyper_values: dict):

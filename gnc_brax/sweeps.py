@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gnc_brax import logs
-from gnc_brax.run import distributed
+from gnc_brax.run import distributed, runlog
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
@@ -131,6 +131,9 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     num_devices = distributed.device_count()
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
     trainer = trainer or make_train(config)
+    if resume:  # the eval_env and randomization_fn the sweep had, as a run's resume checks
+        runlog.check_given(runlog.read_run_config(out).get("given", {}), trainer.given, out,
+                           call="gnc_brax.sweep(env, resume=SWEEP_DIR")
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
     def run_info(r: RunSpec) -> dict:

@@ -190,6 +190,48 @@ def test_a_resume_or_eval_without_the_randomization_is_refused(randomized, tmp_p
     assert "gnc_brax.load_policy" in done.stderr
 
 
+def test_a_sweep_gives_each_member_its_own_physics_and_resumes_only_with_it(tmp_path):
+    """Every member draws its envs' gains from its own seed: the observation normalizer each
+    member saved holds the mean and spread of the gains its envs stepped with (the gain is the
+    observation's second entry, constant through an env's episodes)."""
+    from flax import serialization
+    from gnc_brax.cli import parse
+    from gnc_brax.loop import make_train
+    from gnc_brax.sweeps import run_sweep
+    out = tmp_path / "sweep"
+    _, config, hyper, axes = parse(["--env", FACTORY, "--sweep", "beta=0,0.05"] + api.flags(
+        **{k: v for k, v in TINY.items() if k != "print_fn"}))
+    trainer = make_train(config, randomization_fn=factory_module().random_gain)
+    from gnc_brax.run.driver import Interrupted
+    with pytest.raises(Interrupted, match=r"continue with: gnc_brax.sweep\(env, resume='.*', "
+                                          r"randomization_fn=...\)"):
+        run_sweep(config, hyper, axes, 2, out, trainer=trainer, stop_after_epochs=1,
+                  print_fn=lambda _: None)  # stopped after its first epoch, as by a SIGTERM
+    with pytest.raises(ValueError, match="this resume none; pass .*gnc_brax.sweep"):
+        gnc_brax.sweep(FACTORY, resume=str(out), print_fn=None)
+    with pytest.raises(ValueError, match="drop beta"):
+        gnc_brax.sweep(FACTORY, resume=str(out), beta=[0.1], print_fn=None,
+                       randomization_fn=factory_module().random_gain)
+    result = gnc_brax.sweep(FACTORY, resume=str(out), print_fn=None,
+                            randomization_fn=factory_module().random_gain)
+    assert [len(m["metrics"]) for m in result["members"].values()] == [2] * 4
+    assert sorted(m["status"] for m in result["members"].values()) == ["finished"] * 4
+    stats = {}
+    for name in result["members"]:
+        saved = serialization.msgpack_restore((out / "runs" / name / "params.msgpack")
+                                              .read_bytes())
+        norm = saved["normalizer"]
+        stats[name] = (float(norm["mean"][1]), float(norm["var"][1]))
+    for name, (mean, var) in stats.items():
+        assert 0.5 < mean < 2.0 and var > 1e-3, (name, mean, var)  # drawn, not the gain of 1
+    for seed in (0, 1):  # the physics come from the seed, not from β
+        np.testing.assert_allclose(stats[f"beta=0_seed={seed}"], stats[f"beta=0.05_seed={seed}"],
+                                   rtol=1e-4)
+    assert abs(stats["beta=0_seed=0"][0] - stats["beta=0_seed=1"][0]) > 1e-3
+    given = json.loads((out / "config.json").read_text())["given"]
+    assert given == {"randomization_fn": "tests.test_randomization:random_gain"}
+
+
 needs_playground = pytest.mark.skipif(not playground.installed(),
                                       reason="MuJoCo Playground is not installed")
 

@@ -235,7 +235,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
 
     driver = RunDriver(root, checkpoints, wall_offset=wall_offset, stop_after=stop_after,
                        start=start, identity=job_identity(root_info),
-                       resume_hint=f"python train.py --resume {root}")
+                       resume_hint=runlog.resume_hint(root, root_info, "gnc_brax.sweep"))
     last_state, compiled = state, False
     total_epochs = len(chunks) * job.num_epochs
     with driver:

@@ -159,11 +159,24 @@ def read_run_config(run_dir) -> dict:
     return info
 
 
-def check_given(recorded: dict, given: dict, run_dir) -> None:
+def resume_hint(run_dir, info: dict, call: str = "gnc_brax.train") -> str:
+    """How to continue the run or sweep whose config.json is ``info``: the command line, or
+    the Python call where only Python can rebuild what it was given (an env object, an
+    ``eval_env``, a ``randomization_fn``)."""
+    env = str(info.get("config", {}).get("env", ""))
+    given = info.get("given", {})
+    if not env.startswith("python:") and not given:
+        return f"python train.py --resume {run_dir}"
+    return f"{call}(env, resume={str(run_dir)!r}" + "".join(
+        f", {part}=..." for part in ("eval_env", "randomization_fn") if part in given) + ")"
+
+
+def check_given(recorded: dict, given: dict, run_dir,
+                call: str = "gnc_brax.train(env, resume=RUN_DIR") -> None:
     """A resume gets the ``eval_env`` and ``randomization_fn`` the run had, by name."""
     for part in ("eval_env", "randomization_fn"):
         if recorded.get(part) != given.get(part):
             raise ConfigError(
                 f"resume {run_dir}: the run had {part} {recorded.get(part) or 'none'}, this "
-                f"resume {given.get(part) or 'none'}; pass the run's own: gnc_brax.train(env, "
-                f"resume=RUN_DIR, {part}=...)")
+                f"resume {given.get(part) or 'none'}; pass the run's own: {call}, "
+                f"{part}=...)")

@@ -299,7 +299,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     limit = config.max_skipped if config.on_nonfinite == "skip" else None
     driver = RunDriver(run_dir, checkpoints, wall_offset=wall_offset, start=start,
                        stop_after=stop_after_epochs, identity=identity,
-                       resume_hint=f"python train.py --resume {run_dir}")
+                       resume_hint=runlog.resume_hint(run_dir, info))
     with driver, contextlib.closing(logs.RunLogs(loggers, run_dir, info, "env_steps", kept,
                                                  print_fn)) as run_logs:
         driver.arm()  # compiled: a signal stops at an epoch's end, with a checkpoint
