@@ -29,6 +29,34 @@ def test_a_run_says_what_it_compiles_then_its_wall_clock_rate_and_eta(tmp_path, 
     assert "GPU-sized" not in out  # point_mass suits a CPU
 
 
+def seconds(text: str) -> int:
+    """format_duration's "1m03s" or "37s" -> seconds."""
+    m = re.fullmatch(r"(?:(\d+)m)?(\d+)s", text)
+    return int(m.group(1) or 0) * 60 + int(m.group(2))
+
+
+def test_a_resume_compiles_only_what_it_runs_and_every_line_reads_one_clock(tmp_path, capsys):
+    """Issue 30: a resume neither inits nor prefills, so it compiles three programs and says
+    so; "training starts/resumes Ns after ..." and each epoch's "wall" are one clock (the old
+    "wall" started after the imports and read less than the start-up line before it)."""
+    run = str(tmp_path / "run")
+    assert train.main(ONLINE + ["--algo", "gnc", "--out", run, "--checkpoint_every", "1"]) == 0
+    first = capsys.readouterr().out
+    assert train.main(["--resume", run, "--num_timesteps", "136"]) == 0
+    again = capsys.readouterr().out
+    assert "compiling the start-state redraw, the training epoch and the evaluation side by " \
+           "side" in again
+    assert "compiled the init" not in again and "compiled the prefill" not in again
+    assert len(re.findall(r"compiled the \w", again)) == 3, again
+    starts = float(re.search(r"training starts (\d+\.\d)s after the call", first).group(1))
+    walls = [seconds(w) for w in re.findall(r"  wall (\S+)  ", first)]
+    assert len(walls) == 2 and starts - 0.5 <= walls[0] <= walls[1], (starts, walls)
+    at = re.search(r"training resumes \d+\.\ds after the call, at (\S+) of the run's wall "
+                   r"clock", again).group(1)
+    resumed = [seconds(w) for w in re.findall(r"  wall (\S+)  ", again)]
+    assert len(resumed) == 1 and walls[1] <= seconds(at) <= resumed[0], (walls, at, resumed)
+
+
 def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
     from gnc_brax.run.runner import cpu_hint
     assert jax.default_backend() == "cpu"

@@ -9,7 +9,7 @@ trains its first epoch while the evaluation compiles.
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Callable, Dict
+from typing import Callable, Dict, Sequence
 
 import jax
 
@@ -23,17 +23,19 @@ LABELS = {"init": "init", "prefill": "prefill", "redraw_starts": "start-state re
 
 class Programs:
     """``trainer``'s programs for one run; ``shardings``/``replicated`` place the state and the
-    metrics over a data-parallel mesh (None: one device). ``init_shape`` is the state's
-    ShapeDtypeStruct tree, known right after init is traced (a resume restores into it)."""
+    metrics over a data-parallel mesh (None: one device); ``names``: the ones it needs (a
+    resume neither inits nor prefills). ``init_shape`` is the state's ShapeDtypeStruct tree,
+    known right after init is traced."""
 
     def __init__(self, trainer, key, hyper, shardings=None, replicated=None,
-                 print_fn: Callable[[str], None] = print):
+                 print_fn: Callable[[str], None] = print, names: Sequence[str] = NAMES):
         self.print_fn = print_fn
         self.seconds: Dict[str, float] = {}
         self._futures: Dict[str, Future] = {}
         self._reported: set = set()
         self._lock = threading.Lock()
-        self._pool = ThreadPoolExecutor(max_workers=len(NAMES), thread_name_prefix=interrupts.COMPILE_THREADS)
+        self._pool = ThreadPoolExecutor(max_workers=len(names),
+                                        thread_name_prefix=interrupts.COMPILE_THREADS)
         placed = shardings is not None
         jits = {
             "init": jax.jit(trainer.init, **({"out_shardings": shardings} if placed else {})),
@@ -48,13 +50,15 @@ class Programs:
                 {"in_shardings": (shardings,), "out_shardings": replicated} if placed else {})),
         }
         start = time.perf_counter()
-        print_fn("compiling init, prefill, the start-state redraw, the training epoch and the "
-                 "evaluation side by side")
-        lowered = jits["init"].lower(key, hyper)
+        labels = [LABELS[n] if n in ("init", "prefill") else f"the {LABELS[n]}"
+                  for n in NAMES if n in names]
+        print_fn(f"compiling {', '.join(labels[:-1])} and {labels[-1]} side by side")
+        lowered = jits["init"].lower(key, hyper)  # traced even where not compiled: the shapes
         self.init_shape = lowered.out_info
-        self._submit("init", lowered, start)
-        for name in NAMES[1:]:
-            self._submit(name, jits[name].lower(self.init_shape), start)
+        for name in NAMES:
+            if name in names:
+                self._submit(name, lowered if name == "init" else
+                             jits[name].lower(self.init_shape), start)
         self._done = threading.Event()
         threading.Thread(target=self._heartbeat, args=(start,), daemon=True,
                          name="compile-heartbeat").start()

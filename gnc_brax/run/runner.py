@@ -13,12 +13,12 @@ import numpy as np
 from flax import serialization
 
 from envs import get_spec
-from gnc_brax import LAUNCHED_AT, logs, replay
+from gnc_brax import logs, replay
 from gnc_brax.run import distributed, runlog
 from gnc_brax.run.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
 from gnc_brax.run.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
-                             kept_metrics, too_many_skipped, truncate_metrics)
+                             clock_origin, kept_metrics, too_many_skipped, truncate_metrics)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -211,7 +211,8 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     from gnc_brax.run import checkpoint, runfolder
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    start = time.perf_counter()
+    from gnc_brax.run.driver import clock_start
+    start = clock_start()
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
     trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
@@ -274,9 +275,10 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     print_fn(f"run folder: {run_dir}")
     cpu_hint(config.env, print_fn, config.num_envs)
 
-    from gnc_brax.run.programs import Programs
+    from gnc_brax.run.programs import NAMES, Programs
     t0 = time.perf_counter()
-    programs = Programs(trainer, key, hyper, shardings, same, print_fn)
+    programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
+        ("redraw_starts", "train_epoch", "evaluate") if state is not None else NAMES))
     try:
         if state is None:
             state = programs.get("init")(key, hyper)
@@ -287,8 +289,11 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
         programs.abandon()
         raise
     compile_s = time.perf_counter() - t0
-    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; "
-             f"training starts {time.time() - LAUNCHED_AT:.1f}s after launch")
+    since = time.perf_counter() - start
+    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; training "
+             f"{'resumes' if resume else 'starts'} {since:.1f}s after {clock_origin()}" + (
+                 f", at {runlog.format_duration(wall_offset + since)} of the run's wall clock"
+                 if resume else ""))
 
     def one_epoch(state):
         state, metrics = epoch(redraw(state))
