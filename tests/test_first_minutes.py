@@ -57,6 +57,27 @@ def test_a_resume_compiles_only_what_it_runs_and_every_line_reads_one_clock(tmp_
     assert len(resumed) == 1 and walls[1] <= seconds(at) <= resumed[0], (walls, at, resumed)
 
 
+def test_an_offline_run_shows_its_normalized_score_or_says_why_not(tmp_path, capsys):
+    """Issue 30: the score was only in metrics.jsonl; without references the line said "nan"."""
+    import json
+    from tests.test_golden import OFFLINE, tiny_dataset
+    data = str(tiny_dataset(tmp_path / "tiny.hdf5"))
+    out = tmp_path / "scored"
+    assert train.main(["--offline", data, *OFFLINE, "--algo", "td3-bc", "--out", str(out),
+                       "--random_return", "1", "--expert_return", "3"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(lines) == len(records) == 2
+    for line, record in zip(lines, records):
+        expected = 100 * (record["eval_return"] - 1) / (3 - 1)  # D4RL's score, by hand
+        assert f"normalized score mean {expected:.1f}" in line, line
+    assert train.main(["--offline", data, *OFFLINE, "--algo", "td3-bc", "--out",
+                       str(tmp_path / "unscored")]) == 0
+    out = capsys.readouterr().out
+    assert "no normalized score: the dataset records no random and expert returns" in out
+    assert "nan" not in out and "normalized score mean" not in out
+
+
 def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
     from gnc_brax.run.runner import cpu_hint
     assert jax.default_backend() == "cpu"

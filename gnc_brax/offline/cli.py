@@ -243,6 +243,9 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
+    if random_return is None or expert_return is None:
+        print_fn("no normalized score: the dataset records no random and expert returns "
+                 "(--random_return and --expert_return give them)")
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,
                          checkpoints=checkpoints, resume=resume, overwrite=overwrite,
                          stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)

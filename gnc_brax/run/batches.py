@@ -299,8 +299,9 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     runlog.append_metrics(folder(r), record)
                     open_logs[r.name].write(record)
                     last[r.name] = record
-                    if "normalized_score" in record and r.name not in diverged:
-                        scores.append(record["normalized_score"])
+                    if r.name not in diverged and np.isfinite(record.get("normalized_score",
+                                                                            np.nan)):
+                        scores.append(record["normalized_score"])  # none without references
                 alive = [j for j, r in enumerate(chunk) if r.name not in diverged]
                 returns = np.asarray(metrics["eval_return"])[alive]
                 # The compiling epoch's rate would be the compiler's: its seconds instead.
@@ -312,7 +313,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     f"{runlog.format_count(int(metrics[job.step_field][0]))} per run, {speed}, "
                     f"eval mean {np.mean(returns) if alive else np.nan:.2f} best "
                     f"{np.max(returns) if alive else np.nan:.2f}"
-                    + (f", normalized score mean {np.nanmean(scores):.1f}" if scores else "")
+                    + (f", normalized score mean {np.mean(scores):.1f}" if scores else "")
                     + (f" ({len(chunk) - len(alive)} diverged)" if diverged else "")
                     + (f", left ~{runlog.format_duration(driver.seconds_left(left))}"
                        if driver.intervals else "")),
