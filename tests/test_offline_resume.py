@@ -49,17 +49,17 @@ def test_sigterm_then_resume_equals_uninterrupted(dataset, tmp_path, extra, monk
 
     # A real SIGTERM, delivered when the first epoch's line is printed: the run stops at the
     # epoch's end with a checkpoint (exit 128 + 15), then resumes from it.
-    import builtins
-    real_print = builtins.print
+    from gnc_brax.run.console import Console
+    real_line = Console.__call__
 
-    def print_then_term(*args, **kw):
-        real_print(*args, **kw)
-        if args and "[1/3]" in str(args[0]):
+    def line_then_term(console, line):
+        real_line(console, line)
+        if "[1/3]" in line:
             os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(builtins, "print", print_then_term)
+    monkeypatch.setattr(Console, "__call__", line_then_term)
     assert train.main(argv + ["--out", str(tmp_path / "split")]) == 128 + signal.SIGTERM
-    monkeypatch.setattr(builtins, "print", real_print)
+    monkeypatch.setattr(Console, "__call__", real_line)
     assert not runlog.is_finished(tmp_path / "split")
     # What a SIGKILL in the middle of the next write would leave: an unfinished step folder.
     partial = tmp_path / "split" / "checkpoints" / "2.orbax-checkpoint-tmp-1234567" / "state"
