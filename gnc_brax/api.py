@@ -124,17 +124,17 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
 
 
 def sweep(environment, *, algo: str = "gnc", seeds: Optional[int] = None,
-          out: Optional[str] = None,
-          resume: Optional[str] = None, eval_env=None, randomization_fn: Optional[Callable] = None,
+          out: Optional[str] = None, resume: Optional[str] = None, eval_env=None,
+          randomization_fn: Optional[Callable] = None,
           print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
     """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
-    swept traced value, ``seeds`` seeds each, all runs one program; the other arguments,
-    ``eval_env`` and ``randomization_fn`` as ``train``'s (each member draws its envs' physics
-    from its own seed). ``resume``: a sweep's folder to continue as it was configured (the same
-    env, ``eval_env`` and ``randomization_fn`` again; no other argument). -> ``{"members": {name: {"swept", "seed", "status", "metrics"}},
-    "summary": [one row per setting: seeds, diverged, mean, std, 95% CI], "diverged":
-    [names]}``: a diverged member is counted and scored by its last finite evaluation, never
-    dropped."""
+    swept traced value, ``seeds`` seeds each (default 1), all runs one program; the other
+    arguments, ``eval_env`` and ``randomization_fn`` as ``train``'s (each member draws its
+    envs' physics from its own seed). ``resume``: a sweep's folder to continue as it was
+    configured (the same env, ``eval_env`` and ``randomization_fn`` again; no other argument).
+    -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary": [one row per
+    setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
+    counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax.run import runlog
     from gnc_brax.run.batches import run_status
     from gnc_brax.cli import parse
