@@ -123,14 +123,14 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     return make_policy_fn(trainer, hyper), params, runlog.plain(result["metrics"][-1])
 
 
-def sweep(environment, *, algo: str = "gnc", seeds: Optional[int] = None,
+def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = None,
           out: Optional[str] = None, resume: Optional[str] = None, eval_env=None,
           randomization_fn: Optional[Callable] = None,
           print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
     """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
-    swept traced value, ``seeds`` seeds each (default 1), all runs one program; the other
-    arguments, ``eval_env`` and ``randomization_fn`` as ``train``'s (each member draws its
-    envs' physics from its own seed). ``resume``: a sweep's folder to continue as it was
+    swept traced value, ``seeds`` seeds each (default 1), all runs one program (``algo``: the
+    CLI's default, gnc); the other arguments, ``eval_env`` and ``randomization_fn`` as
+    ``train``'s (each member draws its envs' physics from its own seed). ``resume``: a sweep's folder to continue as it was
     configured (the same env, ``eval_env`` and ``randomization_fn`` again; no other argument).
     -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary": [one row per
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
@@ -148,13 +148,13 @@ def sweep(environment, *, algo: str = "gnc", seeds: Optional[int] = None,
             values = {**values, "seeds": seeds}
         config, hyper, axes, seeds, per_batch, checkpoints = resumed_sweep(resume, name, values,
                                                                           out)
-        if algo not in ("gnc", config.algo):
+        if algo is not None and algo != config.algo:
             raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
         out = resume
     else:
         swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
         fixed = {k: v for k, v in values.items() if k not in swept}
-        argv = ["--env", name, "--algo", algo, "--seeds", str(seeds or 1)] + flags(**fixed)
+        argv = ["--env", name, "--seeds", str(seeds or 1)] + flags(algo=algo, **fixed)
         for k, v in swept.items():
             argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
         args, config, hyper, axes = parse(argv)

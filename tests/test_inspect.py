@@ -238,7 +238,7 @@ def test_no_opengl_is_one_line_not_a_traceback(monkeypatch):
 
 
 def test_a_differing_reevaluation_names_the_commits():
-    from gnc_brax.run.runner import code_version
+    from gnc_brax.run.provenance import code_version
     now = code_version()
     other = {"code": {"git_commit": "0123456789abcdef", "dirty": False}}
     assert "trained at commit 0123456789ab" in code_changed(other)

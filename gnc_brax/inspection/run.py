@@ -30,7 +30,7 @@ class InspectError(ConfigError):
 
 def code_changed(info: dict) -> str:
     """Why a re-evaluation may differ from the run's own: the commit it was trained at."""
-    from gnc_brax.run.runner import code_version
+    from gnc_brax.run.provenance import code_version
     then, now = info.get("code") or {}, code_version()
     if not then.get("git_commit"):
         return "has the env's or the policy's code changed since the run?"

@@ -28,7 +28,7 @@ from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_flo
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
-from gnc_brax.run.runner import device_description, versions
+from gnc_brax.run.provenance import device_description, versions
 from gnc_brax.run.batches import Job, run_batches
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes

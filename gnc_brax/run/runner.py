@@ -2,7 +2,6 @@
 import contextlib
 import dataclasses
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -15,6 +14,7 @@ from flax import serialization
 from envs import get_spec
 from gnc_brax import logs, replay
 from gnc_brax.run import distributed, runlog
+from gnc_brax.run.provenance import code_version, device_description, versions
 from gnc_brax.run.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
 from gnc_brax.run.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
@@ -108,40 +108,6 @@ def data_parallel_sharding(state_shape, num_devices: int):
         return split if batched and leaf.ndim >= 1 and leaf.shape[0] % num_devices == 0 else same
 
     return jax.tree_util.tree_map_with_path(pick, state_shape), same
-
-
-def versions() -> dict:
-    import importlib.metadata as md
-    out = {"python": platform.python_version()}
-    for name in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "numpy"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def code_version() -> dict:
-    """The git commit of this checkout, and whether it had uncommitted changes (None outside
-    a git checkout): what reproduces the run."""
-    import subprocess
-    root = Path(__file__).resolve().parents[2]
-
-    def git(*args):
-        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-    try:
-        commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-    except (OSError, subprocess.SubprocessError):
-        return {"git_commit": None, "dirty": None}
-    return {"git_commit": commit or None, "dirty": dirty if commit else None}
-
-
-def device_description() -> dict:
-    devices = jax.devices()
-    return {"platform": devices[0].platform, "kind": devices[0].device_kind,
-            "count": len(devices), "processes": jax.process_count()}
 
 
 def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
