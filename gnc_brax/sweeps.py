@@ -133,7 +133,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     trainer = trainer or make_train(config)
     if resume:  # the eval_env and randomization_fn the sweep had, as a run's resume checks
         runlog.check_given(runlog.read_run_config(out).get("given", {}), trainer.given, out,
-                           call="gnc_brax.sweep(env, resume=SWEEP_DIR")
+                           call="gnc_brax.sweep")
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
     def run_info(r: RunSpec) -> dict:

@@ -21,7 +21,8 @@ from gnc_brax import logs
 from gnc_brax.errors import ConfigError
 from gnc_brax.run import checkpoint, distributed, runfolder, runlog
 from gnc_brax.run.console import show_progress
-from gnc_brax.run.driver import RunDriver, clock_start, kept_metrics, too_many_skipped, truncate_metrics
+from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
+                                 truncate_metrics)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,7 +162,7 @@ def _member_folder(path: Path) -> Path:
 
 def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_after,
                  print_fn, loggers, open_logs) -> dict:
-    start = clock_start()  # the run's clock: from a command's launch
+    start, _ = run_clock()  # from a command's launch
     checkpoints = checkpoints or checkpoint.Schedule()  # every 10 minutes, at the end, on a stop
     num_devices = distributed.device_count()
     sharding = run_sharding(num_devices)

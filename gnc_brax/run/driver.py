@@ -19,7 +19,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
@@ -143,19 +143,14 @@ def too_many_skipped(before: dict, after: dict, limit: Optional[float], update_f
 MIN_APPLIED = 0.01  # of a run's updates: fewer applied is a diverged run under any limit
 
 
-def clock_start() -> float:
-    """Where a run's wall clock starts (``time.perf_counter`` units): a command's launch, so
-    that its start-up lines and the epochs' "wall" read one clock; a library call's start."""
+def run_clock() -> Tuple[float, str]:
+    """Where a run's wall clock starts (``time.perf_counter`` units) and its words: a command's
+    launch, so that its start-up lines and the epochs' "wall" read one clock; else the call."""
     from gnc_brax import LAUNCHED_AT
     from gnc_brax.run import interrupts
     if interrupts.installed():  # only commands install it
-        return time.perf_counter() - max(time.time() - LAUNCHED_AT, 0.0)
-    return time.perf_counter()
-
-
-def clock_origin() -> str:
-    from gnc_brax.run import interrupts
-    return "launch" if interrupts.installed() else "the call"
+        return time.perf_counter() - max(time.time() - LAUNCHED_AT, 0.0), "launch"
+    return time.perf_counter(), "the call"
 
 
 class RunDriver:

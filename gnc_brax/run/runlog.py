@@ -159,24 +159,29 @@ def read_run_config(run_dir) -> dict:
     return info
 
 
+GIVEN_PARTS = ("eval_env", "randomization_fn")  # what only Python can hand a run again
+
+
+def python_resume(call: str, run_dir, parts) -> str:
+    return f"{call}(env, resume={str(run_dir)!r}" + "".join(f", {p}=..." for p in parts) + ")"
+
+
 def resume_hint(run_dir, info: dict, call: str = "gnc_brax.train") -> str:
     """How to continue the run or sweep whose config.json is ``info``: the command line, or
     the Python call where only Python can rebuild what it was given (an env object, an
     ``eval_env``, a ``randomization_fn``)."""
-    env = str(info.get("config", {}).get("env", ""))
+    from envs.registry import PYTHON_PREFIX
     given = info.get("given", {})
-    if not env.startswith("python:") and not given:
+    if not str(info.get("config", {}).get("env", "")).startswith(PYTHON_PREFIX) and not given:
         return f"python train.py --resume {run_dir}"
-    return f"{call}(env, resume={str(run_dir)!r}" + "".join(
-        f", {part}=..." for part in ("eval_env", "randomization_fn") if part in given) + ")"
+    return python_resume(call, run_dir, [p for p in GIVEN_PARTS if p in given])
 
 
-def check_given(recorded: dict, given: dict, run_dir,
-                call: str = "gnc_brax.train(env, resume=RUN_DIR") -> None:
+def check_given(recorded: dict, given: dict, run_dir, call: str = "gnc_brax.train") -> None:
     """A resume gets the ``eval_env`` and ``randomization_fn`` the run had, by name."""
-    for part in ("eval_env", "randomization_fn"):
+    for part in GIVEN_PARTS:
         if recorded.get(part) != given.get(part):
             raise ConfigError(
                 f"resume {run_dir}: the run had {part} {recorded.get(part) or 'none'}, this "
-                f"resume {given.get(part) or 'none'}; pass the run's own: {call}, "
-                f"{part}=...)")
+                f"resume {given.get(part) or 'none'}; pass the run's own: "
+                f"{python_resume(call, run_dir, [part])}")

@@ -18,7 +18,7 @@ from gnc_brax.run.provenance import code_version, device_description, versions
 from gnc_brax.run.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
 from gnc_brax.run.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
-                             clock_origin, kept_metrics, too_many_skipped, truncate_metrics)
+                             kept_metrics, run_clock, too_many_skipped, truncate_metrics)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -177,8 +177,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     from gnc_brax.run import checkpoint, runfolder
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    from gnc_brax.run.driver import clock_start
-    start = clock_start()
+    clock = run_clock()  # (start, its words)
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
     trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
@@ -188,14 +187,15 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     check_memory(config, state_bytes=tree_bytes(template))
     with runfolder.claim(out, fresh=not resume, overwrite=overwrite) as run_dir:
         return _train_run(config, hyper_values, hyper, key, template, run_dir, trainer,
-                          num_devices, start, print_fn, checkpoints or checkpoint.Schedule(),
+                          num_devices, clock, print_fn, checkpoints or checkpoint.Schedule(),
                           resume, stop_after_epochs, tuple(loggers), on_record)
 
 
 def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num_devices,
-               start, print_fn, checkpoints, resume, stop_after_epochs, loggers,
+               clock, print_fn, checkpoints, resume, stop_after_epochs, loggers,
                on_record=None) -> dict:
     from gnc_brax.run import checkpoint
+    start, origin = clock
     identity = run_identity(config, hyper_values)
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
@@ -257,7 +257,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     compile_s = time.perf_counter() - t0
     since = time.perf_counter() - start
     print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; training "
-             f"{'resumes' if resume else 'starts'} {since:.1f}s after {clock_origin()}" + (
+             f"{'resumes' if resume else 'starts'} {since:.1f}s after {origin}" + (
                  f", at {runlog.format_duration(wall_offset + since)} of the run's wall clock"
                  if resume else ""))
 
