@@ -1,26 +1,84 @@
-"""The init program's cost (issue 27 part 5): ``python bench/init_compile.py [ENV]`` prints
-its StableHLO size, trace + lower and XLA compile seconds, cold (no compile cache)."""
+"""Issue 27 part 5: why init is slow to compile, and what ``programs.RUN_ONCE`` gives.
+
+    python bench/init_compile.py humanoid [--num_envs 16] [--json $OUT/init_compile.json]
+
+Compiles the run's init and prefill (each in a fresh process, no persistent cache) at XLA's
+default backend optimization and at ``RUN_ONCE``, and reports per program: the seconds to
+compile, the HLO's size (instructions and fusions: what LLVM optimizes one by one), the seconds
+to run it once compiled, and whether the two levels give the same bits.
+"""
+import argparse
 import json
+import os
+import re
+import subprocess
 import sys
 import time
+from pathlib import Path
 
-import jax
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
-t0 = time.perf_counter()
-from gnc_brax.config import TrainConfig, default_hyper, make_hyper  # noqa: E402
-from gnc_brax.loop import make_train  # noqa: E402
 
-env = sys.argv[1] if len(sys.argv) > 1 else "humanoid"
-config = TrainConfig(env=env, num_envs=16, batch_size=16, num_eval_envs=4, buffer_size=1000,
-                     learning_starts=16)
-trainer = make_train(config)
-hyper = make_hyper("gnc", default_hyper("gnc"))
-t1 = time.perf_counter()
-lowered = jax.jit(trainer.init).lower(jax.random.PRNGKey(0), hyper)
-t2 = time.perf_counter()
-compiled = lowered.compile()
-t3 = time.perf_counter()
-jax.block_until_ready(compiled(jax.random.PRNGKey(0), hyper))
-print(json.dumps({"env": env, "build_s": round(t1 - t0, 1), "trace_lower_s": round(t2 - t1, 1),
-                  "compile_s": round(t3 - t2, 1),
-                  "stablehlo_lines": lowered.as_text().count("\n")}))
+def child(env: str, num_envs: int, level: str) -> dict:
+    """One level's compiles in this process (cold: the parent turns the cache off)."""
+    import jax
+    import numpy as np
+    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.loop import make_train
+    from gnc_brax.run.programs import RUN_ONCE
+    options = RUN_ONCE if level == "run_once" else None
+    trainer = make_train(TrainConfig(env=env, num_envs=num_envs, batch_size=16, num_eval_envs=4,
+                                     buffer_size=1000, learning_starts=16))
+    key, hyper = jax.random.PRNGKey(0), make_hyper("gnc", {})
+    out, state = {"level": level, "device": jax.devices()[0].device_kind}, None
+    for name in ("init", "prefill"):
+        fn = jax.jit(getattr(trainer, name))
+        lowered = fn.lower(key, hyper) if name == "init" else fn.lower(state)
+        t = time.perf_counter()
+        compiled = lowered.compile(options)
+        compile_s = time.perf_counter() - t
+        hlo = compiled.as_text() or ""
+        t = time.perf_counter()
+        state = jax.block_until_ready(compiled(key, hyper) if name == "init" else compiled(state))
+        out[name] = {"compile_s": round(compile_s, 2), "run_s": round(time.perf_counter() - t, 3),
+                     "hlo_lines": len(hlo.splitlines()),
+                     "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M)),
+                     "digest": __import__("hashlib").sha256(b"".join(
+                         np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(state))
+                     ).hexdigest()[:16]}
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("env", nargs="?", default="humanoid")
+    p.add_argument("--num_envs", type=int, default=16)
+    p.add_argument("--json", default="")
+    p.add_argument("--child", default="")
+    args = p.parse_args()
+    if args.child:
+        print(json.dumps(child(args.env, args.num_envs, args.child)))
+        return
+    rows = []
+    for level in ("default", "run_once"):
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR="", GNC_BRAX_COMPILE_CACHE="")
+        done = subprocess.run([sys.executable, __file__, args.env, "--num_envs",
+                               str(args.num_envs), "--child", level], env=env,
+                              capture_output=True, text=True)
+        if done.returncode:
+            sys.exit(done.stderr[-2000:])
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"env": args.env, "num_envs": args.num_envs,
+                                                   "rows": rows}, indent=1))
+    for name in ("init", "prefill"):
+        a, b = rows[0][name], rows[1][name]
+        print(f"{name}: compile {a['compile_s']:.1f}s -> {b['compile_s']:.1f}s "
+              f"({a['compile_s'] / max(b['compile_s'], 1e-9):.1f}x), run {a['run_s']:.3f}s -> "
+              f"{b['run_s']:.3f}s, same bits: {a['digest'] == b['digest']}")
+
+
+if __name__ == "__main__":
+    main()

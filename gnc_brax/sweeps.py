@@ -18,6 +18,7 @@ from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.run.batches import Job, RunSpec, run_batches
+from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
 
@@ -109,8 +110,8 @@ def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int]
 
 def make_sweep_fns(trainer):
     """jit(vmap(...)) of init, prefill and epoch: one program for any values of ``Hyper``."""
-    init = jax.jit(jax.vmap(trainer.init))
-    prefill = jax.jit(jax.vmap(trainer.prefill), donate_argnums=0)
+    init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
+    prefill = jax.jit(jax.vmap(trainer.prefill), donate_argnums=0, compiler_options=RUN_ONCE)
     epoch = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0)
     return init, prefill, epoch
 

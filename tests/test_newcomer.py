@@ -3,31 +3,27 @@ training leaves no folder, "compiled ..." lines come as each program finishes, l
 what their numbers are, a signal's line starts below a progress bar, run folders of
 ``dmc/TASK`` do not nest. (The printed lines of a real run: test_first_minutes.py.)"""
 import io
-import threading
+import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 
+import jax
 import pytest
 
 from gnc_brax import stats
-from gnc_brax.run import programs, runfolder, runlog
-
-
-def bare_programs(lines):
-    """A ``Programs`` without the compiling: its bookkeeping only."""
-    p = programs.Programs.__new__(programs.Programs)
-    p.print_fn, p.seconds, p._futures, p._reported = lines.append, {}, {}, set()
-    p._lock, p._done = threading.Lock(), threading.Event()
-    p._pool = ThreadPoolExecutor(max_workers=2)
-    return p
+from gnc_brax.run import compile_times, programs, runfolder, runlog
 
 
 class SlowLowered:
-    def __init__(self, seconds):
-        self.seconds = seconds
+    """A lowered program whose compile takes ``seconds``; ``cache_hit``: as read from XLA's
+    persistent cache (the event JAX records on the compiling thread)."""
 
-    def compile(self):
+    def __init__(self, seconds, cache_hit=False):
+        self.seconds, self.cache_hit = seconds, cache_hit
+
+    def compile(self, options=None):
         time.sleep(self.seconds)
+        if self.cache_hit:
+            jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
         return "compiled"
 
 
@@ -35,11 +31,10 @@ def test_a_long_compile_says_it_is_alive_every_so_often(monkeypatch):
     monkeypatch.setattr(programs, "HEARTBEAT_FIRST_S", 0.1)
     monkeypatch.setattr(programs, "HEARTBEAT_S", 0.1)
     lines = []
-    p = bare_programs(lines)
+    p = programs.CompileWatch(lines.append, 2)
     start = time.perf_counter()
-    p._submit("train_epoch", SlowLowered(0.45), start)
-    beat = threading.Thread(target=p._heartbeat, args=(start,))
-    beat.start()
+    p.submit("train_epoch", SlowLowered(0.45), start)
+    beat = p.start_heartbeat(start)
     assert p.get("train_epoch") == "compiled"
     beat.join(2.0)
     alive = [line for line in lines if line.startswith("still compiling the training epoch")]
@@ -48,12 +43,50 @@ def test_a_long_compile_says_it_is_alive_every_so_often(monkeypatch):
     assert not beat.is_alive()  # it ends with the compiles
 
 
+def test_a_long_compile_says_how_long_it_took_here_before(monkeypatch, tmp_path):
+    """The estimate: the seconds of this machine's last real compile of the same program (env,
+    algorithm, machine, versions), kept beside XLA's cache; a cache hit (seconds) is not one."""
+    monkeypatch.setattr(programs, "HEARTBEAT_FIRST_S", 0.1)
+    monkeypatch.setattr(programs, "HEARTBEAT_S", 0.1)
+    past = compile_times.CompileTimes("toy gnc x1", folder=str(tmp_path))
+    watch = programs.CompileWatch([].append, 2, past)
+    start = time.perf_counter()
+    watch.submit("train_epoch", SlowLowered(0.2), start)
+    watch.get("train_epoch")
+    assert past.before("train_epoch") == pytest.approx(watch.seconds["train_epoch"], abs=0.051)
+    table = json.loads(past.path.read_text())
+    (key,) = table
+    table[key] = 212.0  # as a humanoid's epoch took on a CPU
+    past.path.write_text(json.dumps(table))
+    watch = programs.CompileWatch([].append, 2, past)
+    watch.submit("train_epoch", SlowLowered(0.05, cache_hit=True), time.perf_counter())
+    watch.get("train_epoch")
+    assert past.before("train_epoch") == 212.0  # read from the cache: no new estimate
+    assert compile_times.CompileTimes("toy sac x1", folder=str(tmp_path)).before(
+        "train_epoch") is None  # another algorithm's program is not this one
+    lines = []
+    watch = programs.CompileWatch(lines.append, 2, past)
+    start = time.perf_counter()
+    watch.submit("train_epoch", SlowLowered(0.35), start)
+    watch.submit("evaluate", SlowLowered(0.35), start)  # never compiled here: no estimate
+    beat = watch.start_heartbeat(start)
+    watch.get("train_epoch"), watch.get("evaluate")
+    beat.join(2.0)
+    alive = [line for line in lines if line.startswith("still compiling")]
+    assert alive and "; here before: the training epoch 212s;" in alive[0], lines
+    assert "evaluation " not in alive[0].split("here before")[1]
+    # With the cache off (no folder), nothing is kept and nothing is estimated.
+    off = compile_times.CompileTimes("toy gnc x1", folder="")
+    off.record("train_epoch", 5.0)
+    assert off.path is None and off.before("train_epoch") is None
+
+
 def test_compiled_lines_come_as_each_program_finishes():
     lines = []
-    p = bare_programs(lines)
+    p = programs.CompileWatch(lines.append, 2)
     start = time.perf_counter()
-    p._submit("evaluate", SlowLowered(0.05), start)
-    p._submit("train_epoch", SlowLowered(0.3), start)
+    p.submit("evaluate", SlowLowered(0.05), start)
+    p.submit("train_epoch", SlowLowered(0.3), start)
     time.sleep(0.15)  # nobody has asked for either
     assert lines == [f"compiled the evaluation ({p.seconds['evaluate']:.1f}s after compilation "
                      f"started)"]

@@ -23,6 +23,7 @@ from envs import UnknownEnvError, get_spec, make as make_env
 from gnc_brax import datasets, logs
 from gnc_brax.run import checkpoint, runlog
 from gnc_brax.run.console import Console
+from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
@@ -228,7 +229,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
 
     job = Job(label=f"{config.algo} on {config.env} (offline)", num_epochs=config.num_epochs,
               steps_per_epoch=config.eval_every, step_field="updates",
-              init=jax.jit(jax.vmap(trainer.init)), prefill=lambda state: state,
+              init=jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE), prefill=lambda state: state,
               epoch=lambda state: epoch(state, device_data),
               hypers=lambda padded: jax.tree_util.tree_map(
                   lambda *x: jnp.stack(x), *[make_hyper(config.algo, r.hyper) for r in padded]),

@@ -9,33 +9,108 @@ trains its first epoch while the evaluation compiles.
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Callable, Dict, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 import jax
 
 from gnc_brax.run import interrupts
+from gnc_brax.run.compile_times import CompileTimes, compile_counted
 
 NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
 HEARTBEAT_FIRST_S, HEARTBEAT_S = 20.0, 30.0  # "still compiling" after 20 s, then every 30 s
+# Init and prefill run once, so they compile with LLVM's level-1 optimization, which on a CPU is
+# faster to compile (a tiny offline init 22 s -> 2.4 s, humanoid's init and prefill 1.3x:
+# bench/init_compile.py) and barely slower to run. Its float results are the same maths but may
+# round differently from the default level's (humanoid's reset does; point_mass's do not): a
+# compile option like any other, the same on every run of a command.
+RUN_ONCE = {"xla_backend_optimization_level": 1}
+ONCE = ("init", "prefill")
 LABELS = {"init": "init", "prefill": "prefill", "redraw_starts": "start-state redraw",
           "train_epoch": "training epoch", "evaluate": "evaluation"}
+
+
+class CompileWatch:
+    """Compiles side by side and says so: a line as each finishes (not when the run first needs
+    it), and while any runs past ``HEARTBEAT_FIRST_S`` a line every ``HEARTBEAT_S`` with the
+    elapsed time and, where this machine compiled the same program before (``past``), how long
+    that took."""
+
+    def __init__(self, print_fn: Callable[[str], None], workers: int,
+                 past: Optional[CompileTimes] = None):
+        self.print_fn, self.past = print_fn, past
+        self.seconds: Dict[str, float] = {}
+        self._futures: Dict[str, Future] = {}
+        self._reported: set = set()
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=workers,
+                                        thread_name_prefix=interrupts.COMPILE_THREADS)
+
+    def submit(self, name: str, lowered, start: float) -> None:
+        def compile_it():
+            compiled, cache_hit = compile_counted(lowered, RUN_ONCE if name in ONCE else None)
+            self.seconds[name] = time.perf_counter() - start
+            if self.past is not None and not cache_hit:
+                self.past.record(name, self.seconds[name])
+            return compiled
+        self._futures[name] = self._pool.submit(compile_it)
+        self._futures[name].add_done_callback(lambda f: f.exception() or self._report(name))
+
+    def _report(self, name: str) -> None:
+        with self._lock:
+            if name in self._reported:
+                return
+            self._reported.add(name)
+        self.print_fn(f"compiled the {LABELS[name]} ({self.seconds[name]:.1f}s after "
+                      f"compilation started)")
+
+    def start_heartbeat(self, start: float) -> threading.Thread:
+        beat = threading.Thread(target=self._heartbeat, args=(start,), daemon=True,
+                                name="compile-heartbeat")
+        beat.start()
+        return beat
+
+    def _heartbeat(self, start: float) -> None:
+        wait, before = HEARTBEAT_FIRST_S, {}
+        if self.past is not None:  # read once, before this run's own compiles record theirs
+            before = {n: self.past.before(n) for n in self._futures}
+        while not self._done.wait(wait):
+            left = [n for n, f in self._futures.items() if not f.done()]
+            if not left:
+                return
+            took = [f"the {LABELS[n]} {before[n]:.0f}s" for n in left if before.get(n)]
+            self.print_fn(f"still compiling the {', '.join(LABELS[n] for n in left)} "
+                          f"({time.perf_counter() - start:.0f}s so far: alive"
+                          + (f"; here before: {', '.join(took)}" if took else
+                             "; a MuJoCo robot takes minutes on a CPU")
+                          + "; XLA's 'Very slow compile?' is only that)")
+            wait = HEARTBEAT_S
+
+    def get(self, name: str):
+        """The compiled program, waiting for it if it is still compiling."""
+        compiled = self._futures[name].result()
+        self._report(name)
+        if all(f.done() for f in self._futures.values()):
+            self._done.set()
+        return compiled
+
+    def abandon(self) -> None:
+        """Drops the programs not yet started (an error or a signal before training)."""
+        self._done.set()
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 class Programs:
     """``trainer``'s programs for one run; ``shardings``/``replicated`` place the state and the
     metrics over a data-parallel mesh (None: one device); ``names``: the ones it needs (a
-    resume neither inits nor prefills). ``init_shape`` is the state's ShapeDtypeStruct tree,
+    resume neither inits nor prefills); ``what`` names them for this machine's record of
+    compile times ("humanoid gnc"). ``init_shape`` is the state's ShapeDtypeStruct tree,
     known right after init is traced."""
 
     def __init__(self, trainer, key, hyper, shardings=None, replicated=None,
-                 print_fn: Callable[[str], None] = print, names: Sequence[str] = NAMES):
-        self.print_fn = print_fn
-        self.seconds: Dict[str, float] = {}
-        self._futures: Dict[str, Future] = {}
-        self._reported: set = set()
-        self._lock = threading.Lock()
-        self._pool = ThreadPoolExecutor(max_workers=len(names),
-                                        thread_name_prefix=interrupts.COMPILE_THREADS)
+                 print_fn: Callable[[str], None] = print, names: Sequence[str] = NAMES,
+                 what: Optional[str] = None):
+        self.watch = CompileWatch(print_fn, len(names), CompileTimes(what) if what else None)
         placed = shardings is not None
         jits = {
             "init": jax.jit(trainer.init, **({"out_shardings": shardings} if placed else {})),
@@ -57,51 +132,8 @@ class Programs:
         self.init_shape = lowered.out_info
         for name in NAMES:
             if name in names:
-                self._submit(name, lowered if name == "init" else
-                             jits[name].lower(self.init_shape), start)
-        self._done = threading.Event()
-        threading.Thread(target=self._heartbeat, args=(start,), daemon=True,
-                         name="compile-heartbeat").start()
-
-    def _submit(self, name: str, lowered, start: float) -> None:
-        def compile_it():
-            compiled = lowered.compile()
-            self.seconds[name] = time.perf_counter() - start
-            return compiled
-        self._futures[name] = self._pool.submit(compile_it)
-        self._futures[name].add_done_callback(lambda f: f.exception() or self._report(name))
-
-    def _report(self, name: str) -> None:
-        """Its line, once, when it finishes (not when the run first needs it)."""
-        with self._lock:
-            if name in self._reported:
-                return
-            self._reported.add(name)
-        self.print_fn(f"compiled the {LABELS[name]} ({self.seconds[name]:.1f}s after "
-                      f"compilation started)")
-
-    def _heartbeat(self, start: float) -> None:
-        """While a compile goes on past ``HEARTBEAT_FIRST_S``, a line every ``HEARTBEAT_S``:
-        a long compile (minutes for a humanoid on a CPU) is not a hang."""
-        wait = HEARTBEAT_FIRST_S
-        while not self._done.wait(wait):
-            left = [LABELS[n] for n, f in self._futures.items() if not f.done()]
-            if not left:
-                return
-            self.print_fn(f"still compiling the {', '.join(left)} "
-                          f"({time.perf_counter() - start:.0f}s so far: alive; a MuJoCo robot "
-                          f"takes minutes on a CPU, and XLA's 'Very slow compile?' is only that)")
-            wait = HEARTBEAT_S
-
-    def get(self, name: str):
-        """The compiled program, waiting for it if it is still compiling."""
-        compiled = self._futures[name].result()
-        self._report(name)
-        if all(f.done() for f in self._futures.values()):
-            self._done.set()
-        return compiled
-
-    def abandon(self) -> None:
-        """Drops the programs not yet started (an error or a signal before training)."""
-        self._done.set()
-        self._pool.shutdown(wait=False, cancel_futures=True)
+                self.watch.submit(name, lowered if name == "init" else
+                                  jits[name].lower(self.init_shape), start)
+        self.watch.start_heartbeat(start)
+        self.seconds = self.watch.seconds
+        self.get, self.abandon = self.watch.get, self.watch.abandon

@@ -244,7 +244,8 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     from gnc_brax.run.programs import NAMES, Programs
     t0 = time.perf_counter()
     programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
-        ("redraw_starts", "train_epoch", "evaluate") if state is not None else NAMES))
+        ("redraw_starts", "train_epoch", "evaluate") if state is not None else NAMES),
+        what=f"{config.env} {config.algo} x{num_devices}")
     try:
         if state is None:
             state = programs.get("init")(key, hyper)
