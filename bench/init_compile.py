@@ -8,6 +8,7 @@ compile, the HLO's size (instructions and fusions: what LLVM optimizes one by on
 to run it once compiled, and whether the two levels give the same bits.
 """
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -44,7 +45,7 @@ def child(env: str, num_envs: int, level: str) -> dict:
         out[name] = {"compile_s": round(compile_s, 2), "run_s": round(time.perf_counter() - t, 3),
                      "hlo_lines": len(hlo.splitlines()),
                      "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M)),
-                     "digest": __import__("hashlib").sha256(b"".join(
+                     "digest": hashlib.sha256(b"".join(
                          np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(state))
                      ).hexdigest()[:16]}
     return out

@@ -229,7 +229,8 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
 
     job = Job(label=f"{config.algo} on {config.env} (offline)", num_epochs=config.num_epochs,
               steps_per_epoch=config.eval_every, step_field="updates",
-              init=jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE), prefill=lambda state: state,
+              init=jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE),
+              prefill=lambda state: state,
               epoch=lambda state: epoch(state, device_data),
               hypers=lambda padded: jax.tree_util.tree_map(
                   lambda *x: jnp.stack(x), *[make_hyper(config.algo, r.hyper) for r in padded]),

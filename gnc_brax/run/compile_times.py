@@ -12,9 +12,11 @@ import json
 import os
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Dict, Optional
 
 import jax
+
+from gnc_brax.run import runlog
 
 FILE = "gnc_brax_compile_seconds.json"
 _seen = threading.local()  # per compiling thread: did JAX read this program from the cache?
@@ -63,23 +65,25 @@ class CompileTimes:
         except (OSError, ValueError):  # none yet, or damaged: no estimate, never an error
             return {}
 
+    def earlier(self) -> Dict[str, float]:
+        """Program name -> the seconds of its last real compile here, for ``what``."""
+        if self.path is None:
+            return {}
+        end = f" | {self.prefix}"
+        return {key[:-len(end)]: float(value) for key, value in self._read().items()
+                if key.endswith(end) and isinstance(value, (int, float)) and value > 0}
+
     def before(self, name: str) -> Optional[float]:
-        seconds = self._read().get(f"{name} | {self.prefix}") if self.path else None
-        return float(seconds) if isinstance(seconds, (int, float)) and seconds > 0 else None
+        return self.earlier().get(name)
 
     def record(self, name: str, seconds: float) -> None:
         if self.path is None:
             return
         try:
-            with _write:
-                self._write(name, seconds)
+            with _write:  # read, add, write whole (runlog's atomic write: never torn)
+                table = self._read()
+                table[f"{name} | {self.prefix}"] = round(seconds, 1)
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                runlog.write_json(self.path, table)
         except OSError:  # a read-only or full cache folder costs the estimate, not the run
             pass
-
-    def _write(self, name: str, seconds: float) -> None:
-        table = self._read()
-        table[f"{name} | {self.prefix}"] = round(seconds, 1)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        part = self.path.with_name(f".{FILE}.{os.getpid()}")  # then renamed: never torn
-        part.write_text(json.dumps(table, indent=1, sort_keys=True))
-        os.replace(part, self.path)

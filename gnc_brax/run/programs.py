@@ -71,9 +71,9 @@ class CompileWatch:
         return beat
 
     def _heartbeat(self, start: float) -> None:
-        wait, before = HEARTBEAT_FIRST_S, {}
-        if self.past is not None:  # read once, before this run's own compiles record theirs
-            before = {n: self.past.before(n) for n in self._futures}
+        wait = HEARTBEAT_FIRST_S
+        # Read once, before this run's own compiles record theirs.
+        before = self.past.earlier() if self.past is not None else {}
         while not self._done.wait(wait):
             left = [n for n, f in self._futures.items() if not f.done()]
             if not left:
