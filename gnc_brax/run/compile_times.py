@@ -16,8 +16,6 @@ from typing import Dict, Optional
 
 import jax
 
-from gnc_brax.run import runlog
-
 FILE = "gnc_brax_compile_seconds.json"
 _seen = threading.local()  # per compiling thread: did JAX read this program from the cache?
 _write = threading.Lock()  # the compiles of one run record side by side
@@ -80,10 +78,14 @@ class CompileTimes:
         if self.path is None:
             return
         try:
-            with _write:  # read, add, write whole (runlog's atomic write: never torn)
+            # Not runlog's writer: this file is the machine's, not the run's (a run's records
+            # and their fault injection stay the run's own writes).
+            with _write:
                 table = self._read()
                 table[f"{name} | {self.prefix}"] = round(seconds, 1)
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                runlog.write_json(self.path, table)
+                part = self.path.with_name(f".{FILE}.{os.getpid()}")  # then renamed: never torn
+                part.write_text(json.dumps(table, indent=1, sort_keys=True))
+                os.replace(part, self.path)
         except OSError:  # a read-only or full cache folder costs the estimate, not the run
             pass
