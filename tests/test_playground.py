@@ -35,31 +35,49 @@ def uniform_random_return(env, episodes=64):
     return float(jnp.mean(returns))
 
 
-@pytest.fixture(scope="module")
-def learned(tmp_path_factory):
+def run(tmp_path_factory, num_timesteps, num_evals):
     from gnc_brax.config import TrainConfig, default_hyper
     from gnc_brax.run.runner import train_run
-    config = TrainConfig(**SMALL, algo="gnc", num_timesteps=32000, num_evals=4)
-    result = train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
-                       print_fn=lambda _: None)
-    return result
+    config = TrainConfig(**SMALL, algo="gnc", num_timesteps=num_timesteps, num_evals=num_evals)
+    return train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
+                     print_fn=lambda _: None)
 
 
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory):
+    return run(tmp_path_factory, 32000, 4)
+
+
+@pytest.mark.slow
 def test_gnc_learns_cartpole_balance_well_above_random(learned):
     random_return = uniform_random_return(learned["trainer"].env)
     final = learned["metrics"][-1]["eval_return"]
     # At most 200 (upright, centred and still at every step); random actions score ~115.
     assert 90 < random_return < 140, random_return
     assert final > 175 and final > random_return + 35, (final, random_return)
+    assert learned["trainer"].trace_counts["epoch"] == 1  # four epochs, one trace
 
 
-def test_the_epoch_compiles_once_and_keeps_its_structure(learned):
-    trainer = learned["trainer"]
-    assert trainer.trace_counts["epoch"] == 1  # four epochs, one trace: no retrace
-    fresh = jax.eval_shape(trainer.init, jax.random.PRNGKey(0),
-                           learned["state"].hyper)
-    assert jax.tree_util.tree_structure(fresh) == \
-        jax.tree_util.tree_structure(learned["state"])
+def test_the_state_keeps_its_structure_so_the_epoch_compiles_once():
+    """Playground's ``info`` gains entries after a step (the known retrace trap): the state out
+    of init, prefill and two epochs has one structure, shapes, dtypes and weak types, which is
+    what jit's cache keys on. Traced only (no compile); the learning run above also counts the
+    epoch's real traces."""
+    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.loop import make_train
+    trainer = make_train(TrainConfig(**SMALL, algo="gnc", num_timesteps=3072, num_evals=3))
+    avals = lambda tree: (jax.tree_util.tree_structure(tree), [
+        (x.shape, x.dtype, x.weak_type) for x in jax.tree_util.tree_leaves(tree)])
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), make_hyper("gnc", {}))
+    seen = [avals(state)]
+    state = jax.eval_shape(trainer.prefill, state)
+    seen.append(avals(state))
+    for _ in range(2):
+        state, metrics = jax.eval_shape(trainer.epoch, state)
+        seen.append(avals(state))
+    assert all(s == seen[0] for s in seen[1:])
+    # jit caches traces on exactly those: the second epoch reused the first one's.
+    assert trainer.trace_counts["epoch"] == 1 and "eval_return" in metrics
 
 
 def test_every_episode_end_is_a_truncation_at_the_time_limit_with_the_true_final_obs():
