@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from gnc_brax.run import runlog
+from gnc_brax.run import programs, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
 from gnc_brax.sweeps import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
@@ -40,8 +40,11 @@ def fns(trainer):
 def sweep(trainer, fns, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     printed = []
-    result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"], "gnc"), 2, out,
-                       trainer=trainer, fns=fns, print_fn=printed.append)
+    with pytest.MonkeyPatch.context() as patch:  # "still compiling" lines even for this tiny run
+        patch.setattr(programs, "HEARTBEAT_FIRST_S", 0.01)
+        patch.setattr(programs, "HEARTBEAT_S", 0.05)
+        result = run_sweep(TrainConfig(**TINY), BASE, parse_axes(["beta=0,0.2"], "gnc"), 2,
+                           out, trainer=trainer, fns=fns, print_fn=printed.append)
     return out, {**result, "printed": printed}
 
 
@@ -66,13 +69,23 @@ def test_run_k_equals_the_single_run(trainer, sweep):
 
 def test_the_compiling_epoch_shows_seconds_not_a_rate(sweep):
     """Issue 18: the first epoch's wall clock is mostly compiling; its line says so instead of
-    printing it as throughput, and the ETA leaves it out."""
+    printing it as throughput, and the ETA leaves it out. Issue 30: while init and prefill,
+    then the epoch, compile (on their first call, not through CompileWatch), the "still
+    compiling" line says so; none once it trained."""
     lines = sweep[1]["printed"]
     first = next(line for line in lines if line.startswith("[1/2]"))
     second = next(line for line in lines if line.startswith("[2/2]"))
     assert "compiled and ran in" in first and "/s in all" not in first and "left" not in first
     assert "/s in all" in second and "left ~0s" in second
     assert any(line.startswith("compiling init and prefill") for line in lines)
+    at = lambda text: next(i for i, line in enumerate(lines) if line.startswith(text))
+    started, trained = at("started in"), lines.index(first)
+    alive = {i: line for i, line in enumerate(lines) if line.startswith("still compiling")}
+    assert any(line.startswith("still compiling init and prefill (") and i < started
+               for i, line in alive.items()), lines
+    assert any(line.startswith("still compiling the training epoch (") and started < i < trained
+               for i, line in alive.items()), lines
+    assert max(alive) < trained and all("s so far: alive" in line for line in alive.values())
 
 
 def test_seeds_differ_and_the_summary_holds_the_runs(sweep):

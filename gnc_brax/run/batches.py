@@ -6,6 +6,7 @@ batch to its compiled size, per-run records, diverged runs frozen and counted, c
 the whole batch (checkpoint index = epochs done over all batches, so a resume continues the job
 as a whole), the summary.
 """
+import contextlib
 import dataclasses
 import json
 import time
@@ -23,6 +24,7 @@ from gnc_brax.run import checkpoint, distributed, runfolder, runlog
 from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
+from gnc_brax.run.programs import still_compiling
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,15 +256,18 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                 t0 = time.perf_counter()
                 if not compiled:
                     print_fn(f"{tag}{' ' if tag else ''}compiling init and prefill")
-                state = job.prefill(job.init(*inputs(chunk)))
-                jax.block_until_ready(state)
+                with still_compiling(print_fn, "init and prefill") if not compiled else \
+                        contextlib.nullcontext():
+                    state = job.prefill(job.init(*inputs(chunk)))
+                    jax.block_until_ready(state)
                 then = ("" if compiled else
                         "; compiling the training epoch (the first epoch waits for it)")
                 print_fn(f"{tag}{' ' if tag else ''}started in {time.perf_counter() - t0:.1f}s"
                          f"{then}")
                 driver.restart_clock()
             if job.probe is not None and not compiled:
-                steps, seconds = job.probe(state)
+                with still_compiling(print_fn, "a copy of the updates, to time them"):
+                    steps, seconds = job.probe(state)
                 rate = steps / seconds
                 left = (total_epochs - done) * job.steps_per_epoch / rate
                 print_fn(f"{tag}{' ' if tag else ''}first {steps} "
@@ -271,7 +276,9 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                          f"{runlog.format_duration(left)} to go, evaluations aside")
                 driver.restart_clock()
             for e in range(first_epoch, job.num_epochs + 1):
-                state, metrics = driver.timed(job.epoch, state, compiling=not compiled)
+                state, metrics = driver.timed(job.epoch, state, compiling=not compiled,
+                                              during_call=None if compiled else still_compiling(
+                                                  print_fn, "the training epoch"))
                 scores = []  # offline runs' normalized scores, for the screen
                 rates = driver.rates(job.steps_per_epoch * len(chunk))  # real runs, no padding
                 for j, r in enumerate(chunk):

@@ -13,6 +13,7 @@ programs, run axis and devices, and hand the driver each epoch's state and recor
             driver.record(run_dir, {...})
             driver.end_epoch(i, state, final=i == last)
 """
+import contextlib
 import json
 import math
 import signal
@@ -207,12 +208,14 @@ class RunDriver:
         """The next interval starts now (after a batch's set-up, say)."""
         self._mark = time.perf_counter()
 
-    def timed(self, fn: Callable, *args, compiling: bool = False):
+    def timed(self, fn: Callable, *args, compiling: bool = False, during_call=None):
         """``fn(*args)`` with its results fetched to the host: -> (state, host metrics); sets
         ``epoch_s`` (compute) and ``interval_s`` (wall clock since the previous epoch's end).
-        An epoch that ``compiling`` its program is left out of the ETA."""
+        An epoch that ``compiling`` its program is left out of the ETA. ``during_call``: a
+        context held over the call alone (its compile and dispatch, not the run)."""
         t = time.perf_counter()
-        state, metrics = fn(*args)
+        with during_call or contextlib.nullcontext():
+            state, metrics = fn(*args)
         metrics = distributed.to_host(metrics)
         now = time.perf_counter()
         self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now

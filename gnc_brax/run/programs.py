@@ -79,11 +79,8 @@ class CompileWatch:
             if not left:
                 return
             took = [f"the {LABELS[n]} {before[n]:.0f}s" for n in left if before.get(n)]
-            self.print_fn(f"still compiling the {', '.join(LABELS[n] for n in left)} "
-                          f"({time.perf_counter() - start:.0f}s so far: alive"
-                          + (f"; here before: {', '.join(took)}" if took else
-                             "; a MuJoCo robot takes minutes on a CPU")
-                          + "; XLA's 'Very slow compile?' is only that)")
+            self.print_fn(still_line(f"the {', '.join(LABELS[n] for n in left)}",
+                                     time.perf_counter() - start, ", ".join(took)))
             wait = HEARTBEAT_S
 
     def get(self, name: str):
@@ -98,6 +95,41 @@ class CompileWatch:
         """Drops the programs not yet started (an error or a signal before training)."""
         self._done.set()
         self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def still_line(what: str, elapsed: float, took: str = "") -> str:
+    return (f"still compiling {what} ({elapsed:.0f}s so far: alive"
+            + (f"; here before: {took}" if took else "; a MuJoCo robot takes minutes on a CPU")
+            + "; XLA's 'Very slow compile?' is only that)")
+
+
+class still_compiling:
+    """``with still_compiling(print_fn, "the training epoch"):`` around a jitted function's
+    first call (sweeps and offline runs compile there, not through ``CompileWatch``): the
+    same "still compiling" line while the block runs past ``HEARTBEAT_FIRST_S``, then every
+    ``HEARTBEAT_S``; nothing once it returns."""
+
+    def __init__(self, print_fn: Callable[[str], None], what: str):
+        self.print_fn, self.what = print_fn, what
+        self._done = threading.Event()
+
+    def __enter__(self):
+        start = time.perf_counter()
+
+        def beat():
+            wait = HEARTBEAT_FIRST_S
+            while not self._done.wait(wait):
+                self.print_fn(still_line(self.what, time.perf_counter() - start))
+                wait = HEARTBEAT_S
+
+        self.thread = threading.Thread(target=beat, daemon=True, name="compile-heartbeat")
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._done.set()
+        self.thread.join(1.0)  # a line being printed lands before what the caller prints next
+        return False
 
 
 class Programs:
