@@ -146,14 +146,15 @@ def test_the_cli_takes_an_importable_env_factory(tmp_path, capsys):
     assert "can't import no_such from tests.test_api" in capsys.readouterr().err
     if not has_onnx():
         return
-    # The shell's export of that folder: the same actions as the run's policy.
+    # `python -m gnc_brax.inspection --onnx` of that folder (its main, in this process: a
+    # subprocess would only add the imports): the same actions as the run's policy.
     import onnxruntime
-    import subprocess
-    done = subprocess.run([sys.executable, "-m", "gnc_brax.inspection", "--onnx",
-                           str(tmp_path / "run"), str(tmp_path / "policy.onnx")], cwd=ROOT,
-                          capture_output=True, text=True)
-    assert done.returncode == 0 and "wrote" in done.stdout, done.stderr
-    assert "obs [batch, 2] float32 -> action" in done.stdout
+    from gnc_brax.inspection.cli import main as inspection_main
+    capsys.readouterr()
+    code = inspection_main(["--onnx", str(tmp_path / "run"), str(tmp_path / "policy.onnx")])
+    printed = capsys.readouterr()
+    assert code == 0 and "wrote" in printed.out, printed.err
+    assert "obs [batch, 2] float32 -> action" in printed.out
     make_policy, params = gnc_brax.load_policy(tmp_path / "run")
     obs = np.random.default_rng(0).normal(size=(1000, 2)).astype(np.float32) * 3
     session = onnxruntime.InferenceSession(str(tmp_path / "policy.onnx"),
