@@ -42,6 +42,23 @@ os.environ.setdefault("GNC_BRAX_COMPILE_CACHE", os.environ["GNC_BRAX_TEST_XLA_CA
                       if os.environ.get("GNC_BRAX_TEST_CACHE", "1") != "0" else "")
 
 
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _jax_cache_config_restored():
+    """An in-process ``train.main`` sets jax's cache folder for the whole worker
+    (``entry.use_compile_cache``): the next test must not inherit it (a relative one, drawn by
+    test_entry_points, put this machine's compile times in the repository's ``x.png/``)."""
+    import jax
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    kept = {name: getattr(jax.config, name) for name in names}
+    yield
+    for name, value in kept.items():
+        if getattr(jax.config, name) != value:
+            jax.config.update(name, value)
+
+
 def pytest_sessionfinish(session, exitstatus):
     if OWNS_CACHE:
         shutil.rmtree(os.environ["GNC_BRAX_TEST_XLA_CACHE"], ignore_errors=True)
@@ -51,7 +68,6 @@ def pytest_collection_modifyitems(config, items):
     """Tests marked ``slow`` (multi-device and multi-process runs, a SAC training) run only
     with GNC_BRAX_SLOW=1: ``GNC_BRAX_SLOW=1 python -m pytest -m slow``, which CI runs after the
     default suite."""
-    import pytest
     if os.environ.get("GNC_BRAX_SLOW"):
         return
     skip = pytest.mark.skip(reason="slow (multi-device, multi-process or long); set "

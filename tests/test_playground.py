@@ -35,17 +35,13 @@ def uniform_random_return(env, episodes=64):
     return float(jnp.mean(returns))
 
 
-def run(tmp_path_factory, num_timesteps, num_evals):
-    from gnc_brax.config import TrainConfig, default_hyper
-    from gnc_brax.run.runner import train_run
-    config = TrainConfig(**SMALL, algo="gnc", num_timesteps=num_timesteps, num_evals=num_evals)
-    return train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
-                     print_fn=lambda _: None)
-
-
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory):
-    return run(tmp_path_factory, 32000, 4)
+    from gnc_brax.config import TrainConfig, default_hyper
+    from gnc_brax.run.runner import train_run
+    config = TrainConfig(**SMALL, algo="gnc", num_timesteps=32000, num_evals=4)
+    return train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
+                     print_fn=lambda _: None)
 
 
 @pytest.mark.slow
@@ -59,9 +55,10 @@ def test_gnc_learns_cartpole_balance_well_above_random(learned):
 
 
 def test_the_state_keeps_its_structure_so_the_epoch_compiles_once():
-    """Playground's ``info`` gains entries after a step (the known retrace trap): the state out
-    of init, prefill and two epochs has one structure, shapes, dtypes and weak types, which is
-    what jit's cache keys on. Traced only (no compile); the learning run above also counts the
+    """An env's ``info`` may gain entries after its first step (the known retrace trap;
+    CartpoleBalance's does not, one planted in the adapter is caught): the state out of init,
+    prefill and two epochs has one structure, shapes, dtypes and weak types, which is what
+    jit's cache keys on. Traced only (no compile); the learning run above also counts the
     epoch's real traces."""
     from gnc_brax.config import TrainConfig, make_hyper
     from gnc_brax.loop import make_train
