@@ -1,11 +1,14 @@
 """Issue 27 part 5: why init is slow to compile, and what ``programs.RUN_ONCE`` gives.
 
     python bench/init_compile.py humanoid [--num_envs 16] [--json $OUT/init_compile.json]
+    python bench/init_compile.py humanoid --parts   # init's parts, each compiled alone
 
 Compiles the run's init and prefill (each in a fresh process, no persistent cache) at XLA's
 default backend optimization and at ``RUN_ONCE``, and reports per program: the seconds to
 compile, the HLO's size (instructions and fusions: what LLVM optimizes one by one), the seconds
-to run it once compiled, and whether the two levels give the same bits.
+to run it once compiled, and whether the two levels give the same bits. ``--parts`` compiles
+init's parts alone instead (the agent's networks and optimizers, the envs' reset with their
+start slots, the replay buffer), at the default level, to say which of them the time is.
 """
 import argparse
 import hashlib
@@ -51,18 +54,41 @@ def child(env: str, num_envs: int, level: str) -> dict:
     return out
 
 
+def parts(env: str, num_envs: int) -> dict:
+    """Init's parts, each its own program, compiled cold at the default level."""
+    import jax
+    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.loop import make_train
+    trainer = make_train(TrainConfig(env=env, num_envs=num_envs, batch_size=16, num_eval_envs=4,
+                                     buffer_size=1000, learning_starts=16))
+    key, hyper = jax.random.PRNGKey(0), make_hyper("gnc", {})
+    out = {"level": "parts", "device": jax.devices()[0].device_kind}
+    for name, fn, args in (("agent.init", trainer.agent.init, (key, hyper)),
+                           ("venv.reset", trainer.venv.reset, (key,)),
+                           ("init", trainer.init, (key, hyper))):
+        lowered = jax.jit(fn).lower(*args)
+        t = time.perf_counter()
+        hlo = lowered.compile().as_text() or ""
+        out[name] = {"compile_s": round(time.perf_counter() - t, 2),
+                     "hlo_lines": len(hlo.splitlines()),
+                     "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M))}
+    return out
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("env", nargs="?", default="humanoid")
     p.add_argument("--num_envs", type=int, default=16)
     p.add_argument("--json", default="")
+    p.add_argument("--parts", action="store_true", help="init's parts, each compiled alone")
     p.add_argument("--child", default="")
     args = p.parse_args()
     if args.child:
-        print(json.dumps(child(args.env, args.num_envs, args.child)))
+        print(json.dumps(parts(args.env, args.num_envs) if args.child == "parts"
+                         else child(args.env, args.num_envs, args.child)))
         return
     rows = []
-    for level in ("default", "run_once"):
+    for level in (("parts",) if args.parts else ("default", "run_once")):
         env = dict(os.environ, JAX_COMPILATION_CACHE_DIR="", GNC_BRAX_COMPILE_CACHE="")
         done = subprocess.run([sys.executable, __file__, args.env, "--num_envs",
                                str(args.num_envs), "--child", level], env=env,
@@ -74,6 +100,8 @@ def main():
         if args.json:
             Path(args.json).write_text(json.dumps({"env": args.env, "num_envs": args.num_envs,
                                                    "rows": rows}, indent=1))
+    if args.parts:
+        return
     for name in ("init", "prefill"):
         a, b = rows[0][name], rows[1][name]
         print(f"{name}: compile {a['compile_s']:.1f}s -> {b['compile_s']:.1f}s "

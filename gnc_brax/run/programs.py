@@ -65,23 +65,15 @@ class CompileWatch:
                       f"compilation started)")
 
     def start_heartbeat(self, start: float) -> threading.Thread:
-        beat = threading.Thread(target=self._heartbeat, args=(start,), daemon=True,
-                                name="compile-heartbeat")
-        beat.start()
-        return beat
-
-    def _heartbeat(self, start: float) -> None:
-        wait = HEARTBEAT_FIRST_S
         # Read once, before this run's own compiles record theirs.
         before = self.past.earlier() if self.past is not None else {}
-        while not self._done.wait(wait):
+
+        def line(elapsed: float) -> Optional[str]:
             left = [n for n, f in self._futures.items() if not f.done()]
-            if not left:
-                return
             took = [f"the {LABELS[n]} {before[n]:.0f}s" for n in left if before.get(n)]
-            self.print_fn(still_line(f"the {', '.join(LABELS[n] for n in left)}",
-                                     time.perf_counter() - start, ", ".join(took)))
-            wait = HEARTBEAT_S
+            return still_line(f"the {', '.join(LABELS[n] for n in left)}", elapsed,
+                              ", ".join(took)) if left else None
+        return heartbeat(self._done, self.print_fn, line, start)
 
     def get(self, name: str):
         """The compiled program, waiting for it if it is still compiling."""
@@ -103,6 +95,23 @@ def still_line(what: str, elapsed: float, took: str = "") -> str:
             + "; XLA's 'Very slow compile?' is only that)")
 
 
+def heartbeat(done: threading.Event, print_fn: Callable[[str], None],
+              line: Callable[[float], Optional[str]], start: float) -> threading.Thread:
+    """A daemon thread printing ``line(seconds since start)`` after ``HEARTBEAT_FIRST_S``, then
+    every ``HEARTBEAT_S``, until ``done`` is set or ``line`` returns None."""
+    def beat():
+        wait = HEARTBEAT_FIRST_S
+        while not done.wait(wait):
+            text = line(time.perf_counter() - start)
+            if text is None:
+                return
+            print_fn(text)
+            wait = HEARTBEAT_S
+    thread = threading.Thread(target=beat, daemon=True, name="compile-heartbeat")
+    thread.start()
+    return thread
+
+
 class still_compiling:
     """``with still_compiling(print_fn, "the training epoch"):`` around a jitted function's
     first call (sweeps and offline runs compile there, not through ``CompileWatch``): the
@@ -114,16 +123,9 @@ class still_compiling:
         self._done = threading.Event()
 
     def __enter__(self):
-        start = time.perf_counter()
-
-        def beat():
-            wait = HEARTBEAT_FIRST_S
-            while not self._done.wait(wait):
-                self.print_fn(still_line(self.what, time.perf_counter() - start))
-                wait = HEARTBEAT_S
-
-        self.thread = threading.Thread(target=beat, daemon=True, name="compile-heartbeat")
-        self.thread.start()
+        self.thread = heartbeat(self._done, self.print_fn,
+                                lambda elapsed: still_line(self.what, elapsed),
+                                time.perf_counter())
         return self
 
     def __exit__(self, *exc):
