@@ -79,7 +79,7 @@ def main():
     p.add_argument("--ours_config", default="{}", help="JSON of extra TrainConfig fields")
     p.add_argument("--brax_timesteps", type=int, default=None,
                    help="Brax SAC's budget (default: --num_timesteps); 0 skips it")
-    p.add_argument("--raw_steps", type=int, default=1000)
+    p.add_argument("--raw_steps", type=int, default=1000, help="0 skips the bare env's rate")
     p.add_argument("--json", default=None)
     args = p.parse_args()
 
@@ -87,10 +87,12 @@ def main():
     from peers import brax_sac, raw_env_sps
     device = jax.devices()[0].device_kind
     results = {"device": device, "settings": vars(args), "runs": []}
-    raw = raw_env_sps(args.env, args.num_envs, args.raw_steps)
+    raw = raw_env_sps(args.env, args.num_envs, args.raw_steps) if args.raw_steps else None
     results["raw"] = raw
     print(f"device {device}", flush=True)
-    print(f"raw MJX {args.env} x{args.num_envs}: {raw['steps_per_s']:.0f} steps/s", flush=True)
+    if raw:
+        print(f"raw MJX {args.env} x{args.num_envs}: {raw['steps_per_s']:.0f} steps/s",
+              flush=True)
 
     def save():  # after every run, so a run cut off by a time limit keeps the earlier ones
         if args.json:
@@ -119,11 +121,13 @@ def main():
     print(f"\n{device}, {args.env}, {args.num_envs} envs, batch {args.batch_size}, "
           f"{args.grad_updates_per_step} updates/env step")
     print(f"{'run':<30} {'steps/s':>10} {'x brax':>7} {'x raw':>6} {'first eval s':>13}")
-    print(f"{'raw-mjx':<30} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
+    if raw:
+        print(f"{'raw-mjx':<30} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
     for r in results["runs"]:
         vs_brax = r["steady_sps"] / brax["steady_sps"] if brax else float("nan")
+        vs_raw = r["steady_sps"] / raw["steps_per_s"] if raw else float("nan")
         print(f"{r['name']:<30} {r['steady_sps']:>10.0f} {vs_brax:>7.2f} "
-              f"{r['steady_sps'] / raw['steps_per_s']:>6.2f} {r['time_to_first_eval_s']:>13.1f}")
+              f"{vs_raw:>6.2f} {r['time_to_first_eval_s']:>13.1f}")
     save()
 
 

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The GPU measurements of BENCHMARKS.md, in parts that each fit one 10-minute device call.
 #   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
+#   bash bench/gpu_session.sh graphs    # issue 27 part 4: our gnc, humanoid, 1M steps, under XLA's
+#                                       # default command buffers, none, and with loops (WHILE) in
 #   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py)
 #   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps via train.py; then a resume
 #                                       # (STEPS=10000000 EVALS=10 for a shorter call)
@@ -24,6 +26,19 @@ case "${1:-bench}" in
   bench)
     timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1500000 --num_evals 3 \
       --algos gnc,sac,sac:critic_layers=2 --json "$OUT/bench_humanoid.json" 2>&1 | grep -v Warning | tee "$OUT/bench.log" ;;
+  graphs)
+    # CUDA graphs: the update loop is a scan (an HLO while); XLA puts loops into command buffers
+    # only when WHILE and CONDITIONAL are named. Each setting a fresh process, cold compile.
+    for cb in default none loops; do
+      case $cb in
+        default) F="" ;;
+        none) F="--xla_gpu_enable_command_buffer=" ;;
+        loops) F="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" ;;
+      esac
+      XLA_FLAGS="${XLA_FLAGS:-} $F" timeout 170 python bench/bench.py --env humanoid $BAR \
+        --num_timesteps 1000000 --num_evals 2 --algos gnc --brax_timesteps 0 --raw_steps 0 --json "$OUT/graphs_$cb.json" 2>&1 \
+        | grep -v Warning | tee "$OUT/graphs_$cb.log"
+    done ;;
   breakdown)
     timeout 540 python bench/breakdown.py --env humanoid $BAR --algo gnc \
       --json "$OUT/breakdown_gnc.json" 2>&1 | grep -v Warning | tee "$OUT/breakdown.log" ;;
