@@ -8,7 +8,9 @@ default backend optimization and at ``RUN_ONCE``, and reports per program: the s
 compile, the HLO's size (instructions and fusions: what LLVM optimizes one by one), the seconds
 to run it once compiled, and whether the two levels give the same bits. ``--parts`` compiles
 init's parts alone instead (the agent's networks and optimizers, the envs' reset with their
-start slots, the replay buffer), at the default level, to say which of them the time is.
+start slots, init whole), at the default level, to say which of them the time is; and first
+the seconds to build the trainer and to trace and lower each of the run's five programs, the
+part of a start-up that is serial (Python's lock) before anything compiles side by side.
 """
 import argparse
 import hashlib
@@ -24,16 +26,22 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+def small_config(env: str, num_envs: int):
+    """The run's programs with a small batch and buffer (their compile barely depends on it)."""
+    from gnc_brax.config import TrainConfig
+    return TrainConfig(env=env, num_envs=num_envs, batch_size=16, num_eval_envs=4,
+                       buffer_size=max(1000, 2 * num_envs), learning_starts=max(16, num_envs))
+
+
 def child(env: str, num_envs: int, level: str) -> dict:
     """One level's compiles in this process (cold: the parent turns the cache off)."""
     import jax
     import numpy as np
-    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
     from gnc_brax.run.programs import RUN_ONCE
     options = RUN_ONCE if level == "run_once" else None
-    trainer = make_train(TrainConfig(env=env, num_envs=num_envs, batch_size=16, num_eval_envs=4,
-                                     buffer_size=1000, learning_starts=16))
+    trainer = make_train(small_config(env, num_envs))
     key, hyper = jax.random.PRNGKey(0), make_hyper("gnc", {})
     out, state = {"level": level, "device": jax.devices()[0].device_kind}, None
     for name in ("init", "prefill"):
@@ -57,12 +65,20 @@ def child(env: str, num_envs: int, level: str) -> dict:
 def parts(env: str, num_envs: int) -> dict:
     """Init's parts, each its own program, compiled cold at the default level."""
     import jax
-    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    trainer = make_train(TrainConfig(env=env, num_envs=num_envs, batch_size=16, num_eval_envs=4,
-                                     buffer_size=1000, learning_starts=16))
+    t = time.perf_counter()
+    trainer = make_train(small_config(env, num_envs))
     key, hyper = jax.random.PRNGKey(0), make_hyper("gnc", {})
-    out = {"level": "parts", "device": jax.devices()[0].device_kind}
+    out = {"level": "parts", "device": jax.devices()[0].device_kind,
+           "build_s": round(time.perf_counter() - t, 2), "lower_s": {}}
+    t = time.perf_counter()
+    shape = jax.jit(trainer.init).lower(key, hyper).out_info
+    out["lower_s"]["init"] = round(time.perf_counter() - t, 2)
+    for name in ("prefill", "redraw_starts", "train_epoch", "evaluate"):
+        t = time.perf_counter()
+        jax.jit(getattr(trainer, name)).lower(shape)
+        out["lower_s"][name] = round(time.perf_counter() - t, 2)
     for name, fn, args in (("agent.init", trainer.agent.init, (key, hyper)),
                            ("venv.reset", trainer.venv.reset, (key,)),
                            ("init", trainer.init, (key, hyper))):

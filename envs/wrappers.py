@@ -79,6 +79,10 @@ class VecEnv:
         self.action_size = env.action_size
         self.start_slots = start_slots
         self.physics = physics  # randomization_fn's per-env physics, drawn at reset
+        # One jitted batched step for every program that steps these envs (reset's probe,
+        # prefill, epoch, a dataset's collection): it is traced once, not once per program
+        # (MJX's humanoid step: ~2 s each), and XLA inlines it into each program.
+        self._plain_step = jax.jit(jax.vmap(env.step)) if physics is None else None
 
     def _draw(self, key: jax.Array, count: int, drawn=None) -> State:
         return self._draw_keys(jax.random.split(key, count), drawn)
@@ -100,6 +104,8 @@ class VecEnv:
         return jax.tree_util.tree_map(lambda x: x.reshape((count,) + x.shape[2:]), states)
 
     def _step(self, drawn, core: State, action: jax.Array) -> State:
+        if self._plain_step is not None:
+            return self._plain_step(core, action)
         return batched(self.env, self.physics, self.env.step, 2, drawn)(core, action)
 
     def reset(self, key: jax.Array) -> VecEnvState:

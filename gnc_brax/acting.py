@@ -31,6 +31,8 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     """
     reset = batched(env, physics, env.reset, 1, drawn)
     step = batched(env, physics, env.step, 2, drawn)
+    if physics is None:  # traced once for the probe and the loop, not twice
+        step = jax.jit(step)
     state = reset(jax.random.split(key, num_envs))
     probe = jax.eval_shape(lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state)
     state = with_structure(state, probe)

@@ -113,3 +113,30 @@ def test_successive_episodes_start_from_new_states():
         assert len(set(env_starts)) == len(env_starts) == 7
     assert len({tuple(o) for o in obs[done]}) == 24 > 4
     np.testing.assert_array_equal(obs, np.asarray(starts_of_episodes(key)[2]).round(6))
+
+
+def test_the_env_step_is_traced_once_for_every_program_that_steps_it():
+    """Start-up (issue 27 part 5): init's structure probe, the prefill and the training epoch
+    step the same envs with one jitted batched step, so MJX's step (about 2 s for humanoid) is
+    traced once, not once per program; the evaluation's envs (another batch) trace theirs once
+    for its probe and its loop. Lowering only, no compile."""
+    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.loop import make_train
+    env = envs.make("point_mass")
+    traced = []
+    step = env.step
+
+    def counted(state, action):
+        traced.append(action.shape)
+        return step(state, action)
+
+    env.step = counted
+    trainer = make_train(TrainConfig(env="point_mass", num_envs=4, batch_size=8, num_eval_envs=2,
+                                     buffer_size=64, learning_starts=8, num_timesteps=32,
+                                     num_evals=2, hidden_size=8), env=env)
+    shape = jax.jit(trainer.init).lower(jax.random.PRNGKey(0), make_hyper("gnc", {})).out_info
+    for name in ("prefill", "train_epoch"):
+        jax.jit(getattr(trainer, name)).lower(shape)
+    assert len(traced) == 1, traced
+    jax.jit(trainer.evaluate).lower(shape)
+    assert len(traced) == 2, traced
