@@ -26,6 +26,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+def hlo_size(hlo: str) -> dict:
+    """Instructions and fusions of a compiled program's HLO text."""
+    return {"hlo_lines": len(hlo.splitlines()),
+            "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M))}
+
+
 def small_config(env: str, num_envs: int):
     """The run's programs with a small batch and buffer (their compile barely depends on it)."""
     from gnc_brax.config import TrainConfig
@@ -54,8 +60,7 @@ def child(env: str, num_envs: int, level: str) -> dict:
         t = time.perf_counter()
         state = jax.block_until_ready(compiled(key, hyper) if name == "init" else compiled(state))
         out[name] = {"compile_s": round(compile_s, 2), "run_s": round(time.perf_counter() - t, 3),
-                     "hlo_lines": len(hlo.splitlines()),
-                     "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M)),
+                     **hlo_size(hlo),
                      "digest": hashlib.sha256(b"".join(
                          np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(state))
                      ).hexdigest()[:16]}
@@ -73,21 +78,19 @@ def parts(env: str, num_envs: int) -> dict:
     out = {"level": "parts", "device": jax.devices()[0].device_kind,
            "build_s": round(time.perf_counter() - t, 2), "lower_s": {}}
     t = time.perf_counter()
-    shape = jax.jit(trainer.init).lower(key, hyper).out_info
+    init = jax.jit(trainer.init).lower(key, hyper)
+    shape = init.out_info
     out["lower_s"]["init"] = round(time.perf_counter() - t, 2)
     for name in ("prefill", "redraw_starts", "train_epoch", "evaluate"):
         t = time.perf_counter()
         jax.jit(getattr(trainer, name)).lower(shape)
         out["lower_s"][name] = round(time.perf_counter() - t, 2)
-    for name, fn, args in (("agent.init", trainer.agent.init, (key, hyper)),
-                           ("venv.reset", trainer.venv.reset, (key,)),
-                           ("init", trainer.init, (key, hyper))):
-        lowered = jax.jit(fn).lower(*args)
+    for name, lowered in (("agent.init", jax.jit(trainer.agent.init).lower(key, hyper)),
+                          ("venv.reset", jax.jit(trainer.venv.reset).lower(key)),
+                          ("init", init)):
         t = time.perf_counter()
         hlo = lowered.compile().as_text() or ""
-        out[name] = {"compile_s": round(time.perf_counter() - t, 2),
-                     "hlo_lines": len(hlo.splitlines()),
-                     "fusions": len(re.findall(r"^\s*%?\S*fusion\S* = ", hlo, re.M))}
+        out[name] = {"compile_s": round(time.perf_counter() - t, 2), **hlo_size(hlo)}
     return out
 
 
