@@ -90,6 +90,17 @@ class Physics:
         return jax.vmap(one, in_axes=(0,) + (0,) * nargs)
 
 
+def batched_step(env, physics: "Physics") -> Callable:
+    """The env's step over a batch of envs, ``step(drawn, state, action)``, as one jitted
+    function: every program that steps these envs (reset's structure probe, prefill, epoch, an
+    evaluation's probe and loop) traces it once, not once per program (MJX's humanoid step:
+    about 2 s each), and XLA inlines it into each program."""
+    if physics is None:
+        step = jax.jit(jax.vmap(env.step))
+        return lambda drawn, state, action: step(state, action)
+    return jax.jit(physics.per_env(env.step, 2))
+
+
 def batched(env, physics: "Physics", fn: Callable, nargs: int, drawn) -> Callable:
     """``fn`` over a batch of envs: with their own physics ``drawn`` where ``physics`` is set,
     else plainly vmapped (the path every run without randomization_fn takes, bit for bit)."""

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.quiet import quiet_imports
-from envs.randomization import Physics, batched
+from envs.randomization import Physics, batched_step
 from gnc_brax.types import Transition
 
 with quiet_imports():
@@ -79,10 +79,7 @@ class VecEnv:
         self.action_size = env.action_size
         self.start_slots = start_slots
         self.physics = physics  # randomization_fn's per-env physics, drawn at reset
-        # One jitted batched step for every program that steps these envs (reset's probe,
-        # prefill, epoch, a dataset's collection): it is traced once, not once per program
-        # (MJX's humanoid step: ~2 s each), and XLA inlines it into each program.
-        self._plain_step = jax.jit(jax.vmap(env.step)) if physics is None else None
+        self._step = batched_step(env, physics)  # traced once for all programs that step
 
     def _draw(self, key: jax.Array, count: int, drawn=None) -> State:
         return self._draw_keys(jax.random.split(key, count), drawn)
@@ -102,11 +99,6 @@ class VecEnv:
         reset = lambda ks: jax.vmap(self.env.reset)(ks)
         states = self.physics.per_env(reset, 1)(drawn, per_env)
         return jax.tree_util.tree_map(lambda x: x.reshape((count,) + x.shape[2:]), states)
-
-    def _step(self, drawn, core: State, action: jax.Array) -> State:
-        if self._plain_step is not None:
-            return self._plain_step(core, action)
-        return batched(self.env, self.physics, self.env.step, 2, drawn)(core, action)
 
     def reset(self, key: jax.Array) -> VecEnvState:
         """The envs' first states and their start slots, drawn as one vectorized reset (two

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.quiet import quiet_imports
-from envs.randomization import batched
+from envs.randomization import batched, batched_step
 from envs.wrappers import VecEnv, with_structure
 
 with quiet_imports():
@@ -30,9 +30,8 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     (``envs.randomization``). Returns per-episode (returns, lengths).
     """
     reset = batched(env, physics, env.reset, 1, drawn)
-    step = batched(env, physics, env.step, 2, drawn)
-    if physics is None:  # traced once for the probe and the loop, not twice
-        step = jax.jit(step)
+    batched_env_step = batched_step(env, physics)  # traced once for the probe and the loop
+    step = lambda s, a: batched_env_step(drawn, s, a)
     state = reset(jax.random.split(key, num_envs))
     probe = jax.eval_shape(lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state)
     state = with_structure(state, probe)
