@@ -9,6 +9,13 @@ the training envs), buffer insert, replay sampling (alone), updates (the full gr
 sampling included), evaluation (one evaluation as the epoch runs it, at the policy's current
 episode lengths, and the full-length worst case), and the whole epoch. ``rest`` is what the
 stages do not account for (the scan's bookkeeping, host round-trips).
+
+With ``--runs N`` (issue 27 part 2, where a sweep costs more than it should) every stage is timed
+twice in the one process: for one run, and vmapped over N runs as a sweep's program is
+(``gnc_brax.sweeps``: seeds 0..N-1, the same hyperparameters); the ratio column says which stage
+does not fill the card.
+
+    python bench/breakdown.py --env hopper --runs 10 --json $OUT/breakdown_sweep.json
 """
 import argparse
 import json
@@ -43,8 +50,11 @@ def main():
     p.add_argument("--buffer_size", type=int, default=1_000_000)
     p.add_argument("--learning_starts", type=int, default=8192)
     p.add_argument("--config", default="{}", help="JSON of extra TrainConfig fields")
+    p.add_argument("--runs", type=int, default=1, help="also time every stage over N runs")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    if args.runs < 1:
+        p.error("--runs must be at least 1")
 
     import jax
     import jax.numpy as jnp
@@ -62,20 +72,16 @@ def main():
                          num_timesteps=args.learning_starts + 4 * n * args.num_envs,
                          num_evals=4, num_critics=2, **json.loads(args.config))
     trainer = make_train(config)
-    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0),
-                                                           make_hyper(config.algo, {})))
+    hyper = make_hyper(config.algo, {})
     venv, size = trainer.venv, trainer.action_size
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    out = {}
 
-    @jax.jit
     def physics(env_state, keys):
         def one(s, k):
             action = jax.random.uniform(k, (config.num_envs, size), minval=-1, maxval=1)
             return venv.step(s, action)[0], None
         return jax.lax.scan(one, env_state, keys)[0]
 
-    @jax.jit
     def inference(st, keys):
         obs = normalizer.apply(st.normalizer, st.env_state.core.obs, config.normalize_obs)
 
@@ -84,24 +90,20 @@ def main():
             return total + jnp.sum(a) * 1e-9, None
         return jax.lax.scan(one, jnp.zeros(()), keys)[0]
 
-    @jax.jit
     def insert(rb, keys):
         tr = jax.tree_util.tree_map(lambda x: x[:config.num_envs], rb.data)
         return jax.lax.scan(lambda r, k: (replay.insert(r, tr), None), rb, keys)[0]
 
     updates_keys = jax.random.split(jax.random.PRNGKey(2), n * config.grad_updates_per_step)
 
-    @jax.jit
     def sampling(rb, keys):
         def one(total, k):
             return total + jnp.sum(replay.sample(rb, k, config.batch_size).reward), None
         return jax.lax.scan(one, jnp.zeros(()), keys)[0]
 
-    @jax.jit
     def updates(st, keys):
         return jax.lax.scan(trainer.sgd_step, st, keys)[0].agent["critic"]
 
-    @jax.jit
     def evaluation(st, key):
         return evaluate(trainer.env, lambda o: trainer.policy_fn(st, o), key,
                         config.num_eval_envs, trainer.episode_length)
@@ -112,43 +114,83 @@ def main():
         "step": staticmethod(lambda s, a: (lambda t: t.replace(done=0.0 * t.done))(
             trainer.env.step(s, a)))})()
 
-    @jax.jit
     def evaluation_full(st, key):
         return evaluate(never_done, lambda o: trainer.policy_fn(st, o), key,
                         config.num_eval_envs, trainer.episode_length)
 
-    epoch = jax.jit(trainer.epoch)
-    out["physics"] = timed(physics, state.env_state, keys)
-    out["policy inference"] = timed(inference, state, keys)
-    out["buffer insert"] = timed(insert, state.replay, keys)
-    out["replay sampling"] = timed(sampling, state.replay, updates_keys)
-    out["updates (sampling included)"] = timed(updates, state, updates_keys)
-    eval_s = timed(evaluation, state, jax.random.PRNGKey(3))
-    eval_len = float(jnp.mean(evaluation(state, jax.random.PRNGKey(3))[1]))
-    full_s = timed(evaluation_full, state, jax.random.PRNGKey(3), repeats=1)
-    epoch_s = timed(epoch, state)
-    stages = {k: v for k, v in out.items() if k != "replay sampling"}
-    rows = dict(stages)
-    rows["evaluation"] = eval_s
-    rows["rest"] = epoch_s - sum(stages.values()) - eval_s
+    def timings(runs: int) -> dict:
+        """Each stage's seconds for ``runs`` runs at once (vmapped when more than one)."""
+        if runs == 1:
+            state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(jax.random.PRNGKey(0), hyper))
+            per_run = jax.jit
+        else:
+            seeds = jax.vmap(jax.random.PRNGKey)(jnp.arange(runs))
+            hypers = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (runs,) + jnp.shape(x)),
+                                            hyper)
+            state = jax.jit(jax.vmap(trainer.prefill))(jax.jit(jax.vmap(trainer.init))(seeds,
+                                                                                      hypers))
+            per_run = lambda f: jax.jit(jax.vmap(f, in_axes=(0, None)))
+        out = {}
+        out["physics"] = timed(per_run(physics), state.env_state, keys)
+        out["policy inference"] = timed(per_run(inference), state, keys)
+        out["buffer insert"] = timed(per_run(insert), state.replay, keys)
+        out["replay sampling"] = timed(per_run(sampling), state.replay, updates_keys)
+        out["updates (sampling included)"] = timed(per_run(updates), state, updates_keys)
+        eval_key = jax.random.PRNGKey(3)
+        out["evaluation"] = timed(per_run(evaluation), state, eval_key)
+        out["eval_mean_length"] = float(jnp.mean(per_run(evaluation)(state, eval_key)[1]))
+        out["eval_full_length_s"] = timed(per_run(evaluation_full), state, eval_key, repeats=1)
+        epoch = jax.jit(trainer.epoch if runs == 1 else jax.vmap(trainer.epoch))
+        out["epoch_s"] = timed(epoch, state)
+        del state
+        return out
+
+    def rows_of(t: dict) -> dict:
+        stages = ("physics", "policy inference", "buffer insert", "updates (sampling included)",
+                  "evaluation")
+        rows = {k: t[k] for k in stages}
+        rows["rest"] = t["epoch_s"] - sum(rows.values())
+        return rows
+
+    one = timings(1)
+    many = timings(args.runs) if args.runs > 1 else None
     device = jax.devices()[0].device_kind
     steps = n * config.num_envs
     print(f"\n{device}: {args.algo} on {args.env}, {args.num_envs} envs, batch "
           f"{args.batch_size}, {args.grad_updates_per_step} updates/env step; one epoch of {n} "
-          f"env steps ({steps} transitions)")
-    print(f"{'stage':<30} {'s/epoch':>9} {'share':>7}")
-    for k, v in rows.items():
-        print(f"{k:<30} {v:>9.3f} {v / epoch_s:>7.1%}")
-    print(f"{'whole epoch':<30} {epoch_s:>9.3f} {1:>7.1%}   ({steps / epoch_s:.0f} env steps/s)")
-    print(f"(replay sampling alone: {out['replay sampling']:.3f} s; evaluation at mean episode "
-          f"length {eval_len:.0f}: {eval_s:.3f} s, at the full {trainer.episode_length} steps: "
-          f"{full_s:.3f} s)")
+          f"env steps ({steps} transitions per run)")
+    head = f"{'stage':<30} {'s/epoch':>9} {'share':>7}"
+    if many:
+        head += f" {f'{args.runs} runs s':>10} {'share':>7} {'x one':>7}"
+    print(head)
+    r1, rn = rows_of(one), rows_of(many) if many else None
+    for k, v in r1.items():
+        line = f"{k:<30} {v:>9.3f} {v / one['epoch_s']:>7.1%}"
+        if many:
+            line += (f" {rn[k]:>10.3f} {rn[k] / many['epoch_s']:>7.1%} "
+                     f"{rn[k] / v if v > 0 else float('nan'):>7.2f}")
+        print(line)
+    line = f"{'whole epoch':<30} {one['epoch_s']:>9.3f} {1:>7.1%}"
+    if many:
+        line += f" {many['epoch_s']:>10.3f} {1:>7.1%} {many['epoch_s'] / one['epoch_s']:>7.2f}"
+    print(line + f"   ({steps / one['epoch_s']:.0f} env steps/s one run)")
+    for label, t in (("one run", one), (f"{args.runs} runs", many)):
+        if t:
+            print(f"({label}: replay sampling alone {t['replay sampling']:.3f} s; evaluation at "
+                  f"mean episode length {t['eval_mean_length']:.0f}: {t['evaluation']:.3f} s, at "
+                  f"the full {trainer.episode_length} steps: {t['eval_full_length_s']:.3f} s)")
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "device": device, "settings": vars(args), "seconds": rows, "epoch_s": epoch_s,
-            "replay_sampling_s": out["replay sampling"], "eval_mean_length": eval_len,
-            "eval_full_length_s": full_s, "env_steps_per_s": steps / epoch_s}, indent=2))
-
+        result = {"device": device, "settings": vars(args), "seconds": r1,
+                  "epoch_s": one["epoch_s"], "replay_sampling_s": one["replay sampling"],
+                  "eval_mean_length": one["eval_mean_length"],
+                  "eval_full_length_s": one["eval_full_length_s"],
+                  "env_steps_per_s": steps / one["epoch_s"]}
+        if many:
+            result["runs"] = {"seconds": rn, **{k: many[k] for k in (
+                "epoch_s", "replay sampling", "eval_mean_length", "eval_full_length_s")},
+                "ratio_to_one": {k: rn[k] / r1[k] for k in r1 if r1[k] > 0},
+                "epoch_ratio_to_one": many["epoch_s"] / one["epoch_s"]}
+        Path(args.json).write_text(json.dumps(result, indent=2))
 
 if __name__ == "__main__":
     main()

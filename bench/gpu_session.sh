@@ -3,7 +3,8 @@
 #   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
 #   bash bench/gpu_session.sh graphs    # issue 27 part 4: our gnc, humanoid, 1M steps, under XLA's
 #                                       # default command buffers, none, and with loops (WHILE) in
-#   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py)
+#   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py);
+#                                       # TASK=hopper RUNS=10: and over a 10-run sweep, side by side
 #   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps via train.py; then a resume
 #                                       # (STEPS=10000000 EVALS=10 for a shorter call)
 #   bash bench/gpu_session.sh hopper    # our gnc, hopper, 5M steps via train.py
@@ -40,8 +41,10 @@ case "${1:-bench}" in
         | grep -v Warning | tee "$OUT/graphs_$cb.log"
     done ;;
   breakdown)
-    timeout 540 python bench/breakdown.py --env humanoid $BAR --algo gnc \
-      --json "$OUT/breakdown_gnc.json" 2>&1 | grep -v Warning | tee "$OUT/breakdown.log" ;;
+    # TASK=hopper RUNS=10: also each stage vmapped over 10 runs, as part 1's sweep is (part 2)
+    timeout 540 python bench/breakdown.py --env ${TASK:-humanoid} $BAR --algo gnc --runs ${RUNS:-1} \
+      --json "$OUT/breakdown_gnc_${TASK:-humanoid}_x${RUNS:-1}.json" 2>&1 | grep -v Warning \
+      | tee "$OUT/breakdown_${TASK:-humanoid}_x${RUNS:-1}.log" ;;
   humanoid)
     # Cold start (an empty compile cache), 20M steps at the default checkpoint schedule; then a
     # resume that raises the budget by one epoch: restore seconds and size, warm-cache start-up.
