@@ -12,7 +12,8 @@
 #   bash bench/gpu_session.sh offline   # updates/s of each offline algorithm at its defaults
 #                                       # (a 1e6-row hopper dataset of random actions)
 #   TASK=hopper bash bench/gpu_session.sh compare  # issue 27 parts 1-2: one run, then the
-#                                       # 10-run sweep beta=0,0.05 x 5 seeds (gnc_brax.compare), same settings (STEPS)
+#                                       # 10-run sweep beta=0,0.05 x 5 seeds (gnc_brax.compare), same settings (STEPS);
+#                                       # ALGOS=td3,ddpg: part 1's baselines added to the kept cells
 #   bash bench/gpu_session.sh dmc       # Playground's CheetahRun and WalkerWalk: raw MJX, Brax SAC
 #                                       # on Playground's wrapper, our gnc and sac, side by side
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
@@ -65,16 +66,24 @@ case "${1:-bench}" in
   compare)
     # Part 2's peer first (one run, beta 0.05, seed 0), then part 1's cell: the 10-run sweep of the
     # same settings as one program. Cold compile for both; run folders outside $OUT, their
-    # metrics and configs come back as one tarball.
-    T=${TASK:-hopper}; S=${STEPS:-5000000}; R=/tmp/cmp; rm -rf $R; mkdir -p $R
+    # metrics and configs come back as one tarball. ALGOS=td3,ddpg (later calls): those cells
+    # only, added to the cells kept in bench/results/compare/TASK-STEPS (the tarball of an earlier
+    # call, unpacked and committed there), so the table holds every row; no single-run peer.
+    T=${TASK:-hopper}; S=${STEPS:-5000000}; A=${ALGOS:-gnc}; R=/tmp/cmp; rm -rf $R; mkdir -p $R
+    K=bench/results/compare/$T-$S
     date -u +%FT%TZ | tee "$OUT/date.txt"
-    timeout ${SINGLE_S:-150} python train.py --env $T --algo gnc --beta 0.05 --seed 0 --num_envs 1024 \
-      --num_timesteps $S --num_evals 10 --out $R/single --compile_cache "" 2>&1 | tee "$OUT/${T}_single.log"
-    tar czf "$OUT/${T}_single.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R single
-    timeout ${SWEEP_S:-390} python -m gnc_brax.compare --envs $T --algos gnc --sweep beta=0,0.05 \
+    if [ "$A" = gnc ]; then
+      timeout ${SINGLE_S:-150} python train.py --env $T --algo gnc --beta 0.05 --seed 0 --num_envs 1024 \
+        --num_timesteps $S --num_evals 10 --out $R/single --compile_cache "" 2>&1 | tee "$OUT/${T}_single.log"
+      tar czf "$OUT/${T}_single.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R single
+    fi
+    if [ -d "$K" ]; then cp -r "$K" $R/compare; fi
+    # gnc is always named: the folder's settings include the sweep only gnc reads (its cell kept)
+    [ "$A" = gnc ] && CA=gnc || CA=gnc,$A
+    timeout ${SWEEP_S:-390} python -m gnc_brax.compare --envs $T --algos $CA --sweep beta=0,0.05 \
       --seeds 5 --num_timesteps $S --out $R/compare --flags "--num_evals 10" \
-      2>&1 | tee "$OUT/${T}_sweep.log"
-    tar czf "$OUT/${T}_sweep.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R compare ;;
+      2>&1 | tee "$OUT/${T}_${A//,/_}_sweep.log"
+    tar czf "$OUT/${T}_${A//,/_}_sweep.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R compare ;;
   dmc)
     # Brax SAC at Playground's own DM Control settings' batch and update ratio, on its own env
     # wrapper (bench/peers.py), beside ours; 1024 envs as the issue asks.
