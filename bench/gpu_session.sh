@@ -14,6 +14,8 @@
 #   TASK=hopper bash bench/gpu_session.sh compare  # issue 27 parts 1-2: one run, then the
 #                                       # 10-run sweep beta=0,0.05 x 5 seeds (gnc_brax.compare), same settings (STEPS);
 #                                       # ALGOS=td3,ddpg: part 1's baselines added to the kept cells
+#   bash bench/gpu_session.sh startup   # issue 27 part 5: humanoid start-up cold, warm, cold without
+#                                       # GPU autotuning; init's parts compiled alone
 #   bash bench/gpu_session.sh dmc       # Playground's CheetahRun and WalkerWalk: raw MJX, Brax SAC
 #                                       # on Playground's wrapper, our gnc and sac, side by side
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
@@ -84,6 +86,22 @@ case "${1:-bench}" in
       --seeds 5 --num_timesteps $S --out $R/compare --flags "--num_evals 10" \
       2>&1 | tee "$OUT/${T}_${A//,/_}_sweep.log"
     tar czf "$OUT/${T}_${A//,/_}_sweep.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R compare ;;
+  startup)
+    # Part 5 on the GPU: the main job's start-up ("training starts Ns after launch": build,
+    # trace, compile and prefill), cold into an empty persistent cache, then warm from it, then
+    # cold with XLA's GPU autotuning off (GEMM algorithm search is part of a cold compile); then
+    # init's parts, each compiled alone. 200K steps, one evaluation: the programs of the main
+    # job but a short epoch.
+    rm -rf /tmp/xla_su /tmp/su_*
+    for run in cold warm noautotune; do
+      F=""; C=/tmp/xla_su
+      [ $run = noautotune ] && F="--xla_gpu_autotune_level=0" && C=""
+      XLA_FLAGS="${XLA_FLAGS:-} $F" timeout 170 python train.py --env humanoid --num_envs 1024 \
+        --num_timesteps 200000 --num_evals 1 --out /tmp/su_$run --compile_cache "$C" 2>&1 \
+        | tee "$OUT/startup_$run.log"
+    done
+    timeout 200 python bench/init_compile.py humanoid --num_envs 1024 --parts \
+      --json "$OUT/init_parts_humanoid_1024.json" 2>&1 | grep -v Warning | tee "$OUT/init_parts.log" ;;
   dmc)
     # Brax SAC at Playground's own DM Control settings' batch and update ratio, on its own env
     # wrapper (bench/peers.py), beside ours; 1024 envs as the issue asks.
