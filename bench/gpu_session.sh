@@ -83,9 +83,13 @@ case "${1:-bench}" in
     # gnc is always named: the folder's settings include the sweep only gnc reads (its cell kept)
     [ "$A" = gnc ] && CA=gnc || CA=gnc,$A
     timeout ${SWEEP_S:-390} python -m gnc_brax.compare --envs $T --algos $CA --sweep beta=0,0.05 \
-      --seeds 5 --num_timesteps $S --out $R/compare --flags "--num_evals 10" \
+      --seeds 5 --num_timesteps $S --out $R/compare --flags "--num_envs 1024 --num_evals 10" \
       2>&1 | tee "$OUT/${T}_${A//,/_}_sweep.log"
-    tar czf "$OUT/${T}_${A//,/_}_sweep.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R compare ;;
+    tar czf "$OUT/${T}_${A//,/_}_sweep.tgz" --exclude checkpoints --exclude '*.msgpack' -C $R compare
+    if [ "$A" = gnc ]; then  # part 2: the sweep's wall time against the one run's
+      python bench/sweep_cost.py $R/single $R/compare/cells/$T/gnc --json "$OUT/${T}_sweep_cost.json" \
+        2>&1 | tee "$OUT/${T}_sweep_cost.log"
+    fi ;;
   startup)
     # Part 5 on the GPU: the main job's start-up ("training starts Ns after launch": build,
     # trace, compile and prefill), cold into an empty persistent cache, then warm from it, then
