@@ -30,8 +30,8 @@ class RunFields:
                           "gnc-pr (regularization only), sac (the same base, no GNC terms), "
                           "td3, ddpg (deterministic actors)", choices=ALGOS)
     num_envs: int = _f(1024, "parallel training envs", range=POSITIVE_INT)
-    num_timesteps: int = _f(5_000_000, "total env steps (all envs together, prefill included)",
-                            range=POSITIVE_INT)
+    num_timesteps: int = _f(5_000_000, "total env steps (all envs together, prefill included), "
+                            "down to whole epochs", range=POSITIVE_INT)
     batch_size: int = _f(256, "transitions per gradient update (Table 1: 256)",
                          range=POSITIVE_INT)
     grad_updates_per_step: int = _f(8, "gradient updates per vectorized env step; updates per "

@@ -150,3 +150,21 @@ def test_default_run_folders_do_not_nest(env):
     from gnc_brax.cli import default_out
     out = default_out(SimpleNamespace(env=env, algo="gnc"))
     assert out.startswith("runs/") and out.count("/") == 1 and ":" not in out, out
+
+
+def test_the_steps_shown_are_the_steps_the_run_makes(tmp_path):
+    """--num_timesteps goes down to whole epochs: the header and every progress line show the
+    total the run will reach (the last line reads N/N), and say the budget was rounded."""
+    import gnc_brax
+    lines = []
+    _, _, last = gnc_brax.train(
+        "point_mass", num_envs=8, num_timesteps=170, num_evals=2, batch_size=16,
+        grad_updates_per_step=1, min_replay_size=16, num_eval_envs=2, episode_length=10,
+        max_replay_size=64, hidden_size=8, critic_layers=1, policy_layers=1,
+        out=str(tmp_path / "run"), print_fn=lines.append)
+    made = int(last["env_steps"])
+    assert made < 170  # 16 prefill + 2 epochs of whole vectorized steps: 160
+    header = next(line for line in lines if line.startswith("gnc on point_mass"))
+    assert f" {made} steps (--num_timesteps 170 down to whole epochs)" in header, header
+    progress = [line for line in lines if line.startswith("[")]
+    assert progress and progress[-1].startswith(f"[2/2] steps {made}/{made} "), progress

@@ -232,8 +232,12 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
         runlog.write_json(run_dir / runlog.CONFIG, r)
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         done_epochs, wall_offset, state, kept, info = 0, 0.0, None, [], r
+    total_steps = trainer.schedule.env_steps_after(config, config.num_evals)
     print_fn(f"{config.algo} on {config.env}: {config.num_envs} envs, "
-             f"{runlog.format_count(config.num_timesteps)} steps, batch {config.batch_size}, "
+             f"{runlog.format_count(total_steps)} steps"
+             + ("" if total_steps == config.num_timesteps else
+                f" (--num_timesteps {config.num_timesteps} down to whole epochs)")
+             + f", batch {config.batch_size}, "
              f"{config.grad_updates_per_step} updates/env step "
              f"({r['resolved']['updates_per_transition']:.4g} per transition), buffer "
              f"{runlog.format_bytes(r['resolved']['buffer_bytes'])}, device {r['device']['kind']}"
@@ -296,7 +300,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
             if on_record is not None:
                 on_record(dict(record))
             show_progress(print_fn, runlog.progress_line(
-                i, config.num_evals, record, config.num_timesteps,
+                i, config.num_evals, record, total_steps,
                 driver.seconds_left(config.num_evals - i)), i / config.num_evals)
             driver.end_epoch(i, state, final=i == config.num_evals,
                              counts={"env_steps": record["env_steps"]})
