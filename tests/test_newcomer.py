@@ -157,14 +157,18 @@ def test_the_steps_shown_are_the_steps_the_run_makes(tmp_path):
     total the run will reach (the last line reads N/N), and say the budget was rounded."""
     import gnc_brax
     lines = []
-    _, _, last = gnc_brax.train(
-        "point_mass", num_envs=8, num_timesteps=170, num_evals=2, batch_size=16,
-        grad_updates_per_step=1, min_replay_size=16, num_eval_envs=2, episode_length=10,
-        max_replay_size=64, hidden_size=8, critic_layers=1, policy_layers=1,
-        out=str(tmp_path / "run"), print_fn=lines.append)
+    tiny = dict(num_envs=8, num_timesteps=170, num_evals=2, batch_size=16,
+                grad_updates_per_step=1, min_replay_size=16, num_eval_envs=2, episode_length=10,
+                max_replay_size=64, hidden_size=8, critic_layers=1, policy_layers=1)
+    _, _, last = gnc_brax.train("point_mass", out=str(tmp_path / "run"), print_fn=lines.append,
+                                **tiny)
     made = int(last["env_steps"])
     assert made < 170  # 16 prefill + 2 epochs of whole vectorized steps: 160
     header = next(line for line in lines if line.startswith("gnc on point_mass"))
     assert f" {made} steps (--num_timesteps 170 down to whole epochs)" in header, header
     progress = [line for line in lines if line.startswith("[")]
     assert progress and progress[-1].startswith(f"[2/2] steps {made}/{made} "), progress
+    swept = []  # a sweep's header too
+    gnc_brax.sweep("point_mass", seeds=2, out=str(tmp_path / "sweep"), print_fn=swept.append,
+                   **tiny)
+    assert any(f"8 envs and {made} steps per run" in line for line in swept), swept
