@@ -110,3 +110,17 @@ def test_skipping_every_update_is_a_diverged_run_not_a_success(dataset, tmp_path
     assert train.main(argv + ["--out", str(out)]) == 3
     status = runlog.read_json(out / runlog.STATUS)
     assert status["status"] == "diverged" and "updates were skipped" in status["quantity"], status
+
+
+def test_the_updates_shown_are_the_updates_the_run_makes(dataset, tmp_path, capsys):
+    """--num_updates goes down to whole evaluation periods: the header shows the updates the
+    run makes and says the budget was rounded; the last record is at that count."""
+    out = tmp_path / "rounded"
+    flags = [f if f != "12" else "10" for f in FLAGS]  # 10 updates, an evaluation every 4
+    assert train.main(["--offline", str(dataset), "--algo", "td3-bc", "--out", str(out)]
+                      + flags) == 0
+    made = runlog.read_metrics(out)[-1]["updates"]
+    assert made == 8
+    printed = capsys.readouterr().out
+    assert f"{made} updates (--num_updates 10 down to whole evaluation periods)" in printed, \
+        printed

@@ -243,7 +243,10 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
               max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
     job = dataclasses.replace(job, probe=probe_fn(trainer, device_data, config))
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
-             f"{'s' if len(runs) > 1 else ''}, {config.num_updates} updates of batch "
+             f"{'s' if len(runs) > 1 else ''}, {config.num_epochs * config.eval_every} updates"
+             + ("" if config.num_epochs * config.eval_every == config.num_updates else
+                f" (--num_updates {config.num_updates} down to whole evaluation periods)")
+             + f" of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
     if random_return is None or expert_return is None:
         print_fn("no normalized score: the dataset records no random and expert returns "

@@ -20,7 +20,8 @@ AUTO = "auto"  # IQL's reward scale: 1000 / (max - min episode return) of the da
 class OfflineRunFields:
     algo: str = _f("gnc-bc", "gnc-bc, td3-bc, iql or bcq", choices=ALGOS)
     env: str = _f("", "env name [default: the dataset's]")
-    num_updates: int = _f(1_000_000, "gradient updates in all (App. G: 1e6)", range=POSITIVE_INT)
+    num_updates: int = _f(1_000_000, "gradient updates in all (App. G: 1e6), down to a "
+                      "multiple of eval_every", range=POSITIVE_INT)
     eval_every: int = _f(5000, "updates between evaluations (App. G: 5000)", range=POSITIVE_INT)
     batch_size: int = _f(256, "transitions per update", range=POSITIVE_INT)
     num_eval_envs: int = _f(10, "parallel deterministic evaluation episodes (App. G: 10)",
