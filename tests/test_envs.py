@@ -115,14 +115,11 @@ def test_successive_episodes_start_from_new_states():
     np.testing.assert_array_equal(obs, np.asarray(starts_of_episodes(key)[2]).round(6))
 
 
-def test_the_env_step_is_traced_once_for_every_program_that_steps_it():
-    """Start-up (issue 27 part 5): init's structure probe, the prefill and the training epoch
-    step the same envs with one jitted batched step, so MJX's step (about 2 s for humanoid) is
-    traced once, not once per program; the evaluation's envs (another batch) trace theirs once
-    for its probe and its loop. Lowering only, no compile."""
-    from gnc_brax.config import TrainConfig, make_hyper
+def step_traces(env, config, **make_train_args):
+    """How often ``env.step`` is traced while the training programs (init, prefill, epoch) are
+    lowered, and then with the evaluation lowered too. Lowering only, no compile."""
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    env = envs.make("point_mass")
     traced = []
     step = env.step
 
@@ -131,12 +128,22 @@ def test_the_env_step_is_traced_once_for_every_program_that_steps_it():
         return step(state, action)
 
     env.step = counted
-    trainer = make_train(TrainConfig(env="point_mass", num_envs=4, batch_size=8, num_eval_envs=2,
-                                     buffer_size=64, learning_starts=8, num_timesteps=32,
-                                     num_evals=2, hidden_size=8), env=env)
+    trainer = make_train(config, env=env, **make_train_args)
     shape = jax.jit(trainer.init).lower(jax.random.PRNGKey(0), make_hyper("gnc", {})).out_info
     for name in ("prefill", "train_epoch"):
         jax.jit(getattr(trainer, name)).lower(shape)
-    assert len(traced) == 1, traced
+    training = len(traced)
     jax.jit(trainer.evaluate).lower(shape)
-    assert len(traced) == 2, traced
+    return training, len(traced)
+
+
+def test_the_env_step_is_traced_once_for_every_program_that_steps_it():
+    """Start-up (issue 27 part 5): init's structure probe, the prefill and the training epoch
+    step the same envs with one jitted batched step, so MJX's step (about 2 s for humanoid) is
+    traced once, not once per program; the evaluation's envs (another batch) trace theirs once
+    for its probe and its loop."""
+    from gnc_brax.config import TrainConfig
+    config = TrainConfig(env="point_mass", num_envs=4, batch_size=8, num_eval_envs=2,
+                         buffer_size=64, learning_starts=8, num_timesteps=32, num_evals=2,
+                         hidden_size=8)
+    assert step_traces(envs.make("point_mass"), config) == (1, 2)

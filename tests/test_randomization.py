@@ -98,28 +98,13 @@ def test_each_env_keeps_its_own_physics_through_its_episodes():
 
 def test_the_randomized_step_is_traced_once_for_every_program_that_steps_it():
     """As without randomization_fn (test_envs.py): init's probe, the prefill and the epoch share
-    one jitted step with each env's physics; the evaluation's envs trace theirs once. Lowering
-    only."""
-    from gnc_brax.config import TrainConfig, make_hyper
-    from gnc_brax.loop import make_train
-    env, traced = Pushed(), []
-    step = env.step
-
-    def counted(state, action):
-        traced.append(action.shape)
-        return step(state, action)
-
-    env.step = counted
-    trainer = make_train(TrainConfig(env=FACTORY, num_envs=4, batch_size=8, num_eval_envs=2,
-                                     buffer_size=64, learning_starts=8, num_timesteps=32,
-                                     num_evals=2, hidden_size=8, episode_length=10),
-                         env=env, randomization_fn=random_gain)
-    shape = jax.jit(trainer.init).lower(jax.random.PRNGKey(0), make_hyper("gnc", {})).out_info
-    for name in ("prefill", "train_epoch"):
-        jax.jit(getattr(trainer, name)).lower(shape)
-    assert len(traced) == 1, traced
-    jax.jit(trainer.evaluate).lower(shape)
-    assert len(traced) == 2, traced
+    one jitted step with each env's physics; the evaluation's envs trace theirs once."""
+    from gnc_brax.config import TrainConfig
+    from tests.test_envs import step_traces
+    config = TrainConfig(env=FACTORY, num_envs=4, batch_size=8, num_eval_envs=2, buffer_size=64,
+                         learning_starts=8, num_timesteps=32, num_evals=2, hidden_size=8,
+                         episode_length=10)
+    assert step_traces(Pushed(), config, randomization_fn=random_gain) == (1, 2)
 
 
 @pytest.mark.parametrize("fn, says", [

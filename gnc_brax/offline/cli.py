@@ -242,9 +242,10 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
               record=record, final=final, lone=single, update_field="updates",
               max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
     job = dataclasses.replace(job, probe=probe_fn(trainer, device_data, config))
+    made = config.num_epochs * config.eval_every  # whole evaluation periods
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
-             f"{'s' if len(runs) > 1 else ''}, {config.num_epochs * config.eval_every} updates"
-             + ("" if config.num_epochs * config.eval_every == config.num_updates else
+             f"{'s' if len(runs) > 1 else ''}, {made} updates"
+             + ("" if made == config.num_updates else
                 f" (--num_updates {config.num_updates} down to whole evaluation periods)")
              + f" of batch "
              f"{config.batch_size}, evaluation every {config.eval_every}; folder {out}")
