@@ -208,6 +208,10 @@ class Schedule:
     def env_steps_after(self, config, epochs: int) -> int:
         return config.num_envs * (self.prefill_steps + epochs * self.steps_per_epoch)
 
+    def total_env_steps(self, config) -> int:
+        """What the whole run makes: ``num_timesteps`` down to whole epochs."""
+        return self.env_steps_after(config, config.num_evals)
+
 
 def schedule(config) -> Schedule:
     n = config.num_envs

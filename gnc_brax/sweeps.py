@@ -160,7 +160,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs and "
-             f"{runlog.format_count(trainer.schedule.env_steps_after(config, config.num_evals))}"
+             f"{runlog.format_count(trainer.schedule.total_env_steps(config))}"
              f" steps per run; folder {out}")
     cpu_hint(config.env, print_fn, config.num_envs)
     result = run_batches(job, runs, Path(out), batch, root_info=root_info,

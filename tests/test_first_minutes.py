@@ -185,7 +185,7 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     state handed in is not changed."""
     from envs import make as make_env
     from gnc_brax.config import default_hyper, make_hyper
-    from gnc_brax.offline.cli import PROBE_UPDATES, probe_fn
+    from gnc_brax.offline.cli import PROBE_FROM, PROBE_UPDATES, probe_fn
     from gnc_brax.offline.config import OfflineConfig
     from gnc_brax.offline.trainer import make_offline_train, to_device
     from gnc_brax import datasets
@@ -194,8 +194,8 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     with tempfile.TemporaryDirectory() as tmp:
         data = datasets.load(tiny_dataset(Path(tmp) / "tiny.hdf5"))
     config = OfflineConfig(algo="td3-bc", env="point_mass", batch_size=8, hidden_size=16,
-                           num_eval_envs=2, episode_length=10, num_updates=4000,
-                           eval_every=2000)
+                           num_eval_envs=2, episode_length=10, num_updates=5000,
+                           eval_every=PROBE_FROM)
     trainer = make_offline_train(config, make_env("point_mass"), data.obs_size,
                                  data.action_size)
     device_data = to_device(data, config.normalize_obs)
@@ -206,5 +206,6 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     steps, seconds = probe_fn(trainer, device_data, config)(state)
     assert steps == PROBE_UPDATES and seconds > 0
     jax.tree_util.tree_map(np.testing.assert_array_equal, before, jax.device_get(state))
-    short = OfflineConfig(algo="td3-bc", env="point_mass", eval_every=500, num_updates=1000)
+    short = OfflineConfig(algo="td3-bc", env="point_mass", eval_every=PROBE_FROM - 1,
+                          num_updates=2 * PROBE_FROM)
     assert probe_fn(trainer, device_data, short) is None  # its first line comes soon anyway

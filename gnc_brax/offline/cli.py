@@ -155,13 +155,16 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 PROBE_UPDATES = 100
+# The probe is a program of its own: its compile (3.4 s for GNC-BC at hidden 64 on a 2-core
+# CPU, beside 0.5 s for 1000 of its updates) pays only where the first evaluation is far off.
+PROBE_FROM = 2500
 
 
 def probe_fn(trainer, device_data, config):
-    """Where the first evaluation is far off (``eval_every`` over 10 x PROBE_UPDATES): the
+    """Where the first evaluation is far off (``eval_every`` of PROBE_FROM or more): the
     timing of PROBE_UPDATES updates on a copy of the state (its own small program), so the
     rate and ETA come at once; the run itself is untouched."""
-    if config.eval_every < 10 * PROBE_UPDATES:
+    if config.eval_every < PROBE_FROM:
         return None
     run = jax.jit(jax.vmap(lambda s: trainer.updates(s, device_data, PROBE_UPDATES)))
 

@@ -232,7 +232,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
         runlog.write_json(run_dir / runlog.CONFIG, r)
         runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
         done_epochs, wall_offset, state, kept, info = 0, 0.0, None, [], r
-    total_steps = trainer.schedule.env_steps_after(config, config.num_evals)
+    total_steps = trainer.schedule.total_env_steps(config)
     print_fn(f"{config.algo} on {config.env}: {config.num_envs} envs, "
              f"{runlog.format_count(total_steps)} steps"
              + ("" if total_steps == config.num_timesteps else
@@ -354,7 +354,7 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     sched = schedule(config)
     config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
     if num_timesteps is not None and num_timesteps != config.num_timesteps:
-        done = sched.env_steps_after(config, config.num_evals)
+        done = sched.total_env_steps(config)
         per_epoch = sched.steps_per_epoch * config.num_envs
         evals = (num_timesteps - sched.prefill_steps * config.num_envs) // per_epoch
         if evals < config.num_evals:
