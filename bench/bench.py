@@ -124,10 +124,10 @@ def main():
     if raw:
         print(f"{'raw-mjx':<30} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
     for r in results["runs"]:
-        vs_brax = r["steady_sps"] / brax["steady_sps"] if brax else float("nan")
-        vs_raw = r["steady_sps"] / raw["steps_per_s"] if raw else float("nan")
-        print(f"{r['name']:<30} {r['steady_sps']:>10.0f} {vs_brax:>7.2f} "
-              f"{vs_raw:>6.2f} {r['time_to_first_eval_s']:>13.1f}")
+        vs_brax = f"{r['steady_sps'] / brax['steady_sps']:.2f}" if brax else "-"  # not run
+        vs_raw = f"{r['steady_sps'] / raw['steps_per_s']:.2f}" if raw else "-"
+        print(f"{r['name']:<30} {r['steady_sps']:>10.0f} {vs_brax:>7} "
+              f"{vs_raw:>6} {r['time_to_first_eval_s']:>13.1f}")
     save()
 
 

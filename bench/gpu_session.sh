@@ -7,6 +7,8 @@
 #                                       # TASK=hopper RUNS=10: and over a 10-run sweep, side by side
 #   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps via train.py; then a resume
 #                                       # (STEPS=10000000 EVALS=10 for a shorter call)
+#   bash bench/gpu_session.sh mainjob   # issue 27 part 3: `train.py --env humanoid --num_envs 1024`
+#                                       # as typed, cold; then resumed toward 20M steps (UNTIL)
 #   bash bench/gpu_session.sh hopper    # our gnc, hopper, 5M steps via train.py
 #   bash bench/gpu_session.sh sweep     # 8 hopper seeds in one program against one run
 #   bash bench/gpu_session.sh offline   # updates/s of each offline algorithm at its defaults
@@ -25,6 +27,8 @@ OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 BAR="--num_envs 1024 --batch_size 512 --grad_updates_per_step 8"
+# $XLA_FLAGS with $1 added, never a lone " " (XLA reads that as a file of flags and aborts).
+xla_flags() { echo "${XLA_FLAGS:-}${XLA_FLAGS:+${1:+ }}$1"; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
 case "${1:-bench}" in
   bench)
@@ -39,7 +43,7 @@ case "${1:-bench}" in
         none) F="--xla_gpu_enable_command_buffer=" ;;
         loops) F="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" ;;
       esac
-      XLA_FLAGS="${XLA_FLAGS:-} $F" timeout 170 python bench/bench.py --env humanoid $BAR \
+      XLA_FLAGS="$(xla_flags "$F")" timeout 170 python bench/bench.py --env humanoid $BAR \
         --num_timesteps 1000000 --num_evals 2 --algos gnc --brax_timesteps 0 --raw_steps 0 --json "$OUT/graphs_$cb.json" 2>&1 \
         | grep -v Warning | tee "$OUT/graphs_$cb.log"
     done ;;
@@ -59,6 +63,20 @@ case "${1:-bench}" in
     timeout 100 python train.py --resume $R/humanoid_gnc --num_timesteps $(( ${STEPS:-20000000} / ${EVALS:-20} * (${EVALS:-20} + 1) )) \
       --compile_cache /tmp/xla_cache 2>&1 | tee "$OUT/humanoid_resume.log"
     du -sh $R/humanoid_gnc/checkpoints/* 2>&1 | tee -a "$OUT/humanoid_resume.log" ;;
+  mainjob)
+    # Part 3: the main job exactly as a user types it (5M steps, every default; its folder is
+    # the default runs/humanoid-gnc-TIME), cold: an empty compile cache. Then the same run
+    # resumed with its budget raised to UNTIL (default 20M) for the rest of TOTAL_S; a timeout's
+    # SIGTERM checkpoints and stops it. metrics.jsonl comes back after each.
+    TASK=${TASK:-humanoid}; ENVS=${ENVS:-1024}  # for a CPU smoke (TASK=point_mass ENVS=16)
+    rm -rf runs/$TASK-gnc-* /tmp/xla_main; date -u +%FT%TZ | tee "$OUT/date.txt"
+    GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout ${MAIN_S:-300} python train.py --env $TASK \
+      --num_envs $ENVS 2>&1 | tee "$OUT/mainjob.log"
+    D=$(ls -d runs/$TASK-gnc-* | head -1); cp $D/metrics.jsonl "$OUT/mainjob_metrics.jsonl"
+    LEFT=$(( ${TOTAL_S:-560} - SECONDS ))
+    GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout $LEFT python train.py --resume $D \
+      --num_timesteps ${UNTIL:-20000000} 2>&1 | tee "$OUT/mainjob_resume.log"
+    cp $D/metrics.jsonl "$OUT/mainjob_resume_metrics.jsonl"; cp $D/config.json "$OUT/mainjob_config.json" ;;
   hopper)
     timeout 300 python train.py --env hopper --algo gnc $BAR --num_timesteps 5000000 \
       --num_evals 10 --out /tmp/hopper_gnc --compile_cache "" 2>&1 | tee "$OUT/hopper.log" ;;
@@ -96,16 +114,18 @@ case "${1:-bench}" in
     # cold with XLA's GPU autotuning off (GEMM algorithm search is part of a cold compile); then
     # init's parts, each compiled alone. 200K steps, one evaluation: the programs of the main
     # job but a short epoch.
-    rm -rf /tmp/xla_su /tmp/su_*
+    # TASK, ENVS and STEPS exist for a CPU smoke of this part (TASK=point_mass ENVS=16).
+    TASK=${TASK:-humanoid}; ENVS=${ENVS:-1024}; STEPS=${STEPS:-200000}
+    rm -rf /tmp/xla_su /tmp/su_cold /tmp/su_warm /tmp/su_noautotune
     for run in cold warm noautotune; do
       F=""; C=/tmp/xla_su
       [ $run = noautotune ] && F="--xla_gpu_autotune_level=0" && C=""
-      XLA_FLAGS="${XLA_FLAGS:-} $F" timeout 170 python train.py --env humanoid --num_envs 1024 \
-        --num_timesteps 200000 --num_evals 1 --out /tmp/su_$run --compile_cache "$C" 2>&1 \
+      XLA_FLAGS="$(xla_flags "$F")" timeout 170 python train.py --env $TASK --num_envs $ENVS \
+        --num_timesteps $STEPS --num_evals 1 --out /tmp/su_$run --compile_cache "$C" 2>&1 \
         | tee "$OUT/startup_$run.log"
     done
-    timeout 200 python bench/init_compile.py humanoid --num_envs 1024 --parts \
-      --json "$OUT/init_parts_humanoid_1024.json" 2>&1 | grep -v Warning | tee "$OUT/init_parts.log" ;;
+    timeout 200 python bench/init_compile.py $TASK --num_envs $ENVS --parts \
+      --json "$OUT/init_parts_${TASK}_$ENVS.json" 2>&1 | grep -v Warning | tee "$OUT/init_parts.log" ;;
   dmc)
     # Brax SAC at Playground's own DM Control settings' batch and update ratio, on its own env
     # wrapper (bench/peers.py), beside ours; 1024 envs as the issue asks.
