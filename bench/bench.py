@@ -26,10 +26,19 @@ def parse_algo(item: str):
 
 
 def time_ours(item: str, args) -> dict:
+    """``ALGO:flat_adam=true`` times update_ops.flat_adam's variant (issue 27 part 4's fewer
+    fusions: each network's Adam over one raveled vector), a timing variant, not a setting."""
+    import contextlib
+    from update_ops import flat_adam
+    algo, extra = parse_algo(item)
+    with flat_adam() if extra.pop("flat_adam", False) else contextlib.nullcontext():
+        return _time_ours(item, algo, extra, args)
+
+
+def _time_ours(item: str, algo: str, extra: dict, args) -> dict:
     import jax
     from gnc_brax.config import TrainConfig, make_hyper
     from gnc_brax.loop import make_train
-    algo, extra = parse_algo(item)
 
     config = TrainConfig(env=args.env, algo=algo, num_envs=args.num_envs,
                          num_timesteps=args.num_timesteps, batch_size=args.batch_size,

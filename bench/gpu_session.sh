@@ -3,6 +3,8 @@
 #   bash bench/gpu_session.sh bench     # raw MJX, our sac and gnc, Brax SAC: humanoid, side by side
 #   bash bench/gpu_session.sh graphs    # issue 27 part 4: our gnc, humanoid, 1M steps, under XLA's
 #                                       # default command buffers, none, and with loops (WHILE) in
+#   bash bench/gpu_session.sh fusions   # issue 27 part 4: our gnc, humanoid, 1M steps, beside the same
+#                                       # update with each network's Adam over one raveled vector
 #   bash bench/gpu_session.sh breakdown # where our gnc epoch's time goes (bench/breakdown.py);
 #                                       # TASK=hopper RUNS=10: and over a 10-run sweep, side by side
 #   bash bench/gpu_session.sh humanoid  # our gnc, humanoid, 20M steps via train.py; then a resume
@@ -47,6 +49,13 @@ case "${1:-bench}" in
         --num_timesteps 1000000 --num_evals 2 --algos gnc --brax_timesteps 0 --raw_steps 0 --json "$OUT/graphs_$cb.json" 2>&1 \
         | grep -v Warning | tee "$OUT/graphs_$cb.log"
     done ;;
+  fusions)
+    # Part 4's other lever, fewer fusions: each network's Adam over one raveled vector
+    # (bench/update_ops.py's flat_adam, a timing variant of the same arithmetic) beside the
+    # real update, humanoid, side by side in one process, cold compiles.
+    timeout 540 python bench/bench.py --env humanoid $BAR --num_timesteps 1000000 --num_evals 2 \
+      --algos gnc,gnc:flat_adam=true --brax_timesteps 0 --raw_steps 0 --json "$OUT/fusions.json" \
+      2>&1 | grep -v Warning | tee "$OUT/fusions.log" ;;
   breakdown)
     # TASK=hopper RUNS=10: also each stage vmapped over 10 runs, as part 1's sweep is (part 2)
     timeout 540 python bench/breakdown.py --env ${TASK:-humanoid} $BAR --algo gnc --runs ${RUNS:-1} \

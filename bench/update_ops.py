@@ -10,6 +10,7 @@ fuses differently, so its fusion count is a lower bound, not the GPU's number. N
 the sizes are the registry's.
 """
 import argparse
+import contextlib
 import dataclasses
 import json
 import re
@@ -21,11 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 ALGOS = ("sac", "gnc", "gnc-vp", "gnc-pr", "td3", "ddpg")
 
 
-def flat_adam() -> None:
-    """A variant for counting only (``--flat_adam``): each network's Adam step over its
-    parameters raveled into one vector (one fused elementwise pass instead of one per weight
-    and bias array). Same arithmetic per entry; the optimizer state's layout changes, so it is
-    not what training does."""
+@contextlib.contextmanager
+def flat_adam():
+    """A variant for counting and timing only (``--flat_adam``; bench.py's ``ALGO:flat_adam=true``):
+    each network's Adam step over its parameters raveled into one vector (one fused elementwise
+    pass instead of one per weight and bias array). Same arithmetic per entry; the optimizer
+    state's layout changes, so it is not what training does. Programs traced inside the block
+    use it; the block's end puts the real functions back."""
     from jax.flatten_util import ravel_pytree
     from gnc_brax import updates
 
@@ -38,12 +41,19 @@ def flat_adam() -> None:
         moved, opt_state = updates._ADAM.update(ravel_pytree(grads)[0], opt_state, flat)
         return unravel(flat + moved), opt_state
     import importlib
+    saved = []
     for name in ("updates", "agents.shared", "agents.sac", "agents.td3", "agents.td3_bc",
                  "agents.iql", "agents.bcq"):  # they import the two by name
         module = importlib.import_module(f"gnc_brax.{name}")
         for attr, fn in (("adam_init", init), ("adam_step", step)):
             if hasattr(module, attr):
+                saved.append((module, attr, getattr(module, attr)))
                 setattr(module, attr, fn)
+    try:
+        yield
+    finally:
+        for module, attr, fn in saved:
+            setattr(module, attr, fn)
 
 
 def counts(algo: str, env: str, batch_size: int) -> dict:
@@ -95,11 +105,11 @@ def main():
     p.add_argument("--json", default=None, help="also write the rows here")
     args = p.parse_args()
     import jax
-    if args.flat_adam:
-        flat_adam()
     rows = []
     for algo in args.algos.split(","):
-        rows.append({**counts(algo, args.env, args.batch_size), "flat_adam": args.flat_adam})
+        with flat_adam() if args.flat_adam else contextlib.nullcontext():
+            row = counts(algo, args.env, args.batch_size)
+        rows.append({**row, "flat_adam": args.flat_adam})
         print(json.dumps(rows[-1]), flush=True)
         if args.json:  # after every row: a cut-off run keeps what it counted
             Path(args.json).write_text(json.dumps({"device": str(jax.devices()[0]),
