@@ -76,11 +76,13 @@ case "${1:-bench}" in
     # Part 3: the main job exactly as a user types it (5M steps, every default; its folder is
     # the default runs/humanoid-gnc-TIME), cold: an empty compile cache. Then the same run
     # resumed with its budget raised to UNTIL (default 20M) for the rest of TOTAL_S; a timeout's
-    # SIGTERM checkpoints and stops it. metrics.jsonl comes back after each.
+    # SIGTERM checkpoints and stops it. metrics.jsonl comes back after each. FLAGS (say
+    # "--batch_size 1024 --grad_updates_per_step 2", FastTD3's direction) measures an
+    # alternative to the defaults the same way, where part 3 asks for one.
     TASK=${TASK:-humanoid}; ENVS=${ENVS:-1024}  # for a CPU smoke (TASK=point_mass ENVS=16)
     rm -rf runs/$TASK-gnc-* /tmp/xla_main; date -u +%FT%TZ | tee "$OUT/date.txt"
     GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout ${MAIN_S:-300} python train.py --env $TASK \
-      --num_envs $ENVS 2>&1 | tee "$OUT/mainjob.log"
+      --num_envs $ENVS ${FLAGS:-} 2>&1 | tee "$OUT/mainjob.log"
     D=$(ls -d runs/$TASK-gnc-* | head -1); cp $D/metrics.jsonl "$OUT/mainjob_metrics.jsonl"
     LEFT=$(( ${TOTAL_S:-560} - SECONDS ))
     GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout $LEFT python train.py --resume $D \
