@@ -84,9 +84,9 @@ case "${1:-bench}" in
     GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout ${MAIN_S:-300} python train.py --env $TASK \
       --num_envs $ENVS ${FLAGS:-} 2>&1 | tee "$OUT/mainjob.log"
     D=$(ls -d runs/$TASK-gnc-* | head -1); cp $D/metrics.jsonl "$OUT/mainjob_metrics.jsonl"
-    LEFT=$(( ${TOTAL_S:-560} - SECONDS ))
-    GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout $LEFT python train.py --resume $D \
-      --num_timesteps ${UNTIL:-20000000} 2>&1 | tee "$OUT/mainjob_resume.log"
+    LEFT=$(( ${TOTAL_S:-540} - SECONDS ))  # the script's seconds so far; timeout 0 never stops
+    [ $LEFT -gt 30 ] && GNC_BRAX_COMPILE_CACHE=/tmp/xla_main timeout $LEFT python train.py \
+      --resume $D --num_timesteps ${UNTIL:-20000000} 2>&1 | tee "$OUT/mainjob_resume.log"
     cp $D/metrics.jsonl "$OUT/mainjob_resume_metrics.jsonl"; cp $D/config.json "$OUT/mainjob_config.json" ;;
   hopper)
     timeout 300 python train.py --env hopper --algo gnc $BAR --num_timesteps 5000000 \
