@@ -17,6 +17,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
+def fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def parse_algo(item: str):
     """``sac`` or ``sac:critic_layers=2+hidden_size=256``: an algo with TrainConfig overrides
     (e.g. Brax SAC's 2-layer critics, for a like-for-like row)."""
@@ -91,6 +95,9 @@ def main():
     p.add_argument("--raw_steps", type=int, default=1000, help="0 skips the bare env's rate")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    if args.brax_timesteps != 0 and args.num_evals < 3:  # before anything long starts
+        p.error("--num_evals must be 3 or more while Brax's SAC runs: its steady rate is the span "
+                "between two trained evaluations after the one at step 0 (or --brax_timesteps 0)")
 
     import jax
     from peers import brax_sac, raw_env_sps
@@ -116,7 +123,10 @@ def main():
         b["name"] = "brax-sac"
         results["runs"].append(b)
         save()
-        print(f"brax-sac: {b['steady_sps']:.0f} steps/s, first eval {b['time_to_first_eval_s']:.1f}s, "
+        if b["steady_sps"] is None:  # one trained eval: no compile-free span between two
+            print("brax-sac: no steady rate (it needs two trained evaluations: --num_evals 3 or "
+                  "more); its ratios are left out", flush=True)
+        print(f"brax-sac: {fmt(b['steady_sps'], '.0f')} steps/s, first eval {b['time_to_first_eval_s']:.1f}s, "
               f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in b['curve']]}",
               flush=True)
     for algo in args.algos.split(","):
@@ -126,13 +136,16 @@ def main():
         print(f"{r['name']}: {r['steady_sps']:.0f} steps/s, start-up {r['startup_s']:.1f}s, "
               f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in r['curve']]}",
               flush=True)
-    brax = next((r for r in results["runs"] if r["name"] == "brax-sac"), None)
+    brax = next((r for r in results["runs"] if r["name"] == "brax-sac" and r["steady_sps"]), None)
     print(f"\n{device}, {args.env}, {args.num_envs} envs, batch {args.batch_size}, "
           f"{args.grad_updates_per_step} updates/env step")
     print(f"{'run':<30} {'steps/s':>10} {'x brax':>7} {'x raw':>6} {'first eval s':>13}")
     if raw:
         print(f"{'raw-mjx':<30} {raw['steps_per_s']:>10.0f} {'':>7} {1.0:>6.2f}")
     for r in results["runs"]:
+        if r["steady_sps"] is None:
+            print(f"{r['name']:<30} {'-':>10} {'-':>7} {'-':>6} {r['time_to_first_eval_s']:>13.1f}")
+            continue
         vs_brax = f"{r['steady_sps'] / brax['steady_sps']:.2f}" if brax else "-"  # not run
         vs_raw = f"{r['steady_sps'] / raw['steps_per_s']:.2f}" if raw else "-"
         print(f"{r['name']:<30} {r['steady_sps']:>10.0f} {vs_brax:>7} "
