@@ -123,9 +123,6 @@ def main():
         b["name"] = "brax-sac"
         results["runs"].append(b)
         save()
-        if b["steady_sps"] is None:  # one trained eval: no compile-free span between two
-            print("brax-sac: no steady rate (it needs two trained evaluations: --num_evals 3 or "
-                  "more); its ratios are left out", flush=True)
         print(f"brax-sac: {fmt(b['steady_sps'], '.0f')} steps/s, first eval {b['time_to_first_eval_s']:.1f}s, "
               f"curve {[(c['env_steps'], round(c['wall_s']), round(c['eval_return'])) for c in b['curve']]}",
               flush=True)
