@@ -43,6 +43,12 @@ def _point_mass(pipeline: str, **defaults) -> Callable[..., Env]:
     return make
 
 
+def _drift(**kwargs) -> Env:
+    with quiet_imports():
+        from envs.tiny import Drift
+        return Drift(**kwargs)
+
+
 _MUJOCO = dict(episode_length=1000)
 _POINT_MASS = dict(episode_length=100, action_cube=True, obs_size=4, action_size=2,
                    train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
@@ -61,10 +67,19 @@ _SPECS = [
     EnvSpec("humanoid", _brax("humanoid"), action_cube=False, obs_size=244, action_size=17,
             description="Brax Humanoid on MJX (no a^3 critic feature, as in the paper)",
             **_MUJOCO),
+    EnvSpec("inverted_double_pendulum", _brax("inverted_double_pendulum"), action_cube=True,
+            obs_size=11, action_size=1, description="Brax InvertedDoublePendulum on MJX: "
+            "balance two poles on a cart (terminates when the tip falls)", **_MUJOCO),
     EnvSpec("point_mass", _point_mass("closed_form"), description="tiny: push a point mass to "
             "the origin (tests, CI); MuJoCo's step in closed form", **_POINT_MASS),
     EnvSpec("point_mass_mjx", _point_mass("mjx"), description="point_mass through MJX's "
             "general pipeline: the same numbers, slower to compile", **_POINT_MASS),
+    EnvSpec("drift", _drift, episode_length=50, action_cube=True, obs_size=2, action_size=1,
+            description="tiny: the README's first example, a point on a line pushed to 0 "
+            "(Q known in closed form)", cpu_sized=True,
+            train_defaults=dict(num_envs=16, num_timesteps=4000, batch_size=64, hidden_size=32,
+                                num_evals=4, num_eval_envs=16, buffer_size=4000,
+                                learning_starts=256)),
     # Starts just inside the disc, so episodes terminate within a few steps: the golden runs
     # train on it, so that a dropped terminal mask changes their numbers.
     EnvSpec("point_mass_edge", _point_mass("closed_form", start_radius=(1.4, 1.5)),

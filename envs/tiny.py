@@ -17,7 +17,7 @@ from flax import struct
 from envs.quiet import quiet_imports
 
 with quiet_imports():
-    from brax.envs.base import PipelineEnv, State
+    from brax.envs.base import Env, PipelineEnv, State
     from brax.io import mjcf
 
 ASSETS = Path(__file__).parent / "assets"
@@ -115,3 +115,26 @@ class PointMass(PipelineEnv):
     @staticmethod
     def _obs(pipeline_state) -> jax.Array:
         return jnp.concatenate([pipeline_state.q, pipeline_state.qd])
+
+
+class Drift(Env):
+    """The README's first example: a point on a line, ``x' = clip(x + 0.2 clip(a), -2, 2)``,
+    reward ``1 - |x'|``, started uniformly in [-1, 1]; observation ``[x, 1]``.
+
+    Its optimal Q is known in closed form (``tests/test_drift_theory.py``), which makes it the
+    place to see what each GNC term does to a policy. Never terminates; the time limit truncates.
+    """
+    observation_size, action_size, backend = 2, 1, "none"
+
+    def reset(self, rng: jax.Array) -> State:
+        x = jax.random.uniform(rng, (1,), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros(())
+        return State(x, self._obs(x), zero, zero, {}, {})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        x = jnp.clip(state.pipeline_state + 0.2 * jnp.clip(action, -1.0, 1.0), -2.0, 2.0)
+        return state.replace(pipeline_state=x, obs=self._obs(x), reward=1.0 - jnp.abs(x[0]))
+
+    @staticmethod
+    def _obs(x: jax.Array) -> jax.Array:
+        return jnp.concatenate([x, jnp.ones(1)])

@@ -6,8 +6,8 @@
 For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweeps``); with
 ``--sweep`` an algo that reads the swept values runs them in the same program (``beta=0`` is
 SAC in our loop, bit for bit), one table row per value. Each env gets a table (mean, 95% CI,
-std and range over seeds, diverged seeds counted, never dropped) and the paper's claim stated
-as held or not held: GNC's mean above, and its 95% CI narrower than, every other row's.
+std, range and best over seeds, diverged seeds counted, never dropped) and the paper's claim
+stated as held, not held or not distinguishable at the seeds run (``gnc_brax/verdict.py``).
 ``table.md``/``table.csv``, ``curves_ENV.png`` and each cell's runs under ``cells/ENV/ALGO``.
 Run it again with the same folder and settings to resume: finished cells are kept, a cell cut
 short continues from its checkpoint; other settings for the same folder are refused.
@@ -21,10 +21,11 @@ from typing import Dict, List
 
 import numpy as np
 
-from gnc_brax import stats
+from gnc_brax import stats, verdict
 from gnc_brax.run import runlog
 from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
+from gnc_brax.run.driver import Interrupted
 
 SETTINGS = ("seeds", "num_timesteps", "flags", "sweep")  # what a folder's cells were run with
 CLAIMED = "gnc"  # the row whose claim is checked: gnc at its own (Table 1's) traced values
@@ -116,26 +117,47 @@ def collect(out: Path, envs, algos):
     return cells
 
 
-def claim(rows: dict) -> str:
-    """Fig. 2's claim on one env: GNC's mean above every other row's and its CI narrower."""
+def claim_pairs(rows: dict):
+    """(GNC's row name, {baseline row: verdict.compare_pair}) on one env, or (None, {})."""
     gnc = [name for name, r in rows.items() if r["claimed"]]
     if len(gnc) != 1 or len(rows) < 2:
+        return None, {}
+    return gnc[0], {name: verdict.compare_pair(rows[gnc[0]]["final"], r["final"])
+                    for name, r in rows.items() if name != gnc[0]}
+
+
+def claim(rows: dict) -> str:
+    """Fig. 2's claim on one env (higher return, tighter spread than every baseline), judged
+    by ``verdict``'s tests at the seeds there are, with the baselines that decide it."""
+    gnc, pairs = claim_pairs(rows)
+    if gnc is None:
         return "claim not checked (needs gnc at its own values and a baseline)"
-    g = stats.mean_ci(rows[gnc[0]]["final"])
-    lower, wider = [], []
-    for name, r in rows.items():
-        if name == gnc[0]:
-            continue
-        s = stats.mean_ci(r["final"])
-        if not g["mean"] > s["mean"]:
-            lower.append(name)
-        if not g["ci95"] < s["ci95"]:
-            wider.append(name)
-    if not lower and not wider:
-        return f"claim **held**: {gnc[0]} has the highest mean and the narrowest 95% CI"
-    why = ([f"mean not above {', '.join(lower)}"] if lower else []) + (
-        [f"CI not narrower than {', '.join(wider)}"] if wider else [])
-    return f"claim **not held**: {gnc[0]}'s " + "; ".join(why)
+    seeds = len(rows[gnc]["final"])
+    said = verdict.judge(pairs)
+    if said == verdict.HELD:
+        return (f"claim **held** at {seeds} seeds: {gnc}'s return higher and its spread "
+                f"tighter than every baseline's (Welch's t, Brown-Forsythe, p < {verdict.ALPHA})")
+    if said == verdict.NOT_HELD:
+        lower = [n for n, p in pairs.items() if p["return"] == "lower"]
+        wider = [n for n, p in pairs.items() if p["spread"] == "wider"]
+        why = ([f"return lower than {', '.join(lower)}"] if lower else []) + (
+            [f"spread wider than {', '.join(wider)}"] if wider else [])
+        return f"claim **not held** at {seeds} seeds: {gnc}'s " + "; ".join(why)
+    return (f"claim **not distinguishable at {seeds} seeds**: no baseline is significantly "
+            f"better or tighter than {gnc}, and not every one is significantly worse and wider")
+
+
+def pair_lines(rows: dict) -> List[str]:
+    """The tests behind the claim: one line per baseline."""
+    gnc, pairs = claim_pairs(rows)
+    if gnc is None:
+        return []
+    lines = [f"| {gnc} against | mean difference | Welch p | return | Brown-Forsythe p | "
+             f"spread |", "|---|---|---|---|---|---|"]
+    for name, p in pairs.items():
+        lines.append(f"| {name} | {p['diff']:+.1f} | {p['p_return']:.3f} | {p['return']} | "
+                     f"{p['p_spread']:.3f} | {p['spread']} |")
+    return lines + [""]
 
 
 def write_tables(out: Path, cells) -> str:
@@ -144,18 +166,21 @@ def write_tables(out: Path, cells) -> str:
         summary = {name: stats.mean_ci(r["final"]) for name, r in rows.items()}
         best = max(summary, key=lambda n: np.nan_to_num(summary[n]["mean"], nan=-np.inf))
         lines = [f"### {env}", "", "| row | seeds | diverged | mean | 95% CI of the mean | std "
-                 "| min | max |", "|---|---|---|---|---|---|---|---|"]
+                 "| min | max | best (mean of each seed's best) |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for name, r in rows.items():
             s, final = summary[name], np.asarray(r["final"], np.float64)
+            best_of_seeds = float(np.mean([np.nanmax(c) for c in r["curves"]]))
             label = f"**{name}**" if name == best else name
             lines.append(f"| {label} | {s['n']} | {r['diverged']} | {s['mean']:.1f} | "
                          f"[{s['mean'] - s['ci95']:.1f}, {s['mean'] + s['ci95']:.1f}] | "
-                         f"{s['std']:.1f} | {np.min(final):.1f} | {np.max(final):.1f} |")
+                         f"{s['std']:.1f} | {np.min(final):.1f} | {np.max(final):.1f} | "
+                         f"{best_of_seeds:.1f} |")
             csv_rows.append({"env": env, "row": name, "algo": r["algo"], "seeds": s["n"],
                              "diverged": r["diverged"], "mean": s["mean"], "ci95": s["ci95"],
                              "std": s["std"], "min": float(np.min(final)),
-                             "max": float(np.max(final))})
-        parts.append("\n".join(lines + ["", claim(rows), ""]))
+                             "max": float(np.max(final)), "best": best_of_seeds})
+        parts.append("\n".join(lines + [""] + pair_lines(rows) + [claim(rows), ""]))
     with open(out / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
         writer.writeheader()
@@ -164,8 +189,11 @@ def write_tables(out: Path, cells) -> str:
     runlog.atomic_write(out / "table.md", (
         "Final eval return over seeds (the highest mean in bold); a diverged seed is scored as "
         "its last finite evaluation and counted. CI: the 95% confidence interval of the mean "
-        "(Student's t); std: the spread between seeds. gnc beta=0 is SAC in our loop, bit for "
-        "bit.\n\n" + table).encode())
+        "(Student's t); std: the spread between seeds; best: each seed's highest evaluation, "
+        "averaged. The claim (Fig. 2: GNC's return higher and its spread tighter than every "
+        "baseline's) is judged with Welch's t-test and the Brown-Forsythe test at p < 0.05 "
+        "(gnc_brax/verdict.py). gnc beta=0 is SAC in our loop, bit for bit.\n\n"
+        + table).encode())
     return table
 
 
@@ -247,6 +275,10 @@ def main(argv=None, print_fn=print) -> int:
     except ConfigError as e:
         print(f"compare: error: {one_line(e)}", file=sys.stderr)
         return 2
+    except Interrupted as e:  # a signal stopped a cell at an epoch's end, with a checkpoint
+        print(f"compare: stopped by signal {e.code - 128}; finished cells are kept and the cut "
+              f"cell continues from its checkpoint: run the same command again", file=sys.stderr)
+        return e.code
 
 
 if __name__ == "__main__":

@@ -194,9 +194,14 @@ def test_the_readmes_example_runs_as_written(tmp_path, monkeypatch):
     scope = {"__name__": "readme"}
     exec(compile(train_block, "README.md", "exec"), scope)
     assert (tmp_path / "drift.png").stat().st_size > 5000
-    assert len(scope["history"]) == 4 and printed[-1].startswith("eval return")
-    # It learned: 50 steps of reward 1 - |x| from |x| up to 1; standing still scores about 25.
-    assert scope["metrics"]["eval_return"] > 35, scope["history"]
+    assert len(scope["history"]) == 4 and printed[-1].startswith("gnc's action at x=0.5")
+    # Both learned: 50 steps of reward 1 - |x| from |x| up to 1; standing still scores about 25.
+    said = {line.split(":")[0]: float(line.split("eval return ")[1].split()[0])
+            for line in printed if "eval return" in line}
+    assert set(said) == {"sac (β = 0)", "gnc (β = 0.05)"}, printed
+    assert min(said.values()) > 35, printed
+    assert said["gnc (β = 0.05)"] == pytest.approx(scope["metrics"]["eval_return"], abs=0.05)
+    assert (tmp_path / "runs" / "drift-sac" / "metrics.jsonl").exists()
     assert (tmp_path / "drift.onnx").stat().st_size > 1000
     # The robot's block, with sensors that read three observations and motors that keep the
     # commands: the same actions as JAX's policy.

@@ -4,7 +4,7 @@ import csv
 import numpy as np
 import pytest
 
-from gnc_brax import compare
+from gnc_brax import compare, verdict
 from gnc_brax.run import runlog
 
 
@@ -37,13 +37,17 @@ def test_compare_with_a_beta_sweep_and_resume(tmp_path):
         np.testing.assert_allclose(float(rows[row]["std"]), np.std(finals[row], ddof=1),
                                    rtol=1e-6)
         assert float(rows[row]["min"]) == min(finals[row])
-    # The claim, decided here from the runs' numbers (t of 1 degree of freedom: 12.706).
+    # The claim, from the runs' own numbers (its tests are tests/test_verdict.py's).
     mean = {r: np.mean(v) for r, v in finals.items()}
-    ci = {r: 12.706 * np.std(v, ddof=1) / np.sqrt(2) for r, v in finals.items()}
-    held = all(mean["gnc beta=0.05"] > mean[r] and ci["gnc beta=0.05"] < ci[r]
-               for r in ("gnc beta=0", "td3"))
     table = (out / "table.md").read_text()
-    assert ("claim **held**" if held else "claim **not held**") in table, table
+    pairs = {r: verdict.compare_pair(finals["gnc beta=0.05"], finals[r])
+             for r in ("gnc beta=0", "td3")}
+    assert f"claim **{verdict.judge(pairs)}" in table, table
+    for r, p in pairs.items():
+        assert f"| {r} | {p['diff']:+.1f} | {p['p_return']:.3f} |" in table
+    for row, dirs in members.items():  # each seed's best evaluation, averaged
+        bests = [max(m["eval_return"] for m in runlog.read_metrics(d)) for d in dirs]
+        np.testing.assert_allclose(float(rows[row]["best"]), np.mean(bests), rtol=1e-6)
     best = max(mean, key=mean.get)
     assert f"| **{best}** |" in table
     assert (out / "curves_point_mass.png").stat().st_size > 5000
@@ -129,12 +133,16 @@ def test_the_table_counts_diverged_seeds_and_scores_them(tmp_path):
     assert cells["point_mass"]["td3"]["curves"][1] == [9.0, 9.0]  # held at its score
 
 
-def test_the_claim_is_stated_either_way():
-    def rows(gnc, sac):
-        return {"gnc": {"claimed": True, "final": gnc}, "sac": {"claimed": False, "final": sac}}
-    assert "claim **held**" in compare.claim(rows([10, 11, 10.5], [5, 9, 2]))
-    assert "mean not above sac" in compare.claim(rows([1, 2, 1.5], [5, 9, 2]))
-    said = compare.claim(rows([10, 30, 20], [5, 5.1, 5.2]))
-    assert "claim **not held**" in said and "CI not narrower than sac" in said
-    assert "mean not above" not in said
-    assert "not checked" in compare.claim({"sac": {"claimed": False, "final": [1, 2]}})
+def test_a_signal_that_stops_a_cell_is_one_line(tmp_path, monkeypatch, capsys):
+    """A SIGTERM stops a cell at its epoch's end with a checkpoint (the cell's Interrupted):
+    the comparison says so in one line, with the signal's exit code, not a traceback."""
+    from gnc_brax.run.driver import Interrupted
+
+    def stopped(*args, **kwargs):
+        raise Interrupted("stopped by signal 15 after epoch 2; checkpoint in ...", 143)
+    monkeypatch.setattr(compare, "run_cell", stopped)
+    argv = ["--envs", "point_mass", "--algos", "sac", "--seeds", "2", "--num_timesteps", "416",
+            "--out", str(tmp_path / "results"), "--flags", TINY]
+    assert compare.main(argv, print_fn=lambda *_: None) == 143
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "stopped by signal 15" in err and "same command" in err

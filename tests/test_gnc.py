@@ -79,8 +79,8 @@ def _flatten(tree):
 # --- eqs. (12) and (14) from scratch, per sample, in float64 ---------------------------------
 # Written from the paper and Appendix E, not from our code: the networks as plain matrix
 # products on the parameter arrays, ∇_a Q by jax.grad and the action Hessian by jax.hessian of
-# one sample's Q, the tanh-Gaussian sample and its log-density by hand, and the minimum over
-# critics taken after penalising (or regularizing) each.
+# one sample's Q, the tanh-Gaussian sample and its log-density by hand; the target's minimum over
+# critics taken after penalising each, the actor's eq. (14) that of the critic of the lowest Q.
 
 def _ref_mlp(p, x, layers, layer_norm=False):
     for i in range(layers):
@@ -139,19 +139,22 @@ def _ref_regularized(critic, s, a, beta, cube, ln):
 
 
 def _ref_actor(policy, critic, obs, eps, alpha, beta, cube, ln):
-    """The actor loss, mean_b [α log π(a|s) - min_i eq. (14)], and its policy gradient by the
-    chain rule: α ∂log π/∂θ - [∇_a Q_i* - β/√|A| H_i*·1] ∂a/∂θ, i* the minimizing critic and
-    H its action Hessian (jax.hessian of one sample's Q)."""
+    """The actor loss, mean_b [α log π(a|s) - eq. (14) of Q_i*], i* the critic of the lowest Q
+    at that sample, and its policy gradient by the chain rule: α ∂log π/∂θ - [∇_a Q_i* -
+    β/√|A| H_i*·1] ∂a/∂θ, H the action Hessian (jax.hessian of one sample's Q)."""
+    def lowest_q(s, a_b):
+        return jnp.argmin(jnp.stack([_ref_q(c, s, a_b, cube, ln) for c in _critics(critic)]))
+
     def per_sample(s, e):
         a, log_prob = _ref_sample(policy, s, e)
-        return alpha * log_prob - jnp.min(_ref_regularized(critic, s, a, beta, cube, ln))
+        return alpha * log_prob - _ref_regularized(critic, s, a, beta, cube, ln)[lowest_q(s, a)]
 
     loss = jnp.mean(jax.vmap(per_sample)(obs, eps))
     actions = lambda p: jax.vmap(lambda s, e: _ref_sample(p, s, e)[0])(obs, eps)
     a = actions(policy)
 
     def action_cotangent(s, a_b):
-        i = jnp.argmin(_ref_regularized(critic, s, a_b, beta, cube, ln))
+        i = lowest_q(s, a_b)
         c = jax.tree_util.tree_map(lambda x: x[i], critic)
         grad = jax.grad(_ref_q, argnums=2)(c, s, a_b, cube, ln)
         hess = jax.hessian(_ref_q, argnums=2)(c, s, a_b, cube, ln)
@@ -279,3 +282,28 @@ def test_relu_critic_penalty_stays_finite():
 
     grads = jax.jit(jax.grad(f))(first)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+
+
+def test_without_a_cube_the_regularization_moves_no_policy(x64):
+    """Sec. 5.2: without a³ a ReLU critic is piecewise linear in a, eq. (15)'s Hessian term is
+    zero, and GNC's policy update is GNC-VP's, i.e. SAC's actor step. With twin critics this
+    holds only if the critic is chosen on Q: choosing it on the regularized values would
+    prefer, per sample, the critic of the larger Σ ∂Q/∂a (a bias eq. (14) does not have)."""
+    config = TrainConfig(env="point_mass", algo="gnc", hidden_size=16, critic_layers=3,
+                         policy_layers=2, num_critics=2, action_cube=False, policy="tanh")
+    obs = jax.random.normal(jax.random.PRNGKey(5), (256, OBS), jnp.float64)
+    grads = {}
+    for algo in ("gnc", "sac"):
+        agent = agents.family(algo).make(algo, config, OBS, ACT)
+        nets = agent.extra["networks"]
+        critic = _f64(nets.critic_init(jax.random.PRNGKey(1)))
+        critic = jax.tree_util.tree_map(  # two critics that disagree on the slope
+            lambda x: x + 0.5 * jnp.asarray(np.random.default_rng(7).normal(size=x.shape)),
+            critic)
+        policy = _f64(nets.policy_init(jax.random.PRNGKey(2)))
+        hyper = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), make_hyper(
+            algo, {"beta": 2.0} if algo == "gnc" else {}))
+        loss = lambda p: agent.extra["actor_loss"](p, critic, 0.1, hyper, obs,
+                                                   jax.random.PRNGKey(3))[0]
+        grads[algo] = _flatten(jax.jit(jax.grad(loss))(policy))
+    np.testing.assert_allclose(grads["gnc"], grads["sac"], rtol=1e-9, atol=1e-12)

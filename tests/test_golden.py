@@ -265,6 +265,9 @@ def test_tiny_run_is_bit_exact_on_this_machine(name, results):
     if record is None:
         pytest.skip(f"no exact record for this machine ({record_name(machine_key())}); "
                     "make one with: python tests/test_golden.py --record")
+    if name not in record["runs"]:  # dropped from it when a change moved this run's numbers
+        pytest.skip(f"{record_name(machine_key())} has no record of {name} since its numbers "
+                    "were changed on purpose; make one with: python tests/test_golden.py --record")
     found = differences(record["runs"][name], results(name), exact=True)
     assert not found, f"{name}: " + "; ".join(found)
 

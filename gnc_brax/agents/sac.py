@@ -1,8 +1,9 @@
 """The SAC family: ``gnc`` (value penalty + policy regularization), ``gnc-vp`` (the penalty of
 eq. 12 only), ``gnc-pr`` (the regularization of eq. 14 only) and ``sac`` (neither).
 
-One code path serves all four. With several critics, each critic's (penalized) value is formed
-first and the minimum taken after, in the target and in the actor objective alike. The actor
+One code path serves all four. With several critics, the target penalizes each critic's value
+by eq. (12) and takes the minimum after (at least as pessimistic as penalizing the minimum); the
+actor applies eq. (14) to the critic it reads, the one of the lowest Q at each sample. The actor
 reads the critic from before this step's critic update (as Brax's SAC does). The temperature is
 the paper's fixed α unless ``learn_alpha`` (SAC's automatic entropy tuning).
 """
@@ -88,11 +89,16 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
         """Minus eq. (14) with SAC's entropy term, ``a`` reparameterized. Aux: log pi [B]."""
         action, log_prob = nets.sample(policy, obs, key)
         if use_pr:
-            value, _ = jax.vmap(gnc.regularized_value, in_axes=(None, 0, None, None, None, None))(
+            value, q = jax.vmap(gnc.regularized_value, in_axes=(None, 0, None, None, None, None))(
                 q_fn, critic, obs, action, hyper.beta, config.pr_gradient)
+            # Eq. (14) of the critic the actor reads, min_i Q_i: per sample, the critic of the
+            # lowest Q. Chosen on Q, not on the regularized values, which would prefer the
+            # critic whose Σ ∂Q/∂a is larger, a push eq. (14) does not have (README, "What β does").
+            lowest = jnp.argmin(jax.lax.stop_gradient(q), axis=0)
+            value = jnp.take_along_axis(value, lowest[None], axis=0)[0]
         else:
-            value = nets.critic_apply(critic, obs, action)
-        return jnp.mean(alpha * log_prob - jnp.min(value, axis=0)), log_prob
+            value = jnp.min(nets.critic_apply(critic, obs, action), axis=0)
+        return jnp.mean(alpha * log_prob - value), log_prob
 
     def alpha_loss(log_alpha, log_prob):
         """SAC's automatic temperature: keeps the entropy near -|A|."""
