@@ -16,6 +16,7 @@ within 0.2 β of 0. For each run this prints:
 """
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -53,7 +54,7 @@ def probe(run_dir: Path) -> dict:
     curvature = jax.vmap(jax.jacfwd(jax.grad(q_of)))(actions, norm(states)).sum(-1)
     k = beta / np.sqrt(actions.shape[-1])
     ratio = float(np.median(np.abs(k * curvature) / np.maximum(np.abs(slope), 1e-12)))
-    return {"run": str(run_dir), "algo": run.config.algo, "beta": float(
+    return {"run": os.path.relpath(run_dir), "algo": run.config.algo, "beta": float(
         run.info.get("hyper", {}).get("beta", 0.0)), "action_cube": resolve_action_cube(run.config),
         "num_critics": run.config.num_critics,
         "eval_return": float(run.metrics[-1]["eval_return"]), "a_at_0": a0,

@@ -68,7 +68,7 @@ _SPECS = [
             description="Brax Humanoid on MJX (no a^3 critic feature, as in the paper)",
             **_MUJOCO),
     EnvSpec("inverted_double_pendulum", _brax("inverted_double_pendulum"), action_cube=True,
-            obs_size=11, action_size=1, description="Brax InvertedDoublePendulum on MJX: "
+            obs_size=8, action_size=1, description="Brax InvertedDoublePendulum on MJX: "
             "balance two poles on a cart (terminates when the tip falls)", **_MUJOCO),
     EnvSpec("point_mass", _point_mass("closed_form"), description="tiny: push a point mass to "
             "the origin (tests, CI); MuJoCo's step in closed form", **_POINT_MASS),

@@ -5,8 +5,13 @@
     policy = jax.jit(make_policy(params))          # (obs, key) -> (action, extras)
 
 The same flags, checks, loop and run folder as ``train.py`` (the arguments become its flags and
-go through its parser, so a bad one raises the ``ValueError`` the CLI would print).
+go through its parser, so a bad one raises the ``ValueError`` the CLI would print). Every
+keyword is checked before anything compiles: a callback that is not callable, a flag of
+``train.py`` that no keyword stands for (``eval``, ``compile_cache``, ...), a run's own
+setting given beside ``resume``, a Brax name given beside ours are refused, naming it.
 """
+import contextlib
+import numbers
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -44,6 +49,64 @@ def checked_given(eval_env, randomization_fn):
         raise TypeError(f"eval_env: {e}") from None
 
 
+class NotCallable(ConfigError, TypeError):
+    """A callback argument that is not callable: a TypeError, and bad input as ConfigError."""
+
+
+def check_callables(**given) -> None:
+    """Each of ``given`` callable or None (none wanted): refused before anything runs, naming
+    the argument, not after a compile and an epoch."""
+    for name, value in given.items():
+        if value is not None and not callable(value):
+            raise NotCallable(f"{name}: {value!r} is not callable")
+
+
+def check_overwrite(overwrite) -> None:
+    if not isinstance(overwrite, bool):
+        raise ConfigError(f"overwrite must be True or False, got {overwrite!r}")
+
+
+# train.py's flags that no keyword of gnc_brax.train or gnc_brax.sweep stands for (each would
+# be parsed and then ignored), with what to do from Python instead.
+NOT_KEYWORDS = {
+    "eval": "gnc_brax.load_policy(RUN_DIR) reads a run's policy back",
+    "offline": "offline training is train.py --offline DATASET's",
+    "list_envs": "envs.list_envs() lists them",
+    "compile_cache": "jax.config.update('jax_compilation_cache_dir', FOLDER) sets JAX's",
+    "coordinator": "a multi-process launch is train.py's",
+    "num_processes": "a multi-process launch is train.py's",
+    "process_id": "a multi-process launch is train.py's",
+    "sweep": "give each swept value as a list to gnc_brax.sweep (beta=[0, 0.1])",
+    "env": "the env is the first argument, environment",
+}
+SWEEP_ONLY = ("seeds", "runs_per_batch")  # gnc_brax.sweep's, not one run's
+
+
+def check_keywords(given: dict, call: str) -> None:
+    """Refuses a keyword that would go to train.py's parser and then change nothing."""
+    for name in given:
+        if name in NOT_KEYWORDS:
+            raise ConfigError(f"{name} is not an argument of {call}: {NOT_KEYWORDS[name]}")
+        if call == "gnc_brax.train" and name in SWEEP_ONLY:
+            raise ConfigError(f"{name} is not an argument of gnc_brax.train, which trains one "
+                              f"run: gnc_brax.sweep runs several")
+    for brax, ours in BRAX_NAMES.items():  # both would be flags, and the last one would win
+        both = [n for n in ours if given.get(n) is not None]
+        if given.get(brax) is not None and both:
+            raise ConfigError(f"{brax} and {both[0]} both set {both[0]}: give one")
+
+
+@contextlib.contextmanager
+def as_keywords():
+    """A run folder's refusal in the words of the keyword: ``overwrite=True``, not the flag."""
+    try:
+        yield
+    except ConfigError as e:
+        if "--overwrite" not in str(e):
+            raise
+        raise ConfigError(str(e).replace("--overwrite", "overwrite=True")) from None
+
+
 def flags(**values) -> list:
     out = []
     for name, value in values.items():
@@ -55,16 +118,17 @@ def flags(**values) -> list:
     return out
 
 
-def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None,
+def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[int] = None,
           episode_length: Optional[int] = None, num_envs: Optional[int] = None,
           num_eval_envs: Optional[int] = None, learning_rate: Optional[float] = None,
-          discounting: Optional[float] = None, seed: int = 0, batch_size: Optional[int] = None,
-          num_evals: Optional[int] = None, normalize_observations: Optional[bool] = None,
+          discounting: Optional[float] = None, seed: Optional[int] = None,
+          batch_size: Optional[int] = None, num_evals: Optional[int] = None,
+          normalize_observations: Optional[bool] = None,
           tau: Optional[float] = None, min_replay_size: Optional[int] = None,
           max_replay_size: Optional[int] = None, grad_updates_per_step: Optional[int] = None,
-          progress_fn: Callable[[int, dict], None] = lambda *args: None,
+          progress_fn: Optional[Callable[[int, dict], None]] = lambda *args: None,
           eval_env=None, randomization_fn: Optional[Callable] = None,
-          out: Optional[str] = None, resume: Optional[str] = None,
+          out: Optional[str] = None, resume: Optional[str] = None, overwrite: bool = False,
           print_fn: Optional[Callable[[str], None]] = print, **fields: Any):
     """Trains ``algo`` on ``environment`` -> ``(make_policy, params, metrics)``.
 
@@ -82,39 +146,59 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
     own physics, drawn from the seed (``envs/randomization.py``). ``out``: the run folder (``--eval``,
     ``--render``, ``--resume`` work on it; None: a temporary folder, removed on return).
     ``resume``: a run folder to continue (pass the same env object again for an env the
-    registry does not know). ``metrics``: the last evaluation's record. ``params``: what the
-    run saves (policy, critics, normalizer). ``make_policy(params, deterministic=True)`` ->
+    registry does not know; every other argument but ``num_timesteps``, which raises the
+    budget, is the run's own and is refused). ``overwrite``: replace the run in ``out`` (only a
+    folder one of our runs wrote). ``algo`` and ``seed``: None is gnc and 0. Every other flag
+    of ``train.py`` that is a setting of the run (``checkpoint_interval``, ``logger``, ...) is
+    a keyword too; its launch flags are not. ``metrics``: the last evaluation's record.
+    ``params``: what the run saves (policy, critics, normalizer). ``make_policy(params, deterministic=True)`` ->
     a jittable ``policy(obs, key) -> (action, {})`` with the normalizer inside.
     """
+    from gnc_brax import logs
     from gnc_brax.run import runlog
-    from gnc_brax.cli import parse
+    from gnc_brax.cli import checkpoint_schedule, parse
     from gnc_brax.run.runner import resume_config, train_run
+    check_callables(progress_fn=progress_fn, print_fn=print_fn)
+    check_overwrite(overwrite)
+    values = dict(episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,
+                  learning_rate=learning_rate, discounting=discounting, batch_size=batch_size,
+                  num_evals=num_evals, normalize_observations=normalize_observations, tau=tau,
+                  min_replay_size=min_replay_size, max_replay_size=max_replay_size,
+                  grad_updates_per_step=grad_updates_per_step, **fields)
+    check_keywords(values, "gnc_brax.train")
     name, env = env_name(environment)
     eval_env = checked_given(eval_env, randomization_fn)
     if resume is not None:
+        given = sorted(k for k, v in values.items() if v is not None)
+        given += (["out"] if out is not None else []) + (["overwrite"] if overwrite else [])
+        if given:
+            raise ConfigError(f"resume continues the run as it was configured (only "
+                              f"num_timesteps may raise its budget); drop {', '.join(given)}")
         config, hyper, checkpoints = resume_config(resume, num_timesteps)
         if config.env != name:
             raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
-        args, out = None, Path(resume)
+        for key, value in (("algo", algo), ("seed", seed)):
+            if value is not None and value != getattr(config, key):
+                raise ConfigError(f"resume {resume}: the run trained {key} "
+                                  f"{getattr(config, key)}, not {value!r}")
+        out, loggers = Path(resume), logs.DEFAULT  # (a resume keeps the run's own loggers)
     else:
-        argv = ["--env", name, "--algo", algo] + flags(
-            num_timesteps=num_timesteps, episode_length=episode_length, num_envs=num_envs,
-            num_eval_envs=num_eval_envs, learning_rate=learning_rate, discounting=discounting,
-            seed=seed, batch_size=batch_size, num_evals=num_evals,
-            normalize_observations=normalize_observations, tau=tau,
-            min_replay_size=min_replay_size, max_replay_size=max_replay_size,
-            grad_updates_per_step=grad_updates_per_step, **fields)
+        argv = ["--env", name] + flags(algo=algo, seed=seed, num_timesteps=num_timesteps,
+                                       **values)
         args, config, hyper, axes = parse(argv)
         if axes:
             raise ConfigError("gnc_brax.train is one run; gnc_brax.sweep runs several")
-        checkpoints = None
+        checkpoints, loggers = checkpoint_schedule(args), args.logger
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
-        result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
-                           eval_env=eval_env, randomization_fn=randomization_fn,
-                           checkpoints=checkpoints, print_fn=print_fn or (lambda *_: None),
-                           on_record=lambda record: progress_fn(record["env_steps"], record))
+        with as_keywords():
+            result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+                               eval_env=eval_env, randomization_fn=randomization_fn,
+                               checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
+                               print_fn=print_fn or (lambda *_: None),
+                               on_record=lambda record: (progress_fn or (lambda *_: None))(
+                                   record["env_steps"], record))
         params = result["trainer"].saved(result["state"])
         trainer = result["trainer"]
     finally:
@@ -124,7 +208,8 @@ def train(environment, *, algo: str = "gnc", num_timesteps: Optional[int] = None
 
 
 def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = None,
-          out: Optional[str] = None, resume: Optional[str] = None, eval_env=None,
+          out: Optional[str] = None, resume: Optional[str] = None, overwrite: bool = False,
+          eval_env=None,
           randomization_fn: Optional[Callable] = None,
           print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
     """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
@@ -132,40 +217,54 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     CLI's default, gnc); the other arguments, ``eval_env`` and ``randomization_fn`` as
     ``train``'s (each member draws its envs' physics from its own seed). ``resume``: a sweep's folder to continue as it was
     configured (the same env, ``eval_env`` and ``randomization_fn`` again; no other argument).
+    ``overwrite``: replace the sweep in ``out`` (only a folder our runs wrote).
     -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary": [one row per
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax.run import runlog
     from gnc_brax.run.batches import run_status
-    from gnc_brax.cli import parse
+    from gnc_brax import logs
+    from gnc_brax.cli import checkpoint_schedule, parse
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
+    check_callables(print_fn=print_fn)
+    check_overwrite(overwrite)
+    check_keywords(values, "gnc_brax.sweep")
+    if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, numbers.Integral)
+                              or seeds < 1):
+        raise ConfigError(f"seeds must be a positive integer (or None: one seed), got "
+                          f"{seeds!r}")
     name, env = env_name(environment)
     eval_env = checked_given(eval_env, randomization_fn)
-    checkpoints, again = None, resume is not None
+    again = resume is not None
     if again:
-        if seeds is not None:
-            values = {**values, "seeds": seeds}
-        config, hyper, axes, seeds, per_batch, checkpoints = resumed_sweep(resume, name, values,
-                                                                          out)
+        given = {**({"seeds": seeds} if seeds is not None else {}),
+                 **({"overwrite": True} if overwrite else {})}
+        config, hyper, axes, seeds, per_batch, checkpoints = resumed_sweep(
+            resume, name, {**values, **given}, out)
         if algo is not None and algo != config.algo:
             raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
-        out = resume
+        out, loggers = resume, logs.DEFAULT  # (a resume keeps the sweep's own loggers)
     else:
         swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
         fixed = {k: v for k, v in values.items() if k not in swept}
-        argv = ["--env", name, "--seeds", str(seeds or 1)] + flags(algo=algo, **fixed)
+        argv = ["--env", name, "--seeds", str(1 if seeds is None else int(seeds))] + flags(
+            algo=algo, **fixed)
         for k, v in swept.items():
             argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
         args, config, hyper, axes = parse(argv)
         seeds, per_batch = args.seeds, args.runs_per_batch
+        checkpoints, loggers = checkpoint_schedule(args), args.logger
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
         root = Path(temporary.name) / "sweep" if temporary else Path(out)
-        result = run_sweep(config, hyper, axes or [], seeds, root, print_fn=print_fn or (
-            lambda *_: None), runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
-            trainer=make_train(config, env=env, eval_env=eval_env,
-                               randomization_fn=randomization_fn))
+        with as_keywords():
+            result = run_sweep(
+                config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
+                runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
+                overwrite=overwrite, loggers=loggers,
+                trainer=make_train(config, env=env, eval_env=eval_env,
+                                   randomization_fn=randomization_fn))
         members = {}
         for d in sorted((Path(result["root"]) / "runs").iterdir()):
             info = runlog.read_json(d / runlog.CONFIG)["sweep_run"]
@@ -219,14 +318,18 @@ def load_policy(run_dir, environment=None):
     """A run's ``(make_policy, params)``, read from its folder: a finished run's final
     parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
     running run). ``environment``: for an env the registry does not know, the object that
-    ``gnc_brax.train`` was given."""
+    ``gnc_brax.train`` was given; a name or object of another env than the run's is refused."""
     from gnc_brax.run import runlog
     from gnc_brax.config import default_hyper
     from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
-    if environment is not None and not isinstance(environment, str):
-        env_name(environment)
+    name = environment if environment is None or isinstance(environment, str) else \
+        env_name(environment)[0]  # (registered for this process: open_run's check knows it)
     try:
         run = open_run(run_dir)
+        if name is not None and name != run.config.env:  # never ignored
+            raise ConfigError(f"environment {name!r}: the run in {run.path} trained "
+                              f"{run.config.env}; pass that env, or leave environment out for "
+                              f"an env the registry knows")
         own = default_hyper(run.config.algo)
         hyper = {k: v for k, v in run.info.get("hyper", {}).items() if k in own}
         if (run.path / runlog.PARAMS).exists() or not _has_checkpoint(run.path):

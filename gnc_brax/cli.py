@@ -148,8 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="sweep a traced hyperparameter that the algorithm reads ("
                              + ", ".join(hyper_fields(ALGOS)) + ") in one compiled program; "
                              "repeat for a grid")
-    parser.add_argument("--seeds", type=parse_int, default=1, metavar="N",
-                        help="seeds per setting (seed, seed+1, ...), vmapped with the sweep")
+    parser.add_argument("--seeds", type=parse_int, default=None, metavar="N",
+                        help="seeds per setting (seed, seed+1, ...), vmapped with the sweep "
+                             "[default: 1]")
     parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",
                         help="split a sweep into sequential batches of K runs "
                              "[default: all at once if memory allows]")
@@ -161,8 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "clock [default: off, see --checkpoint_interval]")
     parser.add_argument("--checkpoint_interval", type=parse_float, default=None,
                         metavar="SECONDS",
-                        help="write a full checkpoint once this much wall clock has passed "
-                             "since the last one; always after the last evaluation and on "
+                        help="write a full checkpoint once this much wall clock (> 0 s) has "
+                             "passed since the last one (after every evaluation: "
+                             "--checkpoint_every 1); always after the last evaluation and on "
                              "Ctrl-C/SIGTERM; written in the background "
                              f"[default: {DEFAULT_INTERVAL_S:g}]")
     parser.add_argument("--keep_checkpoints", type=parse_int, default=None, metavar="K",
@@ -230,11 +232,16 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     return config, hyper
 
 
+# The checkpoint flags -> the ``checkpoint.Schedule`` fields they set.
+SCHEDULE_FLAGS = {"checkpoint_every": "every", "checkpoint_interval": "interval_s",
+                  "keep_checkpoints": "keep"}
+
+
 def checkpoint_schedule(args: argparse.Namespace) -> Schedule:
-    """When a run writes its checkpoints, from the flags (defaults in ``Schedule``)."""
-    given = {"every": args.checkpoint_every, "interval_s": args.checkpoint_interval,
-             "keep": args.keep_checkpoints}
-    return Schedule(**{k: v for k, v in given.items() if v is not None})
+    """When a run writes its checkpoints, from the flags (defaults in ``Schedule``); checked as
+    a resume checks the schedule its config.json records."""
+    given = {field: getattr(args, name) for name, field in SCHEDULE_FLAGS.items()}
+    return Schedule.checked(**{k: v for k, v in given.items() if v is not None})
 
 
 def check_compile_cache(folder: str) -> None:
@@ -261,13 +268,12 @@ def parse(argv: Optional[List[str]] = None):
     args = parser.parse_args(argv)
     if args.list_envs:
         return args, None, None, None
-    for name in ("checkpoint_every", "keep_checkpoints"):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            raise ConfigError(f"--{name} must be a positive integer, got {getattr(args, name)}")
-    if args.checkpoint_interval is not None and not (
-            math.isfinite(args.checkpoint_interval) and args.checkpoint_interval >= 0):
-        raise ConfigError(f"--checkpoint_interval must be a number of seconds >= 0, got "
-                          f"{args.checkpoint_interval}")
+    for name, field in SCHEDULE_FLAGS.items():  # the rule a resume reads config.json by
+        value = getattr(args, name)
+        if value is not None and not Schedule.fits(field, value):
+            raise ConfigError(f"--{name} must be {Schedule.RULES[field]}, got {value:g}" + (
+                " (a checkpoint after every evaluation: --checkpoint_every 1)"
+                if field == "interval_s" and value == 0 else ""))
     if args.checkpoint_every is not None and args.checkpoint_interval is not None:
         raise ConfigError("--checkpoint_every and --checkpoint_interval are two ways to say "
                           "when to write; give one")
@@ -275,7 +281,7 @@ def parse(argv: Optional[List[str]] = None):
         given = [n for n in given_flags(args, TrainConfig, ALGOS) if n != "num_timesteps"]
         given += ["sweep"] if args.sweep else []
         given += ["out"] if args.out else []
-        given += [n for n in ("checkpoint_every", "checkpoint_interval", "keep_checkpoints")
+        given += [n for n in ("seeds", "runs_per_batch", *SCHEDULE_FLAGS)
                   if getattr(args, n) is not None]
         given += ["overwrite"] if args.overwrite else []
         given += ["logger"] if args.logger is not None else []
@@ -284,6 +290,7 @@ def parse(argv: Optional[List[str]] = None):
                               f"{', '.join('--' + g for g in given)} would change it")
         return args, None, None, None
     args.logger = logs.DEFAULT if args.logger is None else logs.parse_loggers(args.logger)
+    args.seeds = 1 if args.seeds is None else args.seeds
     config, hyper = resolve(args)
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")

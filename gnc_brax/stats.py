@@ -36,8 +36,10 @@ def run_score(metrics: List[dict], key: str = "eval_return") -> float:
 
 
 def padded_curve(metrics: List[dict], length: int, key: str = "eval_return") -> List[float]:
-    """A run's curve over ``length`` evaluations; a diverged run's stays at its score."""
-    ys = [m[key] for m in metrics]
+    """A run's curve over ``length`` evaluations; a diverged run's stays at its score. An
+    evaluation that came out non-finite (metrics.jsonl's null: the env's physics blew up in an
+    episode, say) is NaN: a gap in the curve and in its band, never a crash, never dropped."""
+    ys = [float("nan") if m.get(key) is None else m[key] for m in metrics]
     return ys + [run_score(metrics, key)] * (length - len(ys))
 
 
@@ -53,7 +55,7 @@ MIN_SEEDS_FOR_BAND = 3  # below, a 95% CI is wider than the data (t = 12.7 for 2
 
 def _limits(ax, values) -> None:
     """The y-axis spans the data (every seed's values), not the bands drawn around them."""
-    flat = [float(x) for run in values for x in np.atleast_1d(run)]  # runs of any length
+    flat = [np.nan if x is None else float(x) for run in values for x in np.atleast_1d(run)]
     v = np.asarray([x for x in flat if np.isfinite(x)], np.float64)
     if v.size:
         pad = 0.05 * (v.max() - v.min()) or 0.05 * max(abs(v.max()), 1.0)

@@ -146,3 +146,32 @@ def test_a_signal_that_stops_a_cell_is_one_line(tmp_path, monkeypatch, capsys):
     assert compare.main(argv, print_fn=lambda *_: None) == 143
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "stopped by signal 15" in err and "same command" in err
+
+
+def test_a_non_finite_evaluation_mid_run_is_a_gap_not_a_crash(tmp_path):
+    """An evaluation whose episodes blew up (metrics.jsonl holds null, as an MJX pendulum's did
+    at 82K steps while its parameters stayed finite): the sweep's summary and the comparison
+    plot it as a gap, keep the seed, and score it by its last evaluation."""
+    from gnc_brax import stats, summary
+    from gnc_brax.run.batches import RunSpec
+    returns = {"seed=0": [10.0, None, 30.0], "seed=1": [12.0, 20.0, 28.0]}
+    for name, ys in returns.items():
+        d = tmp_path / "cells" / "point_mass" / "sac" / "runs" / name
+        d.mkdir(parents=True)
+        for i, r in enumerate(ys):
+            runlog.append_metrics(d, {"epoch": i + 1, "env_steps": 100 * (i + 1),
+                                      "eval_return": r})
+        runlog.write_json(d / runlog.STATUS, {"status": "finished"})
+    cells = compare.collect(tmp_path, ["point_mass"], ["sac"])
+    curves = cells["point_mass"]["sac"]["curves"]
+    assert np.isnan(curves[0][1]) and curves[1] == [12.0, 20.0, 28.0]
+    assert cells["point_mass"]["sac"]["final"] == [30.0, 28.0]
+    table = compare.write_tables(tmp_path, cells)
+    assert "| 29.0 |" in table.replace("**sac**", "sac")  # mean of the two final scores
+    drawn = stats.plot_curves(tmp_path / "curves.png", {"sac": {
+        "x": [100, 200, 300], "runs": curves}}, "gap")
+    assert drawn["lines"] == 3 and (tmp_path / "curves.png").stat().st_size > 5000
+    root = tmp_path / "cells" / "point_mass" / "sac"
+    runs = [RunSpec(name=n, seed=i, hyper={}, swept={}) for i, n in enumerate(returns)]
+    rows = summary.summarize(root, runs, [], "sac on point_mass", print_fn=lambda *_: None)
+    assert rows[0]["mean"] == pytest.approx(29.0) and (root / "curves.png").exists()

@@ -151,7 +151,7 @@ def test_help_shows_every_default_and_every_sweepable_name(capsys):
     names = list(hyper_fields(ALGOS))
     assert f"({', '.join(names)})" in text  # --sweep's list, from the fields themselves
     assert "--episode_length N time limit per episode (the env's) [default: 1000; point_mass, " \
-           "point_mass_mjx, point_mass_edge: 100]" in text
+           "point_mass_mjx, point_mass_edge: 100; drift: 50]" in text
     assert "[default: 0.005]" in text.split("--tau_actor")[1].split("--")[0]
     for flag in ("--checkpoint_every", "--keep_checkpoints", "--compile_cache"):
         assert "default" in text.split(flag + " ")[1].split(" --")[0], flag

@@ -49,17 +49,26 @@ class Schedule:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    # What each field may hold, in words. The flags (``cli.parse``) and a resume's reading of
+    # config.json (``checked``) both ask ``fits``: a schedule a run starts with, it resumes with.
+    RULES = {"every": "a positive integer", "interval_s": "a number of seconds > 0",
+             "keep": "a positive integer"}
+
+    @staticmethod
+    def fits(name: str, value) -> bool:
+        import math
+        if name == "interval_s":  # 0 is refused: "every epoch" is --checkpoint_every 1
+            return (not isinstance(value, bool) and isinstance(value, (int, float))
+                    and math.isfinite(value) and value > 0)
+        return type(value) is int and value >= 1
+
     @classmethod
     def checked(cls, every=None, interval_s=DEFAULT_INTERVAL_S, keep=2) -> "Schedule":
         """From a run's config.json: every field in its range, or a ValueError naming it."""
-        import math
-        if every is not None and (type(every) is not int or every < 1):
-            raise ValueError(f"every must be a positive integer or null, got {every!r}")
-        if isinstance(interval_s, bool) or not isinstance(interval_s, (int, float)) or \
-                not math.isfinite(interval_s) or interval_s <= 0:
-            raise ValueError(f"interval_s must be a positive number, got {interval_s!r}")
-        if type(keep) is not int or keep < 1:
-            raise ValueError(f"keep must be a positive integer, got {keep!r}")
+        for name, value in (("every", every), ("interval_s", interval_s), ("keep", keep)):
+            if not (value is None and name == "every") and not cls.fits(name, value):
+                raise ValueError(f"{name} must be {cls.RULES[name]}"
+                                 f"{' or null' if name == 'every' else ''}, got {value!r}")
         return cls(every=every, interval_s=float(interval_s), keep=keep)
 
 

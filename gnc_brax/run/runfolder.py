@@ -147,9 +147,19 @@ def discard_untrained(out: Path, created: bool) -> str:
 _HELD = set()  # folders this process holds: a run inside one of them is its own (compare's cells)
 
 
+def _sweep_part(path: Path) -> str:
+    """'sweep' for a sweep's or many-seed run's root, 'member' for one of its runs (by what
+    its config.json says), else ''."""
+    if not _has_our_config(path):
+        return ""
+    info = json.loads((path / "config.json").read_text())
+    return "sweep" if "sweep" in info else "member" if "sweep_run" in info else ""
+
+
 def _check_not_inside_another_run(out: Path) -> None:
     """A fresh run may not write into a folder that belongs to a sweep or many-seed run (its
-    members under ``runs/``), nor under a folder that another process holds."""
+    members under ``runs/``, or anywhere deeper in the sweep's folder or a member's), nor under
+    a folder that another process holds."""
     out = out.resolve()
     if out.parent.name == MEMBERS and _has_our_config(out.parent.parent):
         root = out.parent.parent
@@ -170,6 +180,15 @@ def _check_not_inside_another_run(out: Path) -> None:
                               f"({holder})") from None
         finally:
             os.close(fd)  # a shared lock taken only to look is dropped with it
+    for parent in out.parents:
+        part = _sweep_part(parent)
+        if part == "member" and parent.parent.name == MEMBERS and _sweep_part(
+                parent.parent.parent) == "sweep":
+            parent, part = parent.parent.parent, "sweep"  # named by its sweep's root
+        if part:
+            what = "the sweep" if part == "sweep" else "the sweep member"
+            raise ConfigError(f"--out {out} is inside {what} in {parent}, whose folder holds "
+                              f"only its own runs: pick another --out")
 
 
 def _lock(out: Path):
