@@ -35,23 +35,28 @@ def uniform_random_return(env, episodes=64):
     return float(jnp.mean(returns))
 
 
+SEEDS = (0, 1, 2)  # one seed's final return ranges 144 to 197 here (2026-12-21): judge the median
+
+
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory):
     from gnc_brax.config import TrainConfig, default_hyper
     from gnc_brax.run.runner import train_run
-    config = TrainConfig(**SMALL, algo="gnc", num_timesteps=32000, num_evals=4)
-    return train_run(config, default_hyper("gnc"), tmp_path_factory.mktemp("dmc") / "run",
-                     print_fn=lambda _: None)
+    return [train_run(TrainConfig(**SMALL, algo="gnc", num_timesteps=32000, num_evals=4,
+                                  seed=seed), default_hyper("gnc"),
+                      tmp_path_factory.mktemp("dmc") / f"seed{seed}", print_fn=lambda _: None)
+            for seed in SEEDS]
 
 
 @pytest.mark.slow
 def test_gnc_learns_cartpole_balance_well_above_random(learned):
-    random_return = uniform_random_return(learned["trainer"].env)
-    final = learned["metrics"][-1]["eval_return"]
+    random_return = uniform_random_return(learned[0]["trainer"].env)
+    finals = [run["metrics"][-1]["eval_return"] for run in learned]
     # At most 200 (upright, centred and still at every step); random actions score ~115.
     assert 90 < random_return < 140, random_return
-    assert final > 175 and final > random_return + 35, (final, random_return)
-    assert learned["trainer"].trace_counts["epoch"] == 1  # four epochs, one trace
+    median = float(np.median(finals))
+    assert median > 175 and median > random_return + 35, (finals, random_return)
+    assert all(run["trainer"].trace_counts["epoch"] == 1 for run in learned)  # one trace each
 
 
 def test_the_state_keeps_its_structure_so_the_epoch_compiles_once():
