@@ -9,6 +9,7 @@ within 0.2 β of 0. For each run this prints:
 
 * ``a(0)``: the trained deterministic policy's action at x = 0 (the closed form: 0 to +β);
 * ``settle``: where its closed loop ends after 50 steps from x0 = ±1 (the closed form: |x| ≤ 0.2β);
+* the closed form's own returns, last (the optimal policy's, and eq. (14)'s maximizer's);
 * ``curv/slope``: on states the policy visits and its own sampled actions, the median over
   samples of ``β/√|A| |Σ_j ∂²Q/∂a ∂a_j|`` against ``|∂Q/∂a|`` of the run's first critic: how
   much of the actor's push through eq. (14) is the critic's curvature, a quantity the TD loss
@@ -61,6 +62,20 @@ def probe(run_dir: Path) -> dict:
         "settle": [float(v) for v in x], "curv_over_slope": ratio}
 
 
+def closed_form_returns(beta: float = READ_AT_BETA, starts: int = 100001) -> tuple:
+    """Mean 50-step return from x0 uniform in [-1, 1] of the optimal policy, and of eq. (14)'s
+    maximizer on the true Q (the optimal action + β, tests/test_drift_theory.py)."""
+    x0 = np.linspace(-1.0, 1.0, starts)
+    out = []
+    for shift in (0.0, beta):
+        x, total = x0, np.zeros_like(x0)
+        for _ in range(50):
+            x = np.clip(x + 0.2 * np.clip(np.clip(-x / 0.2, -1, 1) + shift, -1, 1), -2, 2)
+            total += 1 - np.abs(x)
+        out.append(float(total.mean()))
+    return tuple(out)
+
+
 def runs_of(path: Path):
     return sorted(p for p in (path / "runs").iterdir()) if (path / "runs").is_dir() else [path]
 
@@ -78,6 +93,9 @@ def main() -> int:
               f"{r['algo']:<7} {r['beta']:>6g} {'on' if r['action_cube'] else 'off':>4} {r['num_critics']:>3} "
               f"{r['eval_return']:>7.1f} {r['a_at_0']:>+7.3f} "
               f"{r['settle'][0]:>+7.3f},{r['settle'][1]:>+7.3f} {r['curv_over_slope']:>10.2f}")
+    best, nudged = closed_form_returns()
+    print(f"closed form: the optimal policy scores {best:.1f}; eq. (14)'s maximizer on the true "
+          f"Q (optimum + {READ_AT_BETA}) {nudged:.1f}, settling {0.2 * READ_AT_BETA:.2f} from 0")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

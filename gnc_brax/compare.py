@@ -126,10 +126,11 @@ def claim_pairs(rows: dict):
                     for name, r in rows.items() if name != gnc[0]}
 
 
-def claim(rows: dict) -> str:
+def claim(rows: dict, judged=None) -> str:
     """Fig. 2's claim on one env (higher return, tighter spread than every baseline), judged
-    by ``verdict``'s tests at the seeds there are, with the baselines that decide it."""
-    gnc, pairs = claim_pairs(rows)
+    by ``verdict``'s tests at the seeds there are (``judged``: ``claim_pairs(rows)`` if made
+    already), with the baselines that decide it."""
+    gnc, pairs = judged or claim_pairs(rows)
     if gnc is None:
         return "claim not checked (needs gnc at its own values and a baseline)"
     seeds = len(rows[gnc]["final"])
@@ -147,9 +148,9 @@ def claim(rows: dict) -> str:
             f"better or tighter than {gnc}, and not every one is significantly worse and wider")
 
 
-def pair_lines(rows: dict) -> List[str]:
-    """The tests behind the claim: one line per baseline."""
-    gnc, pairs = claim_pairs(rows)
+def pair_lines(judged) -> List[str]:
+    """The tests behind the claim (``claim_pairs``'s result): one line per baseline."""
+    gnc, pairs = judged
     if gnc is None:
         return []
     lines = [f"| {gnc} against | mean difference | Welch p | return | Brown-Forsythe p | "
@@ -180,7 +181,8 @@ def write_tables(out: Path, cells) -> str:
                              "diverged": r["diverged"], "mean": s["mean"], "ci95": s["ci95"],
                              "std": s["std"], "min": float(np.min(final)),
                              "max": float(np.max(final)), "best": best_of_seeds})
-        parts.append("\n".join(lines + [""] + pair_lines(rows) + [claim(rows), ""]))
+        judged = claim_pairs(rows)
+        parts.append("\n".join(lines + [""] + pair_lines(judged) + [claim(rows, judged), ""]))
     with open(out / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
         writer.writeheader()

@@ -29,6 +29,7 @@ from gnc_brax.config import TrainConfig, algo_defaults, make_hyper
 from gnc_brax.offline.config import OfflineConfig
 from gnc_brax.types import Transition
 from gnc_brax.updates import target_update
+from tests.test_agents_reference import _batch, _transition  # four transitions, as there
 
 OBS, ACT, HIDDEN = 4, 2, 16
 # Exact in float32, as make_hyper stores them.
@@ -78,20 +79,6 @@ def _jiggle(tree, rng, scale=0.3):
     """Each array moved by noise: non-zero biases, critics far apart from each other."""
     return jax.tree_util.tree_map(
         lambda x: x + jnp.asarray(scale * rng.normal(size=x.shape), x.dtype), tree)
-
-
-def _batch(seed=7):
-    """Four transitions: a termination, a time-limit truncation, two plain steps."""
-    rng = np.random.default_rng(seed)
-    return dict(obs=rng.normal(size=(4, OBS)), action=rng.uniform(-0.9, 0.9, size=(4, ACT)),
-                reward=np.array([1.5, -1.0, 0.5, 2.0]),
-                next_obs=rng.normal(scale=1.5, size=(4, OBS)),
-                terminated=np.array([1.0, 0.0, 0.0, 0.0]),
-                truncated=np.array([0.0, 1.0, 0.0, 0.0]))
-
-
-def _transition(batch):
-    return Transition(**{k: jnp.asarray(v, jnp.float32) for k, v in batch.items()})
 
 
 def _critic_loss(critic, batch, y, cube):

@@ -66,12 +66,18 @@ def foreign_entries(path: Path, prefix: str = "") -> list:
     return out
 
 
-def _has_our_config(path: Path) -> bool:
+def _our_config(path: Path):
+    """The folder's config.json if it is one of our runs', else None."""
     try:
         info = json.loads((path / "config.json").read_text())
     except (OSError, ValueError):
-        return False
-    return isinstance(info, dict) and isinstance(info.get("config"), dict) and "hyper" in info
+        return None
+    ours = isinstance(info, dict) and isinstance(info.get("config"), dict) and "hyper" in info
+    return info if ours else None
+
+
+def _has_our_config(path: Path) -> bool:
+    return _our_config(path) is not None
 
 
 def is_run_folder(path: Path) -> bool:
@@ -150,9 +156,7 @@ _HELD = set()  # folders this process holds: a run inside one of them is its own
 def _sweep_part(path: Path) -> str:
     """'sweep' for a sweep's or many-seed run's root, 'member' for one of its runs (by what
     its config.json says), else ''."""
-    if not _has_our_config(path):
-        return ""
-    info = json.loads((path / "config.json").read_text())
+    info = _our_config(path) or {}
     return "sweep" if "sweep" in info else "member" if "sweep_run" in info else ""
 
 
