@@ -3,6 +3,8 @@
 #   bash bench/cpu_suite.sh compare TASK  # gnc β = 0 (SAC) and 0.05 × 5 seeds in one program,
 #                                         # td3 and ddpg × 5 seeds: table, verdict, curves
 #   bash bench/cpu_suite.sh beta TASK     # gnc β ∈ {0, 0.01, 0.02, 0.05, 0.1, 0.2} × 5 seeds, one program
+#                                         # (drift at its own defaults, the README example's; any
+#                                         # other task at the suite's settings, as its comparison)
 #   bash bench/cpu_suite.sh drift         # which term moves Drift's policy, and how far (bench/drift_bias.py)
 #   bash bench/cpu_suite.sh all           # every cell above: drift and point_mass, then MORE
 # A cell already finished in the folder is kept (compare resumes); delete its folder to redo it.
@@ -44,11 +46,12 @@ compare() {
   prune "$d/compare"
 }
 
-beta() {  # 30 runs in one program: at the env's own CPU-sized settings (its --help defaults)
-  local d; d=$(dir "$1"); mkdir -p "$d"
+beta() {  # 30 runs in one program
+  local d flags=$SUITE; d=$(dir "$1"); mkdir -p "$d"
+  [ "$1" = drift ] && flags="--num_evals 10"  # the README example's settings (the env's --help defaults)
   [ -f "$d/beta/summary.csv" ] && { echo "$1 beta sweep: finished earlier, kept"; return; }
   python train.py --env "$1" --algo gnc --sweep beta=0,0.01,0.02,0.05,0.1,0.2 --seeds 5 \
-    --num_timesteps "$(steps "$1")" --num_evals 10 --out "$d/beta" --overwrite 2>&1 \
+    --num_timesteps "$(steps "$1")" $flags --out "$d/beta" --overwrite 2>&1 \
     | tee "$d/beta.log" || [ "${PIPESTATUS[0]}" = 3 ]
   prune "$d/beta"
 }
