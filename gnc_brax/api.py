@@ -266,8 +266,8 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                 trainer=make_train(config, env=env, eval_env=eval_env,
                                    randomization_fn=randomization_fn))
         members = {}
-        for d in sorted((Path(result["root"]) / "runs").iterdir()):
-            info = runlog.read_json(d / runlog.CONFIG)["sweep_run"]
+        for d in sorted(p for p in (Path(result["root"]) / "runs").iterdir() if p.is_dir()):
+            info = runlog.read_config(d)["sweep_run"]
             members[d.name] = {"swept": info["swept"], "seed": info["seed"],
                                "status": run_status(d).get("status"),
                                "metrics": runlog.read_metrics(d)}

@@ -12,7 +12,6 @@ stated as held, not held or not distinguishable at the seeds run (``gnc_brax/ver
 Run it again with the same folder and settings to resume: finished cells are kept, a cell cut
 short continues from its checkpoint; other settings for the same folder are refused.
 """
-import csv
 import os
 import shlex
 import sys
@@ -22,7 +21,7 @@ from typing import Dict, List
 import numpy as np
 
 from gnc_brax import stats, verdict
-from gnc_brax.run import runlog
+from gnc_brax.run import manifest, runlog
 from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
 from gnc_brax.run.driver import Interrupted
@@ -64,7 +63,10 @@ def cell_argv(env: str, algo: str, args) -> List[str]:
         argv += ["--sweep", item]
     if args.num_timesteps:
         argv += ["--num_timesteps", str(args.num_timesteps)]
-    return argv + shlex.split(args.flags)
+    try:
+        return argv + shlex.split(args.flags)
+    except ValueError as e:  # an unclosed quote
+        raise ConfigError(f"--flags {args.flags!r}: {str(e).lower()}") from None
 
 
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
@@ -74,7 +76,7 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
         from gnc_brax.run.runner import resume_config
         config, hyper, checkpoints = resume_config(cell_dir)
-        axes, seeds, per_batch = resume_sweep_args(runlog.read_json(cell_dir / runlog.CONFIG))
+        axes, seeds, per_batch = resume_sweep_args(runlog.read_config(cell_dir))
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
         run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch, resume=True,
                   checkpoints=checkpoints, print_fn=print_fn)
@@ -99,8 +101,8 @@ def collect(out: Path, envs, algos):
         rows = {}
         for algo in algos:
             root = out / "cells" / env / algo
-            for d in sorted((root / "runs").iterdir()):
-                info = runlog.read_json(d / runlog.CONFIG) if (d / runlog.CONFIG).exists() else {}
+            for d in sorted(p for p in (root / "runs").iterdir() if p.is_dir()):
+                info = runlog.read_run_config(d)
                 swept = info.get("sweep_run", {}).get("swept", {})
                 own = info.get("hyper") == default_hyper(algo) if info else not swept
                 row = rows.setdefault(variant(algo, swept), {
@@ -183,10 +185,7 @@ def write_tables(out: Path, cells) -> str:
                              "max": float(np.max(final)), "best": best_of_seeds})
         judged = claim_pairs(rows)
         parts.append("\n".join(lines + [""] + pair_lines(judged) + [claim(rows, judged), ""]))
-    with open(out / "table.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
-        writer.writeheader()
-        writer.writerows(csv_rows)
+    runlog.atomic_write(out / "table.csv", runlog.csv_bytes(csv_rows))
     table = "\n".join(parts)
     runlog.atomic_write(out / "table.md", (
         "Final eval return over seeds (the highest mean in bold); a diverged seed is scored as "
@@ -199,11 +198,25 @@ def write_tables(out: Path, cells) -> str:
     return table
 
 
+def check_ours(out: Path) -> None:
+    """A comparison writes only into an empty folder or one whose manifest names everything
+    in it (an earlier run of the same comparison): a rerun replaces only what it wrote."""
+    names = [p.name for p in out.iterdir() if not p.name.startswith(manifest.NAME)]
+    foreign = manifest.foreign(out) if names and manifest.kept(out) else names
+    if foreign:
+        raise manifest.refusal(out, "--out", foreign)
+
+
+def read_compare(out: Path) -> dict:
+    from gnc_brax.run import records
+    return records.read_file(out / "compare.json", records.CompareFile)
+
+
 def check_settings(out: Path, args) -> None:
     """A folder's cells were run with one set of settings; others would mix two experiments."""
     path = out / "compare.json"
     if path.exists():
-        before = runlog.read_json(path)
+        before = read_compare(out)
         now = {k: getattr(args, k) for k in SETTINGS}
         changed = [k for k in SETTINGS if before.get(k) != now[k]]
         if changed:
@@ -238,6 +251,8 @@ def main(argv=None, print_fn=print) -> int:
         out = Path(args.out)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} is a file, not a folder")
+        if out.is_dir():
+            check_ours(out)
         check_settings(out, args)
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -246,7 +261,8 @@ def main(argv=None, print_fn=print) -> int:
         except OSError as e:
             raise ConfigError(f"--out {out}: can't write there "
                               f"({e.strerror or type(e).__name__})") from None
-        known = runlog.read_json(out / "compare.json") if (out / "compare.json").exists() else {}
+        manifest.start(out)
+        known = read_compare(out) if (out / "compare.json").exists() else {}
         runlog.write_json(out / "compare.json", {
             "argv": argv if argv is not None else sys.argv,
             "envs": sorted(set(known.get("envs", [])) | set(envs)),
@@ -259,6 +275,7 @@ def main(argv=None, print_fn=print) -> int:
                     print_fn(f"{env}/{algo}: finished earlier, kept")
                     continue
                 print_fn(f"{env}/{algo}: {args.seeds} seeds")
+                manifest.subfolder(manifest.subfolder(out, "cells"), env)
                 run_cell(env, algo, args, cell_dir, print_fn)
         cells = collect(out, envs, algos)
         print_fn(write_tables(out, cells))

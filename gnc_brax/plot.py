@@ -13,7 +13,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from gnc_brax.run import runlog
+from gnc_brax.run import manifest, runlog
 from gnc_brax.errors import one_line
 
 FIGSIZE = (12.0, 4.5)  # inches; at DPI the PNG is 1200 x 450 pixels
@@ -109,6 +109,7 @@ def plot(curves: List[Curve], out: Path, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    manifest.enter(Path(out).parent, Path(out).name)
     fig.savefig(out)  # no bbox_inches="tight": the PNG keeps FIGSIZE * DPI pixels
     plt.close(fig)
 
@@ -117,8 +118,8 @@ def _title(folders: List[Path]) -> str:
     envs = []
     for folder in folders:
         try:
-            env = runlog.read_json(folder / runlog.CONFIG)["config"]["env"]
-        except (OSError, ValueError, KeyError, TypeError):
+            env = runlog.read_config(folder)["config"]["env"]
+        except (OSError, ValueError, KeyError):  # ConfigError included: a title only
             continue
         if env not in envs:
             envs.append(env)

@@ -1,8 +1,11 @@
 """Summaries over seeds: mean, std, 95% confidence intervals (Student's t), and plots."""
 import math
+from pathlib import Path
 from typing import Dict, List, Sequence
 
 import numpy as np
+
+from gnc_brax.run import manifest
 
 # Two-sided 95% quantiles of Student's t for 1..30 degrees of freedom; 1.96 beyond.
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
@@ -78,6 +81,7 @@ def drawn(fig, ax, path) -> dict:
     out = {"bands": len(ax.collections), "lines": len(ax.lines), "ylim": ax.get_ylim(),
            "ylabel": ax.get_ylabel(), "title": ax.get_title()}
     fig.tight_layout()
+    manifest.enter(Path(path).parent, Path(path).name)
     fig.savefig(path)
     plt.close(fig)
     return out

@@ -1,7 +1,6 @@
 """The summary of many runs (a sweep, seeds, an offline sweep): ``summary.csv``, a printed
 table, learning curves and the final score against the first swept value. Statistics are over
 every seed: a diverged seed scores its last finite evaluation and is counted, never dropped."""
-import csv
 from pathlib import Path
 from typing import Dict, List, Sequence, Tuple
 
@@ -48,10 +47,7 @@ def summarize(root: Path, runs: Sequence, axes, title: str, *, x_field: str = "e
         curves[label] = {"x": [line[x_field] for line in longest],
                          "runs": [stats.padded_curve(metrics[r.name], len(longest), y)
                                   for r in members]}
-    with open(Path(root) / "summary.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    runlog.atomic_write(Path(root) / "summary.csv", runlog.csv_bytes(rows))
     for score in scores:
         p = PREFIX.get(score, score + "_")
         print_fn(f"final {LABELS.get(score, score)} over all seeds, {title} (a diverged seed "

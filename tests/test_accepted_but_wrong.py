@@ -22,7 +22,7 @@ import pytest
 
 import gnc_brax
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.run import checkpoint, runfolder
+from gnc_brax.run import checkpoint, runfolder, runlog
 from tests.test_api import TINY, Drift
 
 CLI_TINY = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "--num_evals", "2",
@@ -33,12 +33,16 @@ CLI_TINY = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "
 
 
 def write_run(path, env="point_mass", **extra):
-    """A run folder's config.json as our runs write it (nothing trained): enough for every
-    check that reads a folder before a run starts."""
+    """A run folder's config.json as our runs write it (nothing trained; its manifest too):
+    enough for every check that reads a folder before a run starts."""
+    from gnc_brax.run import manifest, runlog
     path.mkdir(parents=True)
+    if manifest.kept(path.parent):  # a sweep's member: its runs/ entered as our runs do
+        manifest.enter(path.parent, path.name, "folder")
+    manifest.start(path)
     info = {"config": dataclasses.asdict(TrainConfig(env=env)), "hyper": default_hyper("gnc"),
             **extra}
-    (path / "config.json").write_text(json.dumps(info))
+    runlog.write_json(path / "config.json", info)
     return path
 
 
@@ -46,6 +50,8 @@ def write_sweep(root):
     """A sweep's root and its one member, as run_batches writes them."""
     write_run(root, sweep={"axes": [{"name": "beta", "values": [0.0]}], "seeds": 1,
                            "runs": ["beta=0_seed=0"], "runs_per_batch": 1, "devices": 1})
+    from gnc_brax.run import manifest
+    manifest.subfolder(root, "runs")
     write_run(root / "runs" / "beta=0_seed=0",
               sweep_run={"swept": {"beta": 0.0}, "seed": 0})
     return root
@@ -243,8 +249,8 @@ def test_overwrite_true_replaces_a_run_and_the_schedule_keywords_are_kept(tmp_pa
     true'), and the refusal without it says overwrite=True, not the flag; checkpoint_every,
     keep_checkpoints and logger reach the run (they were parsed and then dropped)."""
     out = write_run(tmp_path / "run", env=f"python:{Drift.__module__}.Drift")
-    (out / "status.json").write_text('{"finished": true}')
-    (out / "metrics.jsonl").write_text("")
+    runlog.write_json(out / "status.json", {"finished": True})
+    runlog.atomic_write(out / "metrics.jsonl", b"")
     kwargs = dict(out=str(out), checkpoint_every=1, keep_checkpoints=1, logger="none", **TINY)
     _, _, metrics = gnc_brax.train(Drift(), overwrite=True, **kwargs)
     assert metrics["epoch"] == 2
@@ -252,7 +258,7 @@ def test_overwrite_true_replaces_a_run_and_the_schedule_keywords_are_kept(tmp_pa
     assert info["config"]["num_envs"] == TINY["num_envs"]  # the new run's
     assert info["run"]["checkpoint"] == {"every": 1, "interval_s": 600.0, "keep": 1}
     assert info["run"]["loggers"] == []
-    assert [p.name for p in (out / "checkpoints").iterdir()] == ["2"]  # every epoch, keep 1
+    assert [p.name for p in (out / "checkpoints").iterdir() if p.is_dir()] == ["2"]  # keep 1
     assert not list(out.glob("events.out.tfevents.*"))
     with pytest.raises(ValueError, match="already holds a finished run; pass overwrite=True "
                                          "to replace it$"):

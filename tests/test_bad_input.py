@@ -148,7 +148,10 @@ def test_datasets_make_refuses_a_bad_out_or_size_in_one_line(tmp_path, monkeypat
 
 def test_two_makes_into_one_folder_and_a_full_disk(tmp_path, monkeypatch):
     import fcntl
+    from gnc_brax.run import manifest
     (tmp_path / "data").mkdir()
+    manifest.start(tmp_path / "data")  # as the other make did before it took its lock
+    manifest.enter(tmp_path / "data", ".point_mass.make.lock")
     fd = os.open(tmp_path / "data" / ".point_mass.make.lock", os.O_RDWR | os.O_CREAT)
     holder = subprocess.Popen([sys.executable, "-c", (
         "import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR); "
@@ -170,7 +173,8 @@ def test_two_makes_into_one_folder_and_a_full_disk(tmp_path, monkeypatch):
     monkeypatch.setattr(h5py.Group, "create_dataset", full)
     with pytest.raises(ConfigError, match=r"writing .*point_mass-random.hdf5 failed \(No space"):
         make(tmp_path)
-    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [".point_mass.make.lock"]
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [manifest.NAME,
+                                                                       ".point_mass.make.lock"]
 
 
 def test_plot_and_compare_to_an_unwritable_place_are_one_line(tmp_path, capsys, monkeypatch):

@@ -68,7 +68,7 @@ def test_resume_equals_the_uninterrupted_run(runs):
         assert {k: v for k, v in x.items() if k not in TIMING} == \
                {k: v for k, v in y.items() if k not in TIMING}
     assert runlog.is_finished(split)
-    assert sorted(p.name for p in (split / "checkpoints").iterdir()) == ["3", "4"]  # keep 2
+    assert sorted(p.name for p in (split / "checkpoints").iterdir() if p.is_dir()) == ["3", "4"]
     for run in (whole, split):
         assert_events_match_metrics(run)
 
@@ -191,7 +191,8 @@ def test_sigterm_writes_a_checkpoint_and_resume_continues(tmp_path):
     stopped_at = checkpoint.latest(out)
     assert stopped_at is not None and stopped_at < 400
     # The default schedule writes by wall clock (every 10 minutes) and on a stop: here, once.
-    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [str(stopped_at)]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir()) == [
+        str(stopped_at)]
     assert [m["epoch"] for m in runlog.read_metrics(out)] == list(range(1, stopped_at + 1))
     assert_events_match_metrics(out)
     done = subprocess.run([sys.executable, "train.py", "--resume", str(out), "--compile_cache",

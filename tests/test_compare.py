@@ -28,7 +28,7 @@ def test_compare_with_a_beta_sweep_and_resume(tmp_path):
     runs = out / "cells" / "point_mass"
     members = {"gnc beta=0": sorted((runs / "gnc" / "runs").glob("beta=0_seed=*")),
                "gnc beta=0.05": sorted((runs / "gnc" / "runs").glob("beta=0.05_seed=*")),
-               "td3": sorted((runs / "td3" / "runs").iterdir())}
+               "td3": sorted(p for p in (runs / "td3" / "runs").iterdir() if p.is_dir())}
     finals = {}
     for row, dirs in members.items():
         finals[row] = [runlog.read_metrics(d)[-1]["eval_return"] for d in dirs]
@@ -80,7 +80,11 @@ def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
     cell = out / "cells" / "point_mass" / "sac"
     args = compare.parse_args(argv)
     parsed, config, hyper, axes = parse(compare.cell_argv("point_mass", "sac", args))
+    from gnc_brax.run import manifest
     from gnc_brax.run.driver import Interrupted
+    out.mkdir()
+    manifest.start(out)  # the folders as compare.main makes them
+    manifest.subfolder(manifest.subfolder(out, "cells"), "point_mass")
     with pytest.raises(Interrupted):  # as a SIGTERM after epoch 1 stops it
         run_sweep(config, hyper, axes or [], parsed.seeds, cell, stop_after_epochs=1,
                   print_fn=lambda *_: None)

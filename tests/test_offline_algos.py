@@ -103,7 +103,7 @@ def test_beats_the_behaviour_policy(algo, tiny, runs):
     assert record["updates"] == 3000
     assert record["normalized_score"] == pytest.approx(
         datasets.normalized_score(record["eval_return"], ref["random"], ref["expert"]), rel=1e-5)
-    assert runlog.read_json(run_dir / runlog.STATUS)["finished"]
+    assert runlog.read_status(run_dir)["finished"]
 
 
 def _policy_actions(run_dir, obs):
@@ -178,11 +178,11 @@ def test_sweep_writes_runs_and_summary(runs):
         rows = list(csv.DictReader(f))
     assert [float(r["beta"]) for r in rows] == [0.0, 0.05]
     assert all(int(r["seeds"]) == 1 for r in rows)
-    config = runlog.read_json(out / runlog.CONFIG)
+    config = runlog.read_config(out)
     assert config["sweep"]["runs"] == ["beta=0_seed=0", "beta=0.05_seed=0"]
     assert (out / "curves.png").exists() and (out / "normalized_score_vs_beta.png").exists()
-    assert runlog.read_json(out / runlog.STATUS)["finished"]
-    run_config = runlog.read_json(out / "runs" / "beta=0_seed=0" / runlog.CONFIG)
+    assert runlog.read_status(out)["finished"]
+    run_config = runlog.read_config(out / "runs" / "beta=0_seed=0")
     assert run_config["hyper"]["beta"] == 0.0 and run_config["hyper"]["target_period"] == 100
     # The two runs differ only by β, so their curves differ.
     a, b = (runlog.read_metrics(out / "runs" / n) for n in config["sweep"]["runs"])
@@ -192,7 +192,7 @@ def test_sweep_writes_runs_and_summary(runs):
 
 def test_single_run_folder(runs):
     out = runs("iql")
-    config = runlog.read_json(out / runlog.CONFIG)
+    config = runlog.read_config(out)
     assert config["config"]["algo"] == "iql" and config["offline"]
     assert config["hyper"] == {"expectile": 0.7, "gamma": 0.99, "lr_actor": 3e-4,
                                "lr_critic": 3e-4, "lr_value": 3e-4, "reward_scale": 1.0,

@@ -96,7 +96,7 @@ def test_a_nan_is_a_diverged_run(dataset, tmp_path):
     out = tmp_path / "nan"
     argv = ["--offline", str(dataset), "--algo", "td3-bc", "--lr_critic", "1e30"] + FLAGS
     assert train.main(argv + ["--out", str(out)]) == 3
-    status = runlog.read_json(out / runlog.STATUS)
+    status = runlog.read_status(out)
     assert status["status"] == "diverged" and status["update"] >= 0, status
     assert "loss" in status["quantity"] or "parameters" in status["quantity"], status
 
@@ -108,7 +108,7 @@ def test_skipping_every_update_is_a_diverged_run_not_a_success(dataset, tmp_path
     argv = ["--offline", str(dataset), "--algo", "td3-bc", "--lr_critic", "1e30",
             "--on_nonfinite", "skip"] + FLAGS
     assert train.main(argv + ["--out", str(out)]) == 3
-    status = runlog.read_json(out / runlog.STATUS)
+    status = runlog.read_status(out)
     assert status["status"] == "diverged" and "updates were skipped" in status["quantity"], status
 
 

@@ -68,7 +68,8 @@ def test_overwrite_replaces_the_whole_run_and_only_a_run(stopped, tmp_path, caps
     with pytest.raises(Interrupted):
         train_run(TrainConfig(**{**TINY, "seed": 7}), default_hyper("gnc"), run, overwrite=True,
                   stop_after_epochs=1, **EVERY, **QUIET)
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["1"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        ".gnc_brax_manifest.json", "1"]
     assert train.main(["--resume", str(run), "--compile_cache", ""]) == 0
     whole = tmp_path / "whole7"
     train_run(TrainConfig(**{**TINY, "seed": 7}), default_hyper("gnc"), whole, **QUIET)
@@ -99,39 +100,95 @@ def test_overwrite_never_removes_a_file_no_run_wrote(stopped, tmp_path, capsys, 
     before = digest(run)
     assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "also holds files no run wrote" in err, err
+    assert err.count("\n") == 1 and "also holds files that gnc_brax did not write" in err, err
     assert user_file.split("/")[0] in err
     assert digest(run) == before and (run / user_file).read_text() == "the user's"
 
 
 def test_overwrite_removes_everything_a_run_or_sweep_wrote(stopped, tmp_path):
-    """What our runs write, by name (records, checkpoints, loggers' files, a sweep's members,
-    summary and plots, a torn temporary of an atomic write), is removed; a member of runs/
-    that is not a run of ours is the user's."""
-    from gnc_brax.run import runfolder
+    """What our runs wrote, by their manifests (records, checkpoints, loggers' files, a sweep's
+    members, summary and plots, a torn temporary of an atomic write), is removed; a member of
+    runs/ that no manifest names is the user's."""
+    from gnc_brax.run import manifest, runfolder
     root = tmp_path / "sweep"
     root.mkdir()
-    shutil.copy(stopped / "config.json", root / "config.json")
+    manifest.start(root)
+    runlog.write_json(root / "config.json", runlog.read_config(stopped))
     for member in ("beta=0_seed=0", "beta=0.1_seed=0"):
+        manifest.enter(manifest.subfolder(root, "runs"), member, "folder")
         copy(stopped, root / "runs" / member)
     for name in ("summary.csv", "summary.md", "curves.png", "return_vs_beta.png",
-                 ".metrics.jsonl.k2j3l4m5", "events.out.tfevents.1.host", "wandb_run.json"):
+                 "events.out.tfevents.1.host", "wandb_run.json"):
+        manifest.enter(root, name)
         (root / name).write_text("ours")
-    (root / "wandb").mkdir()
-    (root / "wandb" / "run-1.wandb").write_text("W&B's")
+    (root / ".metrics.jsonl.k2j3l4m5").write_text("a torn atomic write")
+    manifest.enter(root, "metrics.jsonl")
+    manifest.enter(manifest.subfolder(root, "wandb"), "run-1", "tree")
+    (root / "wandb" / "run-1").mkdir()
+    (root / "wandb" / "run-1" / "run-1.wandb").write_text("W&B's")
     assert runfolder.is_run_folder(root)
     with runfolder.claim(root, fresh=True, overwrite=True):
-        assert [p.name for p in root.iterdir()] == [runfolder.LOCK]
-    # A folder under runs/ without our config.json is the user's: refused, untouched.
-    shutil.copy(stopped / "config.json", root / "config.json")
+        assert sorted(p.name for p in root.iterdir()) == [manifest.NAME, runfolder.LOCK]
+    # A folder under runs/ that runs/'s manifest does not name is the user's: refused, untouched.
+    runlog.write_json(root / "config.json", runlog.read_config(stopped))
+    manifest.enter(manifest.subfolder(root, "runs"), "beta=0_seed=0", "folder")
     copy(stopped, root / "runs" / "beta=0_seed=0")
     (root / "runs" / "mine").mkdir()
     (root / "runs" / "mine" / "data.bin").write_text("years of work")
-    with pytest.raises(ConfigError, match=r"runs/mine/data.bin"):
+    with pytest.raises(ConfigError, match=r"runs/mine/"):
         with runfolder.claim(root, fresh=True, overwrite=True):
             pass
     assert (root / "runs" / "mine" / "data.bin").read_text() == "years of work"
     assert (root / "runs" / "beta=0_seed=0" / "config.json").exists()
+
+
+# Issue 40 part 1: the user's files that an adversarial pass saw deleted, their names like ours.
+LOOKALIKES = ["summary.md", "summary.csv", "curves.png", "loss_vs_step.png",
+              ".config.json.backup1", "events.out.tfevents.123.myhost.mylogger",
+              "checkpoints/best_model.pkl", "wandb/my_notes.txt", "runs/other_tool_run/x"]
+
+
+@pytest.mark.parametrize("user_file", LOOKALIKES)
+def test_a_file_named_like_ours_is_the_users_unless_the_manifest_names_it(
+        stopped, tmp_path, capsys, user_file):
+    run = copy(stopped, tmp_path / "run")
+    (run / user_file).parent.mkdir(parents=True, exist_ok=True)
+    (run / user_file).write_text("the user's")
+    before = digest(run)
+    assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "did not write" in err and user_file.split("/")[0] in err
+    assert digest(run) == before
+
+
+def test_a_users_lock_file_is_neither_taken_nor_deleted(tmp_path, capsys):
+    """A fresh run into a folder holding only the user's .lock: refused, the file untouched
+    (the lock is ours only where the manifest names it)."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".lock").write_text("my lock")
+    for overwrite in ([], ["--overwrite"]):
+        assert train.main(FLAGS + ["--out", str(out)] + overwrite) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and ".lock" in err, err
+    assert [p.name for p in out.iterdir()] == [".lock"]
+    assert (out / ".lock").read_text() == "my lock"
+
+
+def test_a_folder_from_before_manifests_resumes_but_is_not_overwritten(stopped, tmp_path,
+                                                                         capsys):
+    """The rule for folders written before 2026-12-21: a resume starts a manifest (it deletes
+    nothing); --overwrite refuses them, saying how to clear it."""
+    from gnc_brax.run import manifest
+    old = copy(stopped, tmp_path / "old")
+    for p in old.rglob(manifest.NAME):
+        p.unlink()
+    before = digest(old)
+    assert train.main(FLAGS + ["--out", str(old), "--overwrite"]) == 2
+    assert "has no manifest" in capsys.readouterr().err and digest(old) == before
+    assert train.main(["--resume", str(old), "--compile_cache", ""]) == 0
+    assert [m["epoch"] for m in runlog.read_metrics(old)] == [1, 2, 3, 4]
+    assert manifest.kept(old) and "config.json" in manifest.entries(old)
 
 
 def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
@@ -179,13 +236,39 @@ def _set(path, edit):
     (path / "config.json").write_text(json.dumps(info))
 
 
+def _line(path, name, number, text):
+    """Line ``number`` (from 1) of ``path/name`` replaced by ``text``."""
+    lines = (path / name).read_text().splitlines()
+    lines[number - 1] = text
+    (path / name).write_text("\n".join(lines) + "\n")
+
+
 @pytest.mark.parametrize("damage, says", [
     (lambda p: _set(p, lambda i: i["run"]["checkpoint"].update(every=0)),
-     "run.checkpoint: every must be a positive integer"),
+     "config.json: field run.checkpoint.every: input should be greater than 0"),
     (lambda p: _set(p, lambda i: i["run"]["checkpoint"].update(keep=-1)),
-     "run.checkpoint: keep must be"),
-    (lambda p: (p / "config.json").write_text("{not json"), "config.json can't be read"),
-    (lambda p: (p / "config.json").write_text("[1, 2]"), "is not a run's config"),
+     "field run.checkpoint.keep: input should be greater than 0"),
+    (lambda p: (p / "config.json").write_text("{not json"), "config.json: not JSON"),
+    (lambda p: (p / "config.json").write_text("[1, 2]"), "config.json: not a JSON object"),
+    # Issue 40 part 2: what an adversarial pass edited in, each a traceback before.
+    (lambda p: _set(p, lambda i: i.update(given="xyz")), "config.json: field given: input "
+     "should be a valid dictionary"),
+    (lambda p: _set(p, lambda i: i.update(run=[])), "config.json: field run: input should be"),
+    (lambda p: _set(p, lambda i: i["config"].update(num_envs="16")),
+     "config.json: field config.num_envs: input should be a valid integer, got '16'"),
+    (lambda p: _set(p, lambda i: i["config"].update(normalize_obs=1)),
+     "field config.normalize_obs: input should be a valid boolean"),
+    (lambda p: _set(p, lambda i: i["hyper"].update(beta="0.05")), "field hyper.beta: input "
+     "should be a valid number"),
+    (lambda p: _line(p, "metrics.jsonl", 1, "{}"), "metrics.jsonl: line 1: field epoch: field "
+     "required"),
+    (lambda p: _line(p, "metrics.jsonl", 1, '{"epoch": null}'), "line 1: field epoch: input "
+     "should be a valid integer"),
+    (lambda p: _line(p, "metrics.jsonl", 1, '{"epoch": "x"}'), "line 1: field epoch"),
+    (lambda p: _line(p, "metrics.jsonl", 1, "42"), "metrics.jsonl: line 1: not a JSON object"),
+    (lambda p: _line(p, "metrics.jsonl", 1, "[1, 2]"), "line 1: not a JSON object"),
+    (lambda p: (p / "status.json").write_text('{"finished": "no"}'), "status.json: field "
+     "finished: input should be a valid boolean"),
     # The budget lowered by hand below the checkpoint (2 epochs done): not "done".
     (lambda p: _set(p, lambda i: i["config"].update(num_evals=1,
                                                     num_timesteps=160 + 16 * 10)),
@@ -196,6 +279,22 @@ def test_a_damaged_config_json_is_refused_on_resume(stopped, tmp_path, capsys, d
     run = copy(stopped, tmp_path / "run")
     damage(run)
     refused(run, capsys, says)
+
+
+def test_a_truncated_checkpoint_is_one_line_and_no_traceback(stopped, tmp_path):
+    """Issue 40 part 2: the refusal was right, but orbax's reads still in flight then printed
+    'RuntimeError: Event loop is closed' tracebacks after it (only a whole process shows it)."""
+    import subprocess
+    import sys
+    run = copy(stopped, tmp_path / "run")
+    biggest = max((p for p in (run / "checkpoints" / "2").rglob("*") if p.is_file()),
+                  key=lambda p: p.stat().st_size)
+    os.truncate(biggest, biggest.stat().st_size // 3)
+    done = subprocess.run([sys.executable, "train.py", "--resume", str(run), "--compile_cache",
+                           ""], cwd=Path(train.__file__).parent, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert done.stderr.count("\n") == 1 and "is damaged" in done.stderr, done.stderr[-2000:]
 
 
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):

@@ -187,8 +187,9 @@ def test_sweep_sharded_over_four_cpu_devices(tmp_path):
          "--compile_cache", ""], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "on 4 devices" in proc.stdout
-    assert len(list((out / "runs").iterdir())) == 4
-    finals = [runlog.read_metrics(d)[-1]["eval_return"] for d in (out / "runs").iterdir()]
+    members = [d for d in (out / "runs").iterdir() if d.is_dir()]
+    assert len(members) == 4
+    finals = [runlog.read_metrics(d)[-1]["eval_return"] for d in members]
     assert all(np.isfinite(finals)) and len(set(finals)) == 4
 
 
@@ -206,7 +207,7 @@ def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
     run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
               fns=fns, print_fn=lambda _: None, resume=True)
     timing = {"wall_s", "epoch_s", "sps", "compute_sps"}
-    for run in (whole / "runs").iterdir():
+    for run in (p for p in (whole / "runs").iterdir() if p.is_dir()):
         a = runlog.read_metrics(run)
         b = runlog.read_metrics(split / "runs" / run.name)
         assert [m["epoch"] for m in b] == [1, 2]
@@ -220,7 +221,7 @@ def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
     from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
     shown = EventMultiplexer().AddRunsFromDirectory(str(split))
     shown.Reload()
-    assert sorted(shown.Runs()) == sorted(f"runs/{r.name}" for r in (whole / "runs").iterdir())
+    assert sorted(shown.Runs()) == sorted(f"runs/{r.name}" for r in (whole / "runs").iterdir() if r.is_dir())
 
 
 def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, tmp_path,
@@ -243,7 +244,7 @@ def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, 
     assert "sweep of gnc on point_mass finished: 4 runs, 2 diverged" in printed.out
     for seed in (0, 1):
         bad = out / "runs" / f"beta=0.2_lr_critic=1e+09_seed={seed}"
-        status = runlog.read_json(bad / "status.json")
+        status = runlog.read_status(bad)
         assert status["status"] == "diverged" and not status["finished"]
         assert status["env_step"] > 400 and "critic" in status["quantity"]
         lines = runlog.read_metrics(bad)
@@ -251,7 +252,7 @@ def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, 
         assert np.isfinite(lines[-1]["eval_return"])  # its last finite parameters, evaluated
         # The healthy members finish as in a sweep without the diverging ones.
         good = out / "runs" / f"beta=0.2_lr_critic=0.0003_seed={seed}"
-        assert runlog.read_json(good / "status.json")["status"] == "finished"
+        assert runlog.read_status(good)["status"] == "finished"
         ref = runlog.read_metrics(sweep[0] / "runs" / f"beta=0.2_seed={seed}")
         for a, b in zip(runlog.read_metrics(good), ref):
             for key in ("eval_return", "critic_loss", "actor_loss"):
@@ -263,7 +264,7 @@ def test_a_diverged_member_is_reported_counted_and_exits_3(trainer, fns, sweep, 
     scores = [runlog.read_metrics(out / "runs" / f"beta=0.2_lr_critic=1e+09_seed={s}")[-1]
               ["eval_return"] for s in (0, 1)]
     np.testing.assert_allclose(float(rows[1e9]["mean"]), np.mean(scores), rtol=1e-6)
-    assert runlog.read_json(out / "status.json")["diverged"] == 2
+    assert runlog.read_status(out)["diverged"] == 2
     assert (out / "curves.png").stat().st_size > 5000
 
 
@@ -294,9 +295,9 @@ def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_pat
     assert whole["diverged"] == split["diverged"] == ["lr_critic=1e+09_seed=0",
                                                       "lr_critic=1e+09_seed=1"]
     timing = {"wall_s", "epoch_s", "sps", "compute_sps"}
-    for run in (tmp_path / "whole" / "runs").iterdir():
+    for run in (p for p in (tmp_path / "whole" / "runs").iterdir() if p.is_dir()):
         other = tmp_path / "split" / "runs" / run.name
-        assert runlog.read_json(run / "status.json") == runlog.read_json(other / "status.json")
+        assert runlog.read_status(run) == runlog.read_status(other)
         assert [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(run)] \
             == [{k: v for k, v in m.items() if k not in timing} for m in runlog.read_metrics(other)]
 
@@ -315,7 +316,7 @@ def stopped_sweep(trainer, fns, tmp_path_factory):
 
 
 def _edit_config(member):
-    info = runlog.read_json(member / "config.json")
+    info = runlog.read_config(member)
     info["config"]["algo"], info["hyper"]["beta"] = "gnc-vp", 0.1
     runlog.write_json(member / "config.json", info)
 

@@ -23,6 +23,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from gnc_brax.errors import ConfigError
+from gnc_brax.run import manifest, records
 
 FLOAT_FIELDS = ("observations", "actions", "rewards", "next_observations")
 FLAG_FIELDS = ("terminals", "timeouts")
@@ -95,6 +96,7 @@ def save(path, data: Dataset) -> Path:
     validate(data, str(path))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    manifest.enter(path.parent, path.name)  # where the folder keeps one (a make's --out)
     import tempfile
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -216,6 +218,7 @@ def _read_hdf5(path: Path) -> Dataset:
         metadata = {k: _plain(v) for k, v in f.attrs.items()}
         if isinstance(f.get("metadata"), h5py.Group):
             metadata.update(_metadata_group(f["metadata"]))
+    metadata = records.check(records.DatasetAttrs, metadata, f"dataset {path}: attribute", DatasetError)
     n = len(arrays["rewards"])
     if "timeouts" not in arrays:
         arrays["timeouts"] = np.zeros(n, bool)
@@ -286,6 +289,7 @@ def _read_minari(main: Path, f=None) -> Dataset:
         if metadata.get(theirs) is not None:
             metadata.setdefault(ours, metadata[theirs])
     metadata.setdefault("env", _minari_env_name(metadata))
+    metadata = records.check(records.DatasetAttrs, metadata, f"{where}: attribute", DatasetError)
     try:
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
     except ValueError as e:

@@ -68,10 +68,10 @@ def open_run(run_dir) -> Run:
                                f"e.g. {path / 'runs' / '<name>'}")
         raise InspectError(f"{path} is not a run folder (no {runlog.CONFIG})")
     try:
-        info = runlog.read_json(config_path)
+        info = runlog.read_config(path)
         values = dict(info["config"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise InspectError(f"{config_path} is not a run's config ({type(e).__name__}: {e})")
+    except ConfigError as e:
+        raise InspectError(str(e)) from None
     if isinstance(info, dict) and info.get("offline"):
         raise InspectError(f"{path} is an offline run ({values.get('algo')}); --eval replays "
                            f"online runs: its evaluations and normalized scores are in "

@@ -19,6 +19,8 @@ from tensorboardX.proto import event_pb2, summary_pb2
 from tensorboardX.record_writer import masked_crc32c
 from tensorboardX.summary import hparams, text
 
+from gnc_brax.run import manifest
+
 PREFIX = "events.out.tfevents."
 TEXT_TAG = "config"
 HPARAM_METRIC = "eval_return"
@@ -52,8 +54,10 @@ class EventFile:
     def __init__(self, folder: Path, info: dict, step_field: str, kept: Iterable[dict]):
         folder, kept = Path(folder), list(kept)
         self.step_field = step_field
-        old = list(folder.glob(PREFIX + "*"))
+        ours = manifest.entries(folder) or {}  # the earlier event files a resume replaces
+        old = [folder / n for n in ours if n.startswith(PREFIX) and (folder / n).is_file()]
         name = f"{PREFIX}{int(time.time())}.{socket.gethostname()}.gnc_brax"
+        manifest.enter(folder, name)
         tmp = folder / f".{name}.tmp"
         self._file = open(tmp, "wb")
         # Event times from the run's own wall clock (earlier sessions of a resumed run

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 from urllib.parse import urlparse
 
-from gnc_brax.run import runlog
+from gnc_brax.run import manifest, runlog
 from gnc_brax.errors import ConfigError
 from gnc_brax.logs.events import scalars
 
@@ -95,6 +95,8 @@ class WandbRun:
         here = folder.resolve()
         # A sweep's member (SWEEP/runs/NAME): its W&B run is NAME in the group SWEEP.
         group = here.parent.parent.name if here.parent.name == "runs" else None
+        self._wandb_dir = manifest.subfolder(folder, "wandb")
+        self._before = set(os.listdir(self._wandb_dir))  # a resumed run's earlier files aside
         self.run = wandb.init(
             project=os.environ.get("WANDB_PROJECT", PROJECT),
             name=f"{group}/{here.name}" if group else here.name, group=group,
@@ -102,6 +104,7 @@ class WandbRun:
             reinit="create_new", settings=wandb.Settings(silent=True, console="off"))
         self._epoch = logged
         self._save_state()
+        self._enter_wandb_files()
         where = (f"offline, in {folder / 'wandb'} (upload with: wandb sync {folder / 'wandb'})"
                  if self._mode == "offline" else f"{self._mode}, project {self.run.project}")
         print_fn(f"W&B run {run_id}: {where}")
@@ -110,10 +113,10 @@ class WandbRun:
                 self.write(record)
 
     def _read_state(self) -> Optional[dict]:
-        try:
-            state = runlog.read_json(self._state_path)
-            return state if {"id", "epoch"} <= set(state) else None
-        except (OSError, ValueError):
+        from gnc_brax.run import records
+        try:  # damaged: a new W&B run, as with none
+            return records.read_file(self._state_path, records.WandbState)
+        except ValueError:
             return None
 
     def _save_state(self) -> None:
@@ -125,5 +128,11 @@ class WandbRun:
         self._epoch = int(record["epoch"])
         self._save_state()
 
+    def _enter_wandb_files(self) -> None:
+        for name in sorted(set(os.listdir(self._wandb_dir)) - self._before):
+            if not name.startswith(manifest.NAME):
+                manifest.enter(self._wandb_dir, name, "tree")
+
     def close(self) -> None:
         self.run.finish()
+        self._enter_wandb_files()

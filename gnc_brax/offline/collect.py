@@ -30,6 +30,7 @@ from gnc_brax.acting import collect
 from gnc_brax.types import Transition
 from gnc_brax import datasets, normalizer
 from gnc_brax.cli import OneLineParser, parse_int, parse_float
+from gnc_brax.run import manifest
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import KINDS, Dataset
 
@@ -185,9 +186,14 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
         raise ConfigError("make trains one policy: --sweep and --seeds don't apply")
     out = Path(args.out)
     paths = {k: out / f"{args.env}-{k}.hdf5" for k in kinds}
-    existing = [str(p) for p in paths.values() if p.exists()]
+    existing = [p for p in paths.values() if p.exists()]
     if existing and not args.overwrite:
         raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
+    theirs = [p for p in existing if p.name not in (manifest.entries(out) or {})]
+    if theirs:  # by record, not by name: a file no make wrote here is never replaced
+        raise ConfigError(f"{theirs[0]} exists and gnc_brax did not write it ({out}'s manifest "
+                          f"does not name it), so --overwrite leaves it: move it or pick "
+                          f"another --out")
     train_argv = rest + ["--env", args.env] + ([] if "--algo" in rest else ["--algo", "sac"])
     _, config, hyper, _ = online_cli.parse(train_argv)
     check_size(args.size, config.env, len(kinds))
@@ -228,11 +234,17 @@ def claim_out(out: Path, env: str):
     import fcntl
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: a file, not a folder")
+    lock = out / f".{env}.make.lock"
+    if lock.exists() and lock.name not in (manifest.entries(out) or {}):
+        raise ConfigError(f"--out {out} holds a {lock.name} that gnc_brax did not write; "
+                          f"nothing of yours is replaced: move it or pick another --out")
     try:
         out.mkdir(parents=True, exist_ok=True)
         if not os.access(out, os.W_OK | os.X_OK):
             raise PermissionError(13, "Permission denied")
-        fd = os.open(out / f".{env}.make.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        manifest.start(out)  # a folder of datasets may hold the user's files too: only the
+        manifest.enter(out, lock.name)  # entries are ours
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as e:
         raise ConfigError(f"--out {out}: can't write datasets there "
                           f"({e.strerror or type(e).__name__})") from None

@@ -20,7 +20,7 @@ from flax import serialization
 
 from gnc_brax import logs
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import checkpoint, distributed, runfolder, runlog
+from gnc_brax.run import checkpoint, distributed, manifest, runfolder, runlog
 from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
@@ -72,10 +72,7 @@ def run_sharding(num_devices: int):
 
 def run_status(run_dir: Path) -> dict:
     """status.json of a run: finished, diverged (step, epoch, quantity) or stopped."""
-    try:
-        return runlog.read_json(Path(run_dir) / runlog.STATUS)
-    except (OSError, ValueError):
-        return {}
+    return runlog.read_status(run_dir) if (Path(run_dir) / runlog.STATUS).is_file() else {}
 
 
 def describe(info: dict) -> str:
@@ -125,10 +122,9 @@ def check_member(job: Job, r: RunSpec, path: Path, root_config: dict, epochs: in
         raise ConfigError(f"{what} is missing ({path}); it can't be resumed: start the runs "
                           f"again with --overwrite")
     try:
-        info = runlog.read_json(path / runlog.CONFIG)
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"{what}: {path / runlog.CONFIG} can't be read "
-                          f"({type(e).__name__}); refusing to resume") from None
+        info = runlog.read_config(path)
+    except ConfigError as e:
+        raise ConfigError(f"{what}: {e}; refusing to resume") from None
     want = {**plain_json(job.run_info(r)), "config": plain_json({**root_config, "seed": r.seed})}
     for part in ("config", "hyper", "sweep_run"):
         if plain_json(info.get(part)) != want.get(part):
@@ -152,13 +148,12 @@ def check_member(job: Job, r: RunSpec, path: Path, root_config: dict, epochs: in
 
 
 def _member_folder(path: Path) -> Path:
-    """A sweep member's folder inside the claimed root: made, or emptied of a discarded try."""
-    path.mkdir(parents=True, exist_ok=True)
-    for name in (runlog.METRICS, runlog.STATUS, runlog.PARAMS, runlog.CONFIG):
-        (path / name).unlink(missing_ok=True)
-    for old in path.iterdir():
-        if logs.is_log_file(old.name) and old.is_file():
-            old.unlink()
+    """A sweep member's folder inside the claimed root: made as a folder of ours (``runs/``
+    too), or emptied of a discarded try by its manifest (nothing else in it is touched)."""
+    if path.is_dir() and not manifest.kept(path) and any(path.iterdir()):
+        raise manifest.refusal(path, "sweep member", [])  # written before manifests
+    manifest.subfolder(manifest.subfolder(path.parent.parent, path.parent.name), path.name)
+    manifest.clear(path)
     return path
 
 
@@ -184,7 +179,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
         return jax.device_put((keys, hypers), sharding) if placed and sharding else (keys, hypers)
 
     def open_log(r, kept=()):
-        info = runlog.read_json(folder(r) / runlog.CONFIG) if distributed.is_primary() else {}
+        info = runlog.read_config(folder(r)) if distributed.is_primary() else {}
         open_logs[r.name] = logs.RunLogs(loggers, folder(r), info, job.step_field, kept,
                                          print_fn)
 
@@ -202,7 +197,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                                                           **job.final(last.get(r.name, {}))})
 
     if resume:
-        loggers = logs.recorded(runlog.read_json(root / runlog.CONFIG))
+        loggers = logs.recorded(runlog.read_config(root))
         template = jax.eval_shape(job.init, *inputs(chunks[0], placed=False))
         state, progress, done = checkpoint.restore(
             root, template, job_identity(root_info), shardings=None if sharding is None else
@@ -210,7 +205,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
         wall_offset = float(progress.get("wall_s", 0.0))
         c_done, e_done = divmod(done - 1, job.num_epochs)
         if not job.lone:  # each member as a single run's resume checks its folder
-            recorded = runlog.read_json(root / runlog.CONFIG)["config"]
+            recorded = runlog.read_config(root)["config"]
             for c, chunk in enumerate(chunks[:c_done + 1]):
                 for r in chunk:
                     check_member(job, r, folder(r), recorded, job.num_epochs if c < c_done

@@ -17,6 +17,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ import jax
 import numpy as np
 
 from gnc_brax.config import ConfigError
+from gnc_brax.run import manifest
 
 FOLDER = "checkpoints"
 DEFAULT_INTERVAL_S = 600.0
@@ -74,6 +76,8 @@ class Schedule:
 
 def _manager(run_dir: Path, keep: int = 2, create: bool = True):
     import orbax.checkpoint as ocp
+    if create:  # each checkpoint is entered in the folder's own manifest as it is written
+        manifest.subfolder(run_dir, FOLDER)
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
                                            enable_async_checkpointing=False)
     return ocp.CheckpointManager(Path(run_dir).absolute() / FOLDER, options=options)
@@ -155,8 +159,9 @@ class Writer:
         self.run_dir = Path(run_dir)
         self.identity = plain_identity(identity or {})
         if jax.process_index() == 0:  # a write that a kill cut short: never committed, gone
-            for torn in (self.run_dir / FOLDER).glob("*.orbax-checkpoint-tmp*"):
-                shutil.rmtree(torn, ignore_errors=True)
+            for torn in (self.run_dir / FOLDER).glob("*" + manifest.ORBAX_TEMPORARY + "*"):
+                if manifest.names(self.run_dir / FOLDER, torn.name):
+                    shutil.rmtree(torn, ignore_errors=True)
         self._manager = _manager(run_dir, keep)
         self.last_epoch = self._manager.latest_step()  # the newest complete checkpoint
         self._thread: Optional[threading.Thread] = None
@@ -197,6 +202,7 @@ class Writer:
         import orbax.checkpoint as ocp
         if "checksums" not in progress:  # in the writing thread, from the host copy
             progress = {**progress, "checksums": checksums(payload)}
+        manifest.enter(self.run_dir / FOLDER, str(epoch), "tree")  # and orbax's temporary
         self._manager.save(epoch, args=ocp.args.Composite(
             state=ocp.args.StandardSave(payload), progress=ocp.args.JsonSave(progress)))
         self._manager.wait_until_finished()
@@ -254,6 +260,22 @@ def latest(run_dir: Path) -> Optional[int]:
 OLDER = " (delete that folder to resume from an older checkpoint)"
 
 
+def _drop_closed_loop_reports() -> None:
+    """After a failed read, tensorstore's reads still in flight finish into orbax's event loop,
+    already closed: each is a 'RuntimeError: Event loop is closed' through sys.unraisablehook
+    (a traceback under our one line, nothing lost). Those alone are dropped from then on."""
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_closed_loop", False):
+        return
+
+    def hook(report):
+        if not (isinstance(report.exc_value, RuntimeError)
+                and str(report.exc_value) == "Event loop is closed"):
+            previous(report)
+    hook.drops_closed_loop = True
+    sys.unraisablehook = hook
+
+
 def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] = None,
             shardings: Any = None) -> Tuple[Any, dict, int]:
     """-> (state, progress, epoch), verified. ``template`` is a pytree of ShapeDtypeStructs
@@ -276,6 +298,7 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
         try:
             return manager.restore(epoch, args=ocp.args.Composite(**items))
         except Exception as e:  # orbax raises many kinds; all mean "not our checkpoint"
+            _drop_closed_loop_reports()
             first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
             if ours:  # its progress said it is this run's: unreadable arrays are damage
                 raise ConfigError(f"checkpoint {where} is damaged: its arrays can't be read "

@@ -9,71 +9,58 @@ root, an offline run, a comparison's cell) holds while it writes:
   when the process dies, however it dies, so a lock left by a killed run is simply taken over;
   the file names the pid that holds it). A second process gets one line, before it writes;
 - a fresh run needs an empty folder; ``--overwrite`` deletes the whole previous run (its
-  checkpoints too) but only from a folder that holds nothing but what our runs write, by exact
-  name (``OURS``; a sweep's members each checked alike), so that no file of the user's, in the
-  folder or in a mistyped ``--out``, is ever deleted: the folder is refused untouched instead.
+  checkpoints too) but only from a folder whose manifest (``manifest.py``) names everything in
+  it (a sweep's members each checked alike), so that no file of the user's, in the folder or in
+  a mistyped ``--out``, is ever deleted: the folder is refused untouched instead. The lock is
+  ours only where the manifest names it.
 
 In a multi-process run process 0 holds the lock, and every process learns its outcome.
 """
 import contextlib
 import fcntl
-import json
 import os
 import re
-import shutil
 import socket
 import time
 from pathlib import Path
 
-from gnc_brax.run import distributed, interrupts
+from gnc_brax.run import distributed, interrupts, manifest
 from gnc_brax.errors import ConfigError
 
 LOCK = ".lock"
-# What our runs write into a run folder, by exact name (runlog's records, a sweep's summary and
-# plots, the loggers' files); everything else in it is the user's and is never removed.
-OURS = {"config.json", "metrics.jsonl", "status.json", "params.msgpack", "summary.csv",
-        "summary.md", "curves.png", "wandb_run.json", LOCK}
-OUR_FOLDERS = {"checkpoints", "wandb"}  # written whole by orbax and W&B
 MEMBERS = "runs"  # a sweep's or many-seed run's members: each one a run folder of ours
-SUMMARY_PLOT = re.compile(r"[a-z_]+_vs_[A-Za-z0-9_]+\.png")  # summary.py's final-vs-value plots
-TORN = re.compile(r"\.(.+)\.[A-Za-z0-9_]{6,}")  # runlog.atomic_write's temporary .NAME.XXXXXX
+LOCK_LINE = re.compile(r"pid \d+ on \S+ since [0-9-]+ [0-9:]+\n?")  # what _lock writes
 
 
-def _ours(entry: Path) -> bool:
-    from gnc_brax.logs.events import PREFIX
-    name = entry.name
-    if entry.is_dir() and not entry.is_symlink():
-        return name in OUR_FOLDERS
-    torn = TORN.fullmatch(name)
-    return (name in OURS or name.startswith(PREFIX) or bool(SUMMARY_PLOT.fullmatch(name))
-            or bool(torn and torn.group(1) in OURS))
+def _lock_is_ours(path: Path) -> bool:
+    """The manifest names the lock; in a folder from before manifests, a lock file that holds
+    our lock line (or nothing: the kernel's lock was taken, the line not yet written)."""
+    table = manifest.entries(path)
+    if table is not None:
+        return LOCK in table
+    try:
+        return _has_our_config(path) and LOCK_LINE.fullmatch((path / LOCK).read_text()
+                                                              or "pid 0 on x since 0 0\n")
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
-def foreign_entries(path: Path, prefix: str = "") -> list:
-    """The entries of ``path`` (and of its members under ``runs/``) that no run of ours wrote,
-    as paths relative to it."""
-    out = []
-    for entry in sorted(Path(path).iterdir()):
-        if entry.name == MEMBERS and entry.is_dir() and not entry.is_symlink():
-            for member in sorted(entry.iterdir()):
-                where = f"{prefix}{MEMBERS}/{member.name}"
-                if member.is_dir() and not member.is_symlink():  # (its config.json may be
-                    out += foreign_entries(member, where + "/")  # the write a crash cut)
-                else:
-                    out.append(where)
-        elif not _ours(entry):
-            out.append(prefix + entry.name + ("/" if entry.is_dir() else ""))
-    return out
+def foreign_entries(path: Path) -> list:
+    """What ``path`` (and its folders of ours, its members under ``runs/`` among them) holds
+    that no manifest names, as paths relative to it; a lock of ours aside."""
+    found = manifest.foreign(path)
+    return [f for f in found if not (f == LOCK and _lock_is_ours(Path(path)))]
 
 
 def _our_config(path: Path):
-    """The folder's config.json if it is one of our runs', else None."""
+    """The folder's config.json if it is one of our runs' (its sections checked; its settings
+    may be another version's), else None."""
+    from gnc_brax.run import records
     try:
-        info = json.loads((path / "config.json").read_text())
-    except (OSError, ValueError):
+        info = records.read_config(path / "config.json", settings=False)
+    except ConfigError:
         return None
-    ours = isinstance(info, dict) and isinstance(info.get("config"), dict) and "hyper" in info
-    return info if ours else None
+    return info if "hyper" in info else None
 
 
 def _has_our_config(path: Path) -> bool:
@@ -82,30 +69,27 @@ def _has_our_config(path: Path) -> bool:
 
 def is_run_folder(path: Path) -> bool:
     """A folder that one of our runs wrote (a run, a sweep, an offline run), holding nothing
-    else: its config.json is ours and every entry is one of ours by name."""
-    return _has_our_config(Path(path)) and not foreign_entries(path)
+    else: its config.json is ours and its manifest names every entry."""
+    return _has_our_config(Path(path)) and manifest.kept(path) and not foreign_entries(path)
 
 
 def _contents(path: Path):
-    return sorted(p.name for p in path.iterdir() if p.name != LOCK)
+    """What the folder holds but its manifest and our lock."""
+    return sorted(p.name for p in path.iterdir() if not p.name.startswith(manifest.NAME)
+                  and not (p.name == LOCK and _lock_is_ours(path)))
 
 
 def _clear(path: Path) -> None:
-    """Removes what our runs wrote, by name; ``_check_replaceable`` made sure that is all."""
-    for p in path.iterdir():
-        if p.name == LOCK:
-            continue
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        else:
-            p.unlink()
+    """Removes what the manifest names, the lock aside; ``_check_replaceable`` made sure
+    that is all."""
+    manifest.clear(path, keep=(LOCK,))
 
 
 def _check_replaceable(out: Path, overwrite: bool) -> None:
     if not _contents(out):
         return
-    if not overwrite:
-        from gnc_brax.run import runlog
+    from gnc_brax.run import runlog
+    if not overwrite and (_has_our_config(out) or runlog.is_finished(out)):
         what = "a finished run" if runlog.is_finished(out) else "files of another run"
         raise ConfigError(f"--out {out} already holds {what}; pass --overwrite to replace it")
     if not _has_our_config(out):
@@ -113,15 +97,14 @@ def _check_replaceable(out: Path, overwrite: bool) -> None:
                           f"({', '.join(_contents(out)[:5])}); --overwrite deletes only run "
                           f"folders: remove them yourself or pick another --out")
     foreign = foreign_entries(out)
-    if foreign:
-        more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
-        raise ConfigError(f"--out {out} is a run folder that also holds files no run wrote "
-                          f"({', '.join(foreign[:5])}{more}); --overwrite removes nothing of "
-                          f"yours: move them out or pick another --out")
+    if foreign or not manifest.kept(out):
+        raise manifest.refusal(out, "--out", foreign)
 
 
 def _make(out: Path) -> None:
     try:
+        if not out.exists():
+            manifest.enter(out.parent, out.name, "folder")  # where the parent is ours
         out.mkdir(parents=True, exist_ok=True)
         if not os.access(out, os.W_OK | os.X_OK):
             raise PermissionError(13, "Permission denied", str(out))
@@ -134,19 +117,19 @@ def _make(out: Path) -> None:
 
 def discard_untrained(out: Path, created: bool) -> str:
     """A fresh run stopped before anything was trained (compiling, prefill): what it wrote is
-    removed, by name, and the folder too where the run made it, so no folder is left that
-    ``--eval`` and ``--resume`` could not use. -> the words for the stop line."""
+    removed, by its manifest, and the folder too where the run made it, so no folder is left
+    that ``--eval`` and ``--resume`` could not use. -> the words for the stop line."""
     out = Path(out)
     try:
         if any((out / "checkpoints").glob("*")) or foreign_entries(out):
             return f"nothing was trained yet ({out})"
-        _clear(out)
-        (out / LOCK).unlink(missing_ok=True)
+        manifest.clear(out)
+        manifest.remove(out)
         if created:
             out.rmdir()
             return f"nothing was trained yet; removed {out}"
         return f"nothing was trained yet; {out} is empty again"
-    except OSError:
+    except (OSError, ConfigError):
         return f"nothing was trained yet ({out})"
 
 
@@ -195,8 +178,15 @@ def _check_not_inside_another_run(out: Path) -> None:
                               f"only its own runs: pick another --out")
 
 
-def _lock(out: Path):
-    """-> the open lock file, or raises ConfigError naming the process that holds it."""
+def _lock(out: Path, ours: bool):
+    """-> the open lock file, or raises ConfigError naming the process that holds it. A
+    ``.lock`` that is not ``ours`` (``_lock_is_ours``, judged before the manifest was started)
+    is the user's: refused."""
+    if not ours:
+        raise ConfigError(f"{out} holds a {LOCK} that gnc_brax did not write (its manifest does "
+                          f"not name it); nothing of yours is replaced: move it or pick "
+                          f"another --out")
+    manifest.enter(out, LOCK)
     fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -227,7 +217,10 @@ def claim(out, fresh: bool, overwrite: bool = False):
                 raise ConfigError(f"--resume {out}: no such folder")
             if fresh:
                 _check_replaceable(out, overwrite)  # before a lock file is put in it
-            fd = _lock(out)
+            lock_ours = not (out / LOCK).exists() or _lock_is_ours(out)
+            if fresh or _has_our_config(out):  # a resume of a folder from before manifests
+                manifest.start(out)
+            fd = _lock(out, lock_ours)
             if fresh and _contents(out):
                 _check_replaceable(out, overwrite)  # again, now that no one else writes
                 _clear(out)

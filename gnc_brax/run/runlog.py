@@ -1,6 +1,8 @@
 """The run folder: config.json, metrics.jsonl, params.msgpack, status.json. Every file is
 written atomically (a temporary file, then a rename) or appended line by line with fsync.
 In a multi-process run only process 0 writes them (the others skip these writes)."""
+import csv
+import io
 import json
 import math
 import os
@@ -10,6 +12,7 @@ from typing import Any, Dict
 
 import numpy as np
 
+from gnc_brax.run import manifest, records
 from gnc_brax.run.distributed import is_primary
 from gnc_brax.errors import ConfigError
 
@@ -36,6 +39,7 @@ def atomic_write(path: Path, data: bytes) -> None:
     if not is_primary():
         return
     path = Path(path)
+    manifest.enter(path.parent, path.name)  # before the file (and its temporary) exists
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would make it (mkstemp makes 0600)
@@ -68,13 +72,28 @@ def write_json(path: Path, obj: Dict[str, Any]) -> None:
     atomic_write(path, (json.dumps(plain(obj), indent=2, sort_keys=True) + "\n").encode())
 
 
-def read_json(path: Path) -> Dict[str, Any]:
-    return json.loads(Path(path).read_text())
+def read_config(run_dir) -> Dict[str, Any]:
+    """``run_dir``'s config.json, checked (``records.read_config``)."""
+    return records.read_config(Path(run_dir) / CONFIG)
+
+
+def read_status(run_dir) -> Dict[str, Any]:
+    return records.read_file(Path(run_dir) / STATUS, records.StatusFile)
+
+
+def csv_bytes(rows) -> bytes:
+    """``rows`` (dicts of one set of keys) as CSV, for ``atomic_write``."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue().encode()
 
 
 def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
     if not is_primary():
         return
+    manifest.enter(run_dir, METRICS)
     with open(Path(run_dir) / METRICS, "a") as f:
         f.write(json.dumps(plain(record), sort_keys=True) + "\n")
         f.flush()
@@ -82,29 +101,16 @@ def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
 
 
 def read_metrics(run_dir: Path):
-    """The records of metrics.jsonl. A torn last line (a crash in mid-write, or a run still
-    writing it) is left out; a damaged line before it is a ConfigError."""
+    """The records of metrics.jsonl, checked line by line (``records.parse_metrics``)."""
     path = Path(run_dir) / METRICS
     if not path.exists():
         return []
-    lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
-    out = []
-    for i, line in enumerate(lines):
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            if i == len(lines) - 1:
-                break
-            raise ConfigError(f"{path}: line {i + 1} is damaged (not JSON)") from None
-    return out
+    return records.parse_metrics(path.read_text(errors="replace"), str(path))
 
 
 def is_finished(run_dir: Path) -> bool:
-    path = Path(run_dir) / STATUS
-    try:
-        return bool(read_json(path).get("finished"))
-    except (OSError, ValueError):
-        return False
+    """Whether status.json says so; a damaged one is a ConfigError."""
+    return (Path(run_dir) / STATUS).is_file() and read_status(run_dir).get("finished", False)
 
 
 def format_duration(seconds: float) -> str:
@@ -145,18 +151,8 @@ def progress_line(epoch: int, num_epochs: int, record: Dict[str, Any], total_ste
 
 
 def read_run_config(run_dir) -> dict:
-    """``run_dir``'s config.json as a dict ({} where there is none); a damaged one is one line."""
-    path = Path(run_dir) / CONFIG
-    if not path.is_file():
-        return {}
-    try:
-        info = read_json(path)
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"--resume {run_dir}: {path} can't be read ({type(e).__name__}: "
-                          f"{e}); refusing to resume") from None
-    if not isinstance(info, dict):
-        raise ConfigError(f"--resume {run_dir}: {path} is not a run's config; refusing to resume")
-    return info
+    """``run_dir``'s config.json, checked ({} where there is none)."""
+    return read_config(run_dir) if (Path(run_dir) / CONFIG).is_file() else {}
 
 
 GIVEN_PARTS = ("eval_env", "randomization_fn")  # what only Python can hand a run again

@@ -200,7 +200,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
     if resume:
-        runlog.check_given(runlog.read_json(run_dir / runlog.CONFIG).get("given", {}),
+        runlog.check_given(runlog.read_config(run_dir).get("given", {}),
                            trainer.given, run_dir)
         t = time.perf_counter()
         state, progress, done_epochs = checkpoint.restore(run_dir, template, identity,
@@ -217,7 +217,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
         jax.block_until_ready(state)
         restore_s = time.perf_counter() - t
         wall_offset = float(progress.get("wall_s", 0.0))
-        info = runlog.read_json(run_dir / runlog.CONFIG)
+        info = runlog.read_config(run_dir)
         info["config"] = dataclasses.asdict(config)
         runlog.write_json(run_dir / runlog.CONFIG, info)
         truncate_metrics(run_dir, done_epochs, kept)
@@ -326,7 +326,7 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
     try:
-        info = runlog.read_json(run_dir / runlog.CONFIG)
+        info = runlog.read_config(run_dir)
         config = TrainConfig(**info["config"])
         hyper = dict(info["hyper"])
         validate_config(config)
