@@ -39,13 +39,6 @@ def recorded(run_info: dict) -> Tuple[str, ...]:
     return names
 
 
-def is_log_file(name: str) -> bool:
-    """A file or folder in a run folder that one of the loggers wrote."""
-    from gnc_brax.logs.events import PREFIX
-    from gnc_brax.logs.weights_biases import STATE
-    return name.startswith(PREFIX) or name in ("wandb", STATE)
-
-
 class RunLogs:
     """The loggers of one run folder, opened with the records it already holds."""
 
