@@ -13,14 +13,16 @@ The public names (each loads on first use, so importing the package stays cheap)
 
 Their code is in ``gnc_brax/api.py``; ``python train.py`` is the same through flags.
 """
-import time as _time
+from gnc_brax.launch import LAUNCHED_AT  # noqa: F401  (first: start-up is counted from it)
 
 __version__ = "0.1.0"
-LAUNCHED_AT = _time.time()  # about when the process started: start-up is counted from here
 __all__ = ["train", "sweep", "load_policy", "export_onnx"]
 
 
-def __getattr__(name):
+def __getattr__(name):  # imported on first use, so that importing the package stays cheap
+    if name == "export_onnx":
+        from gnc_brax import export
+        return export.export_onnx
     if name in __all__:
         from gnc_brax import api
         return getattr(api, name)

@@ -360,10 +360,4 @@ def _from_checkpoint(run, hyper_values: dict):
     return trainer, trainer.saved(state)
 
 
-def export_onnx(run_dir, path, environment=None):
-    """The run's deterministic policy as an ONNX file (``gnc_brax/export.py``)."""
-    from gnc_brax.export import export_onnx as write
-    return write(run_dir, path, environment)
-
-
-__all__ = ["train", "sweep", "load_policy", "export_onnx", "BRAX_NAMES"]
+__all__ = ["train", "sweep", "load_policy", "BRAX_NAMES"]  # export_onnx: gnc_brax/export.py

@@ -9,7 +9,9 @@ constants (jax2onnx traces the same function ``make_policy(params)`` gives JAX).
 import logging
 from pathlib import Path
 
+from gnc_brax.api import load_policy
 from gnc_brax.errors import ConfigError
+from gnc_brax.run.runlog import atomic_write
 
 EXTRA = 'pip install -e ".[onnx]"'
 
@@ -28,8 +30,6 @@ def export_onnx(run_dir, path, environment=None) -> Path:
     """Writes ``run_dir``'s deterministic policy (a finished run's final one, else its latest
     checkpoint's) to ``path`` (.onnx), atomically; ``environment``: as ``load_policy``'s.
     -> the path written."""
-    from gnc_brax.api import load_policy
-    from gnc_brax.run.runlog import atomic_write
     path = Path(path)
     if path.suffix.lower() != ".onnx":
         raise ConfigError(f"--onnx writes ONNX: give a path ending in .onnx, not {path}")

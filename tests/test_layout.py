@@ -4,6 +4,8 @@ import ast
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("gnc_brax", "envs")
 
@@ -15,10 +17,12 @@ def modules():
             yield ".".join(parts[:-1] if parts[-1] == "__init__" else parts), path
 
 
-def imports(path: Path, known) -> set:
-    """Our modules that ``path`` imports at module level (a function's import runs later)."""
+def imports(path: Path, known, inside_functions: bool = False) -> set:
+    """Our modules that ``path`` imports at module level, and with ``inside_functions`` those a
+    function imports too (later, but the structure all the same)."""
     out = set()
-    for node in ast.parse(path.read_text()).body:
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree) if inside_functions else tree.body:
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             out.add(node.module)
             out.update(f"{node.module}.{a.name}" for a in node.names)
@@ -27,9 +31,12 @@ def imports(path: Path, known) -> set:
     return out & known
 
 
-def test_no_import_cycle():
+@pytest.mark.parametrize("inside_functions", [False, True])
+def test_no_import_cycle(inside_functions):
+    """Issue 41 part 3: none through a function's import either (api <-> export was one)."""
     found = dict(modules())
-    graph = {name: imports(path, set(found)) - {name} for name, path in found.items()}
+    graph = {name: imports(path, set(found), inside_functions) - {name}
+             for name, path in found.items()}
     # A package importing its own submodules (a registry) is no cycle: drop parent -> child.
     graph = {m: {d for d in deps if not d.startswith(m + ".")} for m, deps in graph.items()}
     done, path = set(), []
