@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional
 
 from gnc_brax.errors import ConfigError
+from gnc_brax.run import console
 
 # Brax's SAC argument -> ours. Where Brax's default differs from Table 1's, ours stands.
 BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma",),
@@ -159,6 +160,7 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     from gnc_brax.cli import checkpoint_schedule, parse
     from gnc_brax.run.runner import resume_config, train_run
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
+    print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
     check_overwrite(overwrite)
     values = dict(episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,
                   learning_rate=learning_rate, discounting=discounting, batch_size=batch_size,
@@ -228,6 +230,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
     check_callables(print_fn=print_fn)
+    print_fn = console.guarded(print_fn)
     check_overwrite(overwrite)
     check_keywords(values, "gnc_brax.sweep")
     if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, numbers.Integral)

@@ -10,29 +10,36 @@ import os
 import sys
 from typing import Callable
 
+from gnc_brax.run import console
 from gnc_brax.run.driver import Interrupted, NonFiniteError
 from gnc_brax.errors import ConfigError, one_line
+
+
+def _say(line: str) -> None:
+    """The command's last line, on stderr (or in the run's console.log if stderr's reader is
+    gone: a closed pipe must not turn a clean stop into a traceback)."""
+    console.write(sys.stderr, line + "\n")
 
 
 def run_entry(prog: str, body: Callable[[], int]) -> int:
     try:
         return body()
     except ConfigError as e:
-        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
+        _say(f"{prog}: error: {one_line(e)}")
         return getattr(e, "exit_code", 2)
     except NonFiniteError as e:
-        print(f"{prog}: stopped: {one_line(e)}", file=sys.stderr)
+        _say(f"{prog}: stopped: {one_line(e)}")
         return 3
     except Interrupted as e:
-        print(f"{prog}: {one_line(e)}", file=sys.stderr)
+        _say(f"{prog}: {one_line(e)}")
         return e.code
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        _say(f"{prog}: interrupted")
         return 130
     except OSError as e:  # a full disk, a folder that vanished: what the system said, once
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         text = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
-        print(f"{prog}: error: {one_line(text + where)}", file=sys.stderr)
+        _say(f"{prog}: error: {one_line(text + where)}")
         return 2
 
 

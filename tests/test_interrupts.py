@@ -194,3 +194,45 @@ MOMENTS = {
 @pytest.mark.parametrize("attempt", range(TRIES))
 def test_a_signal_at_any_moment_exits_cleanly(moment, attempt, tmp_path):
     MOMENTS[moment](tmp_path)
+
+
+def test_ctrl_c_after_the_pipe_s_reader_died_keeps_the_checkpoint(tmp_path):
+    """Issue 42 part 2: `train.py ... | tee log`, Ctrl-C: tee dies of it too, and the next line
+    was a BrokenPipeError that cost the checkpoint. Now the output is dropped, the stop's
+    promise is kept (a checkpoint, exit 130), console.log says what happened and holds the
+    lines that followed, and --resume continues."""
+    proc = subprocess.Popen(online(tmp_path, "--checkpoint_every", "1"), cwd=ROOT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:  # the reader goes once training runs
+        if "2/400]" in line:
+            break
+    proc.stdout.close()
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    run = tmp_path / "run"
+    log = (run / "console.log").read_text()
+    assert "the output closed" in log and "Broken pipe" in log, log
+    assert "stopped by signal 2 after epoch" in log and "Traceback" not in log, log
+    assert any(p.is_dir() for p in (run / "checkpoints").iterdir())
+    resumed = subprocess.run(TRAIN + ["--resume", str(run), "--compile_cache", ""], cwd=ROOT,
+                             capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+
+
+def test_a_script_piped_to_a_reader_that_left_trains_to_the_end(tmp_path):
+    """The same for gnc_brax.train(print_fn=print) in a script whose stdout reader is gone."""
+    script = (f"import gnc_brax\n"
+              f"gnc_brax.train('point_mass', num_envs=4, num_timesteps=400, num_evals=4, "
+              f"batch_size=16, grad_updates_per_step=2, hidden_size=16, num_eval_envs=4, "
+              f"buffer_size=400, learning_starts=32, out={str(tmp_path / 'run')!r})\n"
+              f"print('done', flush=True)\n")
+    r, w = os.pipe()
+    os.close(r)  # a reader that is already gone
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, stdout=w,
+                          stderr=subprocess.PIPE, text=True, timeout=300)
+    os.close(w)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert (tmp_path / "run" / "params.msgpack").is_file()
+    assert "done: eval return" in (tmp_path / "run" / "console.log").read_text()

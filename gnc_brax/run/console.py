@@ -3,10 +3,19 @@ live progress bar on the last line, redrawn in place (as tqdm's ``write`` does).
 
 A run prints through ``print_fn`` (a plain callable in tests and libraries). Progress goes
 through ``show_progress``, which uses the bar where ``print_fn`` is a ``Console`` on a TTY.
+
+A closed output (the reader of a pipe gone: ``| tee log`` or ``| grep`` killed by the same
+Ctrl-C, ``| head``) never costs a run: the stream's descriptor is pointed at /dev/null, so that
+no later write raises (a print, the exit's flush), and the lines go on into the held run
+folder's ``console.log``, which says when and why (``write``, ``guarded``).
 """
+import errno
+import os
 import shutil
 import sys
 import threading
+import time
+from pathlib import Path
 from typing import Callable, Optional, TextIO
 
 BAR_WIDTH = 20
@@ -22,6 +31,105 @@ def bar_open() -> bool:
     return bool(_OPEN)
 
 
+_HELD: list = []  # the run folders being written (runfolder.claim), innermost last
+_LAST: list = []  # the last one released: a command's final line goes there
+_CLOSED: dict = {}  # descriptor -> why its reader went away
+LOG = "console.log"
+
+
+def closed() -> bool:
+    """Whether an output's reader has gone (its lines go to console.log since)."""
+    return bool(_CLOSED)
+
+
+def hold(folder: Optional[Path]) -> None:
+    """``folder`` is the run folder being written (None: it is released)."""
+    if folder is None:
+        _LAST[:] = [_HELD.pop()]
+    else:
+        _HELD.append(Path(folder))
+
+
+def _closed(error: BaseException) -> bool:
+    return isinstance(error, ValueError) or (  # ValueError: a closed file object
+        isinstance(error, OSError) and error.errno in (errno.EPIPE, errno.EBADF))
+
+
+def _silence(stream, why: str) -> None:
+    try:
+        fd = stream.fileno()
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, fd)
+        os.close(null)
+    except (OSError, ValueError, AttributeError):
+        fd = id(stream)
+    _CLOSED.setdefault(fd, why)
+
+
+def log_line(text: str) -> None:
+    """``text`` into the held run folder's console.log (once its output has closed)."""
+    if not (_HELD or _LAST):
+        return
+    from gnc_brax.run import manifest
+    folder = (_HELD or _LAST)[-1]
+    try:
+        manifest.enter(folder, LOG)
+        with open(folder / LOG, "a") as f:
+            if f.tell() == 0:
+                f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}: the output closed "
+                        f"({', '.join(sorted(set(_CLOSED.values())))}); the run goes on, "
+                        f"its lines from then on are here\n")
+            f.write(text)
+    except (OSError, ValueError):
+        pass  # the folder's own writes report a full disk
+
+
+def write(stream, text: str) -> None:
+    """``text`` to ``stream``; where its reader has gone, to console.log from then on."""
+    if not _CLOSED:
+        try:
+            stream.write(text)
+            stream.flush()
+            return
+        except (OSError, ValueError) as e:
+            if not _closed(e):
+                raise
+            _silence(stream, f"{getattr(stream, 'name', 'output')}: "
+                             f"{getattr(e, 'strerror', None) or type(e).__name__}")
+            for other in (sys.stdout, sys.stderr):  # often the same pipe (2>&1)
+                if other is not stream:
+                    _probe(other)
+    log_line(text)
+
+
+def _probe(stream) -> None:
+    try:
+        stream.flush()
+    except (OSError, ValueError) as e:
+        if _closed(e):
+            _silence(stream, f"{getattr(stream, 'name', 'output')}: closed")
+
+
+def guarded(print_fn: Callable[[str], None]) -> Callable[[str], None]:
+    """A user's ``print_fn`` (say ``print`` in a script piped to grep) that a closed output
+    does not stop: from then on its lines go to console.log."""
+    if print_fn is None or isinstance(print_fn, Console):
+        return print_fn
+
+    def call(line: str) -> None:
+        if _CLOSED:
+            return log_line(line + "\n")
+        try:
+            print_fn(line)
+        except (OSError, ValueError) as e:
+            if not _closed(e):
+                raise
+            _silence(sys.stdout, f"stdout: {getattr(e, 'strerror', None) or type(e).__name__}")
+            _probe(sys.stderr)
+            log_line(line + "\n")
+    return call
+
+
 class Console:
     def __init__(self, stream: Optional[TextIO] = None):
         self.stream = stream or sys.stdout
@@ -31,15 +139,14 @@ class Console:
     def __call__(self, line: str) -> None:
         """A line (on a terminal, above the bar, which is redrawn under it)."""
         with OUTPUT:
-            if not self.tty:
-                self.stream.write(line + "\n")
+            if not self.tty or _CLOSED:
+                write(self.stream, line + "\n")
             else:
-                self.stream.write((CLEAR if self._bar else "") + line + "\n" + self._bar)
-            self.stream.flush()
+                write(self.stream, (CLEAR if self._bar else "") + line + "\n" + self._bar)
 
     def progress(self, line: str, fraction: float) -> None:
         """The bar, with ``line`` beside it; at 1 it stays as a plain line."""
-        if not self.tty:
+        if not self.tty or _CLOSED:
             return self(line)
         filled = int(round(min(max(fraction, 0.0), 1.0) * BAR_WIDTH))
         columns = shutil.get_terminal_size((100, 20)).columns
@@ -48,12 +155,11 @@ class Console:
             if fraction >= 1:
                 self._bar = ""
                 _OPEN.discard(id(self))
-                self.stream.write(CLEAR + bar + "\n")
+                write(self.stream, CLEAR + bar + "\n")
             else:
                 self._bar = bar
                 _OPEN.add(id(self))
-                self.stream.write(CLEAR + bar)
-            self.stream.flush()
+                write(self.stream, CLEAR + bar)
 
     def close(self) -> None:
         """Ends a bar left open (a stop before the end), so what follows starts a line."""
@@ -61,8 +167,7 @@ class Console:
             _OPEN.discard(id(self))
             if self._bar:
                 self._bar = ""
-                self.stream.write("\n")
-                self.stream.flush()
+                write(self.stream, "\n")
 
 
 def show_progress(print_fn: Callable[[str], None], line: str, fraction: float) -> None:

@@ -27,7 +27,8 @@ import sys
 import threading
 from typing import Callable, Optional, Union
 
-from gnc_brax.run.console import OUTPUT, bar_open  # stdlib only: cheap before the heavy imports
+from gnc_brax.run.console import (OUTPUT, bar_open, closed,  # stdlib only: cheap before the
+                                  log_line)  # heavy imports
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
@@ -80,6 +81,8 @@ def say(line: str, last: bool = False) -> None:
         if last:
             _flush(sys.stdout)
         os.write(2, (("\n" if bar_open() else "") + line + "\n").encode())
+        if closed():  # stderr to /dev/null by now: the line goes to the run's console.log
+            log_line(line + "\n")
     except OSError:
         pass
     finally:

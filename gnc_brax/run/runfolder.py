@@ -24,7 +24,7 @@ import socket
 import time
 from pathlib import Path
 
-from gnc_brax.run import distributed, interrupts, manifest
+from gnc_brax.run import console, distributed, interrupts, manifest
 from gnc_brax.errors import ConfigError
 
 LOCK = ".lock"
@@ -234,9 +234,11 @@ def claim(out, fresh: bool, overwrite: bool = False):
                        f"{out} is as it was: the same --resume continues it")
     held = out.resolve()
     _HELD.add(held)
+    console.hold(out)  # where the lines go if the output closes
     try:
         yield out
     finally:
+        console.hold(None)
         _HELD.discard(held)
         if fd is not None:
             os.close(fd)  # closing the last descriptor drops the lock
