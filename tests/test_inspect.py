@@ -117,9 +117,12 @@ def test_eval_gives_the_return_of_the_runs_last_evaluation(run_dir, inspected):
 def test_mp4_has_one_frame_per_step_and_the_robot_moves(inspected, gl_backend):
     if not gl_backend:
         pytest.skip("no OpenGL backend (EGL or OSMesa) for MuJoCo's offscreen renderer")
+    import warnings
     import imageio_ffmpeg
     reader = imageio_ffmpeg.read_frames(str(inspected["video"]))
-    meta = next(reader)
+    with warnings.catch_warnings():  # as write_mp4's: ffmpeg is exec'd at once (issue 42 part 5)
+        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+        meta = next(reader)
     width, height = meta["size"]
     frames = np.stack([np.frombuffer(f, np.uint8).reshape(height, width, 3) for f in reader])
     assert len(frames) == inspected["steps"]
