@@ -8,6 +8,7 @@ into our one program on CPU and GPU alike. DM Control tasks end only by their ti
 Playground env sets ``done`` only where the physics went NaN): ``VecEnv`` cuts each episode at
 the registry's length and marks it truncated, so every episode end bootstraps.
 """
+import copy
 import types
 
 from envs.quiet import quiet_imports
@@ -38,6 +39,31 @@ def installed() -> bool:
     return importlib.util.find_spec("mujoco_playground") is not None
 
 
+def on_jax(env):
+    """A user's ``MjxEnv`` on MJX's JAX implementation: Playground 0.2 builds its tasks on
+    MuJoCo Warp by default (``registry.load('CartpoleBalance')``), whose step does not run in
+    our vmapped ``jit``. A copy with ``impl`` set to jax in its config and its ``mjx.Model`` put
+    again for it (the same as building it with ``config_overrides={'impl': 'jax'}``, reset and
+    step bit for bit); an env that keeps them elsewhere is one line."""
+    config = getattr(env, "_config", None)
+    impl = getattr(config, "impl", "jax") if config is not None else "jax"
+    if str(impl) == "jax":
+        return env
+    if not hasattr(env, "_mjx_model"):
+        from gnc_brax.errors import ConfigError
+        raise ConfigError(f"{type(env).__name__} runs on MJX's {impl!r} implementation and keeps "
+                          f"no _mjx_model to rebuild for JAX's: build it with "
+                          f"config_overrides={{'impl': 'jax'}}")
+    from mujoco import mjx
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        config.impl = "jax"
+    ours = copy.copy(env)
+    ours._config = config.lock()
+    ours._mjx_model = mjx.put_model(env.mj_model, impl="jax")
+    return ours
+
+
 class PlaygroundEnv:
     """One Playground DM Control task; ``overrides`` go to its config (e.g. ``ctrl_dt``)."""
 
@@ -51,7 +77,7 @@ class PlaygroundEnv:
                 from mujoco_playground import dm_control_suite
                 env = dm_control_suite.load(name, config_overrides={"impl": "jax", **overrides})
         self._brax_state, self._playground_state = State, PlaygroundState
-        self._env = env
+        self._env = on_jax(env)
         self.sys = types.SimpleNamespace(mj_model=self._env.mj_model)  # what inspect draws
         self.name = name
 

@@ -110,3 +110,30 @@ def test_a_dmc_env_without_the_extra_is_one_line_and_exit_2(monkeypatch, capsys)
     assert train.main(["--env", TASK, "--num_envs", "16"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and 'pip install -e ".[playground]"' in err, err
+
+
+def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
+    """Issue 42 part 1: `gnc_brax.train(registry.load('CartpoleBalance'), ...)`, no override
+    (Playground 0.2 builds it on MuJoCo Warp), crashed in the env wrapper. It is rebuilt on MJX's
+    JAX implementation: its first steps equal those of the env built with impl 'jax'."""
+    import gnc_brax
+    from mujoco_playground import registry
+    env = registry.load("CartpoleBalance")
+    assert str(env._config.impl) != "jax"  # what makes this test the user's case
+    ours = playground.on_jax(env)
+    ref = registry.load("CartpoleBalance", config_overrides={"impl": "jax"})
+    actions = jnp.linspace(-1, 1, 8)[:, None]
+    for built in (ours, ref):
+        state = jax.jit(built.reset)(jax.random.PRNGKey(3))
+        step = jax.jit(built.step)
+        for a in actions:
+            state = step(state, a)
+        built.final_obs = np.asarray(state.obs)
+    np.testing.assert_array_equal(ours.final_obs, ref.final_obs)
+    assert str(env._config.impl) != "jax"  # the user's object is left as it was
+    _, params, metrics = gnc_brax.train(env, num_envs=4, num_timesteps=512, num_evals=2,
+                                        batch_size=16, grad_updates_per_step=1, hidden_size=16,
+                                        num_eval_envs=2, learning_starts=64, buffer_size=1024,
+                                        episode_length=20, out=str(tmp_path / "run"),
+                                        print_fn=None)
+    assert np.isfinite(metrics["eval_return"])
