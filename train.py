@@ -12,11 +12,17 @@ def main(argv=None) -> int:
     if any(a == "--eval" or a.startswith("--eval=") for a in argv):
         from gnc_brax.inspection import main as inspect_main  # see what a run learned
         return inspect_main(argv)
-    if any(a == "--offline" or a.startswith("--offline=") for a in argv):
-        from gnc_brax.offline.cli import main as offline_main
-        return offline_main(argv)
-    from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
-    return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
+    from gnc_brax.run import console  # stdlib only: the heartbeat runs from here on
+    console.watch(console.Console())
+    console.doing("importing JAX, Brax and MuJoCo")
+    try:
+        if any(a == "--offline" or a.startswith("--offline=") for a in argv):
+            from gnc_brax.offline.cli import main as offline_main
+            return offline_main(argv)
+        from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
+        return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
+    finally:
+        console.doing(None)  # done: nothing more to say (an in-process caller goes on quietly)
 
 
 def train(argv, diverged_exit, use_compile_cache) -> int:
@@ -31,8 +37,10 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
         return 0
     use_compile_cache(args.compile_cache)
     # Process 0 speaks for a multi-process run.
-    from gnc_brax.run.console import Console
-    print_fn = Console() if distributed.is_primary() else (lambda line: None)
+    from gnc_brax.run import console
+    console.doing("building the env")
+    print_fn = console.watch(console.Console()) if distributed.is_primary() else (
+        lambda line: None)
     try:
         return train_or_resume(args, config, hyper, axes, print_fn, diverged_exit)
     finally:

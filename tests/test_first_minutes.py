@@ -2,7 +2,9 @@
 ETA, the terminal's progress bar, plots that say what they draw, --help's defaults, datasets of
 whole episodes. (Ctrl-C at any moment: tests/test_interrupts.py.)"""
 import io
+import os
 import re
+import sys
 from pathlib import Path
 
 import jax
@@ -209,3 +211,33 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     short = OfflineConfig(algo="td3-bc", env="point_mass", eval_every=PROBE_FROM - 1,
                           num_updates=2 * PROBE_FROM)
     assert probe_fn(trainer, device_data, short) is None  # its first line comes soon anyway
+
+
+def test_the_heartbeat_speaks_after_a_silence_in_any_phase(monkeypatch):
+    """Issue 42 part 3: a line whenever the command has been silent for HEARTBEAT_S, naming
+    the phase and, where known, how long it took before; none while lines come."""
+    from gnc_brax.run import console
+    monkeypatch.setattr(console, "HEARTBEAT_S", 30.0)
+    console.doing("training an epoch", "the last took 4m12s")
+    start = console._PHASE["since"]
+    console._PHASE["last_line"] = start
+    assert console.due(start + 29.0) is None
+    assert console.due(start + 95.0) == "still training an epoch (1m35s so far; the last took " \
+                                         "4m12s)"
+    console._PHASE["last_line"] = start + 90.0  # a line came meanwhile
+    assert console.due(start + 95.0) is None
+    console.doing(None)
+    assert console.due(start + 1e4) is None
+
+
+def test_train_py_is_never_silent_from_launch(tmp_path):
+    """With a 2 s heartbeat, the tiny run's imports, tracing and compiles each speak."""
+    import subprocess
+    done = subprocess.run([sys.executable, str(ROOT / "train.py"), "--env", "point_mass",
+                           "--num_envs", "4", "--num_timesteps", "416", "--num_evals", "2",
+                           "--out", str(tmp_path / "run"), "--compile_cache", ""],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, GNC_BRAX_HEARTBEAT_S="2"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    still = [line for line in done.stdout.splitlines() if line.startswith("still ")]
+    assert any("tracing and compiling the programs" in line for line in still), done.stdout

@@ -22,7 +22,7 @@ import numpy as np
 from envs import UnknownEnvError, get_spec, make as make_env
 from gnc_brax import datasets, logs
 from gnc_brax.run import checkpoint, runlog
-from gnc_brax.run.console import Console
+from gnc_brax.run.console import Console, watch
 from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
@@ -142,7 +142,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = args.out or f"runs/offline-{config.env}-{config.algo}-{stamp}"
         random_ref, expert_ref = references(args, data)
-        console = Console()
+        console = watch(Console())  # train.py's, where it made one
         try:
             return diverged_exit(train_offline(
                 config, hyper, axes, args.seeds, data, Path(out), dataset_path=args.offline,

@@ -20,7 +20,7 @@ from flax import serialization
 
 from gnc_brax import logs
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import checkpoint, distributed, manifest, runfolder, runlog
+from gnc_brax.run import checkpoint, console, distributed, manifest, runfolder, runlog
 from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
@@ -250,6 +250,7 @@ def _run_batches(job, runs, root, batch, root_info, checkpoints, resume, stop_af
                     open_log(r)
                 t0 = time.perf_counter()
                 if not compiled:
+                    console.doing("tracing and compiling init and prefill")
                     print_fn(f"{tag}{' ' if tag else ''}compiling init and prefill")
                 with still_compiling(print_fn, "init and prefill") if not compiled else \
                         contextlib.nullcontext():

@@ -132,12 +132,20 @@ def guarded(print_fn: Callable[[str], None]) -> Callable[[str], None]:
 
 class Console:
     def __init__(self, stream: Optional[TextIO] = None):
-        self.stream = stream or sys.stdout
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._stream = stream  # None: sys.stdout as it is at each line (tests replace it)
         self._bar = ""
+
+    @property
+    def stream(self) -> TextIO:
+        return self._stream or sys.stdout
+
+    @property
+    def tty(self) -> bool:
+        return bool(getattr(self.stream, "isatty", lambda: False)())
 
     def __call__(self, line: str) -> None:
         """A line (on a terminal, above the bar, which is redrawn under it)."""
+        _PHASE["last_line"] = time.monotonic()
         with OUTPUT:
             if not self.tty or _CLOSED:
                 write(self.stream, line + "\n")
@@ -148,6 +156,7 @@ class Console:
         """The bar, with ``line`` beside it; at 1 it stays as a plain line."""
         if not self.tty or _CLOSED:
             return self(line)
+        _PHASE["last_line"] = time.monotonic()
         filled = int(round(min(max(fraction, 0.0), 1.0) * BAR_WIDTH))
         columns = shutil.get_terminal_size((100, 20)).columns
         bar = f"[{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {line}"[:max(columns - 1, 10)]
@@ -168,6 +177,47 @@ class Console:
             if self._bar:
                 self._bar = ""
                 write(self.stream, "\n")
+
+
+# --- never silent: a line at least every HEARTBEAT_S, whatever the phase ----------------------
+HEARTBEAT_S = float(os.environ.get("GNC_BRAX_HEARTBEAT_S", "30"))
+_PHASE = {"what": None, "since": 0.0, "before": None, "last_line": time.monotonic()}
+_WATCHED: list = []  # the command's console, once ``watch`` started its heartbeat
+
+
+def duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds}s" if seconds < 60 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def doing(what: Optional[str], before: Optional[str] = None) -> None:
+    """What the command is doing now (None: nothing worth a heartbeat), and where it is
+    known, how long the same took before ("the last took 4m12s")."""
+    _PHASE.update(what=what, since=time.monotonic(), before=before)
+
+
+def due(now: float) -> Optional[str]:
+    """The heartbeat's line at ``now`` if nothing was printed for HEARTBEAT_S, else None."""
+    if _PHASE["what"] is None or now - _PHASE["last_line"] < HEARTBEAT_S:
+        return None
+    before = f"; {_PHASE['before']}" if _PHASE["before"] else ""
+    return f"still {_PHASE['what']} ({duration(now - _PHASE['since'])} so far{before})"
+
+
+def watch(console: "Console") -> "Console":
+    """From now to the command's end, ``console`` says what is going on whenever it has been
+    silent for HEARTBEAT_S (a daemon thread; the lines of any phase count)."""
+    if not _WATCHED:
+        _WATCHED.append(console)
+
+        def beat():
+            while True:
+                time.sleep(min(5.0, HEARTBEAT_S / 3))
+                line = due(time.monotonic())
+                if line is not None:
+                    console(line)
+        threading.Thread(target=beat, name="gnc_brax-heartbeat", daemon=True).start()
+    return _WATCHED[0]
 
 
 def show_progress(print_fn: Callable[[str], None], line: str, fraction: float) -> None:

@@ -24,7 +24,7 @@ from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
-from gnc_brax.run import checkpoint, distributed, interrupts, runlog
+from gnc_brax.run import checkpoint, console, distributed, interrupts, runlog
 from gnc_brax.errors import ConfigError
 
 
@@ -214,8 +214,12 @@ class RunDriver:
         An epoch that ``compiling`` its program is left out of the ETA. ``during_call``: a
         context held over the call alone (its compile and dispatch, not the run)."""
         t = time.perf_counter()
+        console.doing("compiling and running the first epoch" if compiling else "training an epoch",
+                      f"the last took {console.duration(self.interval_s)}"
+                      if self.intervals else None)
         with during_call or contextlib.nullcontext():
             state, metrics = fn(*args)
+        console.doing("writing the records and the checkpoint")
         metrics = distributed.to_host(metrics)
         now = time.perf_counter()
         self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now

@@ -13,7 +13,7 @@ from flax import serialization
 
 from envs import get_spec
 from gnc_brax import logs, replay
-from gnc_brax.run import distributed, runlog
+from gnc_brax.run import console, distributed, runlog
 from gnc_brax.run.provenance import code_version, device_description, versions
 from gnc_brax.run.console import show_progress
 from gnc_brax.config import ConfigError, TrainConfig, schedule
@@ -246,6 +246,7 @@ def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num
     cpu_hint(config.env, print_fn, config.num_envs)
 
     from gnc_brax.run.programs import NAMES, Programs
+    console.doing("tracing and compiling the programs")
     t0 = time.perf_counter()
     programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
         ("redraw_starts", "train_epoch", "evaluate") if state is not None else NAMES),
