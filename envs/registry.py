@@ -169,7 +169,9 @@ def get_spec(name: str) -> EnvSpec:
         return _factory(name)
     if name.startswith(PYTHON_PREFIX):
         raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "
-                              f"again: gnc_brax.train(env, resume=RUN_DIR)")
+                              f"again: gnc_brax.train(env, resume=RUN_DIR) trains on, "
+                              f"gnc_brax.load_policy(RUN_DIR, environment=env) gives a "
+                              f"finished run's policy")
     try:
         return REGISTRY[name]
     except KeyError:

@@ -10,16 +10,21 @@ The public names (each loads on first use, so importing the package stays cheap)
 - ``load_policy(RUN_DIR) -> (make_policy, params)``: a finished run's policy, or its latest
   checkpoint's.
 - ``export_onnx(RUN_DIR, PATH)``: the deterministic policy, normalizer inside, as ONNX.
+- ``Interrupted``: what ``train`` and ``sweep`` raise when Ctrl-C or SIGTERM stopped them at an
+  epoch's end, with a checkpoint (a ``KeyboardInterrupt``; ``.code`` is the exit code).
 
 Their code is in ``gnc_brax/api.py``; ``python train.py`` is the same through flags.
 """
 from gnc_brax.launch import LAUNCHED_AT  # noqa: F401  (first: start-up is counted from it)
 
 __version__ = "0.1.0"
-__all__ = ["train", "sweep", "load_policy", "export_onnx"]
+__all__ = ["train", "sweep", "load_policy", "export_onnx", "Interrupted"]
 
 
 def __getattr__(name):  # imported on first use, so that importing the package stays cheap
+    if name == "Interrupted":  # a Ctrl-C's stop at an epoch's end, with a checkpoint
+        from gnc_brax.run.driver import Interrupted
+        return Interrupted
     if name == "export_onnx":
         from gnc_brax import export
         return export.export_onnx

@@ -10,8 +10,9 @@ keyword is checked before anything compiles: a callback that is not callable, a 
 ``train.py`` that no keyword stands for (``eval``, ``compile_cache``, ...), a run's own
 setting given beside ``resume``, a Brax name given beside ours are refused, naming it.
 """
-import contextlib
+import functools
 import numbers
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -97,15 +98,30 @@ def check_keywords(given: dict, call: str) -> None:
             raise ConfigError(f"{brax} and {both[0]} both set {both[0]}: give one")
 
 
-@contextlib.contextmanager
-def as_keywords():
-    """A run folder's refusal in the words of the keyword: ``overwrite=True``, not the flag."""
-    try:
-        yield
-    except ConfigError as e:
-        if "--overwrite" not in str(e):
-            raise
-        raise ConfigError(str(e).replace("--overwrite", "overwrite=True")) from None
+def keyword_words(text: str, given=()) -> str:
+    """A refusal in the words of the keywords a Python caller passed, not of train.py's flags:
+    ``num_envs``, the Brax name where one was given (``min_replay_size``, not
+    ``--learning_starts``), ``overwrite=True``, "unknown keyword x". A command line it suggests
+    (``python train.py --resume ...``) keeps its flags."""
+    words, sep, command = text.partition("python train.py")
+    back = {ours: brax for brax, names in BRAX_NAMES.items() if brax in given for ours in names}
+    words = words.replace("--overwrite", "overwrite=True")
+    words = re.sub(r"unrecognized arguments: --([A-Za-z0-9_]+)(?: \S+)?",
+                   r"unknown keyword \1", words)
+    words = re.sub(r"--([a-z][a-z0-9_]*)", lambda m: back.get(m.group(1), m.group(1)), words)
+    return words + sep + command
+
+
+def in_keywords(fn):
+    """``fn``'s refusals (ConfigError, a ValueError) in the words of the keywords its caller
+    passed (``keyword_words``)."""
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except ConfigError as e:
+            raise ConfigError(keyword_words(str(e), kwargs)) from None
+    return call
 
 
 def flags(**values) -> list:
@@ -119,6 +135,7 @@ def flags(**values) -> list:
     return out
 
 
+@in_keywords
 def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[int] = None,
           episode_length: Optional[int] = None, num_envs: Optional[int] = None,
           num_eval_envs: Optional[int] = None, learning_rate: Optional[float] = None,
@@ -194,13 +211,12 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
-        with as_keywords():
-            result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
-                               eval_env=eval_env, randomization_fn=randomization_fn,
-                               checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
-                               print_fn=print_fn or (lambda *_: None),
-                               on_record=lambda record: (progress_fn or (lambda *_: None))(
-                                   record["env_steps"], record))
+        result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+                           eval_env=eval_env, randomization_fn=randomization_fn,
+                           checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
+                           print_fn=print_fn or (lambda *_: None),
+                           on_record=lambda record: (progress_fn or (lambda *_: None))(
+                               record["env_steps"], record))
         params = result["trainer"].saved(result["state"])
         trainer = result["trainer"]
     finally:
@@ -209,6 +225,7 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     return make_policy_fn(trainer, hyper), params, runlog.plain(result["metrics"][-1])
 
 
+@in_keywords
 def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = None,
           out: Optional[str] = None, resume: Optional[str] = None, overwrite: bool = False,
           eval_env=None,
@@ -261,13 +278,12 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
         root = Path(temporary.name) / "sweep" if temporary else Path(out)
-        with as_keywords():
-            result = run_sweep(
-                config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
-                runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
-                overwrite=overwrite, loggers=loggers,
-                trainer=make_train(config, env=env, eval_env=eval_env,
-                                   randomization_fn=randomization_fn))
+        result = run_sweep(
+            config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
+            runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
+            overwrite=overwrite, loggers=loggers,
+            trainer=make_train(config, env=env, eval_env=eval_env,
+                               randomization_fn=randomization_fn))
         members = {}
         for d in sorted(p for p in (Path(result["root"]) / "runs").iterdir() if p.is_dir()):
             info = runlog.read_config(d)["sweep_run"]

@@ -222,7 +222,9 @@ def schedule(config) -> Schedule:
         need = (prefill + config.num_evals) * n
         raise ConfigError(f"--num_timesteps {config.num_timesteps} is too small for "
                           f"{config.num_evals} evaluations with {n} envs; it needs at least "
-                          f"{need}")
+                          f"{need}: the prefill of {prefill * n} random-action steps first "
+                          f"(--learning_starts {config.learning_starts}, at least one batch, "
+                          f"in whole steps of the {n} envs), then a step per evaluation")
     capacity = (config.buffer_size // n) * n
     if capacity < prefill * n:
         raise ConfigError(f"--buffer_size {config.buffer_size} is smaller than the "

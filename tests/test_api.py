@@ -112,13 +112,16 @@ def test_a_run_of_the_test_files_env_resumes(trained, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, error, says", [
-    (dict(num_envs=0), ValueError, "--num_envs"),
-    (dict(beta=float("nan")), ValueError, "--beta"),
-    (dict(algo="td3", alpha=0.2), ValueError, "--alpha is not read by td3"),
-    (dict(learning_rate=-1.0), ValueError, "--lr_actor"),
-    (dict(no_such_flag=1), ValueError, "no_such_flag"),
+    (dict(num_envs=0), ValueError, "^num_envs must be a positive integer, got 0$"),
+    (dict(beta=float("nan")), ValueError, "^beta must be a finite number"),
+    (dict(algo="td3", alpha=0.2), ValueError, "^alpha is not read by td3"),
+    (dict(learning_rate=-1.0), ValueError, "^learning_rate must be > 0"),  # Brax's name, given
+    (dict(no_such_flag=1), ValueError, "^unknown keyword no_such_flag$"),
+    (dict(num_timesteps=10), ValueError, r"^num_timesteps 10 is too small .* the prefill of "
+     r"\d+ random-action steps first \(min_replay_size"),  # TINY's Brax name for learning_starts
 ])
 def test_bad_arguments_raise_before_anything_compiles(kwargs, error, says):
+    """Issue 42 part 4: in the words of the keywords passed, not of train.py's flags."""
     with pytest.raises(error, match=says):
         gnc_brax.train(Drift(), **{**TINY, **kwargs})
 
@@ -175,7 +178,7 @@ def test_a_sweep_returns_every_member_and_the_summary():
         np.testing.assert_allclose(row["mean"], np.mean(finals), rtol=1e-6)
         np.testing.assert_allclose(row["std"], np.std(finals, ddof=1), rtol=1e-6)
     assert {row["beta"] for row in result["summary"]} == {0.0, 0.05}
-    with pytest.raises(ValueError, match="--sweep beta"):
+    with pytest.raises(ValueError, match="sweep beta: 0.0 and 0.0"):
         gnc_brax.sweep(Drift(), beta=[0.0, 0.0], **TINY)
 
 
@@ -229,9 +232,12 @@ def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
     name, env = api.env_name(Drift())
     settings = {k: v for k, v in TINY.items() if k != "print_fn"}
     _, config, hyper, _ = parse(["--env", name] + api.flags(**settings))
-    from gnc_brax.run.driver import Interrupted
-    with pytest.raises(Interrupted):
+    try:  # issue 42 part 4: a script's own `except KeyboardInterrupt` catches the stop
         train_run(config, hyper, out, env=env, stop_after_epochs=1, print_fn=lambda _: None)
+    except KeyboardInterrupt as stop:
+        assert isinstance(stop, gnc_brax.Interrupted) and stop.code == 143  # as a SIGTERM
+    else:
+        pytest.fail("not stopped")
     assert not (out / "params.msgpack").exists()
     make_policy, params = gnc_brax.load_policy(out, environment=Drift())
     policy = make_policy(params)
@@ -240,3 +246,27 @@ def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
         eval_key(jax.random.PRNGKey(config.seed), 1))
     recorded = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
     np.testing.assert_allclose(float(jnp.mean(returns)), recorded["eval_return"], rtol=1e-5)
+
+
+def test_a_users_print_fn_gets_whole_lines_from_two_threads():
+    """Issue 42 part 4: with print_fn=print a resume printed '...compilation started)compiled
+    in 73.6s' and an empty line: the compile watcher's thread and the loop wrote at once, and
+    print writes a line and its newline apart. The guarded print_fn takes one line at a time."""
+    import io
+    import threading
+    import time
+    from gnc_brax.run import console
+    out = io.StringIO()
+
+    def slow_print(line):  # print's two writes, with the room between them a thread needs
+        out.write(line)
+        time.sleep(0.001)
+        out.write("\n")
+    guarded = console.guarded(slow_print)
+    threads = [threading.Thread(target=lambda n=n: [guarded(f"line {n}") for _ in range(50)])
+               for n in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(out.getvalue().splitlines()) == sorted([f"line {n}" for n in range(2)] * 50)

@@ -112,7 +112,9 @@ def _probe(stream) -> None:
 
 def guarded(print_fn: Callable[[str], None]) -> Callable[[str], None]:
     """A user's ``print_fn`` (say ``print`` in a script piped to grep) that a closed output
-    does not stop: from then on its lines go to console.log."""
+    does not stop (from then on its lines go to console.log), called one line at a time: the
+    compile watcher's thread and the loop print at once, and ``print`` writes a line and its
+    newline apart (two lines ran together, then an empty one)."""
     if print_fn is None or isinstance(print_fn, Console):
         return print_fn
 
@@ -120,7 +122,8 @@ def guarded(print_fn: Callable[[str], None]) -> Callable[[str], None]:
         if _CLOSED:
             return log_line(line + "\n")
         try:
-            print_fn(line)
+            with OUTPUT:
+                print_fn(line)
         except (OSError, ValueError) as e:
             if not _closed(e):
                 raise

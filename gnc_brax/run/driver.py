@@ -32,8 +32,10 @@ class NonFiniteError(RuntimeError):
     """A NaN/inf in training under --on_nonfinite stop; the message is one line."""
 
 
-class Interrupted(RuntimeError):
-    """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code."""
+class Interrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code. A KeyboardInterrupt,
+    so that a script's ``except KeyboardInterrupt`` around ``gnc_brax.train`` catches the stop of
+    its Ctrl-C (``gnc_brax.Interrupted``)."""
 
     def __init__(self, message: str, code: int):
         super().__init__(message)
