@@ -8,6 +8,7 @@ n = ``num_samples`` (10) candidates; acting takes ``ACT_SAMPLES`` (100), as BCQ'
 ``select_action`` does.
 """
 import dataclasses
+import types
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +49,9 @@ NUM_CRITICS = 2
 ACT_SAMPLES = 100  # candidates per state when acting (BCQ's code: 100; its target uses 10)
 
 
-def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+def networks(config, obs_size: int, action_size: int) -> types.SimpleNamespace:
+    """BCQ's networks (twin critics, the perturbation, the VAE), what they compute together and
+    their init."""
     widths = (config.hidden_size, max(1, 3 * config.hidden_size // 4))
     latent_size = 2 * action_size
     n = config.num_samples
@@ -88,6 +91,17 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
                     actor_opt=adam_init(actor, hyper.lr_actor),
                     critic_opt=adam_init(critic, hyper.lr_critic),
                     vae_opt=adam_init(vae, hyper.lr_vae))
+
+    return types.SimpleNamespace(q_one=q_one, q_all=q_all, perturb=perturb, decode=decode,
+                                 candidates=candidates, encoder=encoder, decoder=decoder,
+                                 init=init, num_samples=n)
+
+
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+    nets = networks(config, obs_size, action_size)
+    q_one, q_all, perturb, decode, candidates = (nets.q_one, nets.q_all, nets.perturb,
+                                                 nets.decode, nets.candidates)
+    encoder, decoder, init, n = nets.encoder, nets.decoder, nets.init, nets.num_samples
 
     def vae_loss(vae, batch, key):
         out = encoder.apply(vae["encoder"], jnp.concatenate([batch.obs, batch.action], -1))

@@ -51,24 +51,12 @@ DEFAULTS = {}
 REQUIRES = {"lr_alpha": "learn_alpha"}  # read only with that setting on
 
 
-def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+def losses(algo: str, config, nets, action_size: int):
+    """-> (critic_loss, actor_loss, alpha_loss) of ``algo``: eq. (11) with eq. (12)'s target,
+    minus eq. (14), SAC's temperature loss (Brax's ``losses.py`` of its SAC, as functions)."""
     use_vp, use_pr = algo in VALUE_PENALTY, algo in POLICY_REGULARIZATION
-    nets = networks_of(config, obs_size, action_size, squash=config.policy == "tanh")
     q_fn = nets.critic_apply_one
     target_entropy = -float(action_size)
-
-    def alpha_of(state, hyper):
-        return jnp.exp(state["log_alpha"]) if config.learn_alpha else hyper.alpha
-
-    def init(key, hyper):
-        k_policy, k_critic = jax.random.split(key, 4)[:2]  # the trainer takes the other two
-        policy, critic = nets.policy_init(k_policy), nets.critic_init(k_critic)
-        state = dict(policy=policy, policy_opt=adam_init(policy, hyper.lr_actor), critic=critic,
-                     target_critic=critic, critic_opt=adam_init(critic, hyper.lr_critic))
-        if config.learn_alpha:
-            log_alpha = jnp.log(hyper.alpha)
-            state.update(log_alpha=log_alpha, alpha_opt=adam_init(log_alpha, hyper.lr_alpha))
-        return state
 
     def critic_loss(critic, target_critic, policy, alpha, hyper, batch, key):
         """Eq. (11) with the target of eq. (12) and SAC's entropy term; ``batch`` normalized."""
@@ -103,6 +91,26 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     def alpha_loss(log_alpha, log_prob):
         """SAC's automatic temperature: keeps the entropy near -|A|."""
         return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-log_prob - target_entropy))
+
+    return critic_loss, actor_loss, alpha_loss
+
+
+def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
+    nets = networks_of(config, obs_size, action_size, squash=config.policy == "tanh")
+    critic_loss, actor_loss, alpha_loss = losses(algo, config, nets, action_size)
+
+    def alpha_of(state, hyper):
+        return jnp.exp(state["log_alpha"]) if config.learn_alpha else hyper.alpha
+
+    def init(key, hyper):
+        k_policy, k_critic = jax.random.split(key, 4)[:2]  # the trainer takes the other two
+        policy, critic = nets.policy_init(k_policy), nets.critic_init(k_critic)
+        state = dict(policy=policy, policy_opt=adam_init(policy, hyper.lr_actor), critic=critic,
+                     target_critic=critic, critic_opt=adam_init(critic, hyper.lr_critic))
+        if config.learn_alpha:
+            log_alpha = jnp.log(hyper.alpha)
+            state.update(log_alpha=log_alpha, alpha_opt=adam_init(log_alpha, hyper.lr_alpha))
+        return state
 
     def update(state, hyper, batch, key, step):
         k_critic, k_actor = jax.random.split(key)

@@ -260,12 +260,40 @@ def claim_out(out: Path, env: str):
         os.close(fd)
 
 
+def train_behaviour(config, hyper: dict, env, key, keep_replay: bool, print_fn):
+    """The online run whose policies the trained kinds collect with: -> (trainer, each
+    epoch's (agent, normalizer, hyper) on the host, eval returns, env steps, and with
+    ``keep_replay`` the replay buffer's history)."""
+    from gnc_brax.config import make_hyper
+    from gnc_brax.loop import make_train
+    trainer = make_train(config, env)
+    history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
+               if keep_replay else None)
+    t0 = time.perf_counter()
+    print_fn(f"training the behaviour policy ({config.algo}, {config.num_evals} epochs): "
+             f"compiling its programs")
+    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(key, make_hyper(config.algo, hyper)))
+    epoch = jax.jit(trainer.epoch)
+    if history:
+        history.add(state.replay, int(state.env_steps))
+    snapshots, returns, env_steps = [], [], []
+    for e in range(1, config.num_evals + 1):
+        state, metrics = epoch(state)
+        returns.append(float(metrics["eval_return"]))
+        env_steps.append(int(metrics["env_steps"]))
+        snapshots.append(jax.device_get((state.agent, state.normalizer, state.hyper)))
+        if history:
+            history.add(state.replay, env_steps[-1])
+        print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
+                 f"{env_steps[-1]} env steps, eval return {returns[-1]:.2f} "
+                 f"({time.perf_counter() - t0:.0f}s)")
+    return trainer, snapshots, returns, env_steps, history
+
+
 def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs: int,
                   medium_fraction: float, print_fn=print) -> Dict[str, Dataset]:
     """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one."""
-    from gnc_brax.config import make_hyper, resolve_episode_length
-    from gnc_brax.loop import make_train
-
+    from gnc_brax.config import resolve_episode_length
     from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn, max(config.num_envs, collect_envs or 0))
     env = make_env(config.env)
@@ -299,27 +327,8 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
                                  ref_expert_return=float("nan"))
         return made
 
-    trainer = make_train(config, env)
-    history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
-               if "medium-replay" in kinds else None)
-    t0 = time.perf_counter()
-    print_fn(f"training the behaviour policy ({config.algo}, {config.num_evals} epochs): "
-             f"compiling its programs")
-    state = jax.jit(trainer.prefill)(jax.jit(trainer.init)(k_train, make_hyper(config.algo, hyper)))
-    epoch = jax.jit(trainer.epoch)
-    if history:
-        history.add(state.replay, int(state.env_steps))
-    snapshots, returns, env_steps = [], [], []
-    for e in range(1, config.num_evals + 1):
-        state, metrics = epoch(state)
-        returns.append(float(metrics["eval_return"]))
-        env_steps.append(int(metrics["env_steps"]))
-        snapshots.append(jax.device_get((state.agent, state.normalizer, state.hyper)))
-        if history:
-            history.add(state.replay, env_steps[-1])
-        print_fn(f"[{e}/{config.num_evals}] {config.algo} on {config.env}: "
-                 f"{env_steps[-1]} env steps, eval return {returns[-1]:.2f} "
-                 f"({time.perf_counter() - t0:.0f}s)")
+    trainer, snapshots, returns, env_steps, history = train_behaviour(
+        config, hyper, env, k_train, "medium-replay" in kinds, print_fn)
     expert = choose_expert(returns, random_return)
     expert_return = returns[expert]
     medium = choose_medium(returns, random_return, expert_return, medium_fraction)
