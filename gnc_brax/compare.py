@@ -231,6 +231,9 @@ def main(argv=None, print_fn=print) -> int:
         from envs import get_spec, UnknownEnvError
         envs = [e for e in args.envs.split(",") if e]
         algos = [a for a in args.algos.split(",") if a]
+        for flag, names in (("envs", envs), ("algos", algos)):
+            if not names:  # found by the entry-point fuzz: --envs '' made an empty table
+                raise ConfigError(f"--{flag} {getattr(args, flag)!r} names none")
         for env in envs:
             try:
                 get_spec(env)

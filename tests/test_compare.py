@@ -99,6 +99,8 @@ def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--envs", "nope"], "unknown env"),
+    (["--envs", ""], "--envs '' names none"),  # a traceback once (an empty table's CSV)
+    (["--envs", "point_mass", "--algos", ","], "--algos ',' names none"),
     (["--envs", "point_mass", "--algos", "ppo"], "unknown algo"),
     (["--envs", "point_mass", "--seeds", "0"], "--seeds must be a positive integer"),
     (["--envs", "point_mass", "--flags", "--beta nan"], "finite"),
