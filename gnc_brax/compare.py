@@ -198,6 +198,19 @@ def write_tables(out: Path, cells) -> str:
     return table
 
 
+def env_folder(out: Path, env: str) -> Path:
+    """``out/cells/ENV`` made as folders of ours, one per part of a name like dmc/CheetahRun."""
+    folder = manifest.subfolder(out, "cells")
+    for part in env.split("/"):
+        folder = manifest.subfolder(folder, part)
+    return folder
+
+
+def curves_path(out: Path, env: str) -> Path:
+    """``curves_ENV.png``, a / in the env's name as _ (dmc/CheetahRun: curves_dmc_CheetahRun)."""
+    return out / f"curves_{env.replace('/', '_')}.png"
+
+
 def check_ours(out: Path) -> None:
     """A comparison writes only into an empty folder or one whose manifest names everything
     in it (an earlier run of the same comparison): a rerun replaces only what it wrote."""
@@ -278,12 +291,12 @@ def main(argv=None, print_fn=print) -> int:
                     print_fn(f"{env}/{algo}: finished earlier, kept")
                     continue
                 print_fn(f"{env}/{algo}: {args.seeds} seeds")
-                manifest.subfolder(manifest.subfolder(out, "cells"), env)
+                env_folder(out, env)
                 run_cell(env, algo, args, cell_dir, print_fn)
         cells = collect(out, envs, algos)
         print_fn(write_tables(out, cells))
         for env, rows in cells.items():
-            stats.plot_curves(out / f"curves_{env}.png",
+            stats.plot_curves(curves_path(out, env),
                               {name: {"x": r["x"], "runs": r["curves"]}
                                for name, r in rows.items()}, f"{env}: eval return")
         print_fn(f"results in {out}")

@@ -132,3 +132,17 @@ def test_a_dataset_maker_replaces_only_a_file_it_wrote(tmp_path):
     with pytest.raises(ConfigError, match="make.lock that gnc_brax did not write"):
         make_main(argv)
     assert (tmp_path / ".point_mass.make.lock").read_text() == "the user's"
+
+
+def test_a_comparison_of_a_dmc_task_keeps_its_folders_and_plot_in_its_manifests(tmp_path):
+    """dmc/CartpoleSwingup's cell is cells/dmc/CartpoleSwingup/ALGO, its plot
+    curves_dmc_CartpoleSwingup.png: the CPU suite's comparison of it once ended in a
+    FileNotFoundError on curves_dmc/CartpoleSwingup.png, after its cells had trained."""
+    from gnc_brax import compare, stats
+    manifest.start(tmp_path)
+    folder = compare.env_folder(tmp_path, "dmc/CartpoleSwingup")
+    assert folder == tmp_path / "cells" / "dmc" / "CartpoleSwingup"
+    path = compare.curves_path(tmp_path, "dmc/CartpoleSwingup")
+    stats.plot_curves(path, {"gnc": {"x": [1, 2], "runs": [[0.0, 1.0]]}}, "dmc: eval return")
+    assert path.parent == tmp_path and path.stat().st_size > 0
+    assert manifest.foreign(tmp_path) == []
