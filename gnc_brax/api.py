@@ -119,8 +119,9 @@ def in_keywords(fn):
     def call(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except ConfigError as e:
-            raise ConfigError(keyword_words(str(e), kwargs)) from None
+        except ConfigError as e:  # the same error (its class, a TypeError too, and fields)
+            e.args = (keyword_words(str(e), kwargs),) + e.args[1:]
+            raise
     return call
 
 
