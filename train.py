@@ -13,6 +13,8 @@ def main(argv=None) -> int:
         from gnc_brax.inspection import main as inspect_main  # see what a run learned
         return inspect_main(argv)
     from gnc_brax.run import console  # stdlib only: the heartbeat runs from here on
+    if other_process(argv):
+        console.mute()  # another process of a multi-process run: process 0 speaks
     console.watch(console.Console())
     console.doing("importing JAX, Brax and MuJoCo")
     try:
@@ -23,6 +25,16 @@ def main(argv=None) -> int:
         return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
     finally:
         console.doing(None)  # done: nothing more to say (an in-process caller goes on quietly)
+
+
+def other_process(argv) -> bool:
+    """``--process_id N`` with N > 0: not the process that speaks for a multi-process run."""
+    for i, a in enumerate(argv):
+        if a.startswith("--process_id="):
+            return a.split("=", 1)[1] != "0"
+        if a == "--process_id" and i + 1 < len(argv):
+            return argv[i + 1] != "0"
+    return False
 
 
 def train(argv, diverged_exit, use_compile_cache) -> int:
@@ -38,6 +50,8 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
     use_compile_cache(args.compile_cache)
     # Process 0 speaks for a multi-process run.
     from gnc_brax.run import console
+    if not distributed.is_primary():
+        console.mute()
     console.doing("building the env")
     print_fn = console.watch(console.Console()) if distributed.is_primary() else (
         lambda line: None)

@@ -199,9 +199,15 @@ def doing(what: Optional[str], before: Optional[str] = None) -> None:
     _PHASE.update(what=what, since=time.monotonic(), before=before)
 
 
+def mute() -> None:
+    """No heartbeat from here on (a multi-process run's other processes: process 0 speaks)."""
+    _PHASE["muted"] = True
+
+
 def due(now: float) -> Optional[str]:
     """The heartbeat's line at ``now`` if nothing was printed for HEARTBEAT_S, else None."""
-    if _PHASE["what"] is None or now - _PHASE["last_line"] < HEARTBEAT_S:
+    if (_PHASE["what"] is None or _PHASE.get("muted")
+            or now - _PHASE["last_line"] < HEARTBEAT_S):
         return None
     before = f"; {_PHASE['before']}" if _PHASE["before"] else ""
     return f"still {_PHASE['what']} ({duration(now - _PHASE['since'])} so far{before})"
