@@ -3,8 +3,11 @@
 ``runner`` (one run, data parallel), ``batches`` (runs as a vmapped axis), ``driver`` (the
 timed epochs, records, checkpoints, signals and the non-finite stop they share), ``checkpoint``
 (written in the background, verified on restore), ``runfolder`` (the folder claimed: lock,
-overwrite), ``runlog`` (config.json, metrics.jsonl and the run's identity), ``provenance``
+overwrite), ``manifest`` (what we wrote in a folder, entered before it is written: all that is
+ever deleted), ``records`` (the schema of each file read back), ``runlog`` (config.json,
+metrics.jsonl and the run's identity), ``provenance``
 (versions, commit, devices), ``programs`` (the compiled programs and their timing),
 ``distributed`` (devices and processes), ``interrupts`` (SIGINT/SIGTERM at any moment) and
-``console`` (plain lines or a progress bar).
+``console`` (plain lines or a progress bar; a heartbeat; a closed output's lines kept in the run
+folder's console.log).
 """
