@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_golden import LONG_OFFLINE, LONG_ONLINE, tiny_dataset
+from tests.test_golden import LONG_OFFLINE, LONG_ONLINE, ONLINE, replaced, tiny_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 TRIES = int(os.environ.get("GNC_BRAX_INTERRUPT_TRIES", "1"))
@@ -201,11 +201,14 @@ def test_ctrl_c_after_the_pipe_s_reader_died_keeps_the_checkpoint(tmp_path):
     was a BrokenPipeError that cost the checkpoint. Now the output is dropped, the stop's
     promise is kept (a checkpoint, exit 130), console.log says what happened and holds the
     lines that followed, and --resume continues."""
-    proc = subprocess.Popen(online(tmp_path, "--checkpoint_every", "1"), cwd=ROOT,
+    # 20 epochs, not LONG_ONLINE's 400: the resume below trains what is left of the run.
+    argv = TRAIN + replaced(ONLINE, num_timesteps=16 + 40 * 20, num_evals=20) + [
+        "--algo", "gnc", "--out", str(tmp_path / "run"), "--checkpoint_every", "1"]
+    proc = subprocess.Popen(argv, cwd=ROOT,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     for line in proc.stdout:  # the reader goes once training runs
-        if "2/400]" in line:
+        if "2/20]" in line:
             break
     proc.stdout.close()
     time.sleep(1.0)

@@ -112,6 +112,7 @@ def test_a_dmc_env_without_the_extra_is_one_line_and_exit_2(monkeypatch, capsys)
     assert len(err.splitlines()) == 1 and 'pip install -e ".[playground]"' in err, err
 
 
+@pytest.mark.slow  # an MJX compile of its own: a minute on 2 cores
 def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
     """Issue 42 part 1: `gnc_brax.train(registry.load('CartpoleBalance'), ...)`, no override
     (Playground 0.2 builds it on MuJoCo Warp), crashed in the env wrapper. It is rebuilt on MJX's
