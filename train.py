@@ -25,6 +25,7 @@ def main(argv=None) -> int:
         return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
     finally:
         console.doing(None)  # done: nothing more to say (an in-process caller goes on quietly)
+        console.mute(False)
 
 
 def other_process(argv) -> bool:

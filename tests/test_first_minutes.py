@@ -216,8 +216,11 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
 def test_the_heartbeat_speaks_after_a_silence_in_any_phase(monkeypatch):
     """Issue 42 part 3: a line whenever the command has been silent for HEARTBEAT_S, naming
     the phase and, where known, how long it took before; none while lines come."""
+    import train
     from gnc_brax.run import console
     monkeypatch.setattr(console, "HEARTBEAT_S", 30.0)
+    # An earlier in-process command of another process's id mutes only itself.
+    assert train.main(["--env", "point_mass", "--process_id", "1", "--num_processes", "1"]) == 2
     console.doing("training an epoch", "the last took 4m12s")
     start = console._PHASE["since"]
     console._PHASE["last_line"] = start

@@ -199,9 +199,10 @@ def doing(what: Optional[str], before: Optional[str] = None) -> None:
     _PHASE.update(what=what, since=time.monotonic(), before=before)
 
 
-def mute() -> None:
-    """No heartbeat from here on (a multi-process run's other processes: process 0 speaks)."""
-    _PHASE["muted"] = True
+def mute(muted: bool = True) -> None:
+    """No heartbeat until the command ends (a multi-process run's other processes: process 0
+    speaks); ``mute(False)`` at its end, for an in-process caller's next command."""
+    _PHASE["muted"] = muted
 
 
 def due(now: float) -> Optional[str]:
