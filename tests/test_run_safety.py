@@ -90,7 +90,13 @@ USERS_FILES = [".git/HEAD", "runs/mine/thesis_data.bin", "results_final.csv",
                "experiment.log", "episode.mp4", "checkpoints_backup/1.tar"]
 
 
-@pytest.mark.parametrize("user_file", USERS_FILES)
+# Issue 40 part 1: the user's files that an adversarial pass saw deleted, their names like ours.
+LOOKALIKES = ["summary.md", "summary.csv", "curves.png", "loss_vs_step.png",
+              ".config.json.backup1", "events.out.tfevents.123.myhost.mylogger",
+              "checkpoints/best_model.pkl", "wandb/my_notes.txt", "runs/other_tool_run/x"]
+
+
+@pytest.mark.parametrize("user_file", USERS_FILES + LOOKALIKES)
 def test_overwrite_never_removes_a_file_no_run_wrote(stopped, tmp_path, capsys, user_file):
     """A run folder with one file of the user's beside the run's own: --overwrite is refused,
     naming that file, and nothing in the folder changes (issue 29's cases)."""
@@ -142,23 +148,6 @@ def test_overwrite_removes_everything_a_run_or_sweep_wrote(stopped, tmp_path):
     assert (root / "runs" / "beta=0_seed=0" / "config.json").exists()
 
 
-# Issue 40 part 1: the user's files that an adversarial pass saw deleted, their names like ours.
-LOOKALIKES = ["summary.md", "summary.csv", "curves.png", "loss_vs_step.png",
-              ".config.json.backup1", "events.out.tfevents.123.myhost.mylogger",
-              "checkpoints/best_model.pkl", "wandb/my_notes.txt", "runs/other_tool_run/x"]
-
-
-@pytest.mark.parametrize("user_file", LOOKALIKES)
-def test_a_file_named_like_ours_is_the_users_unless_the_manifest_names_it(
-        stopped, tmp_path, capsys, user_file):
-    run = copy(stopped, tmp_path / "run")
-    (run / user_file).parent.mkdir(parents=True, exist_ok=True)
-    (run / user_file).write_text("the user's")
-    before = digest(run)
-    assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "did not write" in err and user_file.split("/")[0] in err
-    assert digest(run) == before
 
 
 def test_a_users_lock_file_is_neither_taken_nor_deleted(tmp_path, capsys):
