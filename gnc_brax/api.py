@@ -136,6 +136,24 @@ def flags(**values) -> list:
     return out
 
 
+def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given: list,
+                     **same: Any):
+    """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints): the run's own; ``given``,
+    the keywords that would change it, refused; ``same`` (algo, seed), where given, its own."""
+    from gnc_brax.run.runner import resume_config
+    if given:
+        raise ConfigError(f"resume continues the run as it was configured (only "
+                          f"num_timesteps may raise its budget); drop {', '.join(given)}")
+    config, hyper, checkpoints = resume_config(resume, num_timesteps)
+    if config.env != name:
+        raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
+    for key, value in same.items():
+        if value is not None and value != getattr(config, key):
+            raise ConfigError(f"resume {resume}: the run trained {key} "
+                              f"{getattr(config, key)}, not {value!r}")
+    return config, hyper, checkpoints
+
+
 @in_keywords
 def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[int] = None,
           episode_length: Optional[int] = None, num_envs: Optional[int] = None,
@@ -176,7 +194,7 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     from gnc_brax import logs
     from gnc_brax.run import runlog
     from gnc_brax.cli import checkpoint_schedule, parse
-    from gnc_brax.run.runner import resume_config, train_run
+    from gnc_brax.run.runner import train_run
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
     print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
     check_overwrite(overwrite)
@@ -191,21 +209,12 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     if resume is not None:
         given = sorted(k for k, v in values.items() if v is not None)
         given += (["out"] if out is not None else []) + (["overwrite"] if overwrite else [])
-        if given:
-            raise ConfigError(f"resume continues the run as it was configured (only "
-                              f"num_timesteps may raise its budget); drop {', '.join(given)}")
-        config, hyper, checkpoints = resume_config(resume, num_timesteps)
-        if config.env != name:
-            raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
-        for key, value in (("algo", algo), ("seed", seed)):
-            if value is not None and value != getattr(config, key):
-                raise ConfigError(f"resume {resume}: the run trained {key} "
-                                  f"{getattr(config, key)}, not {value!r}")
+        config, hyper, checkpoints = resumed_settings(resume, num_timesteps, name, given,
+                                                      algo=algo, seed=seed)
         out, loggers = Path(resume), logs.DEFAULT  # (a resume keeps the run's own loggers)
     else:
-        argv = ["--env", name] + flags(algo=algo, seed=seed, num_timesteps=num_timesteps,
-                                       **values)
-        args, config, hyper, axes = parse(argv)
+        args, config, hyper, axes = parse(["--env", name] + flags(
+            algo=algo, seed=seed, num_timesteps=num_timesteps, **values))
         if axes:
             raise ConfigError("gnc_brax.train is one run; gnc_brax.sweep runs several")
         checkpoints, loggers = checkpoint_schedule(args), args.logger
@@ -242,7 +251,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax.run import runlog
-    from gnc_brax.run.batches import run_status
+    from gnc_brax.run.jobs import run_status
     from gnc_brax import logs
     from gnc_brax.cli import checkpoint_schedule, parse
     from gnc_brax.loop import make_train

@@ -95,12 +95,15 @@ def variant(algo: str, swept: Dict[str, float]) -> str:
 def collect(out: Path, envs, algos):
     """Per env, per row: final returns over all seeds (a diverged seed scores its last finite
     evaluation), how many diverged, the curves and whether it is the claim's GNC row."""
-    from gnc_brax.run.batches import run_status
+    from gnc_brax.run.jobs import run_status
     cells = {}
     for env in envs:
         rows = {}
         for algo in algos:
             root = out / "cells" / env / algo
+            if not (root / "runs").is_dir():  # a cell copied without its runs (a GPU call's)
+                raise ConfigError(f"cell {root} is finished but holds no runs/ folder, so its "
+                                  f"table can't be made; delete the cell to run it again")
             for d in sorted(p for p in (root / "runs").iterdir() if p.is_dir()):
                 info = runlog.read_run_config(d)
                 swept = info.get("sweep_run", {}).get("swept", {})

@@ -106,15 +106,13 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
     """``eval_env``: the env the evaluations run in (default ``env``); ``randomization_fn(sys,
     rng) -> (sys, in_axes)``: each training and evaluation env its own physics, drawn from the
     seed (``envs.randomization``)."""
-    sched = schedule(config)
+    schedule(config)  # its refusals come before the env is built
     env = env if env is not None else make_env(config.env)
     eval_env = env if eval_env is None else eval_env
-    episode_length = resolve_episode_length(config)
     physics = eval_physics = None
     if randomization_fn is not None:
         physics = Physics(env, randomization_fn, config.num_envs)
         eval_physics = Physics(eval_env, randomization_fn, config.num_eval_envs)
-    venv = VecEnv(env, config.num_envs, episode_length, physics=physics)
     obs_size = int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
     action_size = env.action_size
     eval_obs = int(jax.eval_shape(eval_env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
@@ -124,21 +122,48 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
                          f"{action_size}")
     resolved = dataclasses.replace(config, action_cube=resolve_action_cube(config))
     agent = agents.family(config.algo).make(config.algo, resolved, obs_size, action_size)
-    names = health_names(*agent.health)
-    norm_on = config.normalize_obs
-    skip = config.on_nonfinite == "skip"
-    shards = replay_shards(config)  # one replay ring per data-parallel device
-    trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
+    steps = OnlineSteps(config, agent, VecEnv(env, config.num_envs,
+                                              resolve_episode_length(config), physics=physics),
+                        eval_env, eval_physics, obs_size, action_size)
+    return Trainer(config=config, schedule=steps.sched, agent=agent,
+                   networks=agent.extra.get("networks"), env=env, venv=steps.venv,
+                   episode_length=steps.episode_length, obs_size=obs_size,
+                   action_size=action_size, health_names=steps.names, init=steps.init,
+                   prefill=steps.prefill, epoch=steps.epoch, redraw_starts=steps.redraw_starts,
+                   train_epoch=steps.train_epoch, evaluate=steps.evaluate_policy,
+                   policy_fn=steps.policy_fn, saved=steps.saved, sgd_step=steps.sgd_step,
+                   trace_counts=steps.trace_counts, eval_env=eval_env,
+                   eval_physics=eval_physics, given=given_parts(eval_env is not env and eval_env,
+                                                                randomization_fn))
 
-    def init(key, hyper) -> TrainingState:
+
+class OnlineSteps:
+    """The pure functions of one online run, closed over its settings, agent and envs: the
+    ``Trainer``'s programs and the steps they are made of. (A plain class: jit hashes its bound
+    methods by the object's identity.)"""
+
+    def __init__(self, config: TrainConfig, agent: Agent, venv: VecEnv, eval_env, eval_physics,
+                 obs_size: int, action_size: int):
+        self.config, self.agent, self.venv = config, agent, venv
+        self.eval_env, self.eval_physics = eval_env, eval_physics
+        self.obs_size, self.action_size = obs_size, action_size
+        self.sched = schedule(config)
+        self.episode_length = venv.episode_length
+        self.names = health_names(*agent.health)
+        self.norm_on = config.normalize_obs
+        self.skip = config.on_nonfinite == "skip"
+        self.shards = replay_shards(config)  # one replay ring per data-parallel device
+        self.trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
+
+    def init(self, key, hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``; the agent's keys are the first two of its 4-way split."""
-        trace_counts["init"] += 1
+        self.trace_counts["init"] += 1
         _, _, k_env, k_run = jax.random.split(key, 4)
         return TrainingState(
-            agent=agent.init(key, hyper),
-            normalizer=normalizer.init(obs_size),
-            replay=replay.init(sched.buffer_capacity, obs_size, action_size),
-            env_state=venv.reset(k_env),
+            agent=self.agent.init(key, hyper),
+            normalizer=normalizer.init(self.obs_size),
+            replay=replay.init(self.sched.buffer_capacity, self.obs_size, self.action_size),
+            env_state=self.venv.reset(k_env),
             key=k_run,
             env_steps=jnp.zeros((), jnp.int32),
             grad_steps=jnp.zeros((), jnp.int32),
@@ -149,81 +174,87 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
             hyper=hyper,
             seed_key=key)
 
-    def collect(state: TrainingState, action):
-        env_state, tr, done, ep_return = venv.step(state.env_state, action)
-        norm = normalizer.update(state.normalizer, tr.obs) if norm_on else state.normalizer
-        state = state.replace(env_state=env_state, replay=replay.insert(state.replay, tr, shards),
-                              normalizer=norm, env_steps=state.env_steps + config.num_envs)
+    def collect(self, state: TrainingState, action):
+        env_state, tr, done, ep_return = self.venv.step(state.env_state, action)
+        norm = (normalizer.update(state.normalizer, tr.obs) if self.norm_on
+                else state.normalizer)
+        state = state.replace(env_state=env_state,
+                              replay=replay.insert(state.replay, tr, self.shards),
+                              normalizer=norm, env_steps=state.env_steps + self.config.num_envs)
         finished = (jnp.sum(jnp.where(done, ep_return, 0.0)), jnp.sum(done.astype(jnp.float32)))
         return state, finished
 
-    def prefill(state: TrainingState) -> TrainingState:
-        trace_counts["prefill"] += 1
+    def prefill(self, state: TrainingState) -> TrainingState:
+        self.trace_counts["prefill"] += 1
 
         def one(state, _):
             key, k = jax.random.split(state.key)
-            action = jax.random.uniform(k, (config.num_envs, action_size), minval=-1, maxval=1)
-            state, _ = collect(state.replace(key=key), action)
+            action = jax.random.uniform(k, (self.config.num_envs, self.action_size), minval=-1,
+                                        maxval=1)
+            state, _ = self.collect(state.replace(key=key), action)
             return state, None
 
-        return jax.lax.scan(one, state, None, length=sched.prefill_steps)[0]
+        return jax.lax.scan(one, state, None, length=self.sched.prefill_steps)[0]
 
-    def normalized(state: TrainingState, batch):
-        return batch.replace(obs=normalizer.apply(state.normalizer, batch.obs, norm_on),
-                             next_obs=normalizer.apply(state.normalizer, batch.next_obs, norm_on))
+    def normalized(self, state: TrainingState, batch):
+        apply = normalizer.apply
+        return batch.replace(obs=apply(state.normalizer, batch.obs, self.norm_on),
+                             next_obs=apply(state.normalizer, batch.next_obs, self.norm_on))
 
-    def sgd_step(state: TrainingState, key):
+    def sgd_step(self, state: TrainingState, key):
         """One update on a freshly sampled batch (the epoch samples all of a step's batches at
         once instead; tests use this)."""
         k_sample, k_update = jax.random.split(key)
-        batch = replay.sample(state.replay, k_sample, config.batch_size, shards)
-        return update(state, (normalized(state, batch), k_update))
+        batch = replay.sample(state.replay, k_sample, self.config.batch_size, self.shards)
+        return self.update(state, (self.normalized(state, batch), k_update))
 
-    def update(state: TrainingState, batch_and_key):
+    def update(self, state: TrainingState, batch_and_key):
         batch, key = batch_and_key
-        new, metrics, (losses, gradients) = agent.update(state.agent, state.hyper, batch, key,
-                                                         state.grad_steps)
-        new, finite, mask = guard(new, state.agent, losses, gradients, skip)
+        new, metrics, (losses, gradients) = self.agent.update(state.agent, state.hyper, batch,
+                                                              key, state.grad_steps)
+        new, finite, mask = guard(new, state.agent, losses, gradients, self.skip)
         state = state.replace(agent=new, grad_steps=state.grad_steps + 1)
-        if skip:  # the old parameters and optimizer states are kept; the update is counted
+        if self.skip:  # the old parameters and optimizer states are kept; the update is counted
             state = state.replace(nonfinite_updates=state.nonfinite_updates + (~finite))
         else:
             state = record_nonfinite(state, finite, mask, state.env_steps)
         return state, metrics
 
-    def train_step(state: TrainingState, _):
+    def train_step(self, state: TrainingState, _):
+        config = self.config
         key, k_act, k_sgd = jax.random.split(state.key, 3)
-        obs = normalizer.apply(state.normalizer, state.env_state.core.obs, norm_on)
-        action = agent.explore(state.agent, state.hyper, obs, k_act)
-        state, finished = collect(state.replace(key=key), action)
+        obs = normalizer.apply(state.normalizer, state.env_state.core.obs, self.norm_on)
+        action = self.agent.explore(state.agent, state.hyper, obs, k_act)
+        state, finished = self.collect(state.replace(key=key), action)
         k_sample, k_updates = jax.random.split(k_sgd)
-        batches = normalized(state, replay.sample_many(
-            state.replay, k_sample, config.grad_updates_per_step, config.batch_size, shards))
+        batches = self.normalized(state, replay.sample_many(
+            state.replay, k_sample, config.grad_updates_per_step, config.batch_size, self.shards))
         state, metrics = jax.lax.scan(
-            update, state, (batches, jax.random.split(k_updates, config.grad_updates_per_step)))
+            self.update, state,
+            (batches, jax.random.split(k_updates, config.grad_updates_per_step)))
         metrics = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         return state, (metrics, finished)
 
-    def policy_fn(state: TrainingState, obs):
-        return agent.act(state.agent, state.hyper,
-                         normalizer.apply(state.normalizer, obs, norm_on), None)
+    def policy_fn(self, state: TrainingState, obs):
+        return self.agent.act(state.agent, state.hyper,
+                              normalizer.apply(state.normalizer, obs, self.norm_on), None)
 
-    def diagnostics(state: TrainingState, key):
-        if agent.diagnostics is None:
+    def diagnostics(self, state: TrainingState, key):
+        if self.agent.diagnostics is None:
             return {}
-        batch = replay.sample(state.replay, key, config.batch_size, shards)
-        return agent.diagnostics(state.agent, normalizer.apply(state.normalizer, batch.obs,
-                                                               norm_on), batch.action)
+        batch = replay.sample(state.replay, key, self.config.batch_size, self.shards)
+        return self.agent.diagnostics(state.agent, normalizer.apply(
+            state.normalizer, batch.obs, self.norm_on), batch.action)
 
-    def train_epoch(state: TrainingState):
+    def train_epoch(self, state: TrainingState):
         """The epoch's env steps and updates, without the evaluation (a program of its own, so
         the two compile side by side and training starts before the evaluation is ready)."""
-        trace_counts["epoch"] += 1
+        self.trace_counts["epoch"] += 1
         start = state
-        state, (metrics, finished) = jax.lax.scan(train_step, state, None,
-                                                  length=sched.steps_per_epoch)
-        state = freeze_diverged(start, state, LEARNED, agent.saved(state.agent), len(names) - 1,
-                                state.env_steps, stop=not skip)
+        state, (metrics, finished) = jax.lax.scan(self.train_step, state, None,
+                                                  length=self.sched.steps_per_epoch)
+        state = freeze_diverged(start, state, LEARNED, self.agent.saved(state.agent),
+                                len(self.names) - 1, state.env_steps, stop=not self.skip)
         out = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out
         count = jnp.sum(finished[1])
         out["train_episodes"] = count
@@ -231,47 +262,38 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
                                         jnp.nan)
         key, k_diag = jax.random.split(state.key)
         epochs = state.epochs + 1
-        out.update(agent.report(state.agent, state.hyper))
+        out.update(self.agent.report(state.agent, state.hyper))
         out.update(env_steps=state.env_steps, grad_steps=state.grad_steps)
-        out.update(diagnostics(state, k_diag))
+        out.update(self.diagnostics(state, k_diag))
         out["epoch"] = epochs
         out.update(nonfinite_updates=state.nonfinite_updates,
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
         return state.replace(key=key, epochs=epochs), out
 
-    def evaluate_policy(state: TrainingState):
+    def evaluate_policy(self, state: TrainingState):
         """The evaluation after the epoch ``state.epochs``: deterministic episodes from keys
         derived from the seed alone."""
-        trace_counts["evaluate"] += 1
-        drawn = (None if eval_physics is None else eval_physics.draw(
+        self.trace_counts["evaluate"] += 1
+        drawn = (None if self.eval_physics is None else self.eval_physics.draw(
             jax.random.fold_in(state.seed_key, EVAL_PHYSICS_STREAM)))  # the same every epoch
-        returns, lengths = evaluate(eval_env, lambda o: policy_fn(state, o),
+        returns, lengths = evaluate(self.eval_env, lambda o: self.policy_fn(state, o),
                                     eval_key(state.seed_key, state.epochs),
-                                    config.num_eval_envs, episode_length, eval_physics, drawn)
+                                    self.config.num_eval_envs, self.episode_length,
+                                    self.eval_physics, drawn)
         return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
                 "eval_length": jnp.mean(lengths)}
 
-    def redraw_starts(state: TrainingState) -> TrainingState:
+    def redraw_starts(self, state: TrainingState) -> TrainingState:
         """Fresh start states for the coming epoch (its own small program: the reset it holds
         would otherwise add to the training epoch's compile)."""
-        return state.replace(env_state=venv.redraw_starts(
-            state.env_state, venv.redraw_key(state.seed_key, state.epochs + 1)))
+        return state.replace(env_state=self.venv.redraw_starts(
+            state.env_state, self.venv.redraw_key(state.seed_key, state.epochs + 1)))
 
-    def epoch(state: TrainingState):
+    def epoch(self, state: TrainingState):
         """``redraw_starts``, ``train_epoch`` and ``evaluate_policy`` as one function (sweeps
         vmap it)."""
-        state, out = train_epoch(redraw_starts(state))
-        return state, {**out, **evaluate_policy(state)}
+        state, out = self.train_epoch(self.redraw_starts(state))
+        return state, {**out, **self.evaluate_policy(state)}
 
-    def saved(state: TrainingState) -> dict:
-        return {**agent.saved(state.agent), "normalizer": state.normalizer}
-
-    return Trainer(config=config, schedule=sched, agent=agent,
-                   networks=agent.extra.get("networks"), env=env, venv=venv,
-                   episode_length=episode_length, obs_size=obs_size, action_size=action_size,
-                   health_names=names, init=init, prefill=prefill, epoch=epoch,
-                   redraw_starts=redraw_starts, train_epoch=train_epoch,
-                   evaluate=evaluate_policy, policy_fn=policy_fn, saved=saved,
-                   sgd_step=sgd_step, trace_counts=trace_counts, eval_env=eval_env,
-                   eval_physics=eval_physics, given=given_parts(eval_env is not env and eval_env,
-                                                                randomization_fn))
+    def saved(self, state: TrainingState) -> dict:
+        return {**self.agent.saved(state.agent), "normalizer": state.normalizer}

@@ -17,7 +17,8 @@ from gnc_brax.run import distributed, runlog
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.run.batches import Job, RunSpec, run_batches
+from gnc_brax.run.host_loop import run_job
+from gnc_brax.run.jobs import Job, RunSpec
 from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
@@ -122,7 +123,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT) -> dict:
-    """All runs, batch by batch (``batches.run_batches``); the batch's vmapped state is
+    """All runs, batch by batch (``host_loop.run_job``); the batch's vmapped state is
     checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
@@ -132,9 +133,6 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     num_devices = distributed.device_count()
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
     trainer = trainer or make_train(config)
-    if resume:  # the eval_env and randomization_fn the sweep had, as a run's resume checks
-        runlog.check_given(runlog.read_run_config(out).get("given", {}), trainer.given, out,
-                           call="gnc_brax.sweep")
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
     def run_info(r: RunSpec) -> dict:
@@ -163,7 +161,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
              f"{runlog.format_count(trainer.schedule.total_env_steps(config))}"
              f" steps per run; folder {out}")
     cpu_hint(config.env, print_fn, config.num_envs)
-    result = run_batches(job, runs, Path(out), batch, root_info=root_info,
+    result = run_job(job, runs, Path(out), batch, root_info=root_info,
                          checkpoints=checkpoints, resume=resume, overwrite=overwrite,
                          stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)
     return {**result, "sweep_dir": result["root"]}

@@ -190,7 +190,7 @@ def readme_blocks():
 def test_the_readmes_example_runs_as_written(tmp_path, monkeypatch):
     if not has_onnx():
         pytest.skip("the README's example exports to ONNX: the onnx extra is not installed")
-    train_block, robot_block = readme_blocks()
+    (train_block,) = readme_blocks()
     monkeypatch.chdir(tmp_path)
     printed = []
     monkeypatch.setattr("builtins.print", lambda *a, **k: printed.append(" ".join(map(str, a))))
@@ -205,16 +205,14 @@ def test_the_readmes_example_runs_as_written(tmp_path, monkeypatch):
     assert min(said.values()) > 35, printed
     assert said["gnc (β = 0.05)"] == pytest.approx(scope["metrics"]["eval_return"], abs=0.05)
     assert (tmp_path / "runs" / "drift-sac" / "metrics.jsonl").exists()
-    assert (tmp_path / "drift.onnx").stat().st_size > 1000
-    # The robot's block, with sensors that read three observations and motors that keep the
-    # commands: the same actions as JAX's policy.
-    observations = [np.array([x, 1.0], np.float32) for x in (0.5, -1.2, 1.9)]
-    sent = []
-    robot = {"__name__": "robot", "read_sensors": lambda: observations[len(sent)],
-             "send_to_motors": sent.append, "running": lambda: len(sent) < len(observations)}
-    exec(compile(robot_block, "README.md", "exec"), robot)
-    want = scope["policy"](jnp.stack(observations), None)[0]
-    np.testing.assert_allclose(np.stack(sent), want, atol=1e-5)
+    # The ONNX file it wrote gives JAX's actions (docs/python-api.md's robot loop reads one so).
+    import onnxruntime as ort
+    session = ort.InferenceSession(str(tmp_path / "drift.onnx"),
+                                   providers=["CPUExecutionProvider"])
+    observations = np.array([[0.5, 1.0], [-1.2, 1.0], [1.9, 1.0]], np.float32)
+    got = session.run(["action"], {"obs": observations})[0]
+    want = scope["policy"](jnp.asarray(observations), None)[0]
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def has_onnx() -> bool:

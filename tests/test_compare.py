@@ -1,5 +1,6 @@
 """The comparison command on the tiny env: table and plots hold the runs' numbers; it resumes."""
 import csv
+import shutil
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ TINY = ("--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
         "--num_eval_envs 2 --episode_length 10 --buffer_size 64 --compile_cache ''")
 
 
-def test_compare_with_a_beta_sweep_and_resume(tmp_path):
+def test_compare_with_a_beta_sweep_and_resume(tmp_path, capsys):
     """gnc's cell runs β = 0 and 0.05 in one program, td3's its defaults: three rows, each
     row's numbers its runs' own, the claim decided from them; a second call keeps the cells."""
     out = tmp_path / "results"
@@ -61,6 +62,12 @@ def test_compare_with_a_beta_sweep_and_resume(tmp_path):
     lines = []
     assert compare.main(replaced_flag(argv, "--seeds", "3"), print_fn=lines.append) == 2
     assert not lines
+    # A finished cell copied without its runs/ (as a GPU call's working tree got it): one line.
+    capsys.readouterr()
+    shutil.rmtree(runs / "td3" / "runs")
+    assert compare.main(argv, print_fn=lines.append) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds no runs/ folder" in err, err
 
 
 def replaced_flag(argv, flag, value):
@@ -159,7 +166,7 @@ def test_a_non_finite_evaluation_mid_run_is_a_gap_not_a_crash(tmp_path):
     at 82K steps while its parameters stayed finite): the sweep's summary and the comparison
     plot it as a gap, keep the seed, and score it by its last evaluation."""
     from gnc_brax import stats, summary
-    from gnc_brax.run.batches import RunSpec
+    from gnc_brax.run.jobs import RunSpec
     returns = {"seed=0": [10.0, None, 30.0], "seed=1": [12.0, 20.0, 28.0]}
     for name, ys in returns.items():
         d = tmp_path / "cells" / "point_mass" / "sac" / "runs" / name

@@ -96,3 +96,4 @@ def test_no_entry_point_ends_in_a_traceback(stubbed, capsys, name, pairs, positi
     if code != 0:
         assert err.count("\n") <= 1 or err.startswith("usage:"), (name, argv, err)
         assert "Traceback" not in err, (name, argv, err)
+

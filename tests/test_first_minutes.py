@@ -157,8 +157,8 @@ def test_help_shows_every_default_and_every_sweepable_name(capsys):
     assert "[default: 0.005]" in text.split("--tau_actor")[1].split("--")[0]
     for flag in ("--checkpoint_every", "--keep_checkpoints", "--compile_cache"):
         assert "default" in text.split(flag + " ")[1].split(" --")[0], flag
-    # The README's list of sweepable names is the same set.
-    readme = " ".join((ROOT / "README.md").read_text().split())
+    # The sweeps guide's list of sweepable names is the same set.
+    readme = " ".join((ROOT / "docs" / "sweeps-and-comparisons.md").read_text().split())
     listed = readme.split("All runs are one vmapped program: ")[1].split(" are traced")[0]
     assert set(re.findall(r"`(\w+)`", listed)) == set(names)
 
@@ -244,3 +244,19 @@ def test_train_py_is_never_silent_from_launch(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     still = [line for line in done.stdout.splitlines() if line.startswith("still ")]
     assert any("tracing and compiling the programs" in line for line in still), done.stdout
+
+
+def test_the_heartbeat_names_the_epoch_while_its_results_are_awaited(monkeypatch, tmp_path):
+    """An epoch's call only dispatches: the run trains while its metrics are fetched. The
+    heartbeat says so then, not "writing the records" (seen in a CPU sweep's first epoch: six
+    minutes of "still writing the records and the checkpoint" while it trained)."""
+    from gnc_brax.run import checkpoint, console, distributed
+    from gnc_brax.run.driver import RunDriver
+    seen = []
+    real = distributed.to_host
+    monkeypatch.setattr(distributed, "to_host",
+                        lambda tree: (seen.append(console._PHASE["what"]), real(tree))[1])
+    with RunDriver(tmp_path, checkpoint.Schedule(), resume_hint="", identity={}) as driver:
+        for compiling in (True, False):
+            driver.timed(lambda: (None, {"x": np.zeros(())}), compiling=compiling)
+    assert seen == ["compiling and running the first epoch", "training an epoch"], seen

@@ -150,7 +150,10 @@ def sweep_first_epoch(tmp_path):
     c = Command(online(tmp_path, "--sweep", "beta=0.05,0.1"), cache=False)
     c.wait_for("started in")
     c.send(after=0.5)
-    assert "stopped by signal 2; no checkpoint was written yet" in c.ended()
+    # Its first epoch compiles and trains at once: stopped in it, nothing was trained, and the
+    # folder goes, as a single run's does while it compiles (the one host loop's rule).
+    assert "stopped by signal 2; nothing was trained yet; removed" in c.ended()
+    assert not (tmp_path / "run").exists()
 
 
 def offline_run(tmp_path, moment):

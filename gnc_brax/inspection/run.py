@@ -94,7 +94,7 @@ def open_run(run_dir) -> Run:
 
 
 def load_params(run: Run) -> dict:
-    """The run's final parameters as the state dict that ``runner.final_params`` wrote (keys
+    """The run's final parameters as the state dict that the host loop wrote (keys
     policy, critic, target_critic, normalizer, log_alpha). The one place that knows the file
     format: params.msgpack now, maybe a checkpoint later."""
     from flax import serialization

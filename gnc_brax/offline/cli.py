@@ -30,7 +30,8 @@ from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyp
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
 from gnc_brax.run.provenance import device_description, versions
-from gnc_brax.run.batches import Job, run_batches
+from gnc_brax.run.host_loop import run_job
+from gnc_brax.run.jobs import Job
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes
 
@@ -177,6 +178,24 @@ def probe_fn(trainer, device_data, config):
     return probe
 
 
+def final_status(r: dict) -> dict:
+    """A finished offline run's status.json fields, from its last record."""
+    return {"final_eval_return": r.get("eval_return"),
+            "final_normalized_score": r.get("normalized_score"), "updates": r.get("updates")}
+
+
+def offline_info(config: OfflineConfig, data: datasets.Dataset, dataset_path: str,
+                 random_return: Optional[float], expert_return: Optional[float]) -> dict:
+    """What every config.json of an offline run holds: its settings and its dataset's identity."""
+    return {"config": dataclasses.asdict(config), "offline": True,
+            "dataset": {"path": str(dataset_path), "transitions": len(data),
+                        "sha256": datasets.checksum(data),
+                        "obs_size": data.obs_size, "action_size": data.action_size,
+                        "metadata": data.metadata, "ref_random_return": random_return,
+                        "ref_expert_return": expert_return},
+            "versions": versions(), "device": device_description(), "command": " ".join(sys.argv)}
+
+
 def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seeds: int,
                   data: datasets.Dataset, out: Path, *, dataset_path: str = "",
                   random_return: Optional[float] = None, expert_return: Optional[float] = None,
@@ -186,7 +205,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   stop_after_epochs: Optional[int] = None,
                   loggers: Sequence[str] = logs.DEFAULT) -> dict:
     """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
-    ``batches.run_batches`` (checkpoints, ``resume``, signals, non-finite stop, as online);
+    ``host_loop.run_job`` (checkpoints, ``resume``, signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
@@ -198,13 +217,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                                             data.action_size)
     config = trainer.config  # resolved: episode length, critic input
     device_data = to_device(data, config.normalize_obs)
-    info = {"config": dataclasses.asdict(config), "offline": True,
-            "dataset": {"path": str(dataset_path), "transitions": len(data),
-                        "sha256": datasets.checksum(data),
-                        "obs_size": data.obs_size, "action_size": data.action_size,
-                        "metadata": data.metadata, "ref_random_return": random_return,
-                        "ref_expert_return": expert_return},
-            "versions": versions(), "device": device_description(), "command": " ".join(sys.argv)}
+    info = offline_info(config, data, dataset_path, random_return, expert_return)
 
     def run_info(r):
         return {**info, "hyper": r.hyper, "config": {**info["config"], "seed": r.seed},
@@ -220,10 +233,6 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     def record(r):
         return {**r, "updates_per_s": r["sps"], "normalized_score": float(
             datasets.normalized_score(r["eval_return"], random_return, expert_return))}
-
-    def final(r):
-        return {"final_eval_return": r.get("eval_return"),
-                "final_normalized_score": r.get("normalized_score"), "updates": r.get("updates")}
 
     def saved(state):
         return {"params": state.agent,
@@ -242,7 +251,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   root, runs, axes, f"{config.algo} on {config.env} (offline)",
                   x_field="updates", scores=("eval_return", "normalized_score"),
                   print_fn=print_fn),
-              record=record, final=final, lone=single, update_field="updates",
+              record=record, final=final_status, lone=single, update_field="updates",
               max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
     job = dataclasses.replace(job, probe=probe_fn(trainer, device_data, config))
     made = config.num_epochs * config.eval_every  # whole evaluation periods
@@ -255,7 +264,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     if random_return is None or expert_return is None:
         print_fn("no normalized score: the dataset records no random and expert returns "
                  "(--random_return and --expert_return give them)")
-    result = run_batches(job, runs, Path(out), batch, root_info=root_info,
+    result = run_job(job, runs, Path(out), batch, root_info=root_info,
                          checkpoints=checkpoints, resume=resume, overwrite=overwrite,
                          stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)
     root = Path(result["root"])

@@ -1,7 +1,8 @@
 """The host side of a run: what happens between the compiled programs.
 
-``runner`` (one run, data parallel), ``batches`` (runs as a vmapped axis), ``driver`` (the
-timed epochs, records, checkpoints, signals and the non-finite stop they share), ``checkpoint``
+``host_loop`` (the one host loop: every run, a single one as a batch of one), ``runner`` (one
+online run's job: unvmapped, data parallel), ``driver`` (the loop's clock, checkpoints, signals
+and non-finite stop), ``checkpoint``
 (written in the background, verified on restore), ``runfolder`` (the folder claimed: lock,
 overwrite), ``manifest`` (what we wrote in a folder, entered before it is written: all that is
 ever deleted), ``records`` (the schema of each file read back), ``runlog`` (config.json,

@@ -55,8 +55,7 @@ class StopSignals:
 
     def __enter__(self):
         self._old = {}
-        if interrupts.installed():
-            interrupts.keeping(self._kept)
+        if interrupts.installed():  # until armed, a stop keeps what the folder's claim says
             return self
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
@@ -67,6 +66,7 @@ class StopSignals:
 
     def arm(self) -> None:
         if interrupts.installed() and self._deferred is None:
+            interrupts.keeping(self._kept)
             self._deferred = interrupts.deferred(self._handle, self._kept).__enter__()
 
     def _handle(self, signum, frame=None):
@@ -75,7 +75,7 @@ class StopSignals:
     def __exit__(self, *exc):
         if self._deferred is not None:
             self._deferred.__exit__(*exc)
-        interrupts.keeping(self._kept)  # what the rest of the command (the final save) keeps
+            interrupts.keeping(self._kept)  # what the rest of the command (the final save) keeps
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
 
@@ -221,8 +221,9 @@ class RunDriver:
                       if self.intervals else None)
         with during_call or contextlib.nullcontext():
             state, metrics = fn(*args)
-        console.doing("writing the records and the checkpoint")
+        # The call only dispatches: the epoch runs until its metrics reach the host.
         metrics = distributed.to_host(metrics)
+        console.doing("writing the records and the checkpoint")
         now = time.perf_counter()
         self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now
         if not compiling:

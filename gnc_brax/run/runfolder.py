@@ -121,7 +121,9 @@ def discard_untrained(out: Path, created: bool) -> str:
     that ``--eval`` and ``--resume`` could not use. -> the words for the stop line."""
     out = Path(out)
     try:
-        if any((out / "checkpoints").glob("*")) or foreign_entries(out):
+        # A checkpoint (or one being written) is kept; the folder's own manifest is not one.
+        if any(not p.name.startswith(".") for p in (out / "checkpoints").glob("*")) or \
+                foreign_entries(out):
             return f"nothing was trained yet ({out})"
         manifest.clear(out)
         manifest.remove(out)

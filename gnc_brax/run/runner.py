@@ -1,5 +1,5 @@
-"""The host side of a run: checks, compile, the loop over epochs, the run folder."""
-import contextlib
+"""One online run: its checks (devices, memory), its config.json and its job for the one host
+loop (``host_loop.run_job``): unvmapped, its programs compiled side by side; a resume's config."""
 import dataclasses
 import os
 import sys
@@ -9,16 +9,16 @@ from typing import Callable, Optional, Sequence
 
 import jax
 import numpy as np
-from flax import serialization
 
 from envs import get_spec
 from gnc_brax import logs, replay
 from gnc_brax.run import console, distributed, runlog
 from gnc_brax.run.provenance import code_version, device_description, versions
-from gnc_brax.run.console import show_progress
-from gnc_brax.config import ConfigError, TrainConfig, schedule
-from gnc_brax.run.driver import (Interrupted, NonFiniteError, RunDriver,  # noqa: F401 (re-exported)
-                             kept_metrics, run_clock, too_many_skipped, truncate_metrics)
+from gnc_brax.config import ConfigError, TrainConfig, make_hyper, schedule
+from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: F401 (re-exported)
+from gnc_brax.run.host_loop import run_job
+from gnc_brax.run.jobs import Job, RunSpec
+from gnc_brax.run.programs import NAMES, Programs
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -135,12 +135,6 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
     }
 
 
-def final_params(trainer, state) -> bytes:
-    """params.msgpack: what the agent keeps of a run (``Trainer.saved``), as a state dict."""
-    return serialization.msgpack_serialize(serialization.to_state_dict(distributed.to_host(
-        trainer.saved(state))))
-
-
 CPU_SIZED_ENVS = 64  # a MuJoCo env with more parallel envs than this is a GPU-sized job
 
 
@@ -168,155 +162,118 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
               randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume``. ``checkpoints`` says when to write (default: every 10 minutes
-    of wall clock, after the last epoch and on a stop). ``stop_after_epochs`` acts like a
-    SIGTERM there (for tests). ``loggers``: where the records go beside metrics.jsonl (a
-    resume keeps the run's own); ``on_record`` is called with each epoch's record once it is
-    written. ``eval_env``, ``randomization_fn``: as ``loop.make_train``'s. The folder is
-    claimed (``runfolder``) for the run's life."""
-    from gnc_brax.run import checkpoint, runfolder
-    from gnc_brax.config import make_hyper
+    checkpoint with ``resume``, through the one host loop (``host_loop.run_job``) as a batch of
+    one. ``checkpoints`` says when to write (default: every 10 minutes of wall clock, after the
+    last epoch and on a stop). ``stop_after_epochs`` acts like a SIGTERM there (for tests).
+    ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
+    ``on_record`` is called with each epoch's record once it is written. ``eval_env``,
+    ``randomization_fn``: as ``loop.make_train``'s."""
     from gnc_brax.loop import make_train
     clock = run_clock()  # (start, its words)
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
     trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
-    hyper = make_hyper(config.algo, hyper_values)
-    key = jax.random.PRNGKey(config.seed)
-    template = jax.eval_shape(trainer.init, key, hyper)  # the state's shapes, nothing allocated
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed),
+                              make_hyper(config.algo, hyper_values))  # shapes, nothing allocated
     check_memory(config, state_bytes=tree_bytes(template))
-    with runfolder.claim(out, fresh=not resume, overwrite=overwrite) as run_dir:
-        return _train_run(config, hyper_values, hyper, key, template, run_dir, trainer,
-                          num_devices, clock, print_fn, checkpoints or checkpoint.Schedule(),
-                          resume, stop_after_epochs, tuple(loggers), on_record)
+    job, root_info = single_job(config, hyper_values, trainer, template, num_devices, clock,
+                                print_fn)
+    run = RunSpec(name="run", seed=config.seed, hyper=hyper_values, swept={})
+    result = run_job(job, [run], Path(out), 1, root_info=root_info, checkpoints=checkpoints,
+                     resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
+                     print_fn=print_fn, loggers=loggers, on_record=on_record, clock=clock)
+    return {"run_dir": result["root"], "state": result["state"],
+            "metrics": runlog.read_metrics(Path(result["root"])), "trainer": trainer}
 
 
-def _train_run(config, hyper_values, hyper, key, template, run_dir, trainer, num_devices,
-               clock, print_fn, checkpoints, resume, stop_after_epochs, loggers,
-               on_record=None) -> dict:
-    from gnc_brax.run import checkpoint
-    start, origin = clock
-    identity = run_identity(config, hyper_values)
+def single_job(config: TrainConfig, hyper_values: dict, trainer, template, num_devices: int,
+               clock, print_fn):
+    """One online run as the host loop's job: unvmapped (a vmapped matmul rounds differently:
+    a single run keeps its own numbers, which the golden records hold bit for bit), its envs
+    and replay rows over ``num_devices`` (data parallel), its five programs compiled side by
+    side (``Programs``). -> (job, the run's config.json)."""
     shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
                        else (None, None))
-    if resume:
-        runlog.check_given(runlog.read_config(run_dir).get("given", {}),
-                           trainer.given, run_dir)
-        t = time.perf_counter()
-        state, progress, done_epochs = checkpoint.restore(run_dir, template, identity,
-                                                          shardings=shardings)
-        if done_epochs > config.num_evals:  # config.json's budget lowered by hand
-            raise ConfigError(f"--resume {run_dir}: its checkpoint is of epoch {done_epochs}, "
-                              f"past the {config.num_evals} epochs of its config.json "
-                              f"(edited?); refusing to resume")
-        expected = trainer.schedule.env_steps_after(config, done_epochs)
-        if progress.get("env_steps", expected) != expected:
-            raise ConfigError(f"checkpoint {done_epochs} records {progress['env_steps']} env "
-                              f"steps where its run has {expected}; refusing it")
-        kept = kept_metrics(run_dir, done_epochs)  # every check before anything is rewritten
-        jax.block_until_ready(state)
-        restore_s = time.perf_counter() - t
-        wall_offset = float(progress.get("wall_s", 0.0))
-        info = runlog.read_config(run_dir)
-        info["config"] = dataclasses.asdict(config)
-        runlog.write_json(run_dir / runlog.CONFIG, info)
-        truncate_metrics(run_dir, done_epochs, kept)
-        runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
-        loggers = logs.recorded(info)
-        print_fn(f"resuming {run_dir} from the checkpoint of epoch {done_epochs} "
-                 f"({runlog.format_bytes(checkpoint.size_on_disk(run_dir, done_epochs))}, read in "
-                 f"{restore_s:.1f}s)")
-    r = resolved_config(config, hyper_values, trainer)
-    if not resume:
-        r["run"] = {"checkpoint": checkpoints.as_dict(), "loggers": list(loggers)}
-        runlog.write_json(run_dir / runlog.CONFIG, r)
-        runlog.write_json(run_dir / runlog.STATUS, {"finished": False})
-        done_epochs, wall_offset, state, kept, info = 0, 0.0, None, [], r
+    root_info = resolved_config(config, hyper_values, trainer)
     total_steps = trainer.schedule.total_env_steps(config)
-    print_fn(f"{config.algo} on {config.env}: {config.num_envs} envs, "
-             f"{runlog.format_count(total_steps)} steps"
-             + ("" if total_steps == config.num_timesteps else
-                f" (--num_timesteps {config.num_timesteps} down to whole epochs)")
-             + f", batch {config.batch_size}, "
-             f"{config.grad_updates_per_step} updates/env step "
-             f"({r['resolved']['updates_per_transition']:.4g} per transition), buffer "
-             f"{runlog.format_bytes(r['resolved']['buffer_bytes'])}, device {r['device']['kind']}"
-             + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
-    print_fn(f"run folder: {run_dir}")
-    cpu_hint(config.env, print_fn, config.num_envs)
+    compiled = {}  # the programs and their compile seconds, once started
 
-    from gnc_brax.run.programs import NAMES, Programs
-    console.doing("tracing and compiling the programs")
-    t0 = time.perf_counter()
-    programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
-        ("redraw_starts", "train_epoch", "evaluate") if state is not None else NAMES),
-        what=f"{config.env} {config.algo} x{num_devices}")
-    try:
-        if state is None:
-            state = programs.get("init")(key, hyper)
-            state = programs.get("prefill")(state)
-        redraw, epoch = programs.get("redraw_starts"), programs.get("train_epoch")
-        jax.block_until_ready(state)
-    except BaseException:
-        programs.abandon()
-        raise
-    compile_s = time.perf_counter() - t0
-    since = time.perf_counter() - start
-    print_fn(f"compiled{'' if resume else ' and prefilled'} in {compile_s:.1f}s; training "
-             f"{'resumes' if resume else 'starts'} {since:.1f}s after {origin}" + (
-                 f", at {runlog.format_duration(wall_offset + since)} of the run's wall clock"
-                 if resume else ""))
+    def start(key, hyper, state, wall_offset):
+        resume = state is not None
+        console.doing("tracing and compiling the programs")
+        t0 = time.perf_counter()
+        programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
+            ("redraw_starts", "train_epoch", "evaluate") if resume else NAMES),
+            what=f"{config.env} {config.algo} x{num_devices}")
+        try:
+            if state is None:
+                state = programs.get("prefill")(programs.get("init")(key, hyper))
+            compiled.update(redraw=programs.get("redraw_starts"),
+                            train=programs.get("train_epoch"), evaluate=programs.get("evaluate"))
+            jax.block_until_ready(state)
+        except BaseException:
+            programs.abandon()
+            raise
+        compiled["s"] = time.perf_counter() - t0
+        since = time.perf_counter() - clock[0]
+        print_fn(f"compiled{'' if resume else ' and prefilled'} in {compiled['s']:.1f}s; "
+                 f"training {'resumes' if resume else 'starts'} {since:.1f}s after {clock[1]}"
+                 + (f", at {runlog.format_duration(wall_offset + since)} of the run's wall "
+                    f"clock" if resume else ""))
+        return state
 
-    def one_epoch(state):
-        state, metrics = epoch(redraw(state))
-        return state, {**metrics, **programs.get("evaluate")(state)}
+    def epoch(state):
+        state, metrics = compiled["train"](compiled["redraw"](state))
+        return state, {**metrics, **compiled["evaluate"](state)}
 
-    steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
-    record = kept[-1] if resume and kept else {}
-    limit = config.max_skipped if config.on_nonfinite == "skip" else None
-    driver = RunDriver(run_dir, checkpoints, wall_offset=wall_offset, start=start,
-                       stop_after=stop_after_epochs, identity=identity,
-                       resume_hint=runlog.resume_hint(run_dir, info))
-    with driver, contextlib.closing(logs.RunLogs(loggers, run_dir, info, "env_steps", kept,
-                                                 print_fn)) as run_logs:
-        driver.arm()  # compiled: a signal stops at an epoch's end, with a checkpoint
-        for i in range(done_epochs + 1, config.num_evals + 1):
-            state, metrics = driver.timed(one_epoch, state)
-            if int(metrics["nonfinite_step"]) >= 0:
-                driver.nonfinite(run_dir, f"non-finite "
-                                 f"{trainer.describe_nonfinite(int(metrics['nonfinite_what']))} "
-                                 f"at env step {int(metrics['nonfinite_step'])} (epoch {i})")
-            skipped = too_many_skipped(record, metrics, limit, "grad_steps")
-            if skipped:
-                driver.nonfinite(run_dir, f"{skipped} at env step "
-                                 f"{int(metrics['env_steps'])} (epoch {i})", skipping=True)
-            # The record is written before the checkpoint, so a checkpoint never runs ahead of
-            # the metrics.
-            record = {k: float(v) for k, v in metrics.items()}
-            record.update(epoch=i, env_steps=int(metrics["env_steps"]),
-                          grad_steps=int(metrics["grad_steps"]), compile_s=compile_s,
-                          **driver.rates(steps_per_epoch))
-            runlog.append_metrics(run_dir, record)
-            run_logs.write(record)
-            if on_record is not None:
-                on_record(dict(record))
-            show_progress(print_fn, runlog.progress_line(
-                i, config.num_evals, record, total_steps,
-                driver.seconds_left(config.num_evals - i)), i / config.num_evals)
-            driver.end_epoch(i, state, final=i == config.num_evals,
-                             counts={"env_steps": record["env_steps"]})
+    def announce(run_dir):
+        print_fn(run_header(config, root_info, total_steps, num_devices))
+        print_fn(f"run folder: {run_dir}")
+        cpu_hint(config.env, print_fn, config.num_envs)
 
-    runlog.atomic_write(run_dir / runlog.PARAMS, final_params(trainer, state))
-    summary = {"finished": True, "final_eval_return": record.get("eval_return"),
-               "env_steps": record.get("env_steps"), "wall_s": driver.wall(),
-               "compile_s": compile_s}
-    runlog.write_json(run_dir / runlog.STATUS, summary)
-    distributed.barrier(f"finished {run_dir}")  # no process reads the folder before it is whole
-    print_fn(f"done: eval return {record.get('eval_return', float('nan')):.1f} after "
-             f"{runlog.format_count(record.get('env_steps', 0))} steps in "
-             f"{runlog.format_duration(summary['wall_s'])}; results in {run_dir}")
-    return {"run_dir": str(run_dir), "state": state, "metrics": runlog.read_metrics(run_dir),
-            "trainer": trainer}
+    def on_resume(run_dir, done, progress):
+        expected = trainer.schedule.env_steps_after(config, done)
+        if progress.get("env_steps", expected) != expected:
+            raise ConfigError(f"checkpoint {done} records {progress['env_steps']} env steps "
+                              f"where its run has {expected}; refusing it")
+
+    job = Job(
+        label=f"{config.algo} on {config.env}", num_epochs=config.num_evals,
+        steps_per_epoch=trainer.schedule.steps_per_epoch * config.num_envs,
+        step_field="env_steps", init=trainer.init, prefill=trainer.prefill, epoch=epoch,
+        hypers=lambda runs: make_hyper(config.algo, runs[0].hyper), saved=trainer.saved,
+        describe_nonfinite=trainer.describe_nonfinite, run_info=lambda r: root_info,
+        summarize=lambda root, runs, print_fn: [],
+        record=lambda r: {**r, "grad_steps": int(r["grad_steps"]), "compile_s": compiled["s"]},
+        final=lambda r: {"final_eval_return": r.get("eval_return"),
+                         "env_steps": r.get("env_steps"), "compile_s": compiled.get("s")},
+        lone=True, max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None,
+        batched=False, start=start, shardings=lambda template: shardings,
+        identity=run_identity(config, hyper_values), stop_on_diverged=True, announce=announce,
+        on_resume=on_resume, closing=closing_line, resume_call="gnc_brax.train",
+        progress=lambda i, record, left: runlog.progress_line(i, config.num_evals, record,
+                                                              total_steps, left))
+    return job, root_info
+
+
+def run_header(config: TrainConfig, root_info: dict, total_steps: int, num_devices: int) -> str:
+    """A single run's first line: what trains, how much, on what."""
+    resolved = root_info["resolved"]
+    return (f"{config.algo} on {config.env}: {config.num_envs} envs, "
+            f"{runlog.format_count(total_steps)} steps"
+            + ("" if total_steps == config.num_timesteps else
+               f" (--num_timesteps {config.num_timesteps} down to whole epochs)")
+            + f", batch {config.batch_size}, {config.grad_updates_per_step} updates/env "
+            f"step ({resolved['updates_per_transition']:.4g} per transition), "
+            f"buffer {runlog.format_bytes(resolved['buffer_bytes'])}, device "
+            f"{root_info['device']['kind']}"
+            + (f" x{num_devices} (data parallel)" if num_devices > 1 else ""))
+
+
+def closing_line(run_dir, record: dict, wall_s: float) -> str:
+    return (f"done: eval return {record.get('eval_return', float('nan')):.1f} after "
+            f"{runlog.format_count(record.get('env_steps', 0))} steps in "
+            f"{runlog.format_duration(wall_s)}; results in {run_dir}")
 
 
 def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):

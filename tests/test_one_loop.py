@@ -1,0 +1,81 @@
+"""One path for every run (issue 41): every entry point reaches the one host loop."""
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+class Reached(BaseException):
+    """Raised by the stubbed host loop: the entry point got there (no handler catches it)."""
+
+
+TINY_ONLINE = ["--env", "point_mass", "--num_envs", "2", "--num_timesteps", "64", "--num_evals",
+               "1", "--batch_size", "8", "--learning_starts", "8", "--hidden_size", "8",
+               "--num_eval_envs", "1", "--episode_length", "8", "--compile_cache", ""]
+
+
+def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
+    """train.py, gnc_brax.train, gnc_brax.sweep, train.py --sweep, python -m gnc_brax.compare
+    and train.py --offline each enter ``host_loop.run_job`` once and run its ``HostLoop`` (the
+    loop stubbed: nothing trains); and no other module drives epochs (``RunDriver`` is made in
+    host_loop.py alone). Seen to fail with a single run through its own loop (the code before
+    the one host loop: train.py and gnc_brax.train never entered it)."""
+    import h5py
+    import numpy as np
+    import gnc_brax
+    import train
+    from gnc_brax import compare
+    from gnc_brax.run import host_loop
+    seen = []
+
+    def stub(self, resume, stop_after):
+        seen.append((host_loop.ENTRIES["count"], self.job.lone, self.job.batched, len(self.runs)))
+        raise Reached
+
+    monkeypatch.setattr(host_loop.HostLoop, "run", stub)
+    data = tmp_path / "tiny.hdf5"
+    rng = np.random.default_rng(1)
+    with h5py.File(data, "w") as f:
+        f["observations"] = rng.normal(size=(32, 4)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, (32, 2)).astype(np.float32)
+        f["rewards"] = rng.uniform(0, 1, 32).astype(np.float32)
+        f["next_observations"] = rng.normal(size=(32, 4)).astype(np.float32)
+        f["terminals"] = np.zeros(32, bool)
+        f["timeouts"] = (np.arange(32) % 8) == 7
+    quiet = {"print_fn": lambda *_: None}
+    calls = {
+        "train.py": lambda: train.main(TINY_ONLINE + ["--out", str(tmp_path / "a")]),
+        "gnc_brax.train": lambda: gnc_brax.train("point_mass", **quiet, num_envs=2,
+                                                 num_timesteps=64, num_evals=1, batch_size=8,
+                                                 min_replay_size=8, hidden_size=8,
+                                                 num_eval_envs=1, episode_length=8),
+        "gnc_brax.sweep": lambda: gnc_brax.sweep("point_mass", seeds=2, **quiet, num_envs=2,
+                                                 num_timesteps=64, num_evals=1, batch_size=8,
+                                                 min_replay_size=8, hidden_size=8,
+                                                 num_eval_envs=1, episode_length=8),
+        "train.py --sweep": lambda: train.main(TINY_ONLINE + ["--sweep", "beta=0,0.1", "--out",
+                                                              str(tmp_path / "b")]),
+        "compare": lambda: compare.main(["--envs", "point_mass", "--algos", "gnc,td3", "--seeds",
+                                         "2", "--num_timesteps", "64", "--out",
+                                         str(tmp_path / "c"), "--flags",
+                                         " ".join(TINY_ONLINE[2:-2])], **quiet),
+        "train.py --offline": lambda: train.main(["--offline", str(data), "--env",
+                                                  "point_mass", "--num_updates", "8",
+                                                  "--eval_every", "4", "--batch_size", "8",
+                                                  "--hidden_size", "8", "--out",
+                                                  str(tmp_path / "d"), "--compile_cache", ""]),
+    }
+    for name, call in calls.items():
+        before = len(seen)
+        with pytest.raises(Reached):
+            call()
+        assert len(seen) == before + 1, name  # one entry, the loop run once
+    lone = [s[1] for s in seen]
+    assert lone == [True, True, False, False, False, True], seen
+    assert [s[2] for s in seen] == [False, False, True, True, True, True], seen  # single: unvmapped
+    drivers = [p.relative_to(ROOT) for p in (ROOT / "gnc_brax").rglob("*.py")
+               if "RunDriver(" in p.read_text() and p.name != "driver.py"]
+    assert drivers == [Path("gnc_brax/run/host_loop.py")], drivers
