@@ -308,7 +308,10 @@ class HostLoop:
                    if driver.intervals else ""))
 
     def finish(self, chunk: List[RunSpec], wall: Optional[float] = None) -> None:
-        """A batch's params.msgpack and status.json, run by run."""
+        """A batch's params.msgpack and status.json, run by run: once its last checkpoint is
+        on disk (a run is finished only where a failed write can't undo it)."""
+        if wall is None:
+            self.driver.writer.wait()
         saved = distributed.to_host(self.job.saved(self.state))  # a collective; process 0 writes
         for r in chunk:
             self.open_logs.pop(r.name).close()
