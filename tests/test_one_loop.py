@@ -19,32 +19,23 @@ TINY_ONLINE = ["--env", "point_mass", "--num_envs", "2", "--num_timesteps", "64"
 
 def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
     """train.py, gnc_brax.train, gnc_brax.sweep, train.py --sweep, python -m gnc_brax.compare
-    and train.py --offline each enter ``host_loop.run_job`` once and run its ``HostLoop`` (the
+    and train.py --offline each run one ``HostLoop`` of ``host_loop.run_job`` (the
     loop stubbed: nothing trains); and no other module drives epochs (``RunDriver`` is made in
     host_loop.py alone). Seen to fail with a single run through its own loop (the code before
     the one host loop: train.py and gnc_brax.train never entered it)."""
-    import h5py
-    import numpy as np
     import gnc_brax
     import train
     from gnc_brax import compare
     from gnc_brax.run import host_loop
+    from tests.test_golden import tiny_dataset
     seen = []
 
     def stub(self, resume, stop_after):
-        seen.append((host_loop.ENTRIES["count"], self.job.lone, self.job.batched, len(self.runs)))
+        seen.append((self.job.lone, self.job.batched, len(self.runs)))
         raise Reached
 
     monkeypatch.setattr(host_loop.HostLoop, "run", stub)
-    data = tmp_path / "tiny.hdf5"
-    rng = np.random.default_rng(1)
-    with h5py.File(data, "w") as f:
-        f["observations"] = rng.normal(size=(32, 4)).astype(np.float32)
-        f["actions"] = rng.uniform(-1, 1, (32, 2)).astype(np.float32)
-        f["rewards"] = rng.uniform(0, 1, 32).astype(np.float32)
-        f["next_observations"] = rng.normal(size=(32, 4)).astype(np.float32)
-        f["terminals"] = np.zeros(32, bool)
-        f["timeouts"] = (np.arange(32) % 8) == 7
+    data = tiny_dataset(tmp_path / "tiny.hdf5")
     quiet = {"print_fn": lambda *_: None}
     calls = {
         "train.py": lambda: train.main(TINY_ONLINE + ["--out", str(tmp_path / "a")]),
@@ -73,9 +64,9 @@ def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
         with pytest.raises(Reached):
             call()
         assert len(seen) == before + 1, name  # one entry, the loop run once
-    lone = [s[1] for s in seen]
+    lone = [s[0] for s in seen]
     assert lone == [True, True, False, False, False, True], seen
-    assert [s[2] for s in seen] == [False, False, True, True, True, True], seen  # single: unvmapped
+    assert [s[1] for s in seen] == [False, False, True, True, True, True], seen  # single: unvmapped
     drivers = [p.relative_to(ROOT) for p in (ROOT / "gnc_brax").rglob("*.py")
                if "RunDriver(" in p.read_text() and p.name != "driver.py"]
     assert drivers == [Path("gnc_brax/run/host_loop.py")], drivers

@@ -32,9 +32,6 @@ from gnc_brax.run.jobs import (Job, RunSpec, check_member, describe, job_identit
 from gnc_brax.run.programs import still_compiling
 
 
-ENTRIES = {"count": 0}  # run_job's calls in this process: a test counts every entry point's
-
-
 def run_job(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
             root_info: dict, checkpoints: Optional[checkpoint.Schedule] = None,
             resume: bool = False, overwrite: bool = False, stop_after: Optional[int] = None,
@@ -44,7 +41,6 @@ def run_job(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
     for the job's life. ``loggers``: where each run's records go beside its metrics.jsonl (a
     resume keeps the job's own); ``on_record``: called with each record once it is written;
     ``clock``: ``driver.run_clock()``'s (start, words), taken by the caller before its set-up."""
-    ENTRIES["count"] += 1
     with runfolder.claim(root, fresh=not resume, overwrite=overwrite) as root:
         loop = HostLoop(job, runs, root, batch, root_info, checkpoints or checkpoint.Schedule(),
                         print_fn, tuple(loggers), on_record, clock or run_clock())
