@@ -80,10 +80,11 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
             from gnc_brax.sweeps import resume_sweep_args, run_sweep
             if args.num_timesteps is not None:
                 raise ConfigError("a sweep's budget can't be raised on --resume")
-            axes, seeds, per_batch = resume_sweep_args(info)
+            axes, seeds, per_batch, pbt_every = resume_sweep_args(info)
             return diverged_exit(run_sweep(
                 config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
-                resume=True, checkpoints=checkpoints, print_fn=print_fn))
+                resume=True, checkpoints=checkpoints, print_fn=print_fn,
+                pbt_every=pbt_every))
         from gnc_brax.run.runner import train_run
         train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
                   print_fn=print_fn)
@@ -93,7 +94,8 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
         return diverged_exit(run_sweep(
             config, hyper, axes, args.seeds, args.out or default_out(config, True),
             runs_per_batch=args.runs_per_batch, overwrite=args.overwrite,
-            checkpoints=checkpoint_schedule(args), print_fn=print_fn, loggers=args.logger))
+            checkpoints=checkpoint_schedule(args), print_fn=print_fn, loggers=args.logger,
+            pbt_every=args.pbt_every))
     from gnc_brax.run.runner import train_run
     train_run(config, hyper, args.out or default_out(config), overwrite=args.overwrite,
               checkpoints=checkpoint_schedule(args), print_fn=print_fn, loggers=args.logger)

@@ -15,7 +15,7 @@ import numbers
 import re
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Union
 
 from gnc_brax.errors import ConfigError
 from gnc_brax.run import console
@@ -239,20 +239,23 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
 def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = None,
           out: Optional[str] = None, resume: Optional[str] = None, overwrite: bool = False,
           eval_env=None,
-          randomization_fn: Optional[Callable] = None,
+          randomization_fn: Optional[Callable] = None, pbt: Union[bool, int] = False,
           print_fn: Optional[Callable[[str], None]] = print, **values: Any) -> dict:
     """The CLI's vmapped sweep: every argument given as a list (``beta=[0, 0.05, 0.1]``) is a
     swept traced value, ``seeds`` seeds each (default 1), all runs one program (``algo``: the
-    CLI's default, gnc); the other arguments, ``eval_env`` and ``randomization_fn`` as
-    ``train``'s (each member draws its envs' physics from its own seed). ``resume``: a sweep's folder to continue as it was
-    configured (the same env, ``eval_env`` and ``randomization_fn`` again; no other argument).
-    ``overwrite``: replace the sweep in ``out`` (only a folder our runs wrote).
+    CLI's default, gnc); the rest, ``eval_env`` and ``randomization_fn`` as ``train``'s (each
+    member draws its envs' physics from its own seed). ``resume``: a sweep's folder to go on
+    as configured (the same env, ``eval_env`` and ``randomization_fn``; nothing else).
+    ``overwrite``: replace the sweep in ``out`` (only a folder our runs wrote). ``pbt``: True,
+    or the evaluations between exploits: ``train.py --pbt`` (the result's ``"pbt"`` is
+    pbt.json: the best member's lineage and schedule).
     -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary": [one row per
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
+    from gnc_brax import logs, pbt_report
+    from gnc_brax.pbt import flags as pbt_flags
     from gnc_brax.run import runlog
     from gnc_brax.run.jobs import run_status
-    from gnc_brax import logs
     from gnc_brax.cli import checkpoint_schedule, parse
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
@@ -266,11 +269,12 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                           f"{seeds!r}")
     name, env = env_name(environment)
     eval_env = checked_given(eval_env, randomization_fn)
-    again = resume is not None
+    pbt_argv, again = pbt_flags(pbt), resume is not None
     if again:
         given = {**({"seeds": seeds} if seeds is not None else {}),
-                 **({"overwrite": True} if overwrite else {})}
-        config, hyper, axes, seeds, per_batch, checkpoints = resumed_sweep(
+                 **({"overwrite": True} if overwrite else {}),
+                 **({"pbt": pbt} if pbt is not False else {})}
+        config, hyper, axes, seeds, per_batch, checkpoints, pbt_every = resumed_sweep(
             resume, name, {**values, **given}, out)
         if algo is not None and algo != config.algo:
             raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
@@ -279,11 +283,11 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
         swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
         fixed = {k: v for k, v in values.items() if k not in swept}
         argv = ["--env", name, "--seeds", str(1 if seeds is None else int(seeds))] + flags(
-            algo=algo, **fixed)
+            algo=algo, **fixed) + pbt_argv
         for k, v in swept.items():
             argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
         args, config, hyper, axes = parse(argv)
-        seeds, per_batch = args.seeds, args.runs_per_batch
+        seeds, per_batch, pbt_every = args.seeds, args.runs_per_batch, args.pbt_every
         checkpoints, loggers = checkpoint_schedule(args), args.logger
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
@@ -291,7 +295,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
         result = run_sweep(
             config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
             runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
-            overwrite=overwrite, loggers=loggers,
+            overwrite=overwrite, loggers=loggers, pbt_every=pbt_every,
             trainer=make_train(config, env=env, eval_env=eval_env,
                                randomization_fn=randomization_fn))
         members = {}
@@ -300,11 +304,15 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
             members[d.name] = {"swept": info["swept"], "seed": info["seed"],
                                "status": run_status(d).get("status"),
                                "metrics": runlog.read_metrics(d)}
+        lineage = None if pbt_every is None else pbt_report.read(result["root"])
     finally:
         if temporary:
             temporary.cleanup()
-    return {"members": members, "summary": runlog.plain(result["table"]),
-            "diverged": list(result["diverged"])}
+    out = {"members": members, "summary": runlog.plain(result["table"]),
+           "diverged": list(result["diverged"])}
+    if pbt_every is not None:
+        out["pbt"] = lineage
+    return out
 
 
 def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
@@ -322,8 +330,8 @@ def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
     config, hyper, checkpoints = resume_config(resume, None)
     if config.env != name:
         raise ConfigError(f"resume {resume}: the sweep trained env {config.env}, not {name}")
-    axes, seeds, per_batch = resume_sweep_args(info)
-    return config, hyper, axes, seeds, per_batch, checkpoints
+    axes, seeds, per_batch, pbt_every = resume_sweep_args(info)
+    return config, hyper, axes, seeds, per_batch, checkpoints, pbt_every
 
 
 def make_policy_fn(trainer, hyper_values: dict):

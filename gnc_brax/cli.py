@@ -139,6 +139,9 @@ def parse_hyper(text: str):
     return text if text == "auto" else parse_float(text)
 
 
+PBT_EVERY = 2  # --pbt_every's default
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
@@ -154,6 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--runs_per_batch", type=parse_int, default=None, metavar="K",
                         help="split a sweep into sequential batches of K runs "
                              "[default: all at once if memory allows]")
+    parser.add_argument("--pbt", action="store_true",
+                        help="population-based training of the sweep's members: every "
+                             "--pbt_every evaluations the bottom quarter take the learning "
+                             "state of members drawn from the top quarter and move each "
+                             "swept value by x0.8 or x1.25 (gnc_brax/pbt.py)")
+    parser.add_argument("--pbt_every", type=parse_int, default=None, metavar="N",
+                        help=f"evaluations between two exploits, with --pbt [default: "
+                             f"{PBT_EVERY}]")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue RUN_DIR from its latest checkpoint with its saved "
                              "config; only --num_timesteps may be given beside it (raised)")
@@ -281,7 +292,8 @@ def parse(argv: Optional[List[str]] = None):
         given = [n for n in given_flags(args, TrainConfig, ALGOS) if n != "num_timesteps"]
         given += ["sweep"] if args.sweep else []
         given += ["out"] if args.out else []
-        given += [n for n in ("seeds", "runs_per_batch", *SCHEDULE_FLAGS)
+        given += ["pbt"] if args.pbt else []
+        given += [n for n in ("seeds", "runs_per_batch", "pbt_every", *SCHEDULE_FLAGS)
                   if getattr(args, n) is not None]
         given += ["overwrite"] if args.overwrite else []
         given += ["logger"] if args.logger is not None else []
@@ -313,4 +325,13 @@ def parse(argv: Optional[List[str]] = None):
     if is_sweep and config.devices != 1:
         raise ConfigError("a sweep spreads its runs over the local devices by itself; "
                           "--devices is for single runs")
+    if args.pbt_every is not None and not args.pbt:
+        raise ConfigError("--pbt_every sets --pbt's exploits; without --pbt it would change "
+                          "nothing")
+    if args.pbt:
+        from gnc_brax import pbt
+        args.pbt_every = PBT_EVERY if args.pbt_every is None else args.pbt_every
+        members = int(np.prod([len(v) for _, v in axes])) * args.seeds
+        pbt.check(args.pbt_every, axes, members, config.num_evals, args.runs_per_batch,
+                  config.algo, dataclasses.asdict(config))
     return args, config, hyper, (axes if is_sweep else None)

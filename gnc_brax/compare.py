@@ -76,7 +76,7 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
         from gnc_brax.run.runner import resume_config
         config, hyper, checkpoints = resume_config(cell_dir)
-        axes, seeds, per_batch = resume_sweep_args(runlog.read_config(cell_dir))
+        axes, seeds, per_batch, _ = resume_sweep_args(runlog.read_config(cell_dir))
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
         run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch, resume=True,
                   checkpoints=checkpoints, print_fn=print_fn)

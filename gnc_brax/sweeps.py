@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gnc_brax import logs
+from gnc_brax import logs, pbt
 from gnc_brax.run import distributed, runlog
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
@@ -122,16 +122,22 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               print_fn: Callable[[str], None] = print, trainer=None, fns=None,
               resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None,
-              loggers: Sequence[str] = logs.DEFAULT) -> dict:
+              loggers: Sequence[str] = logs.DEFAULT, pbt_every: Optional[int] = None) -> dict:
     """All runs, batch by batch (``host_loop.run_job``); the batch's vmapped state is
     checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
-    there, for tests."""
+    there, for tests. ``pbt_every``: population-based training (``gnc_brax.pbt``), an exploit
+    every that many evaluations."""
     from gnc_brax.loop import make_train
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = distributed.device_count()
+    pbt.check(pbt_every, axes, len(runs), config.num_evals, runs_per_batch, config.algo,
+              dataclasses.asdict(config))
     batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
+    if pbt_every is not None and batch < len(runs):
+        raise ConfigError(f"--pbt trains its {len(runs)} members at once, but only {batch} "
+                          f"fit in memory; lower --buffer_size or the population")
     trainer = trainer or make_train(config)
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
@@ -145,7 +151,16 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     root_info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
                           "seeds": num_seeds, "runs": [r.name for r in runs],
                           "runs_per_batch": batch, "devices": num_devices}
-    job = Job(label=f"sweep of {config.algo} on {config.env}", num_epochs=config.num_evals,
+    between = summary_fn = None
+    if pbt_every is not None:
+        from gnc_brax import pbt_report
+        plan = pbt.make_plan(pbt_every, axes, config.algo, config.seed)
+        root_info["sweep"]["pbt"] = {"every": pbt_every}
+        between = pbt.make_between(plan, config.num_evals)
+        summary_fn = lambda root, runs, print_fn: pbt_report.summarize(
+            root, runs, plan, f"{config.algo} on {config.env}", print_fn=print_fn)
+    kind = "population-based training" if pbt_every else "sweep"
+    job = Job(label=f"{kind} of {config.algo} on {config.env}", num_epochs=config.num_evals,
               steps_per_epoch=trainer.schedule.steps_per_epoch * config.num_envs,
               step_field="env_steps", init=init, prefill=prefill, epoch=epoch,
               hypers=lambda padded: stack_hypers(config.algo, padded),
@@ -153,9 +168,13 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               run_info=run_info,
               record=lambda record: {**record, "grad_steps": int(record["grad_steps"])},
               max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None,
-              summarize=lambda root, runs, print_fn: summarize(
-                  root, runs, axes, f"{config.algo} on {config.env}", print_fn=print_fn))
-    print_fn(f"sweep of {len(runs)} runs ({batch} at a time on {num_devices} device"
+              summarize=summary_fn or (lambda root, runs, print_fn: summarize(
+                  root, runs, axes, f"{config.algo} on {config.env}", print_fn=print_fn)),
+              between=between)
+    every = "every evaluation" if pbt_every == 1 else f"every {pbt_every} evaluations"
+    what = (f"population-based training of {len(runs)} members (an exploit after {every}, "
+            if pbt_every else f"sweep of {len(runs)} runs (")
+    print_fn(f"{what}{batch} at a time on {num_devices} device"
              f"{'s' if num_devices > 1 else ''}): {config.algo} on {config.env}, "
              f"{config.num_envs} envs and "
              f"{runlog.format_count(trainer.schedule.total_env_steps(config))}"
@@ -168,7 +187,9 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
 
 
 def resume_sweep_args(info: dict):
-    """The saved sweep's (axes, seeds, runs_per_batch) from its config.json."""
+    """The saved sweep's (axes, seeds, runs_per_batch, pbt_every or None) from its
+    config.json."""
     sweep = info["sweep"]
     axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]]
-    return axes, int(sweep["seeds"]), int(sweep["runs_per_batch"])
+    every = (sweep.get("pbt") or {}).get("every")
+    return axes, int(sweep["seeds"]), int(sweep["runs_per_batch"]), every

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from gnc_brax.run.interrupts import ECHO_S
 from tests.test_golden import LONG_OFFLINE, LONG_ONLINE, ONLINE, replaced, tiny_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -118,8 +119,25 @@ def twice_in_a_long_epoch(tmp_path):
     c.send()
     c.wait_for("again to stop at once")
     c.wait_for("stop asked")
+    time.sleep(ECHO_S + 0.1)
     c.send()
     assert c.ended() == "probe: stopped by signal 2; epoch 5 kept"
+
+
+def test_one_signal_delivered_twice_is_one_stop_request():
+    """GNU timeout sends its SIGTERM to the command and then to its own process group: the
+    command may see it twice within microseconds. That is one request (the epoch ends with its
+    checkpoint), not "again": a cut-off GPU call lost its last epoch's checkpoint so (the H100
+    call of 2026-12-22 06:16, walker2d's ddpg). A real second signal still stops at once."""
+    c = Command([sys.executable, "-c", LONG_EPOCH])
+    c.wait_for("in the loop")
+    c.send(signal.SIGTERM)
+    c.wait_for("again to stop at once")
+    c.send(signal.SIGTERM)  # within ECHO_S of the first
+    time.sleep(1.0)
+    assert c.proc.poll() is None, "the echo of the first signal ended the process"
+    c.send(signal.SIGTERM)
+    assert c.ended(signal.SIGTERM) == "probe: stopped by signal 15; epoch 5 kept"
 
 
 PRINTING = """

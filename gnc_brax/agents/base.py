@@ -14,23 +14,51 @@ algorithm by name.
 """
 import dataclasses
 import math
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+
+import numpy as np
 
 from gnc_brax.errors import ConfigError
 
-# Ranges: (test, words for the error line).
-POSITIVE = (lambda v: v > 0, "> 0")
-NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+class Range(NamedTuple):
+    """A field's range: its test and the words of the error line; for a float, its bounds
+    (``clip`` keeps a population-based training's moved value inside them)."""
+    test: Callable[[Any], bool]
+    words: str
+    low: float = -math.inf
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = False
+
+    def clip(self, value: float) -> float:
+        """``value`` moved into the range, in float32 (the runs' precision): onto a closed
+        bound, or the float32 next to an open one."""
+        x = np.float32(value)
+        low, high = np.float32(self.low), np.float32(self.high)
+        inf = np.float32(np.inf)
+        if self.low_open and x <= low:
+            x = np.nextafter(low, inf)
+        elif x < low:
+            x = low
+        if self.high_open and x >= high:
+            x = np.nextafter(high, -inf)
+        elif x > high:
+            x = high
+        return float(x)
+
+
+POSITIVE = Range(lambda v: v > 0, "> 0", 0.0, low_open=True)
+NON_NEGATIVE = Range(lambda v: v >= 0, ">= 0", 0.0)
 FLOAT32_MAX = 3.4028234663852886e38
-SEED = (lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2 ** 32,
-        "an integer in [0, 2^32)")
-UNIT = (lambda v: 0 < v <= 1, "in (0, 1]")
-DISCOUNT = (lambda v: 0 <= v < 1, "in [0, 1)")
-OPEN_UNIT = (lambda v: 0 < v < 1, "in (0, 1)")
-CLOSED_UNIT = (lambda v: 0 <= v <= 1, "in [0, 1]")
-POSITIVE_INT = (lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
-                "a positive integer")
-PERIOD = (lambda v: v >= 1 and v == int(v), "an integer >= 1")
+SEED = Range(lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2 ** 32,
+             "an integer in [0, 2^32)")
+UNIT = Range(lambda v: 0 < v <= 1, "in (0, 1]", 0.0, 1.0, low_open=True)
+DISCOUNT = Range(lambda v: 0 <= v < 1, "in [0, 1)", 0.0, 1.0, high_open=True)
+OPEN_UNIT = Range(lambda v: 0 < v < 1, "in (0, 1)", 0.0, 1.0, low_open=True, high_open=True)
+CLOSED_UNIT = Range(lambda v: 0 <= v <= 1, "in [0, 1]", 0.0, 1.0)
+POSITIVE_INT = Range(lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+                     "a positive integer")
+PERIOD = Range(lambda v: v >= 1 and v == int(v), "an integer >= 1")  # no float bounds: not moved
 
 
 def setting(default, help: str, *, range=None, choices=None, algos=None):
@@ -39,10 +67,13 @@ def setting(default, help: str, *, range=None, choices=None, algos=None):
         help=help, range=range, choices=choices, algos=algos))
 
 
-def hyper(default: float, help: str, range=NON_NEGATIVE, algos=None):
-    """A traced field: a float32 scalar in the program (a run axis in a sweep)."""
+def hyper(default: float, help: str, range=NON_NEGATIVE, algos=None, initial_with=None):
+    """A traced field: a float32 scalar in the program (a run axis in a sweep).
+    ``initial_with``: the setting under which it is only the initial value of a learned one
+    (``--pbt`` can't move it then)."""
     return dataclasses.field(default=default, metadata=dict(help=help, range=range,
-                                                            algos=algos))
+                                                            algos=algos,
+                                                            initial_with=initial_with))
 
 
 def readers(f: dataclasses.Field, family_algos) -> Tuple[str, ...]:

@@ -43,7 +43,8 @@ class Hyper(CommonHyper):
     beta: float = hyper(0.05, "GNC weight β of eqs. (12) and (14) (Table 1: 0.05)",
                         algos=("gnc", "gnc-vp", "gnc-pr"))
     alpha: float = hyper(0.1, "temperature α, fixed unless --learn_alpha (Table 1: 0.1); the "
-                              "initial value if learned", NON_NEGATIVE)
+                              "initial value if learned", NON_NEGATIVE,
+                         initial_with="learn_alpha")
     lr_alpha: float = hyper(3e-4, "temperature learning rate with --learn_alpha", POSITIVE)
 
 

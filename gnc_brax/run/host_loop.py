@@ -50,6 +50,12 @@ def run_job(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
             loop.close_logs()
 
 
+def lost_words(status: dict) -> str:
+    if status.get("replaced"):
+        return f"in epoch {status['epoch']}, replaced at the next exploit"
+    return describe(status)
+
+
 class HostLoop:
     """One job's life on the host; each method is one phase of ``run``'s outline."""
 
@@ -224,8 +230,18 @@ class HostLoop:
             during_call=None if self.compiled else still_compiling(self.print_fn,
                                                                    "the training epoch"))
         rates = driver.rates(job.steps_per_epoch * len(chunk))  # real runs, no padding
-        records = [self.record(r, self.member(metrics, j), e, rates, tag)
-                   for j, r in enumerate(chunk) if r.name not in self.diverged]
+        made = [(r, self.make_record(r, self.member(metrics, j), e, rates, tag))
+                for j, r in enumerate(chunk) if job.between or r.name not in self.diverged]
+        replaced, lines = [], []
+        if job.between is not None:
+            self.state, fields, replaced, lines = job.between(
+                self.state, e, chunk, [m for _, m in made], set(self.diverged))
+            for r, m in made:
+                m.update(fields.get(r.name, {}))
+        records = [self.write_record(r, m) for r, m in made]
+        for r in chunk:  # a diverged run replaced: it learns again (and stays counted)
+            if r.name in replaced and self.diverged.pop(r.name, None) is not None:
+                runlog.write_json(self.folder(r) / runlog.STATUS, {"finished": False})
         total_epochs = len(self.chunks) * job.num_epochs
         if job.progress is not None:
             show_progress(self.print_fn, job.progress(e, records[0], driver.seconds_left(
@@ -233,6 +249,8 @@ class HostLoop:
         else:
             show_progress(self.print_fn, self.batch_line(chunk, metrics, rates, e, tag),
                           (self.done + 1) / total_epochs)
+        for line in lines:
+            self.print_fn(f"{tag}{line}")
         self.compiled = True
         driver.arm()  # compiled: a signal stops at an epoch's end, with a checkpoint
         self.done += 1
@@ -248,13 +266,16 @@ class HostLoop:
                          final=c == len(self.chunks) and e == job.num_epochs, on_stop=stopped,
                          counts=counts)
 
-    def record(self, r: RunSpec, metrics: dict, e: int, rates: dict, tag: str) -> dict:
-        """Run ``r``'s record of epoch ``e``, written (before the checkpoint, so that a
-        checkpoint never runs ahead of the records); a divergence stops or freezes the run."""
+    def make_record(self, r: RunSpec, metrics: dict, e: int, rates: dict, tag: str) -> dict:
+        """Run ``r``'s record of epoch ``e``, not yet written; a divergence stops or freezes
+        the run (a run frozen earlier, recording on under ``Job.between``, stays marked)."""
         job = self.job
         record = {k: float(v) for k, v in metrics.items()}
         record.update(epoch=e, **{job.step_field: int(metrics[job.step_field])}, **rates)
         record = job.record(record)
+        if r.name in self.diverged:
+            record["diverged"] = True
+            return record
         where = None
         if int(metrics["nonfinite_step"]) >= 0:
             # Its last line: the evaluation of its last finite parameters.
@@ -276,7 +297,13 @@ class HostLoop:
             record["diverged"] = True
             runlog.write_json(self.folder(r) / runlog.STATUS,
                               {"finished": False, "status": "diverged", **where})
-            self.print_fn(f"{tag}{r.name} diverged: {describe(where)}; it stops learning")
+            self.print_fn(f"{tag}{r.name} diverged: {describe(where)}; it stops learning"
+                          + (" until the next exploit" if job.between else ""))
+        return record
+
+    def write_record(self, r: RunSpec, record: dict) -> dict:
+        """Written before the checkpoint, so that a checkpoint never runs ahead of the
+        records."""
         runlog.append_metrics(self.folder(r), record)
         self.open_logs[r.name].write(record)
         if self.on_record is not None:
@@ -330,6 +357,12 @@ class HostLoop:
                  if distributed.is_primary() and not job.lone else [])
         lost = {r.name: run_status(self.folder(r)) for r in self.runs}
         lost = {name: s for name, s in lost.items() if s.get("status") == "diverged"}
+        if job.between is not None:  # a diverged run replaced since is counted too
+            for r in self.runs:
+                first = next((m for m in runlog.read_metrics(self.folder(r))
+                              if m.get("diverged")), None)
+                if r.name not in lost and first is not None:
+                    lost[r.name] = {"replaced": True, "epoch": first["epoch"]}
         if not job.lone:
             runlog.write_json(root / runlog.STATUS, {"finished": True, "wall_s": self.driver.wall(),
                                                      "runs": len(self.runs),
@@ -341,7 +374,7 @@ class HostLoop:
         else:
             n = len(self.runs)
             self.print_fn(f"{job.label} finished: {n} run{'s' if n > 1 else ''}, " + (
-                f"{len(lost)} diverged: " + "; ".join(f"{k} ({describe(s)})"
+                f"{len(lost)} diverged: " + "; ".join(f"{k} ({lost_words(s)})"
                                                       for k, s in lost.items())
                 if lost else "none diverged") + f"; results in {root}")
         return {"root": str(root), "table": table, "state": last_state, "diverged": sorted(lost),

@@ -10,7 +10,8 @@ interpreter under running compiler threads crashed (SIGSEGV), or waited for the 
   the main thread is inside a long XLA call, and a watcher thread reads it;
 - inside a run's epoch loop (``deferred``, held by ``driver.RunDriver``) the first signal asks for
   a stop at the epoch's end, with a checkpoint (the loop's own exit, 128 + N); a second one ends
-  the process at once, keeping the last checkpoint;
+  the process at once, keeping the last checkpoint (the same signal again within ``ECHO_S`` is
+  the first delivered twice, as GNU timeout does: to the command, then to its process group);
 - anywhere else (imports, compiling, prefill, evaluation, making a dataset, between a sweep's
   batches) the process ends at once.
 
@@ -25,12 +26,14 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Callable, Optional, Union
 
 from gnc_brax.run.console import (OUTPUT, bar_open, closed,  # stdlib only: cheap before the
                                   log_line)  # heavy imports
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+ECHO_S = 0.5  # a repeat of the first signal this soon is the same one, not "again"
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
 
 
@@ -41,6 +44,7 @@ class _Guard:
         self.stop: Optional[Callable[[int], None]] = None  # a loop's stop request, while held
         self.notice = ""  # what the loop does on it
         self.asked = False  # the loop was asked to stop once already
+        self.first = (0, 0.0)  # that request's signal and time
         self._read, write = os.pipe()
         os.set_blocking(write, False)
         signal.set_wakeup_fd(write, warn_on_full_buffer=False)
@@ -55,11 +59,14 @@ class _Guard:
                 self.on_signal(data[0])
 
     def on_signal(self, signum: int) -> None:
+        now = time.monotonic()
         if self.stop is not None and not self.asked:
-            self.asked = True
+            self.asked, self.first = True, (signum, now)
             say(f"{self.prog}: signal {signum}: {self.notice} (again to stop at once)")
             self.stop(signum)
             return
+        if self.stop is not None and self.first[0] == signum and now - self.first[1] < ECHO_S:
+            return  # the same signal delivered twice (GNU timeout: to the command, then its group)
         try:
             kept = self.kept()
         except Exception:  # what was kept can't be told: say so, still exit at once

@@ -55,6 +55,11 @@ class Job:
     progress: Optional[Callable] = None  # (epoch, record, seconds left) -> its line
     closing: Optional[Callable] = None  # (root, last record, wall_s) -> its last line
     resume_call: str = "gnc_brax.sweep"  # the Python call that resumes it, where only Python can
+    # Between an epoch's records and its checkpoint (``pbt.make_between``): (state, epoch, runs,
+    # their records, the diverged run names) -> (state, {run name: fields added to its record},
+    # the diverged runs it replaced, lines to print after the epoch's). With it every run
+    # records every epoch, a frozen one too.
+    between: Optional[Callable] = None
 
 
 def run_index(tree, i):

@@ -1,5 +1,5 @@
 """The files we read back, each through one schema: config.json, a metrics.jsonl line,
-status.json, compare.json, wandb_run.json, a folder's manifest and a dataset's attributes. A value a user edited or a tool damaged
+status.json, compare.json, pbt.json, wandb_run.json, a folder's manifest and a dataset's attributes. A value a user edited or a tool damaged
 is one ``ConfigError`` naming the file, the line and the field, never a traceback later.
 
 pydantic (v2): its strict mode refuses what hand edits make ("8" or 8.0 for an int, 0 for a
@@ -60,7 +60,12 @@ class Axis(_Record):
     values: List[Finite] = Field(min_length=1)
 
 
+class PbtSection(_Record):  # config.json's sweep.pbt: --pbt's settings
+    every: Positive
+
+
 class Sweep(_Record):
+    pbt: Optional[PbtSection] = None
     axes: List[Axis] = []
     seeds: Positive = 1
     runs: List[str] = []
@@ -125,6 +130,22 @@ class CompareFile(_Record):
     num_timesteps: Optional[Positive] = None
     flags: str = ""
     argv: List[str] = []
+
+
+class LineageSegment(_Record):
+    first_epoch: Positive
+    last_epoch: Positive
+    member: str
+
+
+class PbtFile(_Record):  # pbt.json: gnc_brax/pbt_report.py
+    every: Positive
+    explored: List[str]
+    best: str
+    lineage: List[LineageSegment]
+    schedule: Dict[str, List[Optional[float]]]
+    exploits: Count
+    diverged: Count
 
 
 class WandbState(_Record):  # wandb_run.json: the W&B run a resume continues
