@@ -130,6 +130,8 @@ def test_a_moved_value_is_clipped_to_its_flag_s_range():
 
 
 def test_the_exploit_copies_every_learned_field_and_changes_nothing_else(fns):
+    from gnc_brax import loop
+    assert pbt.LEARNED == loop.LEARNED  # what a diverged run's freeze keeps is what is copied
     state = distinct_state(fns)
     before = jax.device_get(state)
     source = np.array([3, 1, 2, 1], np.int32)  # 0 and 3 take 3's and 1's state
