@@ -359,3 +359,24 @@ def test_on_drift_a_population_started_from_bad_betas_moves_to_the_best_ones(tmp
     assert max(betas) <= 0.08  # every member below both starts
     assert finals[result["pbt"]["best"]]["pbt_beta"] <= 0.05
     assert np.mean([f["eval_return"] for f in finals.values()]) >= 38
+
+
+@pytest.mark.slow
+def test_a_population_sharded_over_four_devices_and_padded(tmp_path):
+    """6 members on 4 (forced) host devices: the run axis padded to 8 and sharded; the gather
+    crosses devices and the two padding copies are never donors or recipients."""
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=4")
+    flags = [x for k, v in TINY.items() for x in (f"--{k}", str(v))]
+    out = tmp_path / "sharded"
+    proc = subprocess.run([sys.executable, "train.py", *flags, "--sweep", "beta=0.02,0.05,0.1",
+                           "--seeds", "2", "--pbt", "--pbt_every", "1", "--out", str(out),
+                           "--compile_cache", ""], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "8 at a time on 4 devices" in proc.stdout, proc.stdout
+    members = sorted(d.name for d in (out / "runs").iterdir() if d.is_dir())
+    assert len(members) == 6
+    copies = [m for name in members for m in runlog.read_metrics(out / "runs" / name)
+              if "pbt_copied_from" in m]
+    assert len(copies) == 3 and all(m["pbt_copied_from"] in members for m in copies)
