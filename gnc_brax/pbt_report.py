@@ -87,11 +87,11 @@ def say(print_fn, title, plan, rows, population, best, best_return, segments, va
     print_fn(f"population-based training, {title}: final eval return of {len(rows)} members "
              f"(a diverged member scores its last finite evaluation):")
     print_fn(f"{'member':>28} " + " ".join(f"{n + ' start':>11} {n + ' end':>11}" for n in names)
-             + f" {'copies':>6} {'diverged':>8} {'final':>10}")
+             + f" {'copies':>6} {'diverged':>8} {'final return':>12}")
     for row in rows:
         print_fn(f"{row['member']:>28} " + " ".join(
             f"{row[n + '_start']:>11.4g} {row[n + '_end']:>11.4g}" for n in names)
-            + f" {row['copies']:>6} {row['diverged']:>8} {row['final_return']:>10.2f}"
+            + f" {row['copies']:>6} {row['diverged']:>8} {row['final_return']:>12.2f}"
             + (" (best)" if row["best"] else ""))
     low, high = population["mean"] - population["ci95"], population["mean"] + population["ci95"]
     print_fn(f"population: mean {population['mean']:.2f}, 95% CI [{low:.2f}, {high:.2f}]; "
