@@ -180,8 +180,17 @@ def pbt_sweep(trainer, fns, out, **kwargs):
 def whole(trainer, fns, tmp_path_factory):
     out = tmp_path_factory.mktemp("pbt") / "whole"
     printed = []
+    compiled = pbt.exploit._cache_size()
     result = pbt_sweep(trainer, fns, out, print_fn=printed.append)
+    result["exploit_programs"] = pbt.exploit._cache_size() - compiled
     return out, result, printed
+
+
+def test_the_exploits_recompile_nothing(trainer, whole):
+    """Three exploits with different draws: the epoch was traced once, the gather compiled
+    once."""
+    assert trainer.trace_counts["epoch"] == 1
+    assert whole[1]["exploit_programs"] <= 1  # none where another test compiled this shape
 
 
 def test_each_exploit_is_in_the_records_and_the_summary(whole):
@@ -349,8 +358,10 @@ def test_on_drift_a_population_started_from_bad_betas_moves_to_the_best_ones(tmp
     """Drift's return falls with β (BENCHMARKS "β's response": 49.3 at β = 0, 48.1 at 0.01,
     25.5 at 0.1, 30.7 at 0.2 after 100K steps). 8 members started from β = 0.1 and 0.2, 40K
     steps, an exploit after every evaluation: β falls toward 0 and the return rises to small
-    β's. The plain sweep of the same 8 members on this machine scored a mean of 24.0 (8.0 to
-    47.7); this population 44.0 (43.2 to 45.6), every member's β 0.021 to 0.041."""
+    β's. Measured on an Intel Xeon family 6 model 106 CPU (2026-12-22, train.py --env drift
+    --sweep beta=0.1,0.2 --seeds 4 --num_timesteps 40000 --num_evals 20, with and without
+    --pbt --pbt_every 1): the plain sweep of these 8 members scored a mean of 24.0 (8.0 to
+    47.7), this population 44.0 (43.2 to 45.6), every member's β 0.021 to 0.041."""
     import gnc_brax
     result = gnc_brax.sweep("drift", beta=[0.1, 0.2], seeds=4, pbt=1, num_timesteps=40000,
                             num_evals=20, out=str(tmp_path / "drift"), print_fn=None)
