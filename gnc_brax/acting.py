@@ -22,12 +22,15 @@ def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
 
 
 def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int,
-             physics=None, drawn=None):
+             physics=None, drawn=None, lipschitz=None):
     """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
 
     Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
     ``policy(obs) -> action``; ``physics``, ``drawn``: each env's own physics
-    (``envs.randomization``). Returns per-episode (returns, lengths).
+    (``envs.randomization``). Returns per-episode (returns, lengths). With ``lipschitz(obs) ->
+    [num_envs]`` (``mechanism.policy_lipschitz``) also the policy's smoothness on these
+    episodes: the mean ``‖a_t - a_{t-1}‖₂`` and the mean and largest ``lipschitz`` over their
+    states.
     """
     reset = batched(env, physics, env.reset, 1, drawn)
     batched_env_step = batched_step(env, physics)  # traced once for the probe and the loop
@@ -37,21 +40,39 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     state = with_structure(state, probe)
 
     def cond(carry):
-        t, _, _, alive, _ = carry
+        t, _, _, alive, _, _ = carry
         return (t < episode_length) & jnp.any(alive > 0)
 
     def body(carry):
-        t, s, ret, alive, length = carry
-        s = step(s, policy(s.obs))
+        t, s, ret, alive, length, smooth = carry
+        action = policy(s.obs)
+        if lipschitz is not None:
+            prev, change, changes, lip, lip_max = smooth
+            moved = alive * (t > 0)
+            change = change + moved * jnp.sqrt(jnp.sum((action - prev) ** 2, axis=-1))
+            norm = lipschitz(s.obs)
+            smooth = (action, change, changes + moved, lip + alive * norm,
+                      jnp.maximum(lip_max, jnp.where(alive > 0, norm, 0.0)))
+        s = step(s, action)
         ret = ret + alive * s.reward
         length = length + alive
         alive = alive * (1.0 - (s.done > 0))
-        return t + 1, s, ret, alive, length
+        return t + 1, s, ret, alive, length, smooth
 
     zeros = jnp.zeros((num_envs,))
-    init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros)
-    _, _, returns, _, lengths = jax.lax.while_loop(cond, body, init)
-    return returns, lengths
+    smooth = () if lipschitz is None else (
+        jnp.zeros((num_envs, env.action_size)), zeros, zeros, zeros, zeros)
+    init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros, smooth)
+    _, _, returns, _, lengths, smooth = jax.lax.while_loop(cond, body, init)
+    if lipschitz is None:
+        return returns, lengths
+    _, change, changes, lip, lip_max = smooth
+    changes = jnp.sum(changes)  # none where every episode ended at its first step: NaN
+    return returns, lengths, {
+        "action_change": jnp.where(changes > 0, jnp.sum(change) / jnp.maximum(changes, 1.0),
+                                   jnp.nan),
+        "policy_lipschitz": jnp.sum(lip) / jnp.sum(lengths),
+        "policy_lipschitz_max": jnp.max(lip_max)}
 
 
 def collect(venv: VecEnv, act: Callable, params, key, num_steps: int):

@@ -18,7 +18,7 @@ from flax import struct
 from envs import make as make_env
 from envs.randomization import Physics
 from envs.wrappers import VecEnv, VecEnvState
-from gnc_brax import agents, normalizer, replay
+from gnc_brax import agents, mechanism, normalizer, replay
 from gnc_brax.acting import eval_key, evaluate
 from gnc_brax.agents.base import Agent
 from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve_episode_length,
@@ -154,6 +154,7 @@ class OnlineSteps:
         self.skip = config.on_nonfinite == "skip"
         self.shards = replay_shards(config)  # one replay ring per data-parallel device
         self.trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
+        self.measures_mechanism = config.mechanism_metrics and agent.critics is not None
 
     def init(self, key, hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``; the agent's keys are the first two of its 4-way split."""
@@ -243,8 +244,18 @@ class OnlineSteps:
         if self.agent.diagnostics is None:
             return {}
         batch = replay.sample(state.replay, key, self.config.batch_size, self.shards)
-        return self.agent.diagnostics(state.agent, normalizer.apply(
-            state.normalizer, batch.obs, self.norm_on), batch.action)
+        obs = normalizer.apply(state.normalizer, batch.obs, self.norm_on)
+        out = self.agent.diagnostics(state.agent, obs, batch.action)
+        critics = self.agent.critics
+        if critics is not None and self.config.mechanism_metrics:
+            # At the policy's own actions (the replay's are older policies'); its own key, so
+            # the batch above is the one it always was.
+            action, _ = critics.policy(state.agent, state.hyper, obs,
+                                       jax.random.fold_in(key, 1))
+            out.update(mechanism.action_gradients(
+                lambda o, a: critics.actor_q(state.agent, o, a), obs, action))
+            out["reward_abs"] = jnp.mean(jnp.abs(state.hyper.reward_scale * batch.reward))
+        return out
 
     def train_epoch(self, state: TrainingState):
         """The epoch's env steps and updates, without the evaluation (a program of its own, so
@@ -276,12 +287,36 @@ class OnlineSteps:
         self.trace_counts["evaluate"] += 1
         drawn = (None if self.eval_physics is None else self.eval_physics.draw(
             jax.random.fold_in(state.seed_key, EVAL_PHYSICS_STREAM)))  # the same every epoch
-        returns, lengths = evaluate(self.eval_env, lambda o: self.policy_fn(state, o),
-                                    eval_key(state.seed_key, state.epochs),
-                                    self.config.num_eval_envs, self.episode_length,
-                                    self.eval_physics, drawn)
+        policy = lambda o: self.policy_fn(state, o)
+        key = eval_key(state.seed_key, state.epochs)
+        if not self.measures_mechanism:
+            returns, lengths = evaluate(self.eval_env, policy, key, self.config.num_eval_envs,
+                                        self.episode_length, self.eval_physics, drawn)
+            return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
+                    "eval_length": jnp.mean(lengths)}
+        # The network's Lipschitz estimate, in its own input's units: the raw observation's
+        # would be the normalizer's 1/std in directions the envs never move (a constant feature).
+        network = lambda n: self.agent.act(state.agent, state.hyper, n, None)
+        lipschitz = lambda o: mechanism.policy_lipschitz(network)(
+            normalizer.apply(state.normalizer, o, self.norm_on))
+        returns, lengths, smooth = evaluate(
+            self.eval_env, policy, key, self.config.num_eval_envs, self.episode_length,
+            self.eval_physics, drawn, lipschitz=lipschitz)
         return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
-                "eval_length": jnp.mean(lengths)}
+                "eval_length": jnp.mean(lengths), **smooth,
+                **self.value_episodes(state, jax.random.fold_in(key, mechanism.VALUE_STREAM),
+                                      drawn)}
+
+    def value_episodes(self, state: TrainingState, key, drawn):
+        """The critics' overestimation on episodes of the policy they evaluate
+        (``mechanism.value_episodes``), in the evaluation envs, from the seed alone."""
+        critics, hyper = self.agent.critics, state.hyper
+        norm = lambda o: normalizer.apply(state.normalizer, o, self.norm_on)
+        return mechanism.value_episodes(
+            self.eval_env, lambda o, k: critics.policy(state.agent, hyper, norm(o), k),
+            lambda o, a: critics.value(state.agent, norm(o), a), key,
+            self.config.num_eval_envs, self.episode_length, hyper.gamma,
+            critics.alpha(state.agent, hyper), hyper.reward_scale, self.eval_physics, drawn)
 
     def redraw_starts(self, state: TrainingState) -> TrainingState:
         """Fresh start states for the coming epoch (its own small program: the reset it holds

@@ -50,6 +50,11 @@ def target_update(target, online, tau, do=True):
                                   target, online)
 
 
+def global_norm(grads) -> jax.Array:
+    """‖g‖₂ over every array of a gradient pytree (a loss gradient's size, a metric)."""
+    return optax.global_norm(grads)
+
+
 def first_critic(critic_params):
     """The first of a stack of critics (leading axis: the critics)."""
     return jax.tree_util.tree_map(lambda x: x[0], critic_params)

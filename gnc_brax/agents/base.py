@@ -99,6 +99,14 @@ def check_value(f: dataclasses.Field, value) -> None:
         raise ConfigError(f"--{f.name} must be {span[1]}, got {value!r}")
 
 
+class Critics(NamedTuple):
+    """What ``gnc_brax.mechanism`` reads of an online agent, all pure functions."""
+    value: Callable  # (state, obs, action) -> q[B]: the critics' estimate, min_i Q_i
+    actor_q: Callable  # (state, obs, action) -> q[B]: the critic the actor ascends
+    policy: Callable  # (state, hyper, obs, key) -> (action, log_prob[B]): the critics' policy
+    alpha: Callable  # (state, hyper) -> the soft return's temperature (0: deterministic)
+
+
 @dataclasses.dataclass(frozen=True)
 class Agent:
     """An algorithm as pure, jittable functions over its own state (a pytree: networks, targets,
@@ -111,4 +119,5 @@ class Agent:
     report: Callable = lambda state, hyper: {}  # epoch metrics read off the state
     diagnostics: Optional[Callable] = None  # (state, obs, action) -> metrics on a batch
     saved: Callable = lambda state: state  # what params.msgpack keeps of the state
+    critics: Optional[Critics] = None  # online agents: what the mechanism metrics read
     extra: Dict[str, Any] = dataclasses.field(default_factory=dict)  # for tests and tools

@@ -14,10 +14,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from gnc_brax import gnc
-from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE, Agent, hyper, setting
+from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE, Agent, Critics, hyper, setting
 from gnc_brax.agents.shared import (CommonHyper, NetworkSettings, critic_diagnostics,
                                     networks_of)
-from gnc_brax.updates import adam_init, adam_step, target_update
+from gnc_brax.updates import adam_init, adam_step, global_norm, target_update
 
 ALGOS = ("gnc", "gnc-vp", "gnc-pr", "sac")
 ONLINE = True
@@ -62,9 +62,13 @@ def losses(algo: str, config, nets, action_size: int):
     def critic_loss(critic, target_critic, policy, alpha, hyper, batch, key):
         """Eq. (11) with the target of eq. (12) and SAC's entropy term; ``batch`` normalized."""
         next_action, next_log_prob = nets.sample(policy, batch.next_obs, key)
+        terms = {}
         if use_vp:
-            next_q, _ = jax.vmap(gnc.penalized_target, in_axes=(None, 0, None, None, None))(
+            next_q, norm = jax.vmap(gnc.penalized_target, in_axes=(None, 0, None, None, None))(
                 q_fn, target_critic, batch.next_obs, next_action, hyper.beta)
+            # The penalty's size against the target critics' own values (mechanism metrics).
+            terms = {"critic_gnc_term": hyper.beta * jnp.mean(norm),
+                     "critic_q_term": jnp.mean(jnp.abs(next_q + hyper.beta * norm))}
         else:
             next_q = nets.critic_apply(target_critic, batch.next_obs, next_action)
         next_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
@@ -72,11 +76,13 @@ def losses(algo: str, config, nets, action_size: int):
         target = jax.lax.stop_gradient(hyper.reward_scale * batch.reward
                                        + hyper.gamma * (1.0 - batch.terminated) * next_value)
         q = nets.critic_apply(critic, batch.obs, batch.action)
-        return 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0))
+        return 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0)), jax.lax.stop_gradient(terms)
 
     def actor_loss(policy, critic, alpha, hyper, obs, key):
-        """Minus eq. (14) with SAC's entropy term, ``a`` reparameterized. Aux: log pi [B]."""
+        """Minus eq. (14) with SAC's entropy term, ``a`` reparameterized. Aux: (log pi [B], the
+        regularizer's size against Q's)."""
         action, log_prob = nets.sample(policy, obs, key)
+        terms = {}
         if use_pr:
             value, q = jax.vmap(gnc.regularized_value, in_axes=(None, 0, None, None, None, None))(
                 q_fn, critic, obs, action, hyper.beta, config.pr_gradient)
@@ -85,9 +91,12 @@ def losses(algo: str, config, nets, action_size: int):
             # critic whose Σ ∂Q/∂a is larger, a push eq. (14) does not have (README, "What β does").
             lowest = jnp.argmin(jax.lax.stop_gradient(q), axis=0)
             value = jnp.take_along_axis(value, lowest[None], axis=0)[0]
+            q = jnp.take_along_axis(q, lowest[None], axis=0)[0]
+            terms = jax.lax.stop_gradient({"actor_gnc_term": jnp.mean(jnp.abs(q - value)),
+                                           "actor_q_term": jnp.mean(jnp.abs(q))})
         else:
             value = jnp.min(nets.critic_apply(critic, obs, action), axis=0)
-        return jnp.mean(alpha * log_prob - value), log_prob
+        return jnp.mean(alpha * log_prob - value), (log_prob, terms)
 
     def alpha_loss(log_alpha, log_prob):
         """SAC's automatic temperature: keeps the entropy near -|A|."""
@@ -116,11 +125,11 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     def update(state, hyper, batch, key, step):
         k_critic, k_actor = jax.random.split(key)
         alpha = alpha_of(state, hyper)
-        c_loss, c_grads = jax.value_and_grad(critic_loss)(
+        (c_loss, c_terms), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state["critic"], state["target_critic"], state["policy"], alpha, hyper, batch,
             k_critic)
         critic, critic_opt = adam_step(c_grads, state["critic_opt"], state["critic"])
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        (a_loss, (log_prob, a_terms)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
             state["policy"], state["critic"], alpha, hyper, batch.obs, k_actor)
         policy, policy_opt = adam_step(a_grads, state["policy_opt"], state["policy"])
         new = dict(state, policy=policy, policy_opt=policy_opt, critic=critic,
@@ -130,7 +139,9 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
             grad = jax.grad(alpha_loss)(state["log_alpha"], log_prob)
             new["log_alpha"], new["alpha_opt"] = adam_step(grad, state["alpha_opt"],
                                                            state["log_alpha"])
-        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob)}
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob),
+                   "critic_grad_norm": global_norm(c_grads),
+                   "actor_grad_norm": global_norm(a_grads), **c_terms, **a_terms}
         return new, metrics, ({"critic": c_loss, "actor": a_loss},
                               {"critic": c_grads, "actor": a_grads})
 
@@ -140,11 +151,20 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     def act(state, hyper, obs, key=None):
         return nets.deterministic(state["policy"], obs)
 
-    return Agent(init=init, update=update, act=act, explore=explore,
+    critics = Critics(
+        value=lambda state, obs, action: jnp.min(nets.critic_apply(state["critic"], obs,
+                                                                   action), axis=0),
+        # eq. (14) ascends the lowest critic per sample: min's gradient is the lowest's
+        actor_q=lambda state, obs, action: jnp.min(nets.critic_apply(state["critic"], obs,
+                                                                     action), axis=0),
+        policy=lambda state, hyper, obs, key: nets.sample(state["policy"], obs, key),
+        alpha=alpha_of)
+    return Agent(init=init, update=update, act=act, explore=explore, critics=critics,
                  health=(("critic", "actor"), ("critic", "actor")),
                  report=lambda state, hyper: {"alpha": alpha_of(state, hyper)},
                  diagnostics=lambda state, obs, action: critic_diagnostics(
                      nets, state["critic"], obs, action),
                  saved=lambda state: {k: state[k] for k in ("policy", "critic", "target_critic",
                                                             "log_alpha") if k in state},
-                 extra=dict(networks=nets, critic_loss=critic_loss, actor_loss=actor_loss))
+                 extra=dict(networks=nets, critic_loss=lambda *a: critic_loss(*a)[0],
+                            actor_loss=lambda *a: (lambda l, aux: (l, aux[0]))(*actor_loss(*a))))

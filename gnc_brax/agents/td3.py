@@ -13,10 +13,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE_INT, UNIT, Agent, hyper, setting
+from gnc_brax.agents.base import NON_NEGATIVE, POSITIVE_INT, UNIT, Agent, Critics, hyper, setting
 from gnc_brax.agents.shared import (CommonHyper, NetworkSettings, critic_diagnostics,
                                     networks_of)
-from gnc_brax.updates import adam_init, adam_step, every, first_critic, target_update, where_tree
+from gnc_brax.updates import (adam_init, adam_step, every, first_critic, global_norm,
+                              target_update, where_tree)
 
 ALGOS = ("td3", "ddpg")
 ONLINE = True
@@ -100,7 +101,9 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
             kept = {k: state[k] for k in moved}
             moved = where_tree(every(step, config.policy_delay), moved, kept)
         new = dict(state, critic=critic, critic_opt=critic_opt, **moved)
-        return new, {"critic_loss": c_loss, "actor_loss": a_loss}, (
+        return new, {"critic_loss": c_loss, "actor_loss": a_loss,
+                     "critic_grad_norm": global_norm(c_grads),
+                     "actor_grad_norm": global_norm(a_grads)}, (
             {"critic": c_loss, "actor": a_loss}, {"critic": c_grads, "actor": a_grads})
 
     def explore(state, hyper, obs, key):
@@ -110,7 +113,15 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     def act(state, hyper, obs, key=None):
         return nets.deterministic(state["policy"], obs)
 
-    return Agent(init=init, update=update, act=act, explore=explore,
+    critics = Critics(
+        value=lambda state, obs, action: jnp.min(nets.critic_apply(state["critic"], obs,
+                                                                   action), axis=0),
+        actor_q=lambda state, obs, action: nets.critic_apply_one(first_critic(state["critic"]),
+                                                                 obs, action),
+        policy=lambda state, hyper, obs, key: (nets.deterministic(state["policy"], obs),
+                                               jnp.zeros(obs.shape[:-1])),
+        alpha=lambda state, hyper: jnp.zeros(()))
+    return Agent(init=init, update=update, act=act, explore=explore, critics=critics,
                  health=(("critic", "actor"), ("critic", "actor")),
                  diagnostics=lambda state, obs, action: critic_diagnostics(
                      nets, state["critic"], obs, action),
