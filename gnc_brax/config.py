@@ -47,10 +47,13 @@ class RunFields:
     learning_starts: int = _f(8192, "random-action transitions collected before learning",
                               range=NON_NEGATIVE)
     normalize_obs: bool = _f(True, "normalize observations by running statistics")
-    mechanism_metrics: bool = _f(True, "measure what GNC changes, every epoch: the critics' "
-                                       "overestimation on episodes of their own policy, "
-                                       "||grad_a Q|| at the policy's actions, the policy's "
-                                       "smoothness and Lipschitz estimate (docs/mechanism.md)")
+    mechanism_metrics: bool = _f(False, "measure what GNC changes, every epoch: the critics' "
+                                        "overestimation on episodes of their own policy, "
+                                        "||grad_a Q|| at the policy's actions, the loss "
+                                        "gradients' and GNC terms' sizes, the policy's "
+                                        "smoothness and Lipschitz estimate (docs/mechanism.md: "
+                                        "off by default, they cost about 14 percent of a "
+                                        "CPU epoch)")
     on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the env "
                                    "step, the quantity and the last good checkpoint) or skip "
                                    "such updates and count them", choices=("stop", "skip"))

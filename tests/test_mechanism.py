@@ -19,9 +19,18 @@ from brax.envs.base import Env, State
 from gnc_brax import mechanism
 from gnc_brax.acting import evaluate
 from gnc_brax.config import TrainConfig, make_hyper
-from tests.test_agents_reference import (ACT, ALPHA, OBS, _agent, _batch, _np, _params, _q,
+from gnc_brax import agents
+from tests.test_agents_reference import (ACT, ALPHA, HIDDEN, OBS, _batch, _np, _params, _q,
                                          _squashed_sample, _transition)
 from tests.test_drift_theory import drift_q
+
+
+def _agent(algo, num_critics):
+    """test_agents_reference's agent, measuring (the update's metrics need the flag)."""
+    config = TrainConfig(env="point_mass", algo=algo, hidden_size=HIDDEN, critic_layers=3,
+                         policy_layers=2, num_critics=num_critics, action_cube=True,
+                         mechanism_metrics=True)
+    return agents.family(algo).make(algo, config, OBS, ACT)
 
 
 class Cliff(Env):
@@ -247,22 +256,22 @@ def test_gnc_terms_and_gradient_norms_of_an_update():
 def test_every_online_agent_reports_them(algo, tmp_path):
     """A tiny run's records carry every mechanism metric for SAC, TD3 and DDPG alike, finite,
     and none of GNC's term sizes where the algorithm has no GNC term; off, none at all."""
-    from tests.test_golden import ONLINE
+    import json
     import train
+    from tests.test_golden import ONLINE
     for on in ("true", "false"):
         out = tmp_path / f"{algo}-{on}"
         assert train.main(ONLINE + ["--algo", algo, "--out", str(out),
                                     "--mechanism_metrics", on]) == 0
-        import json
         last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
         names = ("overestimation", "overestimation_std", "value_return", "grad_a_q_policy",
                  "grad_a_q_policy_p95", "grad_a_q_sum", "action_change", "policy_lipschitz",
                  "policy_lipschitz_max", "reward_abs")
+        grads = ("critic_grad_norm", "actor_grad_norm")
         if on == "true":
-            assert all(np.isfinite(last[k]) for k in names), last
+            assert all(np.isfinite(last[k]) for k in names + grads), last
         else:
-            assert not any(k in last for k in names), last
-        assert np.isfinite(last["critic_grad_norm"]) and np.isfinite(last["actor_grad_norm"])
+            assert not any(k in last for k in names + grads), last
         assert "critic_gnc_term" not in last and "actor_gnc_term" not in last
 
 

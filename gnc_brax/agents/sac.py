@@ -139,9 +139,10 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
             grad = jax.grad(alpha_loss)(state["log_alpha"], log_prob)
             new["log_alpha"], new["alpha_opt"] = adam_step(grad, state["alpha_opt"],
                                                            state["log_alpha"])
-        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob),
-                   "critic_grad_norm": global_norm(c_grads),
-                   "actor_grad_norm": global_norm(a_grads), **c_terms, **a_terms}
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "entropy": -jnp.mean(log_prob)}
+        if config.mechanism_metrics:
+            metrics.update(critic_grad_norm=global_norm(c_grads),
+                           actor_grad_norm=global_norm(a_grads), **c_terms, **a_terms)
         return new, metrics, ({"critic": c_loss, "actor": a_loss},
                               {"critic": c_grads, "actor": a_grads})
 

@@ -101,9 +101,11 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
             kept = {k: state[k] for k in moved}
             moved = where_tree(every(step, config.policy_delay), moved, kept)
         new = dict(state, critic=critic, critic_opt=critic_opt, **moved)
-        return new, {"critic_loss": c_loss, "actor_loss": a_loss,
-                     "critic_grad_norm": global_norm(c_grads),
-                     "actor_grad_norm": global_norm(a_grads)}, (
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss}
+        if config.mechanism_metrics:
+            metrics.update(critic_grad_norm=global_norm(c_grads),
+                           actor_grad_norm=global_norm(a_grads))
+        return new, metrics, (
             {"critic": c_loss, "actor": a_loss}, {"critic": c_grads, "actor": a_grads})
 
     def explore(state, hyper, obs, key):
