@@ -78,7 +78,7 @@ def score_matrix(normalized, row: str, envs: List[str]) -> np.ndarray:
     return np.array([normalized[e]["rows"][row] for e in envs], np.float64).T
 
 
-def view(normalized) -> dict:
+def view(normalized, reps: int = REPS) -> dict:
     from rliable import library as rly
     from rliable import metrics
     envs = sorted(normalized)
@@ -91,10 +91,10 @@ def view(normalized) -> dict:
     scores = {r: score_matrix(normalized, r, envs) for r in common}
     rng = lambda: np.random.RandomState(SEED)
     iqm, iqm_ci = rly.get_interval_estimates(
-        scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=REPS, random_state=rng())
+        scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng())
     mean, mean_ci = rly.get_interval_estimates(
-        scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps=REPS, random_state=rng())
-    out = {"envs": envs, "rows": common, "left_out": left_out,
+        scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps=reps, random_state=rng())
+    out = {"envs": envs, "rows": common, "left_out": left_out, "reps": reps,
            "iqm": {r: [float(iqm[r][0]), *map(float, iqm_ci[r][:, 0])] for r in common},
            "mean": {r: [float(mean[r][0]), *map(float, mean_ci[r][:, 0])] for r in common}}
     if CLAIMED in common:
@@ -102,20 +102,20 @@ def view(normalized) -> dict:
                  if r != CLAIMED}
         if pairs:
             poi, poi_ci = rly.get_interval_estimates(pairs, metrics.probability_of_improvement,
-                                                     reps=REPS // 4, random_state=rng())
+                                                     reps=max(reps // 4, 100), random_state=rng())
             out["probability_of_improvement"] = {
                 k: [float(poi[k]), *map(float, poi_ci[k][:, 0])] for k in pairs}
     if CLAIMED in common and SAC in common:
         ratio = lambda g, s: np.array([np.mean(g) / np.mean(s)])
         pair = {"ratio": (scores[CLAIMED], scores[SAC])}
-        point, ci = rly.get_interval_estimates(pair, ratio, reps=REPS, random_state=rng())
+        point, ci = rly.get_interval_estimates(pair, ratio, reps=reps, random_state=rng())
         _, upper = rly.get_interval_estimates(pair, ratio, reps=REPS, random_state=rng(),
                                               confidence_interval_size=0.90)
         out["ratio_to_sac"] = {"ratio": float(point["ratio"][0]),
                                "ci95": [float(ci["ratio"][0, 0]), float(ci["ratio"][1, 0])],
                                "upper95_one_sided": float(upper["ratio"][1, 0])}
     taus = np.linspace(-0.25, 1.25, 61)
-    profiles, profile_cis = rly.create_performance_profile(scores, taus, reps=2000)
+    profiles, profile_cis = rly.create_performance_profile(scores, taus, reps=max(reps // 10, 100))
     out["profiles"] = {"tau": taus.tolist(),
                        **{r: {"fraction": profiles[r].tolist(),
                               "ci": profile_cis[r].tolist()} for r in common}}
@@ -144,8 +144,8 @@ def text(normalized, result) -> str:
                       f"(one-sided upper bound {r['upper95_one_sided']:.3f})."]
     if result["left_out"]:
         lines += ["", f"Left out (not run on every task): {', '.join(result['left_out'])}."]
-    lines += ["", f"{len(result['envs'])} tasks, rliable's stratified bootstrap ({REPS} draws, "
-                  f"seed {SEED})."]
+    lines += ["", f"{len(result['envs'])} tasks, rliable's stratified bootstrap "
+                  f"({result['reps']} draws, seed {SEED})."]
     return "\n".join(lines) + "\n"
 
 
@@ -187,6 +187,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help="JSON of each task's random return (and optionally best): "
                              "bench/random_scores.py's file")
     parser.add_argument("--out", required=True, help="folder for cross_task.{md,json,png}")
+    parser.add_argument("--reps", type=int, default=REPS,
+                        help=f"bootstrap draws [default: {REPS}]")
     args = parser.parse_args(argv)
     try:
         out = Path(args.out)
@@ -197,7 +199,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         except (OSError, ValueError) as e:
             raise CrossTaskError(f"--references {args.references}: {e}")
         normalized = normalize(read_tasks([Path(f) for f in args.folders]), references)
-        result = view(normalized)
+        if args.reps < 100:
+            raise CrossTaskError(f"--reps must be at least 100, got {args.reps}")
+        result = view(normalized, args.reps)
         from gnc_brax.run import manifest, runlog
         body = text(normalized, result)
         for name, data in (("cross_task.md", body.encode()),

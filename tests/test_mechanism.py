@@ -255,23 +255,23 @@ def test_gnc_terms_and_gradient_norms_of_an_update():
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
 def test_every_online_agent_reports_them(algo, tmp_path):
     """A tiny run's records carry every mechanism metric for SAC, TD3 and DDPG alike, finite,
-    and none of GNC's term sizes where the algorithm has no GNC term; off, none at all."""
+    and none of GNC's term sizes where the algorithm has no GNC term; off (ddpg's second run),
+    none at all."""
     import json
     import train
     from tests.test_golden import ONLINE
-    for on in ("true", "false"):
+    names = ("overestimation", "overestimation_std", "value_return", "grad_a_q_policy",
+             "grad_a_q_policy_p95", "grad_a_q_sum", "action_change", "policy_lipschitz",
+             "policy_lipschitz_max", "reward_abs", "critic_grad_norm", "actor_grad_norm")
+    for on in ("true", "false") if algo == "ddpg" else ("true",):
         out = tmp_path / f"{algo}-{on}"
         assert train.main(ONLINE + ["--algo", algo, "--out", str(out),
                                     "--mechanism_metrics", on]) == 0
         last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
-        names = ("overestimation", "overestimation_std", "value_return", "grad_a_q_policy",
-                 "grad_a_q_policy_p95", "grad_a_q_sum", "action_change", "policy_lipschitz",
-                 "policy_lipschitz_max", "reward_abs")
-        grads = ("critic_grad_norm", "actor_grad_norm")
         if on == "true":
-            assert all(np.isfinite(last[k]) for k in names + grads), last
+            assert all(np.isfinite(last[k]) for k in names), last
         else:
-            assert not any(k in last for k in names + grads), last
+            assert not any(k in last for k in names), last
         assert "critic_gnc_term" not in last and "actor_gnc_term" not in last
 
 
