@@ -79,6 +79,8 @@ def score_matrix(normalized, row: str, envs: List[str]) -> np.ndarray:
 
 
 def view(normalized, reps: int = REPS) -> dict:
+    import warnings
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
     from rliable import library as rly
     from rliable import metrics
     envs = sorted(normalized)
@@ -138,10 +140,12 @@ def text(normalized, result) -> str:
             lines.append(f"| P({k}) | {p:.2f} [{lo:.2f}, {hi:.2f}] |")
     if "ratio_to_sac" in result:
         r = result["ratio_to_sac"]
+        upper = r["upper95_one_sided"]
+        bound = (f"at most {100 * (upper - 1):.0f}% above SAC's" if upper >= 1 else
+                 f"below SAC's by at least {100 * (1 - upper):.0f}%")
         lines += ["", f"GNC's mean normalized score / SAC's: {r['ratio']:.3f} (95% CI "
                       f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]): at 95% confidence GNC's mean "
-                      f"is at most {100 * (r['upper95_one_sided'] - 1):+.0f}% from SAC's "
-                      f"(one-sided upper bound {r['upper95_one_sided']:.3f})."]
+                      f"is {bound} (one-sided upper bound {upper:.3f})."]
     if result["left_out"]:
         lines += ["", f"Left out (not run on every task): {', '.join(result['left_out'])}."]
     lines += ["", f"{len(result['envs'])} tasks, rliable's stratified bootstrap "

@@ -7,7 +7,8 @@ in our loop). Per env this writes ``mechanism_ENV.png`` (each metric of ``gnc_br
 over env steps, mean and 95% CI over seeds) and one ``mechanism.md`` with:
 
 * each row's metrics, a seed's score being the mean over its run's evaluations (training as a
-  whole, not its last noisy epoch), mean [95% CI] over seeds, diverged seeds counted;
+  whole, not its last noisy epoch; the return: its final evaluation, as ``compare`` scores it),
+  mean [95% CI] over seeds, diverged seeds counted;
 * each GNC row against the ``beta=0`` row of its env, per metric: Welch's t-test at p < 0.05
   (``verdict.compare_pair``), read as lower / higher / n.d.;
 * the GNC terms' size at the run's β against the Q term of the same loss and against the
@@ -25,6 +26,7 @@ from gnc_brax.errors import one_line
 from gnc_brax.run import runlog
 
 METRICS = {  # name -> what the figure and the table call it
+    "eval_return": "final eval return",
     "overestimation": "overestimation Q - G",
     "grad_a_q_policy": "‖∇ₐQ‖ at π's actions",
     "grad_a_q_policy_p95": "‖∇ₐQ‖, 95th percentile",
@@ -34,7 +36,7 @@ METRICS = {  # name -> what the figure and the table call it
     "action_change": "‖aₜ₊₁ - aₜ‖ (eval)",
     "policy_lipschitz": "‖∂π/∂s‖₂ (eval)",
 }
-TESTED = ("overestimation", "grad_a_q_policy", "grad_a_q_sum", "action_change",
+TESTED = ("eval_return", "overestimation", "grad_a_q_policy", "grad_a_q_sum", "action_change",
           "policy_lipschitz")  # each GNC row against beta=0
 TERMS = (("critic_gnc_term", "critic_q_term", "value penalty β‖∇ₐ'Q'‖ in the target"),
          ("actor_gnc_term", "actor_q_term", "regularizer β/√\\|A\\| \\|Σᵢ∂Q/∂aᵢ\\| in the actor"))
@@ -82,7 +84,11 @@ def column(records: List[dict], name: str) -> np.ndarray:
 
 
 def run_mean(records: List[dict], name: str) -> float:
-    """A run's score on a metric: the mean over its evaluations (NaN: never measured)."""
+    """A run's score on a metric: the mean over its evaluations (NaN: never measured); on the
+    return, its final evaluation as the comparisons score it (a diverged run's last finite)."""
+    if name == "eval_return":
+        from gnc_brax.stats import run_score
+        return run_score(records)
     values = column(records, name)
     values = values[np.isfinite(values)]
     return float(np.mean(values)) if values.size else math.nan

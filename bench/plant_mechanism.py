@@ -1,0 +1,71 @@
+"""TESTING.md's planted bugs of the mechanism metrics and their reports, rerun: each bug planted
+in a scratch worktree of HEAD (never in this checkout, whose runs may be importing it), its tests
+run there with this checkout's venv, then the file restored.
+
+    python bench/plant_mechanism.py [INDEX...]     # every plant, or those listed
+
+Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
+"""
+import pathlib
+import subprocess
+import sys
+import tempfile
+
+HERE = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(tempfile.mkdtemp(prefix="gnc_brax_plants_")) / "tree"
+subprocess.run(["git", "-C", str(HERE), "worktree", "add", "-q", "--detach", str(ROOT), "HEAD"],
+               check=True)
+PYTHON = sys.executable
+PLANTS = [
+ ("no termination mask in the value episodes", "gnc_brax/mechanism.py",
+  "            alive = alive * (1.0 - (s.done > 0))\n", "            alive = alive\n",
+  "tests/test_mechanism.py -k overestimation_matches"),
+ ("the first action's entropy bonus kept", "gnc_brax/mechanism.py",
+  "    returns = (y_sum + first_bonus) / count", "    returns = y_sum / count",
+  "tests/test_mechanism.py -k overestimation_matches"),
+ ("the discount applied after the scored state is added", "gnc_brax/mechanism.py",
+  "            weight = gamma * weight\n            if scored:", "            if scored:",
+  "tests/test_mechanism.py -k 'overestimation_matches or drift_scores'"),
+ ("max for min over the critics (Critics.value, SAC family)", "gnc_brax/agents/sac.py",
+  "        value=lambda state, obs, action: jnp.min(", "        value=lambda state, obs, action: jnp.max(",
+  "tests/test_mechanism.py -k what_the_metrics"),
+ ("TD3's actor critic the min, not the first", "gnc_brax/agents/td3.py",
+  "        actor_q=lambda state, obs, action: nets.critic_apply_one(first_critic(state[\"critic\"]),\n                                                                 obs, action),",
+  "        actor_q=lambda state, obs, action: jnp.min(nets.critic_apply(state[\"critic\"], obs, action), 0),",
+  "tests/test_mechanism.py -k what_the_metrics"),
+ ("the mean for the 95th percentile", "gnc_brax/mechanism.py",
+  "jnp.percentile(norm, 95.0)", "jnp.mean(norm)", "tests/test_mechanism.py -k action_gradients"),
+ ("the Frobenius norm for the spectral norm", "gnc_brax/mechanism.py",
+  "    return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(gram)[..., -1], 0.0))",
+  "    return jnp.sqrt(jnp.trace(gram, axis1=-2, axis2=-1))", "tests/test_mechanism.py -k lipschitz"),
+ ("the action change counted after an episode ended", "gnc_brax/acting.py",
+  "            moved = alive * (t > 0)", "            moved = 1.0 * (t > 0)",
+  "tests/test_mechanism.py -k smoothness"),
+ ("the regularizer's Q term of the first critic, not the lowest", "gnc_brax/agents/sac.py",
+  "            q = jnp.take_along_axis(q, lowest[None], axis=0)[0]\n", "            q = q[0]\n",
+  "tests/test_mechanism.py -k gnc_terms"),
+ ("a seed scored by its last evaluation, not its run's mean", "gnc_brax/mechanism_report.py",
+  "    return float(np.mean(values)) if values.size else math.nan",
+  "    return float(values[-1]) if values.size else math.nan", "tests/test_reports.py -k mechanism_report_scores"),
+ ("the mean for the IQM", "gnc_brax/cross_task.py",
+  "np.array([metrics.aggregate_iqm(x)])", "np.array([metrics.aggregate_mean(x)])",
+  "tests/test_reports.py -k normalizes"),
+ ("normalized by the best alone (random dropped)", "gnc_brax/cross_task.py",
+  "                    \"rows\": {n: [(x - ref[\"random\"]) / scale for x in v]",
+  "                    \"rows\": {n: [x / best for x in v]", "tests/test_reports.py -k normalizes"),
+]
+only = sys.argv[1:]
+for i, (what, path, old, new, tests) in enumerate(PLANTS):
+    if only and str(i) not in only:
+        continue
+    f = ROOT / path
+    text = f.read_text()
+    assert text.count(old) == 1, (what, text.count(old))
+    f.write_text(text.replace(old, new))
+    try:
+        r = subprocess.run(f"cd {ROOT} && {PYTHON} -m pytest -q -p no:cacheprovider -n 0 {tests} 2>&1 | grep -E '^(FAILED|ERROR)|passed|failed'",
+                           shell=True, capture_output=True, text=True)
+        print(f"[{i}] {what}:\n{r.stdout}", flush=True)
+    finally:
+        f.write_text(text)
+subprocess.run(["git", "-C", str(HERE), "worktree", "remove", "--force", str(ROOT)], check=True)
