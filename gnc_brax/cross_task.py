@@ -183,6 +183,27 @@ def figure(path: Path, result) -> None:
     plt.close(fig)
 
 
+def report(folders: List[Path], references: Path, out: Path, reps: int = REPS) -> str:
+    """cross_task.{md,json,png} in ``out`` (made if missing) -> the tables. ``references``:
+    bench/random_scores.py's file."""
+    try:
+        refs = json.loads(Path(references).read_text())
+    except (OSError, ValueError) as e:
+        raise CrossTaskError(f"--references {references}: {e}")
+    normalized = normalize(read_tasks(folders), refs)
+    result = view(normalized, reps)
+    from gnc_brax.run import manifest, runlog
+    out.mkdir(parents=True, exist_ok=True)
+    body = text(normalized, result)
+    for name, data in (("cross_task.md", body.encode()),
+                       ("cross_task.json", (json.dumps({"normalized": normalized, **result},
+                                                       indent=1) + "\n").encode())):
+        manifest.enter(out, name)
+        runlog.atomic_write(out / name, data)
+    figure(out / "cross_task.png", result)
+    return body
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gnc_brax.cross_task",
                                      description=__doc__.splitlines()[0], allow_abbrev=False)
@@ -190,34 +211,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--references", required=True,
                         help="JSON of each task's random return (and optionally best): "
                              "bench/random_scores.py's file")
-    parser.add_argument("--out", required=True, help="folder for cross_task.{md,json,png}")
+    parser.add_argument("--out", required=True,
+                        help="folder for cross_task.{md,json,png}, made if missing")
     parser.add_argument("--reps", type=int, default=REPS,
                         help=f"bootstrap draws [default: {REPS}]")
     args = parser.parse_args(argv)
     try:
-        out = Path(args.out)
-        if not out.is_dir():
-            raise CrossTaskError(f"--out {out}: no such folder")
-        try:
-            references = json.loads(Path(args.references).read_text())
-        except (OSError, ValueError) as e:
-            raise CrossTaskError(f"--references {args.references}: {e}")
-        normalized = normalize(read_tasks([Path(f) for f in args.folders]), references)
         if args.reps < 100:
             raise CrossTaskError(f"--reps must be at least 100, got {args.reps}")
-        result = view(normalized, args.reps)
-        from gnc_brax.run import manifest, runlog
-        body = text(normalized, result)
-        for name, data in (("cross_task.md", body.encode()),
-                           ("cross_task.json", (json.dumps({"normalized": normalized, **result},
-                                                           indent=1) + "\n").encode())):
-            manifest.enter(out, name)
-            runlog.atomic_write(out / name, data)
-        figure(out / "cross_task.png", result)
+        print(report([Path(f) for f in args.folders], Path(args.references), Path(args.out),
+                     args.reps))
     except (CrossTaskError, OSError, ValueError) as e:
         print(f"{parser.prog}: error: {one_line(e)}", file=sys.stderr)
         return 2
-    print(body)
     return 0
 
 

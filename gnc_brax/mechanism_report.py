@@ -169,7 +169,7 @@ def figure(path: Path, env: str, rows: Dict[str, dict]) -> None:
             line, = ax.plot(x, mean, label=label)
             if len(runs) >= MIN_SEEDS_FOR_BAND:
                 ax.fill_between(x, mean - ci, mean + ci, alpha=0.2, color=line.get_color())
-        ax.set_title(METRICS[name], fontsize=9)
+        ax.set_title("eval return" if name == "eval_return" else METRICS[name], fontsize=9)
         ax.set_xlabel("env steps", fontsize=8)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(names):]:
@@ -185,31 +185,33 @@ def figure(path: Path, env: str, rows: Dict[str, dict]) -> None:
     plt.close(fig)
 
 
+def report(runs: List[Path], out: Path) -> str:
+    """mechanism.md and one figure per env in ``out`` (made if missing) -> the tables."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = read_rows(runs)
+    text = "\n".join(table(env, env_rows) for env, env_rows in rows.items())
+    for env, env_rows in rows.items():
+        figure(out / f"mechanism_{env.replace('/', '_')}.png", env, env_rows)
+    from gnc_brax.run import manifest
+    manifest.enter(out, "mechanism.md")
+    runlog.atomic_write(out / "mechanism.md", text.encode())
+    return text + f"\nwrote {out / 'mechanism.md'} and {len(rows)} figure(s)"
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gnc_brax.mechanism_report",
                                      description=__doc__.splitlines()[0], allow_abbrev=False)
     parser.add_argument("folders", nargs="+", metavar="FOLDER",
                         help="runs, sweeps, comparison cells or comparisons")
-    parser.add_argument("--out", default=".", help="folder for mechanism.md and the figures "
-                                                   "[default: .]")
+    parser.add_argument("--out", default=".", help="folder for mechanism.md and the figures, "
+                                                   "made if missing [default: .]")
     args = parser.parse_args(argv)
     try:
         runs = [run for f in args.folders for run in run_folders(Path(f))]
-        out = Path(args.out)
-        if not out.is_dir():
-            raise ReportError(f"--out {out}: no such folder")
-        rows = read_rows(runs)
-        text = "\n".join(table(env, env_rows) for env, env_rows in rows.items())
-        for env, env_rows in rows.items():
-            figure(out / f"mechanism_{env.replace('/', '_')}.png", env, env_rows)
-        from gnc_brax.run import manifest
-        manifest.enter(out, "mechanism.md")
-        runlog.atomic_write(out / "mechanism.md", text.encode())
+        print(report(runs, Path(args.out)))
     except (ReportError, OSError, ValueError) as e:  # ConfigError: a damaged record
         print(f"{parser.prog}: error: {one_line(e)}", file=sys.stderr)
         return 2
-    print(text)
-    print(f"wrote {out / 'mechanism.md'} and {len(rows)} figure(s)")
     return 0
 
 

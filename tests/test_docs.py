@@ -3,8 +3,8 @@
 * every relative link resolves, to a file and, with a ``#anchor``, to one of its headings;
 * every code block is tagged ``python``, ``bash`` or ``text`` (nothing untagged hides a command);
 * every command of a ``bash`` block passes its entry point's own checks: ``train.py``,
-  ``python -m gnc_brax.compare|datasets|plot|inspection`` run their real ``main`` with what
-  would train, collect, evaluate or read a run folder stubbed, and must return 0 (a renamed
+  ``python -m gnc_brax.compare|datasets|plot|inspection|mechanism_report|cross_task`` run their
+  real ``main`` with what would train, collect, evaluate or read a run folder stubbed, and must return 0 (a renamed
   flag, a dropped choice or a value a check now refuses fails it); any other program must exist;
 * (slow stage) every ``python`` block of docs/ runs as written, the blocks of one guide in order
   in one namespace, in an empty folder. The README's own block is run by
@@ -119,15 +119,21 @@ def no_run_folders(stubbed, monkeypatch, tmp_path):  # noqa: F811 (the fixture a
     monkeypatch.setattr(plot, "run_folders", lambda path: [Path(path)])
     monkeypatch.setattr(plot, "read_curve", lambda run_dir, label: None)
     monkeypatch.setattr(plot, "plot", lambda *a, **k: None)
+    from gnc_brax import cross_task, mechanism_report
+    monkeypatch.setattr(mechanism_report, "run_folders", lambda path: [Path(path)])
+    monkeypatch.setattr(mechanism_report, "report", lambda runs, out: "")
+    monkeypatch.setattr(cross_task, "report", lambda folders, references, out, reps: "")
 
 
 def entry_points():
     import train
-    from gnc_brax import compare, plot
+    from gnc_brax import compare, cross_task, mechanism_report, plot
     from gnc_brax.datasets.__main__ import main as datasets_main
     from gnc_brax.inspection import main as inspection_main
     return {"train.py": train.main, "gnc_brax.compare": compare.main, "gnc_brax.plot": plot.main,
-            "gnc_brax.datasets": datasets_main, "gnc_brax.inspection": inspection_main}
+            "gnc_brax.datasets": datasets_main, "gnc_brax.inspection": inspection_main,
+            "gnc_brax.mechanism_report": mechanism_report.main,
+            "gnc_brax.cross_task": cross_task.main}
 
 
 DOCUMENTED = [(page.name, words) for page in PAGES for body in blocks(page, "bash")
