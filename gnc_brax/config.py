@@ -51,9 +51,9 @@ class RunFields:
                                         "overestimation on episodes of their own policy, "
                                         "||grad_a Q|| at the policy's actions, the loss "
                                         "gradients' and GNC terms' sizes, the policy's "
-                                        "smoothness and Lipschitz estimate (docs/mechanism.md: "
-                                        "off by default, they cost about 14 percent of a "
-                                        "CPU epoch)")
+                                        "smoothness and Lipschitz estimate (docs/mechanism.md; "
+                                        "off by default: measured at 5 percent of a CPU "
+                                        "epoch and 26 percent of an H100 hopper epoch)")
     on_nonfinite: str = _f("stop", "a NaN/inf loss, gradient or parameter: stop (with the env "
                                    "step, the quantity and the last good checkpoint) or skip "
                                    "such updates and count them", choices=("stop", "skip"))

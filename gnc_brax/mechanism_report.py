@@ -28,6 +28,7 @@ from gnc_brax.run import runlog
 METRICS = {  # name -> what the figure and the table call it
     "eval_return": "final eval return",
     "overestimation": "overestimation Q - G",
+    "value_return": "G, the return it is read against",
     "grad_a_q_policy": "‖∇ₐQ‖ at π's actions",
     "grad_a_q_policy_p95": "‖∇ₐQ‖, 95th percentile",
     "grad_a_q_sum": "Σᵢ ∂Q/∂aᵢ (constraint 9)",
@@ -99,14 +100,18 @@ def seeds_of(row: dict, name: str) -> np.ndarray:
 
 
 def cell(values: np.ndarray) -> str:
+    """mean [95% CI] over the seeds with a finite score; the others counted, never hidden (a
+    final evaluation that came out non-finite, say)."""
     from gnc_brax.stats import mean_ci
-    values = values[np.isfinite(values)]
-    if not values.size:
-        return "–"
-    s = mean_ci(values)
-    if values.size < 2:
-        return f"{s['mean']:.3g}"
-    return f"{s['mean']:.3g} [{s['mean'] - s['ci95']:.3g}, {s['mean'] + s['ci95']:.3g}]"
+    finite = values[np.isfinite(values)]
+    lost = f" ({values.size - finite.size} of {values.size} not finite)" if (
+        finite.size < values.size) else ""
+    if not finite.size:
+        return "–" + lost
+    s = mean_ci(finite)
+    if finite.size < 2:
+        return f"{s['mean']:.3g}" + lost
+    return f"{s['mean']:.3g} [{s['mean'] - s['ci95']:.3g}, {s['mean'] + s['ci95']:.3g}]" + lost
 
 
 def baseline_label(labels) -> Optional[str]:
@@ -134,8 +139,9 @@ def table(env: str, rows: Dict[str, dict]) -> str:
             for n in tested:
                 g, b = seeds_of(rows[label], n), seeds_of(rows[base], n)
                 pair = compare_pair(g[np.isfinite(g)], b[np.isfinite(b)])
-                parts.append(f"{pair['return'].replace('n.d.', 'n.d.')} "
-                             f"({pair['diff']:+.3g}, p {pair['p_return']:.2f})")
+                lost = (~np.isfinite(g)).sum() + (~np.isfinite(b)).sum()
+                parts.append(f"{pair['return']} ({pair['diff']:+.3g}, p {pair['p_return']:.2f})"
+                             + (f", {lost} non-finite seed(s) left out" if lost else ""))
             lines.append(f"| {label} | " + " | ".join(parts) + " |")
     term_rows = []
     for label, row in rows.items():
