@@ -23,6 +23,7 @@ def main() -> int:
                                 description=__doc__.splitlines()[0])
     p.add_argument("folders", nargs="+")
     p.add_argument("--out", required=True)
+    p.add_argument("--where", default="", help="the machines, for the figure's title")
     args = p.parse_args()
     groups, env = {}, None
     for folder in args.folders:
@@ -40,7 +41,8 @@ def main() -> int:
     out = Path(args.out)
     stats.plot_final_vs_param(out / f"ratio_{env.replace('/', '_')}.png",
                               "updates per transition", groups,
-                              f"{env}: final return against the update ratio")
+                              f"{env}: final return against the update ratio"
+                              + (f"\n({args.where})" if args.where else ""))
     sac, gnc = groups["gnc beta=0 (SAC)"], groups["gnc beta=0.05"]
     lines = [f"### {env}: final eval return against updates per transition", "",
              "| updates per transition | gnc β = 0.05 | sac (β = 0) | Welch p | return | "

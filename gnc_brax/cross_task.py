@@ -58,12 +58,12 @@ def normalize(tasks, references: dict) -> Dict[str, dict]:
     out = {}
     for env, rows in tasks.items():
         ref = references.get(env)
-        if ref is None or not math.isfinite(ref.get("random", math.nan)):
+        if ref is None:
             raise CrossTaskError(f"--references has no random return for {env}: run "
                                  f"python bench/random_scores.py {env} --json FILE")
         seen = max(max(v) for v in rows.values())
-        best, source = (ref["best"], ref.get("best_source", "known")) if "best" in ref else (
-            seen, "the best seed here")
+        best, source = (ref["best"], ref.get("best_source") or "known") if ref.get(
+            "best") is not None else (seen, "the best seed here")
         if not best > ref["random"]:
             raise CrossTaskError(f"{env}: best {best} is not above random {ref['random']}")
         scale = best - ref["random"]
@@ -186,10 +186,8 @@ def figure(path: Path, result) -> None:
 def report(folders: List[Path], references: Path, out: Path, reps: int = REPS) -> str:
     """cross_task.{md,json,png} in ``out`` (made if missing) -> the tables. ``references``:
     bench/random_scores.py's file."""
-    try:
-        refs = json.loads(Path(references).read_text())
-    except (OSError, ValueError) as e:
-        raise CrossTaskError(f"--references {references}: {e}")
+    from gnc_brax.run import records
+    refs = records.read_file(references, records.ReferencesFile)
     normalized = normalize(read_tasks(folders), refs)
     result = view(normalized, reps)
     from gnc_brax.run import manifest, runlog

@@ -247,7 +247,7 @@ class OnlineSteps:
         obs = normalizer.apply(state.normalizer, batch.obs, self.norm_on)
         out = self.agent.diagnostics(state.agent, obs, batch.action)
         critics = self.agent.critics
-        if critics is not None and self.config.mechanism_metrics:
+        if self.measures_mechanism:
             # At the policy's own actions (the replay's are older policies'); its own key, so
             # the batch above is the one it always was.
             action, _ = critics.policy(state.agent, state.hyper, obs,

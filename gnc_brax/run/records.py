@@ -1,5 +1,5 @@
 """The files we read back, each through one schema: config.json, a metrics.jsonl line,
-status.json, compare.json, pbt.json, wandb_run.json, a folder's manifest and a dataset's attributes. A value a user edited or a tool damaged
+status.json, compare.json, pbt.json, wandb_run.json, a folder's manifest, a dataset's attributes and the cross-task view's references. A value a user edited or a tool damaged
 is one ``ConfigError`` naming the file, the line and the field, never a traceback later.
 
 pydantic (v2): its strict mode refuses what hand edits make ("8" or 8.0 for an int, 0 for a
@@ -111,6 +111,16 @@ class MetricsLine(_Record):
     sps: Optional[float] = None
     normalized_score: Optional[float] = None
     diverged: Optional[bool] = None
+
+
+class TaskReference(_Record):  # bench/random_scores.py's file, one entry a task
+    random: Finite
+    best: Optional[Finite] = None
+    best_source: Optional[str] = None
+
+
+class ReferencesFile(pydantic.RootModel):  # the cross-task view's normalization references
+    root: Dict[str, TaskReference]
 
 
 class StatusFile(_Record):
