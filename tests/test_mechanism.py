@@ -310,3 +310,33 @@ def test_what_the_metrics_read_of_each_agent(algo):
         assert float(parts.alpha(state, hyper)) == 0.0
     np.testing.assert_allclose(np.asarray(got_action), want_action, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(np.asarray(got_log_prob), want_log_prob, rtol=1e-4, atol=1e-5)
+
+
+def test_measuring_compiles_once_and_repeats_bit_for_bit():
+    """With the metrics on, three epochs trace the epoch and the evaluation once (the value
+    episodes' and the smoothness' carries keep their structure), and the same seed gives the
+    same metrics bit for bit."""
+    from gnc_brax.loop import make_train
+    config = TrainConfig(env="point_mass_edge", algo="gnc", num_envs=4, num_timesteps=16 + 3 * 40,
+                         num_evals=3, batch_size=16, grad_updates_per_step=2, learning_starts=16,
+                         hidden_size=16, critic_layers=1, policy_layers=1, num_eval_envs=2,
+                         episode_length=10, buffer_size=64, mechanism_metrics=True)
+    trainer = make_train(config)
+    epoch = jax.jit(trainer.epoch)
+
+    def run():
+        key = jax.random.PRNGKey(0)
+        state = trainer.prefill(trainer.init(key, make_hyper("gnc", {})))
+        records = []
+        for _ in range(3):
+            state, metrics = epoch(state)
+            records.append(jax.device_get(metrics))
+        return records
+
+    first, second = run(), run()
+    assert trainer.trace_counts["epoch"] == 1 and trainer.trace_counts["evaluate"] == 1
+    assert epoch._cache_size() == 1
+    for a, b in zip(first, second):
+        for k in ("overestimation", "policy_lipschitz", "grad_a_q_policy", "critic_gnc_term"):
+            assert np.array_equal(a[k], b[k]), k
+    assert np.isfinite(first[-1]["overestimation"])
