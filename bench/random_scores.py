@@ -44,6 +44,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", required=True)
     args = p.parse_args()
+    from gnc_brax.run.runlog import atomic_write
     path = Path(args.json)
     out = json.loads(path.read_text()) if path.exists() else {}
     for env in args.envs:
@@ -53,7 +54,7 @@ def main() -> int:
                                f"{args.envs_per_task} --seed {args.seed}")
         print(f"{env}: {out[env]['random']:.2f} ± {out[env]['ci95']:.2f} "
               f"({out[env]['episodes']} episodes, {time.perf_counter() - t:.0f} s)", flush=True)
-        path.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
+        atomic_write(path, (json.dumps(out, indent=1, sort_keys=True) + "\n").encode())
     return 0
 
 

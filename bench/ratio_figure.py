@@ -38,8 +38,10 @@ def main() -> int:
             label = f"gnc beta={beta:g}" + (" (SAC)" if beta == 0 else "")
             groups.setdefault(label, {}).setdefault(ratio, []).append(
                 stats.run_score(runlog.read_metrics(run)))
-    out = Path(args.out)
-    stats.plot_final_vs_param(out / f"ratio_{env.replace('/', '_')}.png",
+    from gnc_brax.run import manifest
+    out, png = Path(args.out), f"ratio_{env.replace('/', '_')}.png"
+    manifest.claim_outputs(out, ["ratio.md", png])  # a user's file of those names: refused
+    stats.plot_final_vs_param(out / png,
                               "updates per transition", groups,
                               f"{env}: final return against the update ratio"
                               + (f"\n({args.where})" if args.where else ""))
@@ -55,7 +57,7 @@ def main() -> int:
                      f"{pair['p_return']:.3f} | {pair['return']} | {pair['p_spread']:.3f} | "
                      f"{pair['spread']} |")
     text = "\n".join(lines) + "\n"
-    (out / "ratio.md").write_text(text)
+    runlog.atomic_write(out / "ratio.md", text.encode())
     print(text)
     return 0
 

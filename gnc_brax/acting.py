@@ -21,6 +21,18 @@ def eval_key(seed_key: jax.Array, epoch: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(seed_key, EVAL_STREAM), epoch)
 
 
+def episode_starts(env: Env, key: jax.Array, num_envs: int, physics=None, drawn=None):
+    """``num_envs`` start states drawn from ``key`` (with each env's own physics where
+    ``physics``), in the structure a step gives them (``with_structure``: a loop carrying them
+    never retraces), and the batched ``step(state, action)`` of these envs."""
+    reset = batched(env, physics, env.reset, 1, drawn)
+    batched_env_step = batched_step(env, physics)  # traced once for the probe and the loop
+    step = lambda s, a: batched_env_step(drawn, s, a)
+    state = reset(jax.random.split(key, num_envs))
+    probe = jax.eval_shape(lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state)
+    return with_structure(state, probe), step
+
+
 def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int,
              physics=None, drawn=None, lipschitz=None):
     """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
@@ -32,12 +44,7 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     episodes: the mean ``‖a_t - a_{t-1}‖₂`` and the mean and largest ``lipschitz`` over their
     states.
     """
-    reset = batched(env, physics, env.reset, 1, drawn)
-    batched_env_step = batched_step(env, physics)  # traced once for the probe and the loop
-    step = lambda s, a: batched_env_step(drawn, s, a)
-    state = reset(jax.random.split(key, num_envs))
-    probe = jax.eval_shape(lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state)
-    state = with_structure(state, probe)
+    state, step = episode_starts(env, key, num_envs, physics, drawn)
 
     def cond(carry):
         t, _, _, alive, _, _ = carry

@@ -30,6 +30,7 @@ import numpy as np
 from gnc_brax.errors import one_line
 
 REPS = 20000
+OUTPUTS = ("cross_task.md", "cross_task.json", "cross_task.png")
 SEED = 0  # the bootstrap's: the same files give the same CIs
 CLAIMED, SAC = "gnc beta=0.05", "gnc beta=0"
 
@@ -177,9 +178,7 @@ def figure(path: Path, result) -> None:
     right.grid(alpha=0.3)
     fig.suptitle(f"{len(result['envs'])} tasks: {', '.join(result['envs'])}")
     fig.tight_layout()
-    from gnc_brax.run import manifest
-    manifest.enter(path.parent, path.name)
-    fig.savefig(path)
+    fig.savefig(path)  # claimed by report()
     plt.close(fig)
 
 
@@ -189,14 +188,15 @@ def report(folders: List[Path], references: Path, out: Path, reps: int = REPS) -
     from gnc_brax.run import records
     refs = records.read_file(references, records.ReferencesFile)
     normalized = normalize(read_tasks(folders), refs)
-    result = view(normalized, reps)
     from gnc_brax.run import manifest, runlog
-    out.mkdir(parents=True, exist_ok=True)
+    manifest.claim_outputs(out, list(OUTPUTS))
+    print(f"cross_task: {len(normalized)} tasks, rliable's stratified bootstrap, {reps} draws "
+          f"(a minute or two on a CPU at the default)", file=sys.stderr, flush=True)
+    result = view(normalized, reps)
     body = text(normalized, result)
     for name, data in (("cross_task.md", body.encode()),
                        ("cross_task.json", (json.dumps({"normalized": normalized, **result},
                                                        indent=1) + "\n").encode())):
-        manifest.enter(out, name)
         runlog.atomic_write(out / name, data)
     figure(out / "cross_task.png", result)
     return body

@@ -289,23 +289,23 @@ class OnlineSteps:
             jax.random.fold_in(state.seed_key, EVAL_PHYSICS_STREAM)))  # the same every epoch
         policy = lambda o: self.policy_fn(state, o)
         key = eval_key(state.seed_key, state.epochs)
-        if not self.measures_mechanism:
-            returns, lengths = evaluate(self.eval_env, policy, key, self.config.num_eval_envs,
-                                        self.episode_length, self.eval_physics, drawn)
-            return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
-                    "eval_length": jnp.mean(lengths)}
-        # The network's Lipschitz estimate, in its own input's units: the raw observation's
-        # would be the normalizer's 1/std in directions the envs never move (a constant feature).
-        network = lambda n: self.agent.act(state.agent, state.hyper, n, None)
-        lipschitz = lambda o: mechanism.policy_lipschitz(network)(
-            normalizer.apply(state.normalizer, o, self.norm_on))
-        returns, lengths, smooth = evaluate(
+        lipschitz = None
+        if self.measures_mechanism:
+            # The network's Lipschitz estimate, in its own input's units: the raw observation's
+            # would be the normalizer's 1/std in directions the envs never move (a constant
+            # feature).
+            network = lambda n: self.agent.act(state.agent, state.hyper, n, None)
+            lipschitz = lambda o: mechanism.policy_lipschitz(network)(
+                normalizer.apply(state.normalizer, o, self.norm_on))
+        returns, lengths, *smooth = evaluate(
             self.eval_env, policy, key, self.config.num_eval_envs, self.episode_length,
             self.eval_physics, drawn, lipschitz=lipschitz)
-        return {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
-                "eval_length": jnp.mean(lengths), **smooth,
-                **self.value_episodes(state, jax.random.fold_in(key, mechanism.VALUE_STREAM),
-                                      drawn)}
+        out = {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
+               "eval_length": jnp.mean(lengths)}
+        if self.measures_mechanism:
+            out.update(**smooth[0], **self.value_episodes(
+                state, jax.random.fold_in(key, mechanism.VALUE_STREAM), drawn))
+        return out
 
     def value_episodes(self, state: TrainingState, key, drawn):
         """The critics' overestimation on episodes of the policy they evaluate

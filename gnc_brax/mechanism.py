@@ -25,8 +25,7 @@ the quantities the paper's argument is about (section 4), side by side for SAC, 
 import jax
 import jax.numpy as jnp
 
-from envs.randomization import batched, batched_step
-from envs.wrappers import with_structure
+from gnc_brax.acting import episode_starts
 
 TAIL = 0.01  # the discounted weight of the cut tail: at most this fraction of the value
 VALUE_STREAM = 0x0E57  # the value episodes' keys, apart from the evaluation's
@@ -73,13 +72,8 @@ def value_episodes(env, policy, critic_value, key, num_envs: int, episode_length
     horizon = tail_steps(gamma)
     window = jnp.maximum(1, episode_length - horizon)
     length = window + horizon
-    reset = batched(env, physics, env.reset, 1, drawn)
-    batched_env_step = batched_step(env, physics)
-    step = lambda s, a: batched_env_step(drawn, s, a)
     k_reset, k_act = jax.random.split(key)
-    state = reset(jax.random.split(k_reset, num_envs))
-    state = with_structure(state, jax.eval_shape(
-        lambda s: step(s, jnp.zeros((num_envs, env.action_size))), state))
+    state, step = episode_starts(env, k_reset, num_envs, physics, drawn)
     zeros = jnp.zeros((num_envs,))
 
     def body(scored):

@@ -185,21 +185,23 @@ def figure(path: Path, env: str, rows: Dict[str, dict]) -> None:
     fig.suptitle(f"{env}: what each algorithm's training did ({spread_words(counts)} over "
                  f"seeds)")
     fig.tight_layout()
-    from gnc_brax.run import manifest
-    manifest.enter(path.parent, path.name)
-    fig.savefig(path)
+    fig.savefig(path)  # claimed by report()
     plt.close(fig)
 
 
+def figure_name(env: str) -> str:
+    return f"mechanism_{env.replace('/', '_')}.png"
+
+
 def report(runs: List[Path], out: Path) -> str:
-    """mechanism.md and one figure per env in ``out`` (made if missing) -> the tables."""
-    out.mkdir(parents=True, exist_ok=True)
+    """mechanism.md and one figure per env in ``out`` (made if missing; a file of those names
+    that is a user's is refused, never replaced) -> the tables."""
+    from gnc_brax.run import manifest
     rows = read_rows(runs)
+    manifest.claim_outputs(out, ["mechanism.md"] + [figure_name(env) for env in rows])
     text = "\n".join(table(env, env_rows) for env, env_rows in rows.items())
     for env, env_rows in rows.items():
-        figure(out / f"mechanism_{env.replace('/', '_')}.png", env, env_rows)
-    from gnc_brax.run import manifest
-    manifest.enter(out, "mechanism.md")
+        figure(out / figure_name(env), env, env_rows)
     runlog.atomic_write(out / "mechanism.md", text.encode())
     return text + f"\nwrote {out / 'mechanism.md'} and {len(rows)} figure(s)"
 
@@ -215,7 +217,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         runs = [run for f in args.folders for run in run_folders(Path(f))]
         print(report(runs, Path(args.out)))
-    except (ReportError, OSError, ValueError) as e:  # ConfigError: a damaged record
+    except (ReportError, OSError, ValueError) as e:  # ConfigError: a damaged record, a user's file
         print(f"{parser.prog}: error: {one_line(e)}", file=sys.stderr)
         return 2
     return 0

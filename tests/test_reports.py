@@ -129,3 +129,22 @@ def test_cross_task_reads_comparisons_and_refuses_what_it_cannot_use(tmp_path, c
     assert (tmp_path / "cross_task.png").stat().st_size > 10000
     saved = json.loads((tmp_path / "cross_task.json").read_text())
     assert saved["rows"] == sorted(TASKS["a"])
+
+
+def test_a_users_file_in_out_is_never_replaced(tmp_path, capsys):
+    """A mechanism.md that gnc_brax did not write stays as it was (one line, exit 2); a folder
+    the report made itself is rewritten on the next call."""
+    write_run(tmp_path / "run", "point_mass", "sac", {}, 0,
+              [{"overestimation": -1.0}, {"overestimation": -2.0}])
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "mechanism.md").write_text("my notes")
+    assert mechanism_report.main([str(tmp_path / "run"), "--out", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "mechanism.md" in err and "did not write" in err
+    assert (mine / "mechanism.md").read_text() == "my notes"
+    assert not (mine / "mechanism_point_mass.png").exists()  # refused before anything is written
+    made = tmp_path / "made"
+    for _ in range(2):
+        assert mechanism_report.main([str(tmp_path / "run"), "--out", str(made)]) == 0
+    assert "### point_mass" in (made / "mechanism.md").read_text()

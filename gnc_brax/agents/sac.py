@@ -152,14 +152,17 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
     def act(state, hyper, obs, key=None):
         return nets.deterministic(state["policy"], obs)
 
-    critics = Critics(
-        value=lambda state, obs, action: jnp.min(nets.critic_apply(state["critic"], obs,
-                                                                   action), axis=0),
-        # eq. (14) ascends the lowest critic per sample: min's gradient is the lowest's
-        actor_q=lambda state, obs, action: jnp.min(nets.critic_apply(state["critic"], obs,
-                                                                     action), axis=0),
-        policy=lambda state, hyper, obs, key: nets.sample(state["policy"], obs, key),
-        alpha=alpha_of)
+    def lowest_q(state, obs, action):
+        return jnp.min(nets.critic_apply(state["critic"], obs, action), axis=0)
+
+    def actor_loss_and_log_prob(*args):  # the loss and its log π, without the term sizes
+        loss, (log_prob, _) = actor_loss(*args)
+        return loss, log_prob
+
+    # The targets' estimate and the actor's critic are both min_i Q_i (eq. 14 ascends the lowest
+    # critic per sample, and min's gradient is the lowest's).
+    critics = Critics(value=lowest_q, actor_q=lowest_q, alpha=alpha_of,
+                      policy=lambda state, hyper, obs, key: nets.sample(state["policy"], obs, key))
     return Agent(init=init, update=update, act=act, explore=explore, critics=critics,
                  health=(("critic", "actor"), ("critic", "actor")),
                  report=lambda state, hyper: {"alpha": alpha_of(state, hyper)},
@@ -168,4 +171,4 @@ def make(algo: str, config, obs_size: int, action_size: int) -> Agent:
                  saved=lambda state: {k: state[k] for k in ("policy", "critic", "target_critic",
                                                             "log_alpha") if k in state},
                  extra=dict(networks=nets, critic_loss=lambda *a: critic_loss(*a)[0],
-                            actor_loss=lambda *a: (lambda l, aux: (l, aux[0]))(*actor_loss(*a))))
+                            actor_loss=actor_loss_and_log_prob))

@@ -82,6 +82,22 @@ def enter(folder, name: str, kind: str = "file") -> None:
             _write(Path(folder), {**table, name: kind})
 
 
+def claim_outputs(folder, names_: List[str]) -> None:
+    """``folder`` made where missing (with a manifest: a folder of ours) and each of ``names_``
+    entered to be (re)written there; a file of one of those names that no manifest names as
+    ours is a user's, and is one ConfigError before anything is written, never replaced."""
+    folder = Path(folder)
+    if not folder.exists():
+        folder.mkdir(parents=True)
+        start(folder)
+    theirs = [n for n in names_ if (folder / n).exists() and not names(folder, n)]
+    if theirs:
+        raise ConfigError(f"{folder} already holds {', '.join(theirs)}, which gnc_brax did not "
+                          f"write; nothing of yours is replaced: move it or pick another --out")
+    for name in names_:
+        enter(folder, name)
+
+
 def subfolder(parent, name: str) -> Path:
     """``parent/name`` made as a folder of ours (entered, made, given its own manifest)."""
     enter(parent, name, "folder")
