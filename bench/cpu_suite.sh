@@ -14,14 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
-CPU=$(python3 - <<'PY'
-import re
-info = open("/proc/cpuinfo").read()
-get = lambda key: (re.search(rf"^{key}\s*:\s*(.*)$", info, re.M) or [None, "x"])[1]
-name = re.sub(r"[^a-z0-9]+", "-", get("model name").lower()).strip("-")
-print(f"{name}-f{get('cpu family')}m{get('model')}-{'avx512' if 'avx512f' in info else 'avx2'}")
-PY
-)
+CPU=$(python3 bench/machine_name.py --cpu)
 RESULTS=${RESULTS:-bench/results/cpu-suite-$(date -u +%F)-$CPU}
 # Table 1 but the network width: 64 units, not 256 (256 is 16x the work per update; a 10-run
 # dmc/CartpoleSwingup cell took over 4 min per 4K steps per run here, three hours a cell).

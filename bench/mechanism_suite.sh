@@ -14,22 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
-MACHINE=${MACHINE:-$(python3 - <<'PY'
-import re, subprocess
-try:
-    gpu = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
-                         capture_output=True, text=True).stdout.strip().splitlines()
-except OSError:
-    gpu = []
-if gpu:
-    print(re.sub(r"[^a-z0-9]+", "-", gpu[0].lower()).strip("-"))
-else:
-    info = open("/proc/cpuinfo").read()
-    get = lambda key: (re.search(rf"^{key}\s*:\s*(.*)$", info, re.M) or [None, "x"])[1]
-    name = re.sub(r"[^a-z0-9]+", "-", get("model name").lower()).strip("-")
-    print(f"{name}-f{get('cpu family')}m{get('model')}-{'avx512' if 'avx512f' in info else 'avx2'}")
-PY
-)}
+MACHINE=${MACHINE:-$(python3 bench/machine_name.py)}
 RESULTS=${RESULTS:-bench/results/mechanism-$(date -u +%F)-$MACHINE}
 SUITE="--num_envs 16 --hidden_size 64 --batch_size 256 --num_eval_envs 10 --num_evals 10 \
 --buffer_size 1000000 --learning_starts 8192 --mechanism_metrics true"
