@@ -66,6 +66,35 @@ def test_hdf5_round_trip_keeps_every_field(tmp_path):
         assert f["terminals"].dtype == bool and f["rewards"].shape == (12,)
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda f: f["rewards"].__setitem__(0, 99.0), "do not match the sha256 its record holds"),
+    (lambda f: f.attrs.__setitem__("transitions", 11), "its record says 11 transitions but it "
+                                                       "holds 12"),
+])
+def test_a_dataset_changed_after_it_was_made_is_refused(edit, message, tmp_path, capsys):
+    """save records the size and checksum of what it wrote; one row edited afterwards, or the
+    record's size, and every load (train.py --offline too) refuses the file in one line."""
+    path = datasets.save(tmp_path / "toy.hdf5", toy())
+    datasets.load(path)  # as written: accepted
+    with h5py.File(path, "r+") as f:
+        edit(f)
+    with pytest.raises(DatasetError, match=message):
+        datasets.load(path)
+    assert cli.main(["--offline", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+
+
+def test_info_json_prints_the_record(tmp_path, capsys):
+    path = datasets.save(tmp_path / "toy.hdf5", toy())
+    assert datasets_main(["info", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["transitions"] == 12 and out["episodes"] == 2
+    assert out["record"]["sha256"] == datasets.checksum(datasets.load(path))
+    assert out["record"]["ref_expert_return"] == 95.0
+    assert datasets_main(["info", "--help"]) == 0 and "usage:" in capsys.readouterr().out
+
+
 def test_episode_returns_end_at_terminals_and_timeouts():
     np.testing.assert_allclose(datasets.episode_returns(toy()), [0 + 1 + 2 + 3 + 4,
                                                                  5 + 6 + 7 + 8 + 9])
@@ -323,6 +352,17 @@ def test_make_writes_every_kind(tmp_path):
         assert meta["ref_expert_return"] > meta["ref_random_return"]
         if kind != "medium-replay":  # the replay buffer has its own size
             assert len(data) == (4000 if kind == "medium-expert" else 2000), kind
+        # The record that remakes it: the command, the online run's settings, the versions.
+        assert meta["command"] == "python -m gnc_brax.datasets make " + " ".join(argv[1:])
+        assert meta["train_config"]["num_timesteps"] == 6400 and meta["seed"] == 0
+        assert meta["versions"]["jax"] and meta["device"]["platform"] == "cpu"
+        assert meta["sha256"] == datasets.checksum(data)
+    # The recorded command, run again, makes the same files on the same machine.
+    again = tmp_path / "again"
+    assert datasets_main([str(again) if a == str(tmp_path) else a for a in argv]) == 0
+    for kind in datasets.KINDS:
+        first = datasets.load(tmp_path / f"point_mass-{kind}.hdf5").metadata["sha256"]
+        assert datasets.load(again / f"point_mass-{kind}.hdf5").metadata["sha256"] == first, kind
 
 
 def test_collected_episodes_start_from_fresh_states():

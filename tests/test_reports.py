@@ -148,3 +148,103 @@ def test_a_users_file_in_out_is_never_replaced(tmp_path, capsys):
     for _ in range(2):
         assert mechanism_report.main([str(tmp_path / "run"), "--out", str(made)]) == 0
     assert "### point_mass" in (made / "mechanism.md").read_text()
+
+
+# --- offline_report ---------------------------------------------------------------------------
+
+def write_offline_cell(folder, scores_per_seed, diverged=()):
+    """An offline cell of len(scores_per_seed) seeds, each a curve of normalized scores."""
+    for seed, curve in enumerate(scores_per_seed):
+        run = folder / "runs" / f"seed={seed}"
+        run.mkdir(parents=True)
+        for i, score in enumerate(curve):
+            runlog.append_metrics(run, {"epoch": i + 1, "updates": 1000 * (i + 1),
+                                        "eval_return": 3 * score + 7, "normalized_score": score})
+        runlog.write_json(run / runlog.STATUS,
+                          {"status": "diverged" if seed in diverged else "finished",
+                           "finished": seed not in diverged})
+    runlog.write_json(folder / runlog.CONFIG, {"config": {"algo": folder.name}})
+
+
+OFFLINE = {  # dataset -> algo -> every seed's final score (curves rise to it)
+    "point_mass-medium": {"gnc-bc": [60.0, 62.0, 61.0, 63.0, 59.0],
+                          "td3-bc": [20.0, 50.0, 30.0, 45.0, 25.0],
+                          "iql": [80.0, 82.0, 81.0, 79.0, 83.0],
+                          "bcq": [61.0, 60.0, 62.0, 58.0, 64.0]},
+    "point_mass-expert": {"gnc-bc": [95.0, 96.0, 97.0, 94.0, 98.0],
+                          "td3-bc": [90.0, 91.0, 89.0, 92.0, 90.5],
+                          "iql": [70.0, 99.0, 85.0, 60.0, 97.0],
+                          "bcq": [96.0, 95.5, 97.0, 94.5, 95.0]},
+}
+
+
+def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
+    """Each cell's mean [95% CI] (Student's t), GNC-BC against each baseline by Welch's t and
+    Brown-Forsythe, rliable's IQM (the 25%-trimmed mean over every seed of every dataset) and
+    the ranking; gnc-bc read from appendix-g for the own table; a diverged seed counted."""
+    from gnc_brax import offline_report
+    for dataset, algos in OFFLINE.items():
+        for algo, finals in algos.items():
+            curves = [[f / 2, f] for f in finals]
+            write_offline_cell(tmp_path / "cells" / "appendix-g" / dataset / algo, curves,
+                               diverged=(2,) if (dataset, algo) == ("point_mass-expert", "iql")
+                               else ())
+            if algo != "gnc-bc":
+                write_offline_cell(tmp_path / "cells" / "own" / dataset / algo, curves)
+    assert offline_report.main([str(tmp_path / "cells"), "--out", str(tmp_path / "out"),
+                                "--reps", "500"]) == 0
+    text = (tmp_path / "out" / "offline.md").read_text()
+    for dataset, algos in OFFLINE.items():
+        for algo, finals in algos.items():
+            x = np.array(finals)
+            half = sps.t.ppf(0.975, 4) * x.std(ddof=1) / np.sqrt(5)
+            assert f"{x.mean():.1f} [{x.mean() - half:.1f}, {x.mean() + half:.1f}]" in text
+    g, t = np.array(OFFLINE["point_mass-medium"]["gnc-bc"]), np.array(
+        OFFLINE["point_mass-medium"]["td3-bc"])
+    p = sps.ttest_ind(g, t, equal_var=False).pvalue
+    spread = sps.levene(g, t, center="median").pvalue
+    assert p < 0.05 and spread < 0.05  # higher and tighter: held
+    assert f"td3-bc held (p {p:.3f}, spread tighter)" in text, text
+    for dataset, algos in OFFLINE.items():  # every verdict, from SciPy's two tests again
+        g = np.array(algos["gnc-bc"])
+        words = []
+        for b in ("td3-bc", "iql", "bcq"):
+            x = np.array(algos[b])
+            p_r = sps.ttest_ind(g, x, equal_var=False).pvalue
+            p_s = sps.levene(g, x, center="median").pvalue
+            ret = "n.d." if p_r >= 0.05 else ("higher" if g.mean() > x.mean() else "lower")
+            spr = "n.d." if p_s >= 0.05 else ("tighter" if g.std() < x.std() else "wider")
+            verdict = ("not held" if "lower" in (ret,) or spr == "wider" else
+                       "held" if (ret, spr) == ("higher", "tighter") else "n.d.")
+            words.append(f"{b} {verdict} (p {p_r:.3f}, spread {spr})")
+        assert f"| {'; '.join(words)} |" in text, (words, text)
+    assert "iql not held" in text  # iql's 81 is above gnc-bc's 61
+    assert "(1 diverged)" in text  # the iql cell's diverged seed, counted in its cell
+    result = json.loads((tmp_path / "out" / "offline.json").read_text())
+    for setting in ("appendix-g", "own"):
+        agg = result[setting]["aggregate"]
+        for algo in ("gnc-bc", "td3-bc", "iql", "bcq"):
+            every = np.concatenate([OFFLINE[d][algo] for d in sorted(OFFLINE)])
+            assert agg["iqm"][algo][0] == pytest.approx(sps.trim_mean(every, 0.25), rel=1e-6)
+            assert agg["iqm"][algo][1] <= agg["iqm"][algo][0] <= agg["iqm"][algo][2]
+        assert agg["ranking"][0] == max(agg["iqm"], key=lambda a: agg["iqm"][a][0])
+    assert "gnc-bc: the cells of setting appendix-g" in text
+    # The second half's change: final minus the score at half the updates (here f - f/2).
+    halves = [np.mean([np.mean(OFFLINE[d][a]) / 2 for d in OFFLINE]) for a in sorted(OFFLINE[
+        "point_mass-medium"])]
+    assert ("| second half's change (mean over datasets) | "
+            + " | ".join(f"{h:+.1f}" for h in halves) + " |") in text, text
+    assert (tmp_path / "out" / "offline_own_point_mass.png").stat().st_size > 10000
+
+
+def test_offline_report_refuses_a_user_file_and_bad_input(tmp_path, capsys):
+    from gnc_brax import offline_report
+    write_offline_cell(tmp_path / "cells" / "own" / "point_mass-medium" / "gnc-bc",
+                       [[1.0, 2.0], [2.0, 3.0]])
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "offline.md").write_text("my notes")
+    assert offline_report.main([str(tmp_path / "cells"), "--out", str(tmp_path / "out")]) == 2
+    assert (tmp_path / "out" / "offline.md").read_text() == "my notes"
+    assert offline_report.main([str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "did not write" in err[0] and "no such folder" in err[1], err

@@ -94,6 +94,9 @@ def save(path, data: Dataset) -> Path:
     and renamed, so a reader never sees half a dataset."""
     import h5py
     validate(data, str(path))
+    # The record of the contents, checked by every load: a file edited or truncated after it
+    # was written no longer matches and is refused.
+    data.metadata.update(transitions=len(data), sha256=checksum(data))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     manifest.enter(path.parent, path.name)  # where the folder keeps one (a make's --out)
@@ -140,8 +143,22 @@ def load(path, obs_size: Optional[int] = None, action_size: Optional[int] = None
             raise
         raise DatasetError(f"dataset {path}: unreadable ({_first_line(e)})") from None
     validate(data, str(path))
+    check_record(data, str(path))
     check_env(data, str(path), obs_size, action_size, env)
     return data
+
+
+def check_record(data: Dataset, where: str) -> None:
+    """A dataset that records its size and checksum (every one ``save`` writes) against its
+    arrays: a mismatch means rows were changed after the record was made."""
+    meta = data.metadata
+    if meta.get("transitions") is not None and meta["transitions"] != len(data):
+        raise DatasetError(f"dataset {where}: its record says {meta['transitions']} "
+                           f"transitions but it holds {len(data)}: changed after it was made")
+    if meta.get("sha256") and meta["sha256"] != checksum(data):
+        raise DatasetError(f"dataset {where}: its arrays do not match the sha256 its record "
+                           f"holds: changed after it was made (remake it with the record's "
+                           f"command)")
 
 
 def _open(path: Path):
@@ -215,7 +232,7 @@ def _read_hdf5(path: Path) -> Dataset:
                                f"{', '.join(FLOAT_FIELDS + FLAG_FIELDS)})")
         arrays = {k: _read_array(f, k, f"dataset {path}") for k in FLOAT_FIELDS + FLAG_FIELDS
                   if k in f}
-        metadata = {k: _plain(v) for k, v in f.attrs.items()}
+        metadata = {k: _json_attr(_plain(v)) for k, v in f.attrs.items()}
         if isinstance(f.get("metadata"), h5py.Group):
             metadata.update(_metadata_group(f["metadata"]))
     metadata = records.check(records.DatasetAttrs, metadata, f"dataset {path}: attribute", DatasetError)
@@ -306,6 +323,17 @@ def _minari_env_name(metadata: dict) -> Optional[str]:
     except ValueError:
         env_id = None
     return re.sub(r"-v\d+$", "", env_id.split("/")[-1]).lower() if env_id else None
+
+
+def _json_attr(value):
+    """An attribute ``save`` wrote as JSON (a dict or a list: the online run's settings, the
+    versions) read back as what it was; any other string stays a string."""
+    if isinstance(value, str) and value[:1] in ("{", "["):
+        try:
+            return json.loads(value)
+        except ValueError:
+            pass
+    return value
 
 
 def _plain(value):

@@ -7,6 +7,35 @@ from gnc_brax import datasets
 from gnc_brax.errors import ConfigError, one_line
 
 
+INFO_USAGE = "DATASET [--json]"
+
+
+def info(argv: List[str], prog: str) -> int:
+    """A dataset's summary, or with --json its record and what it holds, as one JSON object."""
+    if argv in (["-h"], ["--help"]):
+        print(f"usage: {prog} {INFO_USAGE}\n\nDescribe a dataset: its size, episodes and "
+              f"record (the attributes that remake it); --json prints them as JSON.")
+        return 0
+    paths = [a for a in argv if a != "--json"]
+    unknown = [a for a in paths if a.startswith("--")]
+    if len(paths) != 1 or unknown:
+        raise ConfigError(f"usage: {prog} {INFO_USAGE}; got {' '.join(argv)!r}")
+    data = datasets.load(paths[0])
+    if "--json" in argv:
+        import json
+        returns = datasets.episode_returns(data)
+        print(json.dumps({"path": paths[0], "transitions": len(data), "obs_size": data.obs_size,
+                          "action_size": data.action_size,
+                          "terminals": int(data.terminals.sum()),
+                          "timeouts": int(data.timeouts.sum()), "episodes": len(returns),
+                          "episode_return_mean": float(returns.mean()) if len(returns) else None,
+                          "episode_return_std": float(returns.std()) if len(returns) else None,
+                          "record": data.metadata}, indent=1, sort_keys=True))
+    else:
+        print(datasets.summary(data))
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     prog = "python -m gnc_brax.datasets"
@@ -14,12 +43,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         if argv[:1] == ["make"]:
             from gnc_brax.offline.collect import make_main
             return make_main(argv[1:], prog=f"{prog} make")
-        if argv[:1] == ["info"] and len(argv) == 2:
-            print(datasets.summary(datasets.load(argv[1])))
-            return 0
+        if argv[:1] == ["info"]:
+            return info(argv[1:], f"{prog} info")
         if argv[:1] in (["-h"], ["--help"]):
             print(f"usage: {prog} make --env ENV --kind KIND[,KIND...] [options]  (make --help)\n"
-                  f"       {prog} info DATASET")
+                  f"       {prog} info {INFO_USAGE}")
             return 0
         raise ConfigError(f"usage: {prog} {{make ...|info DATASET}}; got {' '.join(argv)!r}")
     except ConfigError as e:

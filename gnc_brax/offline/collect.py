@@ -16,7 +16,9 @@ the true one, so bootstrapping from it is right).
 """
 import argparse
 import contextlib
+import dataclasses
 import os
+import shlex
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -146,6 +148,12 @@ def env_version(env_name: str, episode_length: int) -> str:
             f"episode {episode_length})")
 
 
+def file_stem(env: str) -> str:
+    """An env's name in a file name: Playground's ``dmc/CartpoleSwingup`` is
+    ``dmc_CartpoleSwingup`` (a slash would make a folder)."""
+    return env.replace("/", "_")
+
+
 def parse_kinds(text: str) -> List[str]:
     kinds = list(KINDS) if text == "all" else [k.strip() for k in text.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in KINDS]
@@ -164,7 +172,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--size", type=parse_int, default=1_000_000,
                    help="transitions of each collected dataset (medium-expert: of each half; "
                         "medium-replay: the replay buffer's)")
-    p.add_argument("--out", default="datasets", help="folder for ENV-KIND.hdf5")
+    p.add_argument("--out", default="datasets", help="folder for ENV-KIND.hdf5 (a / in ENV "
+                                                           "written _)")
     p.add_argument("--collect_envs", type=parse_int, default=None,
                    help=f"parallel envs that collect [default: {COLLECT_ENVS}, fewer where "
                         f"--size holds fewer whole episodes]")
@@ -185,7 +194,8 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
     if any(flag.split("=")[0] in ("--sweep", "--seeds") for flag in rest):
         raise ConfigError("make trains one policy: --sweep and --seeds don't apply")
     out = Path(args.out)
-    paths = {k: out / f"{args.env}-{k}.hdf5" for k in kinds}
+    stem = file_stem(args.env)
+    paths = {k: out / f"{stem}-{k}.hdf5" for k in kinds}
     existing = [p for p in paths.values() if p.exists()]
     if existing and not args.overwrite:
         raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
@@ -197,9 +207,10 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
     train_argv = rest + ["--env", args.env] + ([] if "--algo" in rest else ["--algo", "sac"])
     _, config, hyper, _ = online_cli.parse(train_argv)
     check_size(args.size, config.env, len(kinds))
-    with claim_out(out, args.env):  # made, writable, and ours alone until the files are written
+    command = f"{prog} {shlex.join(argv)}"
+    with claim_out(out, stem):  # made, writable, and ours alone until the files are written
         made = make_datasets(config, hyper, kinds, args.size, args.collect_envs,
-                             args.medium_fraction, print_fn)
+                             args.medium_fraction, print_fn, command=command)
         for kind, data in made.items():
             try:
                 datasets.save(paths[kind], data)
@@ -291,8 +302,11 @@ def train_behaviour(config, hyper: dict, env, key, keep_replay: bool, print_fn):
 
 
 def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs: int,
-                  medium_fraction: float, print_fn=print) -> Dict[str, Dataset]:
-    """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one."""
+                  medium_fraction: float, print_fn=print,
+                  command: str = "python -m gnc_brax.datasets make") -> Dict[str, Dataset]:
+    """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one.
+    Each one's record names what remakes it: the command, the online run's settings, the
+    versions and the device (bitwise only on the same machine and versions)."""
     from gnc_brax.config import resolve_episode_length
     from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn, max(config.num_envs, collect_envs or 0))
@@ -305,9 +319,12 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     steps = -(-size // collect_envs)
     collect_fn = jax.jit(lambda act, params, key, n: collect(venv, act, params, key, n),
                          static_argnums=(0, 3))
+    from gnc_brax.run.provenance import device_description, versions
     base = dict(env=config.env, env_version=env_version(config.env, episode_length),
-                episode_length=episode_length, seed=config.seed,
-                created_by="python -m gnc_brax.datasets make")
+                episode_length=episode_length, seed=config.seed, command=command,
+                medium_fraction=medium_fraction, collect_envs=collect_envs,
+                train_config=dataclasses.asdict(config), train_hyper=dict(hyper),
+                versions=versions(), device=device_description())
 
     # The random reference: first episodes of uniform actions (all of them end in time).
     t0 = time.perf_counter()

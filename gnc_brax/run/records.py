@@ -173,6 +173,8 @@ class DatasetAttrs(_Record):
     env: Annotated[Optional[str], Blank] = None
     ref_random_return: Annotated[Optional[Finite], Blank] = None
     ref_expert_return: Annotated[Optional[Finite], Blank] = None
+    transitions: Optional[Count] = None  # the record of the contents (datasets.check_record)
+    sha256: Optional[str] = None
 
 
 def _describe(error: pydantic.ValidationError) -> str:

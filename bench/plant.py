@@ -1,8 +1,9 @@
-"""TESTING.md's planted bugs of the mechanism metrics and their reports, rerun: each bug planted
-in a scratch worktree of HEAD (never in this checkout, whose runs may be importing it), its tests
-run there with this checkout's venv, then the file restored.
+"""TESTING.md's planted bugs, rerun: each bug planted in a scratch worktree of HEAD (never in
+this checkout, whose runs may be importing it), its tests run there with this checkout's venv,
+then the file restored.
 
-    python bench/plant_mechanism.py [INDEX...]     # every plant, or those listed
+    python bench/plant.py mechanism [INDEX...]   # the mechanism metrics and their reports
+    python bench/plant.py offline [INDEX...]     # the offline datasets' records and table
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -12,11 +13,8 @@ import sys
 import tempfile
 
 HERE = pathlib.Path(__file__).resolve().parent.parent
-ROOT = pathlib.Path(tempfile.mkdtemp(prefix="gnc_brax_plants_")) / "tree"
-subprocess.run(["git", "-C", str(HERE), "worktree", "add", "-q", "--detach", str(ROOT), "HEAD"],
-               check=True)
 PYTHON = sys.executable
-PLANTS = [
+MECHANISM = [
  ("no termination mask in the value episodes", "gnc_brax/mechanism.py",
   "            alive = alive * (1.0 - (s.done > 0))\n", "            alive = alive\n",
   "tests/test_mechanism.py -k overestimation_matches"),
@@ -65,8 +63,47 @@ PLANTS = [
   "                    \"rows\": {n: [(x - ref[\"random\"]) / scale for x in v]",
   "                    \"rows\": {n: [x / best for x in v]", "tests/test_reports.py -k normalizes"),
 ]
-only = sys.argv[1:]
-for i, (what, path, old, new, tests) in enumerate(PLANTS):
+OFFLINE = [
+ ("a dataset's record not checked on load", "gnc_brax/datasets/__init__.py",
+  "    check_record(data, str(path))\n", "",
+  "tests/test_offline_datasets.py -k changed_after"),
+ ("no checksum in the record save writes", "gnc_brax/datasets/__init__.py",
+  "    data.metadata.update(transitions=len(data), sha256=checksum(data))",
+  "    data.metadata.update(transitions=len(data))",
+  "tests/test_offline_datasets.py -k 'changed_after or info_json'"),
+ ("the command left out of a made dataset's record", "gnc_brax/offline/collect.py",
+  "episode_length=episode_length, seed=config.seed, command=command,",
+  "episode_length=episode_length, seed=config.seed,",
+  "tests/test_offline_datasets.py -m slow -k make_writes_every_kind"),
+ ("held on either half of the claim (or for and)", "gnc_brax/offline_report.py",
+  "\"held\" if p[\"return\"] == \"higher\" and p[\"spread\"] == \"tighter\"",
+  "\"held\" if p[\"return\"] == \"higher\" or p[\"spread\"] == \"tighter\"",
+  "tests/test_reports.py -k offline_report_scores"),
+ ("the mean for the IQM across datasets", "gnc_brax/offline_report.py",
+  "lambda x: np.array([metrics.aggregate_iqm(x)])", "lambda x: np.array([metrics.aggregate_mean(x)])",
+  "tests/test_reports.py -k offline_report_scores"),
+ ("a diverged seed not counted", "gnc_brax/offline_report.py",
+  "sum(1 for s in status if s.get(\"status\") == \"diverged\")", "0",
+  "tests/test_reports.py -k offline_report_scores"),
+ ("scored by the raw return, not the normalized score", "gnc_brax/offline_report.py",
+  "KEY = \"normalized_score\"", "KEY = \"eval_return\"",
+  "tests/test_reports.py -k offline_report_scores"),
+ ("GNC-BC's one cell not read for the other setting", "gnc_brax/offline_report.py",
+  "SAME_IN_BOTH = (\"gnc-bc\",)", "SAME_IN_BOTH = ()",
+  "tests/test_reports.py -k offline_report_scores"),
+ ("a user's offline.md replaced (outputs not claimed)", "gnc_brax/offline_report.py",
+  "    manifest.claim_outputs(out, [\"offline.md\", \"offline.json\"] + pngs)\n", "",
+  "tests/test_reports.py -k offline_report_refuses"),
+]
+GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE}
+
+if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
+    sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")
+plants, only = GROUPS[sys.argv[1]], sys.argv[2:]
+ROOT = pathlib.Path(tempfile.mkdtemp(prefix="gnc_brax_plants_")) / "tree"
+subprocess.run(["git", "-C", str(HERE), "worktree", "add", "-q", "--detach", str(ROOT), "HEAD"],
+               check=True)
+for i, (what, path, old, new, tests) in enumerate(plants):
     if only and str(i) not in only:
         continue
     f = ROOT / path
@@ -74,7 +111,7 @@ for i, (what, path, old, new, tests) in enumerate(PLANTS):
     assert text.count(old) == 1, (what, text.count(old))
     f.write_text(text.replace(old, new))
     try:
-        r = subprocess.run(f"cd {ROOT} && {PYTHON} -m pytest -q -p no:cacheprovider -n 0 {tests} 2>&1 | grep -E '^(FAILED|ERROR)|passed|failed'",
+        r = subprocess.run(f"cd {ROOT} && GNC_BRAX_SLOW=1 {PYTHON} -m pytest -q -p no:cacheprovider -n 0 {tests} 2>&1 | grep -E '^(FAILED|ERROR)|passed|failed'",
                            shell=True, capture_output=True, text=True)
         print(f"[{i}] {what}:\n{r.stdout}", flush=True)
     finally:
