@@ -18,12 +18,12 @@ DATASETS=${DATASETS:-datasets/offline-suite}
 TASKS=${TASKS:-"point_mass inverted_double_pendulum dmc/CartpoleSwingup"}
 KINDS="medium medium-replay expert medium-expert"
 ALGOS="gnc-bc td3-bc iql bcq"
-# The CPU's scale: 1e4 updates (App. G: 1e6), an evaluation of 10 episodes every 1000 (App. G:
-# 5000), every network a quarter of its published width (256 -> 64; BCQ's 400-300 -> 100-75,
-# its VAE's 750 -> 188). 5 seeds in one vmapped program per cell.
-UPDATES=${UPDATES:-10000}
-EVERY=${EVERY:-1000}
-COMMON="--num_updates $UPDATES --eval_every $EVERY --num_eval_envs 10 --seeds 5"
+# The CPU's scale: 1e4 updates on point_mass, 5e3 on the MuJoCo tasks, whose evaluations cost
+# more (App. G: 1e6), 10 evaluations of 10 episodes each (App. G: every 5000 updates); every
+# network a quarter of its published width (256 -> 64; BCQ's 400-300 -> 100-75, its VAE's 750 ->
+# 188). 5 seeds in one vmapped program per cell. UPDATES= overrides the task's count.
+updates() { if [ -n "${UPDATES:-}" ]; then echo "$UPDATES"; elif [ "$1" = point_mass ]; then echo 10000; else echo 5000; fi; }
+common() { local u; u=$(updates "$1"); echo "--num_updates $u --eval_every $((u / 10)) --num_eval_envs 10 --seeds 5"; }
 # App. G: one set shared by every algorithm (Table 1's learning rates and batch, App. E's
 # 3-layer critics, GNC-BC's state normalization and unscaled rewards), targets copied every 100
 # updates. What defines a method stays its own (TD3+BC's α and delay, IQL's expectile and
@@ -54,13 +54,12 @@ prune() {  # the committed results: metrics, configs, curves; no checkpoints or 
 
 datasets() {
   local t=$1 n; n=$(name "$1"); mkdir -p "$DATASETS" "$RESULTS/datasets"
-  if [ ! -f "$DATASETS/$t-medium-expert.hdf5" ]; then
-    mkdir -p "$(dirname "$DATASETS/$t")"
-    python -m gnc_brax.datasets make --env "$t" --out "$(dirname "$DATASETS/$t")" $MAKE \
-      $(behaviour "$t") 2>&1 | tee "$RESULTS/datasets/$n.log"
+  if [ ! -f "$DATASETS/$n-medium-expert.hdf5" ]; then
+    python -m gnc_brax.datasets make --env "$t" --out "$DATASETS" $MAKE $(behaviour "$t") 2>&1 \
+      | tee "$RESULTS/datasets/$n.log"
   else echo "$t datasets: made earlier, kept"; fi
   for k in $KINDS random; do
-    python -m gnc_brax.datasets info --json "$DATASETS/$t-$k.hdf5" > "$RESULTS/datasets/$n-$k.json"
+    python -m gnc_brax.datasets info --json "$DATASETS/$n-$k.hdf5" > "$RESULTS/datasets/$n-$k.json"
   done
 }
 
@@ -69,7 +68,7 @@ cell() {  # TASK KIND SETTING ALGO FLAGS...
   local d="$RESULTS/cells/$s/$(name "$t")-$k/$a"
   [ -f "$d/summary.csv" ] && { echo "$s $t-$k $a: finished earlier, kept"; return; }
   mkdir -p "$(dirname "$d")"
-  python train.py --offline "$DATASETS/$t-$k.hdf5" --algo "$a" $COMMON "$@" --out "$d" \
+  python train.py --offline "$DATASETS/$(name "$t")-$k.hdf5" --algo "$a" $(common "$t") "$@" --out "$d" \
     --overwrite 2>&1 | tee "$(dirname "$d")/$a.log" || [ "${PIPESTATUS[0]}" = 3 ]  # 3: diverged, counted
   prune "$d"
 }

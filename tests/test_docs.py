@@ -3,7 +3,8 @@
 * every relative link resolves, to a file and, with a ``#anchor``, to one of its headings;
 * every code block is tagged ``python``, ``bash`` or ``text`` (nothing untagged hides a command);
 * every command of a ``bash`` block passes its entry point's own checks: ``train.py``,
-  ``python -m gnc_brax.compare|datasets|plot|inspection|mechanism_report|cross_task`` run their
+  ``python -m gnc_brax.compare|datasets|plot|inspection|mechanism_report|cross_task|offline_report``
+  run their
   real ``main`` with what would train, collect, evaluate or read a run folder stubbed, and must return 0 (a renamed
   flag, a dropped choice or a value a check now refuses fails it); any other program must exist;
 * (slow stage) every ``python`` block of docs/ runs as written, the blocks of one guide in order
@@ -123,17 +124,19 @@ def no_run_folders(stubbed, monkeypatch, tmp_path):  # noqa: F811 (the fixture a
     monkeypatch.setattr(mechanism_report, "run_folders", lambda path: [Path(path)])
     monkeypatch.setattr(mechanism_report, "report", lambda runs, out: "")
     monkeypatch.setattr(cross_task, "report", lambda folders, references, out, reps: "")
+    from gnc_brax import offline_report
+    monkeypatch.setattr(offline_report, "report", lambda cells, out, reps: "")
 
 
 def entry_points():
     import train
-    from gnc_brax import compare, cross_task, mechanism_report, plot
+    from gnc_brax import compare, cross_task, mechanism_report, offline_report, plot
     from gnc_brax.datasets.__main__ import main as datasets_main
     from gnc_brax.inspection import main as inspection_main
     return {"train.py": train.main, "gnc_brax.compare": compare.main, "gnc_brax.plot": plot.main,
             "gnc_brax.datasets": datasets_main, "gnc_brax.inspection": inspection_main,
             "gnc_brax.mechanism_report": mechanism_report.main,
-            "gnc_brax.cross_task": cross_task.main}
+            "gnc_brax.cross_task": cross_task.main, "gnc_brax.offline_report": offline_report.main}
 
 
 DOCUMENTED = [(page.name, words) for page in PAGES for body in blocks(page, "bash")

@@ -70,7 +70,7 @@ def test_hdf5_round_trip_keeps_every_field(tmp_path):
     (lambda f: f["rewards"].__setitem__(0, 99.0), "do not match the sha256 its record holds"),
     (lambda f: f.attrs.__setitem__("transitions", 11), "its record says 11 transitions but it "
                                                        "holds 12"),
-])
+], ids=["a row edited", "the size edited"])
 def test_a_dataset_changed_after_it_was_made_is_refused(edit, message, tmp_path, capsys):
     """save records the size and checksum of what it wrote; one row edited afterwards, or the
     record's size, and every load (train.py --offline too) refuses the file in one line."""
@@ -83,6 +83,46 @@ def test_a_dataset_changed_after_it_was_made_is_refused(edit, message, tmp_path,
     assert cli.main(["--offline", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
+
+
+def episodes_toy() -> Dataset:
+    """Three whole episodes (ends at rows 4, 9, 11) whose next observations are the next rows'."""
+    data = toy()
+    states = np.random.default_rng(1).normal(size=(13, 4)).astype(np.float32)
+    data.observations, data.next_observations = states[:-1].copy(), states[1:].copy()
+    data.timeouts[11] = True
+    for end in (4, 9):  # an episode's last next state is not the next episode's first
+        data.next_observations[end] = states[end + 1] + 10
+    return data
+
+
+def test_minari_layout_round_trips_and_keeps_the_record(tmp_path):
+    data = episodes_toy()
+    folder = datasets.save_minari(tmp_path / "toy-medium", data)
+    with h5py.File(folder / "data" / "main_data.hdf5") as f:  # Minari's own layout
+        assert sorted(f.keys()) == ["episode_0", "episode_1", "episode_2"]
+        assert f["episode_1"]["observations"].shape == (6, 4)  # T + 1 for T = 5 steps
+    meta = json.loads((folder / "data" / "metadata.json").read_text())
+    assert meta["total_episodes"] == 3 and meta["total_steps"] == 12
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == (40.0, 95.0)
+    back = datasets.load(folder, obs_size=4, action_size=2)
+    for name in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name), err_msg=name)
+    assert back.metadata["sha256"] == datasets.checksum(data)
+    with h5py.File(folder / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_2"]["rewards"][0] = 5.0  # changed after it was made: refused by its record
+    with pytest.raises(DatasetError, match="do not match the sha256"):
+        datasets.load(folder)
+
+
+def test_minari_layout_refuses_what_it_cannot_hold(tmp_path):
+    with pytest.raises(DatasetError, match="its last episode has no end"):
+        datasets.save_minari(tmp_path / "a", toy())  # rows 10-11 still running
+    broken = episodes_toy()
+    broken.next_observations[2] += 1.0
+    with pytest.raises(DatasetError, match="next_observations are not the next rows'"):
+        datasets.save_minari(tmp_path / "b", broken)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_info_json_prints_the_record(tmp_path, capsys):
@@ -357,12 +397,14 @@ def test_make_writes_every_kind(tmp_path):
         assert meta["train_config"]["num_timesteps"] == 6400 and meta["seed"] == 0
         assert meta["versions"]["jax"] and meta["device"]["platform"] == "cpu"
         assert meta["sha256"] == datasets.checksum(data)
-    # The recorded command, run again, makes the same files on the same machine.
+    # The recorded command, run again (here writing Minari's layout), makes the same data on
+    # the same machine.
     again = tmp_path / "again"
-    assert datasets_main([str(again) if a == str(tmp_path) else a for a in argv]) == 0
+    assert datasets_main([str(again) if a == str(tmp_path) else a for a in argv]
+                         + ["--format", "minari"]) == 0
     for kind in datasets.KINDS:
         first = datasets.load(tmp_path / f"point_mass-{kind}.hdf5").metadata["sha256"]
-        assert datasets.load(again / f"point_mass-{kind}.hdf5").metadata["sha256"] == first, kind
+        assert datasets.load(again / f"point_mass-{kind}").metadata["sha256"] == first, kind
 
 
 def test_collected_episodes_start_from_fresh_states():

@@ -118,6 +118,60 @@ def save(path, data: Dataset) -> Path:
     return path
 
 
+def save_minari(folder, data: Dataset) -> Path:
+    """Minari's layout: ``folder/data/main_data.hdf5`` with one group ``episode_N`` per
+    episode and ``folder/data/metadata.json`` holding the record (its references as Minari's
+    ``ref_min_score`` / ``ref_max_score``); built beside ``folder`` and renamed into place.
+    Minari stores whole episodes whose next observation is the next row's: a dataset that
+    isn't one is refused, never changed to fit."""
+    import h5py
+    import shutil
+    import tempfile
+    validate(data, str(folder))
+    ends = np.flatnonzero(data.terminals | data.timeouts)
+    if not len(ends) or ends[-1] != len(data) - 1:
+        raise DatasetError(f"dataset {folder}: its last episode has no end (no terminal or "
+                           f"timeout at row {len(data) - 1}); Minari stores whole episodes")
+    inside = np.ones(len(data), bool)
+    inside[ends] = False
+    if not np.array_equal(data.next_observations[inside], data.observations[1:][inside[:-1]]):
+        raise DatasetError(f"dataset {folder}: within an episode, next_observations are not the "
+                           f"next rows' observations; Minari's layout can't hold them")
+    data.metadata.update(transitions=len(data), sha256=checksum(data))
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    manifest.enter(folder.parent, folder.name, "folder")
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    try:
+        (tmp / "data").mkdir()
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        with h5py.File(tmp / "data" / "main_data.hdf5", "w") as f:
+            for i, (a, b) in enumerate(zip(starts, ends + 1)):
+                g = f.create_group(f"episode_{i}")
+                g.attrs["id"], g.attrs["total_steps"] = i, int(b - a)
+                g["observations"] = np.concatenate([data.observations[a:b],
+                                                    data.next_observations[b - 1:b]])
+                g["actions"], g["rewards"] = data.actions[a:b], data.rewards[a:b]
+                g["terminations"], g["truncations"] = data.terminals[a:b], data.timeouts[a:b]
+        meta = data.metadata
+        (tmp / "data" / "metadata.json").write_text(json.dumps({
+            **meta, "dataset_id": f"gnc_brax/{meta.get('env')}/{meta.get('kind', 'data')}-v0",
+            "total_episodes": int(len(ends)), "total_steps": int(len(data)),
+            "data_format": "hdf5", "ref_min_score": meta.get("ref_random_return"),
+            "ref_max_score": meta.get("ref_expert_return")}, indent=1, default=float))
+        old = None
+        if folder.exists():  # a make's --overwrite: the old one goes only once the new is whole
+            old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.old."))
+            os.replace(folder, old / "dataset")
+        os.replace(tmp, folder)
+        if old:
+            shutil.rmtree(old)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
 # --- reading ---------------------------------------------------------------------------------
 
 def load(path, obs_size: Optional[int] = None, action_size: Optional[int] = None,

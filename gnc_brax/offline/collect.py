@@ -172,13 +172,16 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--size", type=parse_int, default=1_000_000,
                    help="transitions of each collected dataset (medium-expert: of each half; "
                         "medium-replay: the replay buffer's)")
-    p.add_argument("--out", default="datasets", help="folder for ENV-KIND.hdf5 (a / in ENV "
-                                                           "written _)")
+    p.add_argument("--out", default="datasets", help="folder for the datasets, ENV-KIND.hdf5 "
+                                                           "(a / in ENV written _)")
     p.add_argument("--collect_envs", type=parse_int, default=None,
                    help=f"parallel envs that collect [default: {COLLECT_ENVS}, fewer where "
                         f"--size holds fewer whole episodes]")
     p.add_argument("--medium_fraction", type=parse_float, default=1 / 3,
                    help="medium: this far from the random to the expert return")
+    p.add_argument("--format", default="d4rl", choices=("d4rl", "minari"),
+                   help="d4rl: one HDF5 file ENV-KIND.hdf5; minari: a Minari dataset folder "
+                        "ENV-KIND/ (data/main_data.hdf5, data/metadata.json)")
     p.add_argument("--overwrite", action="store_true")
     return p
 
@@ -195,7 +198,8 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
         raise ConfigError("make trains one policy: --sweep and --seeds don't apply")
     out = Path(args.out)
     stem = file_stem(args.env)
-    paths = {k: out / f"{stem}-{k}.hdf5" for k in kinds}
+    suffix = ".hdf5" if args.format == "d4rl" else ""  # Minari's: a folder per dataset
+    paths = {k: out / f"{stem}-{k}{suffix}" for k in kinds}
     existing = [p for p in paths.values() if p.exists()]
     if existing and not args.overwrite:
         raise ConfigError(f"{existing[0]} exists; pass --overwrite to replace it")
@@ -213,7 +217,8 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
                              args.medium_fraction, print_fn, command=command)
         for kind, data in made.items():
             try:
-                datasets.save(paths[kind], data)
+                (datasets.save if args.format == "d4rl" else datasets.save_minari)(
+                    paths[kind], data)
             except OSError as e:
                 raise ConfigError(f"writing {paths[kind]} failed ({e.strerror or e}); no part "
                                   f"of it was kept") from None
