@@ -275,6 +275,8 @@ def test_a_forged_size_is_refused_before_it_is_allocated(tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--offline", "{dir}/nope.hdf5"], "no such file or folder"),
     (["--offline", "{dir}/text.hdf5"], "not a readable HDF5 file"),
+    (["--offline", "{dir}/empty.hdf5"], "not a readable HDF5 file"),  # 0 bytes
+    (["--offline", "{dir}/rowless.hdf5"], "no transitions"),  # the layout, 0 rows
     (["--offline", "{dir}"], "not a Minari dataset"),
     (["--offline", "{dir}/ok.hdf5", "--algo", "cql"], "--algo: invalid choice: 'cql'"),
     # A flag the algorithm does not read is refused, naming the algorithms that read it.
@@ -308,6 +310,8 @@ def test_bad_command_line_is_one_line_and_exit_2(argv, message, tmp_path, capsys
     noenv.metadata = {}
     datasets.save(tmp_path / "noenv.hdf5", noenv)
     (tmp_path / "text.hdf5").write_text("not hdf5")
+    (tmp_path / "empty.hdf5").write_bytes(b"")
+    write_raw(tmp_path / "rowless.hdf5", **{k: v[:0] for k, v in raw_fields(toy()).items()})
     assert cli.main([a.format(dir=tmp_path) for a in argv]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("train.py: error: "), err
