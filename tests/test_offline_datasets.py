@@ -1,6 +1,7 @@
 """Offline datasets: the D4RL layout round-trips, Minari folders load, bad files are one line and
 exit code 2, and the pieces of ``make`` (collection order, medium choice, replay history)."""
 import json
+import os
 
 import h5py
 import jax
@@ -51,7 +52,12 @@ def raw_fields(data: Dataset) -> dict:
 
 def test_hdf5_round_trip_keeps_every_field(tmp_path):
     data = toy()
-    path = datasets.save(tmp_path / "toy.hdf5", data)
+    mask = os.umask(0o022)
+    try:
+        path = datasets.save(tmp_path / "toy.hdf5", data)
+    finally:
+        os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o644  # the user's umask, not a temporary file's 0600
     back = datasets.load(path, obs_size=4, action_size=2)
     for name in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS:
         np.testing.assert_array_equal(getattr(back, name), getattr(data, name), err_msg=name)
@@ -98,7 +104,12 @@ def episodes_toy() -> Dataset:
 
 def test_minari_layout_round_trips_and_keeps_the_record(tmp_path):
     data = episodes_toy()
-    folder = datasets.save_minari(tmp_path / "toy-medium", data)
+    mask = os.umask(0o027)
+    try:
+        folder = datasets.save_minari(tmp_path / "toy-medium", data)
+    finally:
+        os.umask(mask)
+    assert folder.stat().st_mode & 0o777 == 0o750  # the umask's, not a temporary folder's 0700
     with h5py.File(folder / "data" / "main_data.hdf5") as f:  # Minari's own layout
         assert sorted(f.keys()) == ["episode_0", "episode_1", "episode_2"]
         assert f["episode_1"]["observations"].shape == (6, 4)  # T + 1 for T = 5 steps
@@ -389,6 +400,7 @@ def test_make_writes_every_kind(tmp_path):
             "--collect_envs", "16", "--out", str(tmp_path), "--num_timesteps", "6400",
             "--num_evals", "6"]
     assert datasets_main(argv) == 0
+    assert not list(tmp_path.glob(".*lock")), "a finished make leaves no lock behind"
     for kind in datasets.KINDS:
         data = datasets.load(tmp_path / f"point_mass-{kind}.hdf5", obs_size=4, action_size=2)
         meta = data.metadata

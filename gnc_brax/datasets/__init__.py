@@ -111,11 +111,18 @@ def save(path, data: Dataset) -> Path:
             for key, value in data.metadata.items():  # HDF5 attributes: scalars and strings
                 f.attrs[key] = ("" if value is None else json.dumps(value)
                                 if isinstance(value, (dict, list)) else value)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide it from the user's group
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)  # a full disk or a stop leaves no half file
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def save_minari(folder, data: Dataset) -> Path:
@@ -159,6 +166,7 @@ def save_minari(folder, data: Dataset) -> Path:
             "total_episodes": int(len(ends)), "total_steps": int(len(data)),
             "data_format": "hdf5", "ref_min_score": meta.get("ref_random_return"),
             "ref_max_score": meta.get("ref_expert_return")}, indent=1, default=float))
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700, as save's mkstemp
         old = None
         if folder.exists():  # a make's --overwrite: the old one goes only once the new is whole
             old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.old."))

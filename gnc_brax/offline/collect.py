@@ -273,6 +273,7 @@ def claim_out(out: Path, env: str):
     try:
         yield out
     finally:
+        lock.unlink(missing_ok=True)  # while still held: no lock is left after a finished make
         os.close(fd)
 
 
