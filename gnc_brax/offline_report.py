@@ -155,31 +155,46 @@ def _fmt(s: dict) -> str:
         f"{s['mean']:.1f} [{s['mean'] - s['ci95']:.1f}, {s['mean'] + s['ci95']:.1f}]")
 
 
+ORDER = (CLAIMED,) + BASELINES
+
+
+def ordered(algos) -> List[str]:
+    return sorted(algos, key=lambda a: (ORDER.index(a) if a in ORDER else len(ORDER), a))
+
+
 def setting_text(setting: str, rows: List[dict], agg: dict) -> str:
-    algos = agg["algos"]
+    algos = ordered({a for r in rows for a in r["stats"]})
     lines = [f"### {setting}", "",
              "| dataset | " + " | ".join(algos) + " | GNC-BC against each |",
              "|---|" + "---|" * (len(algos) + 1)]
     for r in rows:
         cells = []
         for a in algos:
+            if a not in r["stats"]:
+                cells.append("not run")
+                continue
             text = _fmt(r["stats"][a])
             if r["diverged"].get(a):
                 text += f" ({r['diverged'][a]} diverged)"
             if not r["complete"].get(a, True):
                 text += " (unfinished)"
-            cells.append(f"**{text}**" if a == max(algos, key=lambda k: np.nan_to_num(
+            cells.append(f"**{text}**" if a == max(r["stats"], key=lambda k: np.nan_to_num(
                 r["stats"][k]["mean"], nan=-np.inf)) else text)
-        verdicts = "; ".join(f"{b} {p['verdict']} (p {p['p_return']:.3f}, spread "
-                             f"{p['spread']})" for b, p in r["pairs"].items())
+        verdicts = "; ".join(f"{b} {p['verdict']} (score {p['return']}, p {p['p_return']:.3f}; "
+                             f"spread {p['spread']})" for b, p in r["pairs"].items())
         lines.append(f"| {r['dataset']} | " + " | ".join(cells) + f" | {verdicts} |")
-    lines += ["", "| across datasets | " + " | ".join(algos) + " |",
-              "|---|" + "---|" * len(algos),
+    every = ordered(agg["algos"])  # those with a cell on every dataset
+    lines += ["", "| across datasets | " + " | ".join(every) + " |",
+              "|---|" + "---|" * len(every),
               "| IQM [95% CI] | " + " | ".join(
-                  f"{v[0]:.1f} [{v[1]:.1f}, {v[2]:.1f}]" for v in (agg["iqm"][a] for a in algos))
+                  f"{v[0]:.1f} [{v[1]:.1f}, {v[2]:.1f}]" for v in (agg["iqm"][a] for a in every))
               + " |",
               "| second half's change (mean over datasets) | " + " | ".join(
-                  f"{np.mean([r['second_half'][a] for r in rows]):+.1f}" for a in algos) + " |"]
+                  f"{np.mean([r['second_half'][a] for r in rows]):+.1f}" for a in every) + " |"]
+    partial = [a for a in algos if a not in every]
+    if partial:
+        lines += ["", f"Left out of the aggregate (not run on every dataset): "
+                      f"{', '.join(partial)}."]
     if "probability_of_improvement" in agg:
         lines += ["", "P(GNC-BC > X) [95% CI]: " + "; ".join(
             f"{k.split(' > ')[1]} {v[0]:.2f} [{v[1]:.2f}, {v[2]:.2f}]"

@@ -204,7 +204,7 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
     p = sps.ttest_ind(g, t, equal_var=False).pvalue
     spread = sps.levene(g, t, center="median").pvalue
     assert p < 0.05 and spread < 0.05  # higher and tighter: held
-    assert f"td3-bc held (p {p:.3f}, spread tighter)" in text, text
+    assert f"td3-bc held (score higher, p {p:.3f}; spread tighter)" in text, text
     for dataset, algos in OFFLINE.items():  # every verdict, from SciPy's two tests again
         g = np.array(algos["gnc-bc"])
         words = []
@@ -216,7 +216,7 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
             spr = "n.d." if p_s >= 0.05 else ("tighter" if g.std() < x.std() else "wider")
             verdict = ("not held" if "lower" in (ret,) or spr == "wider" else
                        "held" if (ret, spr) == ("higher", "tighter") else "n.d.")
-            words.append(f"{b} {verdict} (p {p_r:.3f}, spread {spr})")
+            words.append(f"{b} {verdict} (score {ret}, p {p_r:.3f}; spread {spr})")
         assert f"| {'; '.join(words)} |" in text, (words, text)
     assert "iql not held" in text  # iql's 81 is above gnc-bc's 61
     assert "(1 diverged)" in text  # the iql cell's diverged seed, counted in its cell
@@ -230,8 +230,8 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
         assert agg["ranking"][0] == max(agg["iqm"], key=lambda a: agg["iqm"][a][0])
     assert "gnc-bc: the cells of setting appendix-g" in text
     # The second half's change: final minus the score at half the updates (here f - f/2).
-    halves = [np.mean([np.mean(OFFLINE[d][a]) / 2 for d in OFFLINE]) for a in sorted(OFFLINE[
-        "point_mass-medium"])]
+    halves = [np.mean([np.mean(OFFLINE[d][a]) / 2 for d in OFFLINE])
+              for a in ("gnc-bc", "td3-bc", "iql", "bcq")]  # the report's order
     assert ("| second half's change (mean over datasets) | "
             + " | ".join(f"{h:+.1f}" for h in halves) + " |") in text, text
     assert (tmp_path / "out" / "offline_own_point_mass.png").stat().st_size > 10000
