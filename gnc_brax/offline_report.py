@@ -65,7 +65,8 @@ def read_cell(folder: Path) -> dict:
             "curves": [padded_curve(m, length, KEY) for m in metrics],
             "updates": [int(r["updates"]) for r in x],
             "diverged": sum(1 for s in status if s.get("status") == "diverged"),
-            "complete": all(len(m) == length for m in metrics)}
+            # else still running, or stopped: said in its cell
+            "complete": all(s.get("finished") or s.get("status") == "diverged" for s in status)}
 
 
 def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
@@ -236,11 +237,12 @@ def figures(setting: str, setting_cells, out: Path) -> List[str]:
         fig, axes = plt.subplots(1, len(datasets_), figsize=(4 * len(datasets_), 3.4), dpi=100,
                                  squeeze=False)
         for ax, dataset in zip(axes[0], datasets_):
-            for algo, cell in sorted(setting_cells[dataset].items()):
+            for algo in ordered(setting_cells[dataset]):
+                cell = setting_cells[dataset][algo]
                 mean, ci = curve_band(cell["curves"])
-                line, = ax.plot(cell["updates"], mean, label=algo)
-                ax.fill_between(cell["updates"], mean - ci, mean + ci, alpha=0.2,
-                                color=line.get_color())
+                color = f"C{ordered(ORDER + (algo,)).index(algo)}"  # one colour per algorithm
+                ax.plot(cell["updates"], mean, label=algo, color=color)
+                ax.fill_between(cell["updates"], mean - ci, mean + ci, alpha=0.2, color=color)
             ax.set_title(dataset, fontsize=9)
             ax.set_xlabel("updates")
             ax.grid(alpha=0.3)

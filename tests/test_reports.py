@@ -220,6 +220,7 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
         assert f"| {'; '.join(words)} |" in text, (words, text)
     assert "iql not held" in text  # iql's 81 is above gnc-bc's 61
     assert "(1 diverged)" in text  # the iql cell's diverged seed, counted in its cell
+    assert "(unfinished)" not in text  # a diverged seed has ended
     result = json.loads((tmp_path / "out" / "offline.json").read_text())
     for setting in ("appendix-g", "own"):
         agg = result[setting]["aggregate"]
@@ -235,6 +236,16 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
     assert ("| second half's change (mean over datasets) | "
             + " | ".join(f"{h:+.1f}" for h in halves) + " |") in text, text
     assert (tmp_path / "out" / "offline_own_point_mass.png").stat().st_size > 10000
+
+
+def test_an_unfinished_cell_is_said(tmp_path):
+    from gnc_brax import offline_report
+    cell = tmp_path / "cells" / "own" / "point_mass-medium" / "gnc-bc"
+    write_offline_cell(cell, [[1.0, 2.0]] * 3)
+    runlog.write_json(cell / "runs" / "seed=1" / runlog.STATUS, {"status": "stopped",
+                                                                  "finished": False})
+    offline_report.report(tmp_path / "cells", tmp_path / "out", reps=100)
+    assert "(unfinished)" in (tmp_path / "out" / "offline.md").read_text()
 
 
 def test_offline_report_refuses_a_user_file_and_bad_input(tmp_path, capsys):
