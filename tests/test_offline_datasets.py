@@ -335,6 +335,12 @@ def test_bad_command_line_is_one_line_and_exit_2(argv, message, tmp_path, capsys
      "--num_envs must be a positive integer"),
     (["make", "--env", "point_mass", "--kind", "random", "--seeds", "2"], "--sweep and --seeds"),
     (["make", "--kind", "random"], "the following arguments are required: --env"),
+    (["make", "--env", "point_mass", "--kind", "random", "--medium_fraction", "0.5"],
+     "--medium_fraction is read only for the medium kinds"),
+    (["make", "--env", "point_mass", "--kind", "expert", "--medium_fraction", "0.5"],
+     "--medium_fraction is read only for the medium kinds"),
+    (["make", "--env", "point_mass", "--kind", "random", "--num_timesteps", "1000"],
+     "trains no policy, so the online run's flags (--num_timesteps) would change nothing"),
     (["info", "nope.hdf5"], "no such file or folder"),
     (["shuffle"], "usage:"),
 ])

@@ -177,13 +177,17 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--collect_envs", type=parse_int, default=None,
                    help=f"parallel envs that collect [default: {COLLECT_ENVS}, fewer where "
                         f"--size holds fewer whole episodes]")
-    p.add_argument("--medium_fraction", type=parse_float, default=1 / 3,
-                   help="medium: this far from the random to the expert return")
+    p.add_argument("--medium_fraction", type=parse_float, default=None,
+                   help="medium (and medium-replay, medium-expert): this far from the random "
+                        "to the expert return [default: 1/3]")
     p.add_argument("--format", default="d4rl", choices=("d4rl", "minari"),
                    help="d4rl: one HDF5 file ENV-KIND.hdf5; minari: a Minari dataset folder "
                         "ENV-KIND/ (data/main_data.hdf5, data/metadata.json)")
     p.add_argument("--overwrite", action="store_true")
     return p
+
+
+RANDOM_READS = ("--seed", "--episode_length")  # the online flags a random collection reads
 
 
 def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
@@ -192,10 +196,19 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
     kinds = parse_kinds(args.kind)
     if args.size <= 0 or (args.collect_envs is not None and args.collect_envs <= 0):
         raise ConfigError("--size and --collect_envs must be positive integers")
+    medium_kinds = {"medium", "medium-replay", "medium-expert"} & set(kinds)
+    if args.medium_fraction is not None and not medium_kinds:
+        raise ConfigError(f"--medium_fraction is read only for the medium kinds, so it would "
+                          f"change nothing for --kind {args.kind}")
+    args.medium_fraction = 1 / 3 if args.medium_fraction is None else args.medium_fraction
     if not 0 < args.medium_fraction < 1:
         raise ConfigError(f"--medium_fraction must be in (0, 1), got {args.medium_fraction}")
     if any(flag.split("=")[0] in ("--sweep", "--seeds") for flag in rest):
         raise ConfigError("make trains one policy: --sweep and --seeds don't apply")
+    unread = [f for f in rest if f.startswith("--") and f.split("=")[0] not in RANDOM_READS]
+    if not set(TRAINED_KINDS) & set(kinds) and unread:
+        raise ConfigError(f"--kind {args.kind} trains no policy, so the online run's flags "
+                          f"({' '.join(unread)}) would change nothing")
     out = Path(args.out)
     stem = file_stem(args.env)
     suffix = ".hdf5" if args.format == "d4rl" else ""  # Minari's: a folder per dataset
