@@ -59,8 +59,7 @@ def read_cell(folder: Path) -> dict:
     if not length:
         raise ReportError(f"{folder}: its runs hold no evaluation yet")
     x = next(m for m in metrics if len(m) == length)
-    status = [json.loads((r.parent / "status.json").read_text()) if (r.parent / "status.json")
-              .is_file() else {} for r in runs]
+    status = [runlog.read_status(r.parent) for r in runs]
     return {"final": [float(run_score(m, KEY)) for m in metrics],
             "curves": [padded_curve(m, length, KEY) for m in metrics],
             "updates": [int(r["updates"]) for r in x],

@@ -124,7 +124,7 @@ def test_an_evaluation_too_big_for_memory_is_refused_before_it_compiles(monkeypa
 
 
 def make(tmp_path, *extra):
-    from gnc_brax.offline.collect import make_main
+    from gnc_brax.offline.make_cli import make_main
     return make_main(["--env", "point_mass", "--kind", "random", "--size", "200",
                       "--out", str(tmp_path / "data"), "--compile_cache", "", *extra],
                      print_fn=lambda _: None)
@@ -132,7 +132,7 @@ def make(tmp_path, *extra):
 
 def test_datasets_make_refuses_a_bad_out_or_size_in_one_line(tmp_path, monkeypatch):
     (tmp_path / "file").write_text("mine")
-    from gnc_brax.offline.collect import make_main
+    from gnc_brax.offline.make_cli import make_main
     with pytest.raises(ConfigError, match="a file, not a folder"):
         make_main(["--env", "point_mass", "--kind", "random", "--out", str(tmp_path / "file")])
     assert (tmp_path / "file").read_text() == "mine"
@@ -173,8 +173,8 @@ def test_two_makes_into_one_folder_and_a_full_disk(tmp_path, monkeypatch):
     monkeypatch.setattr(h5py.Group, "create_dataset", full)
     with pytest.raises(ConfigError, match=r"writing .*point_mass-random.hdf5 failed \(No space"):
         make(tmp_path)
-    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [manifest.NAME,
-                                                                       ".point_mass.make.lock"]
+    # Nor a lock: it goes with the make that took it.
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [manifest.NAME]
 
 
 def test_plot_and_compare_to_an_unwritable_place_are_one_line(tmp_path, capsys, monkeypatch):

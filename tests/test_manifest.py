@@ -120,7 +120,7 @@ def test_a_comparison_never_writes_over_a_users_file(tmp_path, capsys, users):
 
 
 def test_a_dataset_maker_replaces_only_a_file_it_wrote(tmp_path):
-    from gnc_brax.offline.collect import make_main
+    from gnc_brax.offline.make_cli import make_main
     argv = ["--env", "point_mass", "--kind", "random", "--size", "64", "--out", str(tmp_path),
             "--overwrite"]
     (tmp_path / "point_mass-random.hdf5").write_text("the user's")

@@ -197,8 +197,10 @@ NOT_A_RECORD = {
     "gnc_brax/run/compile_times.py": "the compile-time table in the XLA cache folder",
     "gnc_brax/run/checkpoint.py": "a JSON round trip of the identity, no file",
     "gnc_brax/run/jobs.py": "a JSON round trip of a value, no file",
-    "gnc_brax/datasets/__init__.py": "Minari's metadata.json and env_spec: checked as the "
+    "gnc_brax/datasets/__init__.py": "the JSON of an HDF5 attribute save wrote: checked as the "
                                      "dataset's attributes right after",
+    "gnc_brax/datasets/minari.py": "Minari's metadata.json and env_spec: checked as the "
+                                   "dataset's attributes right after",
 }
 
 

@@ -1,5 +1,5 @@
 """``python -m gnc_brax.datasets make ...|info DATASET``: collect datasets from our own policies
-(``gnc_brax.offline.collect``), or describe one. The package itself only reads and writes."""
+(``gnc_brax.offline.make_cli``), or describe one. The package itself only reads and writes."""
 import sys
 from typing import List, Optional
 
@@ -41,7 +41,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     prog = "python -m gnc_brax.datasets"
     try:
         if argv[:1] == ["make"]:
-            from gnc_brax.offline.collect import make_main
+            from gnc_brax.offline.make_cli import make_main
             return make_main(argv[1:], prog=f"{prog} make")
         if argv[:1] == ["info"]:
             return info(argv[1:], f"{prog} info")
