@@ -47,9 +47,11 @@ behaviour() {
 }
 name() { echo "${1//\//_}"; }
 
-prune() {  # the committed results: metrics, configs, curves; no checkpoints or params
+prune() {  # the committed results: metrics and configs; no checkpoints, params, TensorBoard
+  # copies of metrics.jsonl or per-cell plots (the table draws every cell's curves)
   find "$1" -name checkpoints -type d -prune -exec rm -rf {} +
-  find "$1" \( -name params.msgpack -o -name .lock \) -delete
+  find "$1" \( -name params.msgpack -o -name .lock -o -name 'events.out.tfevents.*' \
+    -o -name curves.png \) -delete
 }
 
 datasets() {

@@ -7,8 +7,9 @@ set shared by every algorithm) or each method's own. GNC-BC's own settings are A
 cell is run once; a setting folder without it reads it from the other (said in the table).
 
 Every seed is scored by its final ``normalized_score``, D4RL's ``100 (R - random) / (expert -
-random)`` with the references the dataset records; a diverged seed is scored as its last finite
-evaluation and counted, never dropped. Per setting it writes:
+random)`` with the references the dataset records; a diverged seed, or one whose final
+evaluation is NaN (the physics blew up in an episode), is scored as its last finite evaluation
+and counted in its cell, never dropped. Per setting it writes:
 
 * per dataset and algorithm: the mean and 95% CI over seeds (Student's t), the diverged seeds;
 * GNC-BC against each baseline per dataset, the online suite's test (``gnc_brax.verdict``):
@@ -59,13 +60,24 @@ def read_cell(folder: Path) -> dict:
     if not length:
         raise ReportError(f"{folder}: its runs hold no evaluation yet")
     x = next(m for m in metrics if len(m) == length)
-    status = [runlog.read_status(r.parent) for r in runs]
-    return {"final": [float(run_score(m, KEY)) for m in metrics],
+    status = [runlog.read_status(r.parent) if (r.parent / runlog.STATUS).is_file() else {}
+              for r in runs]  # none yet: a run still in its first epochs
+    return {"final": [seed_score(m) for m in metrics],
+            "nonfinite_final": sum(1 for m in metrics if not np.isfinite(run_score(m, KEY))),
             "curves": [padded_curve(m, length, KEY) for m in metrics],
             "updates": [int(r["updates"]) for r in x],
             "diverged": sum(1 for s in status if s.get("status") == "diverged"),
             # else still running, or stopped: said in its cell
             "complete": all(s.get("finished") or s.get("status") == "diverged" for s in status)}
+
+
+def seed_score(metrics: List[dict]) -> float:
+    """A seed's score: its last finite evaluation. An evaluation comes out non-finite when the
+    env's physics blew up in one of its episodes (MJX's inverted_double_pendulum does, under
+    some policies); such a seed is scored, as a diverged one, by its last finite evaluation and
+    counted in its cell (``nonfinite_final``), never dropped."""
+    values = [m[KEY] for m in metrics if m.get(KEY) is not None and np.isfinite(m[KEY])]
+    return float(values[-1]) if values else float("nan")
 
 
 def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
@@ -106,6 +118,7 @@ def table_rows(setting_cells: Dict[str, Dict[str, dict]]) -> List[dict]:
         rows.append({"dataset": dataset, "stats": stats, "pairs": pairs,
                      "claim": verdict.judge(pairs) if pairs else None,
                      "diverged": {a: c["diverged"] for a, c in algos.items()},
+                     "nonfinite_final": {a: c["nonfinite_final"] for a, c in algos.items()},
                      "complete": {a: c["complete"] for a, c in algos.items()},
                      "from": {a: c["from"] for a, c in algos.items()},
                      "second_half": {a: second_half_change(c) for a, c in algos.items()}})
@@ -176,6 +189,8 @@ def setting_text(setting: str, rows: List[dict], agg: dict) -> str:
             text = _fmt(r["stats"][a])
             if r["diverged"].get(a):
                 text += f" ({r['diverged'][a]} diverged)"
+            if r["nonfinite_final"].get(a):
+                text += f" ({r['nonfinite_final'][a]} NaN final evaluation)"
             if not r["complete"].get(a, True):
                 text += " (unfinished)"
             cells.append(f"**{text}**" if a == max(r["stats"], key=lambda k: np.nan_to_num(

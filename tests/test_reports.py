@@ -159,7 +159,8 @@ def write_offline_cell(folder, scores_per_seed, diverged=()):
         run.mkdir(parents=True)
         for i, score in enumerate(curve):
             runlog.append_metrics(run, {"epoch": i + 1, "updates": 1000 * (i + 1),
-                                        "eval_return": 3 * score + 7, "normalized_score": score})
+                                        "eval_return": None if score is None else 3 * score + 7,
+                                        "normalized_score": score})
         runlog.write_json(run / runlog.STATUS,
                           {"status": "diverged" if seed in diverged else "finished",
                            "finished": seed not in diverged})
@@ -236,6 +237,17 @@ def test_offline_report_scores_tests_and_aggregates_as_written(tmp_path):
     assert ("| second half's change (mean over datasets) | "
             + " | ".join(f"{h:+.1f}" for h in halves) + " |") in text, text
     assert (tmp_path / "out" / "offline_own_point_mass.png").stat().st_size > 10000
+
+
+def test_a_nan_final_evaluation_is_scored_by_the_last_finite_one_and_counted(tmp_path):
+    from gnc_brax import offline_report
+    cell = tmp_path / "cells" / "own" / "point_mass-medium" / "gnc-bc"
+    write_offline_cell(cell, [[10.0, 20.0, 30.0], [11.0, 21.0, 31.0], [12.0, 22.0, None]])
+    offline_report.report(tmp_path / "cells", tmp_path / "out", reps=100)
+    x = np.array([30.0, 31.0, 22.0])  # the third seed's last finite evaluation
+    half = sps.t.ppf(0.975, 2) * x.std(ddof=1) / np.sqrt(3)
+    assert (f"{x.mean():.1f} [{x.mean() - half:.1f}, {x.mean() + half:.1f}] (1 NaN final "
+            f"evaluation)") in (tmp_path / "out" / "offline.md").read_text()
 
 
 def test_an_unfinished_cell_is_said(tmp_path):
