@@ -80,6 +80,9 @@ def seed_score(metrics: List[dict]) -> float:
     return float(values[-1]) if values else float("nan")
 
 
+PENDING: List[str] = []  # cells read_cells found started but without an evaluation
+
+
 def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
     """cells[setting][dataset][algo]; an algorithm of SAME_IN_BOTH missing from a setting is
     read from the setting that has it."""
@@ -89,6 +92,10 @@ def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
     for setting in sorted(p for p in root.iterdir() if p.is_dir()):
         for dataset in sorted(p for p in setting.iterdir() if p.is_dir()):
             for algo in sorted(p for p in dataset.iterdir() if (p / "config.json").is_file()):
+                if not any(algo.glob("runs/*/metrics.jsonl")) and not (algo / "metrics.jsonl"
+                                                                        ).is_file():
+                    PENDING.append(f"{setting.name}/{dataset.name}/{algo.name}")
+                    continue  # started, no evaluation yet: said in the table, not scored
                 cells.setdefault(setting.name, {}).setdefault(dataset.name, {})[algo.name] = \
                     {**read_cell(algo), "from": setting.name}
     if not cells:
@@ -190,7 +197,8 @@ def setting_text(setting: str, rows: List[dict], agg: dict) -> str:
             if r["diverged"].get(a):
                 text += f" ({r['diverged'][a]} diverged)"
             if r["nonfinite_final"].get(a):
-                text += f" ({r['nonfinite_final'][a]} NaN final evaluation)"
+                n = r["nonfinite_final"][a]
+                text += f" ({n} NaN final evaluation{'s' if n > 1 else ''})"
             if not r["complete"].get(a, True):
                 text += " (unfinished)"
             cells.append(f"**{text}**" if a == max(r["stats"], key=lambda k: np.nan_to_num(
@@ -273,6 +281,7 @@ def figures(setting: str, setting_cells, out: Path) -> List[str]:
 
 def report(root: Path, out: Path, reps: int = REPS) -> str:
     from gnc_brax.run import manifest
+    PENDING.clear()
     cells = read_cells(root)
     tasks = {task_of(d) for s in cells.values() for d in s}
     pngs = [f"offline_{s}_{t.replace('/', '_')}.png" for s in cells for t in sorted(tasks)]
@@ -284,7 +293,9 @@ def report(root: Path, out: Path, reps: int = REPS) -> str:
         parts.append(setting_text(setting, rows, agg))
         figures(setting, setting_cells, out)
         result[setting] = {"rows": rows, "aggregate": agg}
-    text = (f"Final normalized score over seeds, mean [95% CI] (the highest mean in bold); "
+    pending = (f"Started, with no evaluation yet (left out): {', '.join(PENDING)}.\n\n"
+               if PENDING else "")
+    text = (pending + f"Final normalized score over seeds, mean [95% CI] (the highest mean in bold); "
             f"GNC-BC against each baseline by Welch's t (score) and Brown-Forsythe (spread) at "
             f"p < 0.05; IQM by rliable's stratified bootstrap ({reps} draws).\n\n"
             + "\n\n".join(parts) + "\n")

@@ -256,8 +256,13 @@ def test_an_unfinished_cell_is_said(tmp_path):
     write_offline_cell(cell, [[1.0, 2.0]] * 3)
     runlog.write_json(cell / "runs" / "seed=1" / runlog.STATUS, {"status": "stopped",
                                                                   "finished": False})
+    started = tmp_path / "cells" / "own" / "point_mass-medium" / "td3-bc"
+    started.mkdir()
+    runlog.write_json(started / runlog.CONFIG, {"config": {"algo": "td3-bc"}})  # no run yet
     offline_report.report(tmp_path / "cells", tmp_path / "out", reps=100)
-    assert "(unfinished)" in (tmp_path / "out" / "offline.md").read_text()
+    text = (tmp_path / "out" / "offline.md").read_text()
+    assert "(unfinished)" in text
+    assert "no evaluation yet (left out): own/point_mass-medium/td3-bc" in text
 
 
 def test_offline_report_refuses_a_user_file_and_bad_input(tmp_path, capsys):
