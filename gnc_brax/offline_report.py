@@ -80,10 +80,8 @@ def seed_score(metrics: List[dict]) -> float:
     return float(values[-1]) if values else float("nan")
 
 
-PENDING: List[str] = []  # cells read_cells found started but without an evaluation
-
-
-def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
+def read_cells(root: Path, pending: Optional[List[str]] = None
+               ) -> Dict[str, Dict[str, Dict[str, dict]]]:
     """cells[setting][dataset][algo]; an algorithm of SAME_IN_BOTH missing from a setting is
     read from the setting that has it."""
     if not root.is_dir():
@@ -94,7 +92,8 @@ def read_cells(root: Path) -> Dict[str, Dict[str, Dict[str, dict]]]:
             for algo in sorted(p for p in dataset.iterdir() if (p / "config.json").is_file()):
                 if not any(algo.glob("runs/*/metrics.jsonl")) and not (algo / "metrics.jsonl"
                                                                         ).is_file():
-                    PENDING.append(f"{setting.name}/{dataset.name}/{algo.name}")
+                    if pending is not None:
+                        pending.append(f"{setting.name}/{dataset.name}/{algo.name}")
                     continue  # started, no evaluation yet: said in the table, not scored
                 cells.setdefault(setting.name, {}).setdefault(dataset.name, {})[algo.name] = \
                     {**read_cell(algo), "from": setting.name}
@@ -281,8 +280,8 @@ def figures(setting: str, setting_cells, out: Path) -> List[str]:
 
 def report(root: Path, out: Path, reps: int = REPS) -> str:
     from gnc_brax.run import manifest
-    PENDING.clear()
-    cells = read_cells(root)
+    started: List[str] = []  # cells started, without an evaluation yet
+    cells = read_cells(root, started)
     tasks = {task_of(d) for s in cells.values() for d in s}
     pngs = [f"offline_{s}_{t.replace('/', '_')}.png" for s in cells for t in sorted(tasks)]
     manifest.claim_outputs(out, ["offline.md", "offline.json"] + pngs)
@@ -293,8 +292,8 @@ def report(root: Path, out: Path, reps: int = REPS) -> str:
         parts.append(setting_text(setting, rows, agg))
         figures(setting, setting_cells, out)
         result[setting] = {"rows": rows, "aggregate": agg}
-    pending = (f"Started, with no evaluation yet (left out): {', '.join(PENDING)}.\n\n"
-               if PENDING else "")
+    pending = (f"Started, with no evaluation yet (left out): {', '.join(started)}.\n\n"
+               if started else "")
     text = (pending + f"Final normalized score over seeds, mean [95% CI] (the highest mean in bold); "
             f"GNC-BC against each baseline by Welch's t (score) and Brown-Forsythe (spread) at "
             f"p < 0.05; IQM by rliable's stratified bootstrap ({reps} draws).\n\n"

@@ -1,5 +1,6 @@
 """Offline datasets: the D4RL layout round-trips, Minari folders load, bad files are one line and
 exit code 2, and the pieces of ``make`` (collection order, medium choice, replay history)."""
+import contextlib
 import json
 import os
 
@@ -46,17 +47,23 @@ def write_raw(path, **arrays):
     return str(path)
 
 
+@contextlib.contextmanager
+def umask(mask: int):
+    old = os.umask(mask)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
 def raw_fields(data: Dataset) -> dict:
     return {k: getattr(data, k) for k in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS}
 
 
 def test_hdf5_round_trip_keeps_every_field(tmp_path):
     data = toy()
-    mask = os.umask(0o022)
-    try:
+    with umask(0o022):
         path = datasets.save(tmp_path / "toy.hdf5", data)
-    finally:
-        os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o644  # the user's umask, not a temporary file's 0600
     back = datasets.load(path, obs_size=4, action_size=2)
     for name in datasets.FLOAT_FIELDS + datasets.FLAG_FIELDS:
@@ -104,11 +111,8 @@ def episodes_toy() -> Dataset:
 
 def test_minari_layout_round_trips_and_keeps_the_record(tmp_path):
     data = episodes_toy()
-    mask = os.umask(0o027)
-    try:
+    with umask(0o027):
         folder = datasets.save_minari(tmp_path / "toy-medium", data)
-    finally:
-        os.umask(mask)
     assert folder.stat().st_mode & 0o777 == 0o750  # the umask's, not a temporary folder's 0700
     with h5py.File(folder / "data" / "main_data.hdf5") as f:  # Minari's own layout
         assert sorted(f.keys()) == ["episode_0", "episode_1", "episode_2"]
