@@ -22,6 +22,11 @@
 #                                       # GPU autotuning; init's parts compiled alone
 #   bash bench/gpu_session.sh dmc       # Playground's CheetahRun and WalkerWalk: raw MJX, Brax SAC
 #                                       # on Playground's wrapper, our gnc and sac, side by side
+#   bash bench/gpu_session.sh warp      # issue 51 part 5: our gnc's training steps/s on MJX's JAX
+#                                       # implementation and on Warp, side by side in one process,
+#                                       # humanoid and hopper (TASKS) at 1024 and 8192 envs (SIZES);
+#                                       # needs warp-lang (bench/warp_device.sh). With it installed,
+#                                       # `mainjob` is the main job on Warp (--impl auto)
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -144,6 +149,17 @@ case "${1:-bench}" in
       timeout 270 python bench/bench.py --env dmc/$task $BAR --num_timesteps 1000000 \
         --num_evals 3 --algos gnc,sac --json "$OUT/bench_dmc_$task.json" 2>&1 | grep -v Warning \
         | tee "$OUT/bench_dmc_$task.log"
+    done ;;
+  warp)
+    date -u +%FT%TZ | tee "$OUT/date.txt"
+    for T in ${TASKS:-humanoid hopper}; do
+      for N in ${SIZES:-1024 8192}; do
+        timeout ${EACH_S:-200} python bench/bench.py --env $T --num_envs $N --batch_size 512 \
+          --grad_updates_per_step 8 --num_timesteps ${STEPS:-$((N * 400))} --num_evals 3 \
+          --algos 'gnc:impl="jax",gnc:impl="warp"' --brax_timesteps 0 --raw_steps 0 \
+          --json "$OUT/warp_${T}_$N.json" 2>&1 | grep -v -E "Warning|^Module " \
+          | tee -a "$OUT/warp_bench.log"
+      done
     done ;;
   offline)
     timeout 150 python -m gnc_brax.datasets make --env hopper --kind random --size 1000000 \

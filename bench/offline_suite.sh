@@ -8,7 +8,9 @@
 # TASKS: point_mass inverted_double_pendulum dmc/CartpoleSwingup. A dataset or cell already
 # finished is kept; delete it to redo it. Datasets (tens of MB) go to $DATASETS, outside git;
 # their records (python -m gnc_brax.datasets info --json) and every cell's metrics and configs
-# go under bench/results/offline-DATE-CPU/ (RESULTS= overrides it).
+# go under bench/results/offline-DATE-CPU/ (RESULTS= overrides it). The cells are committed
+# packed, as cells.tar.gz (two thousand small files otherwise); `table` unpacks it when the
+# folder is missing, `cells` packs it again after each task.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
@@ -76,15 +78,20 @@ cell() {  # TASK KIND SETTING ALGO FLAGS...
 }
 
 cells() {
+  [ -d "$RESULTS/cells" ] || unpack
   for k in $KINDS; do
     for a in $ALGOS; do
       cell "$1" "$k" appendix-g "$a" $(appg "$a")
       [ "$a" = gnc-bc ] || cell "$1" "$k" own "$a" $(own "$a")
     done
   done
+  tar czf "$RESULTS/cells.tar.gz" -C "$RESULTS" cells
 }
 
+unpack() { [ ! -f "$RESULTS/cells.tar.gz" ] || tar xzf "$RESULTS/cells.tar.gz" -C "$RESULTS"; }
+
 table() {
+  [ -d "$RESULTS/cells" ] || unpack
   python -m gnc_brax.offline_report "$RESULTS/cells" --out "$RESULTS" 2>&1 | tee "$RESULTS/table.log"
 }
 

@@ -4,6 +4,7 @@ then the file restored.
 
     python bench/plant.py mechanism [INDEX...]   # the mechanism metrics and their reports
     python bench/plant.py offline [INDEX...]     # the offline datasets' records and table
+    python bench/plant.py warp [INDEX...]        # MuJoCo Warp (--impl warp)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -108,7 +109,39 @@ OFFLINE = [
   "    manifest.claim_outputs(out, [\"offline.md\", \"offline.json\"] + pngs)\n", "",
   "tests/test_reports.py -k offline_report_refuses"),
 ]
-GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE}
+WARP = [
+ ("Warp's model put from the XML's options, not the env's (Brax's ant and humanoid)", "envs/warp.py",
+  "WarpPhysics.build(with_options_of(env.sys), worlds", "WarpPhysics.build(env.sys.mj_model, worlds",
+  "tests/test_warp.py -k solver_options"),
+ ("the action dropped from Warp's step (ctrl not set)", "envs/warp.py",
+  "self.fill(data).replace(ctrl=ctrl)", "self.fill(data)",
+  "tests/test_warp.py -k follows_jax_from"),
+ ("the overflow bits masked away", "envs/warp.py",
+  "CAPACITY_MASK = sum(_CAPACITY_BITS)", "CAPACITY_MASK = 0",
+  "tests/test_warp.py -k 'too_small or outgrows'"),
+ ("the host loop's overflow stop dropped", "gnc_brax/run/host_loop.py",
+  "        if overflow:\n            from envs import warp", "        if False:\n            from envs import warp",
+  "tests/test_warp.py -k outgrows"),
+ ("the evaluation's overflow not reported", "gnc_brax/acting.py",
+  "    if report_overflow:  #", "    if False:  #", "tests/test_warp.py -k too_small"),
+ ("auto choosing warp on a CPU", "gnc_brax/config.py",
+  'jax.default_backend() == "gpu" and impl_available', "impl_available",
+  "tests/test_warp.py -k auto_is_jax"),
+ ("--impl warp accepted for a closed-form env", "gnc_brax/config.py",
+  "    if not spec.mjx:\n        raise ConfigError(f\"--impl warp: {config.env}",
+  "    if False:\n        raise ConfigError(f\"--impl warp: {config.env}",
+  "tests/test_warp.py -k cannot_run"),
+ ("a model field Warp keeps once randomized per env", "envs/warp.py",
+  "        if name in batchable and not batchable[name]:", "        if False:",
+  "tests/test_warp.py -k randomizing"),
+ ("a sweep's trainer not resized for its runs", "gnc_brax/loop.py",
+  'return self if self.impl == "jax" or runs <= self.runs else self.remake(runs=runs)',
+  "return self", "tests/test_warp.py -k learns_compiles"),
+ ("the contact buffer sized without the start slots' reset", "gnc_brax/loop.py",
+  "config.num_envs * (1 + START_SLOTS)", "config.num_envs",
+  "tests/test_warp.py -k learns_compiles"),
+]
+GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -1,4 +1,5 @@
 """Environment registry, wrappers and the tiny test tasks."""
-from envs.registry import REGISTRY, EnvSpec, UnknownEnvError, get_spec, list_envs, make
+from envs.registry import (REGISTRY, EnvSpec, UnknownEnvError, get_spec, list_envs, make,
+                           on_impl)
 
-__all__ = ["REGISTRY", "EnvSpec", "UnknownEnvError", "get_spec", "list_envs", "make"]
+__all__ = ["REGISTRY", "EnvSpec", "UnknownEnvError", "get_spec", "list_envs", "make", "on_impl"]

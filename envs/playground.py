@@ -3,8 +3,9 @@ interface that ``VecEnv``, evaluation and inspect use.
 
 Playground's ``State`` holds the MJX ``Data`` as ``data`` where Brax's holds it as
 ``pipeline_state``; the adapter moves it across, so everything downstream sees one state type.
-Its physics runs on MJX's JAX implementation (Playground 0.2 defaults to Warp), which compiles
-into our one program on CPU and GPU alike. DM Control tasks end only by their time limit (a
+Its physics runs on the implementation asked for (``impl``): MJX's JAX one, or Warp's, its
+contact and constraint sizes set here for the trainer's worlds (``envs.warp``) rather than the
+task config's, which assume one batch size. DM Control tasks end only by their time limit (a
 Playground env sets ``done`` only where the physics went NaN): ``VecEnv`` cuts each episode at
 the registry's length and marks it truncated, so every episode end bootstraps.
 """
@@ -40,11 +41,11 @@ def installed() -> bool:
 
 
 def on_jax(env):
-    """A user's ``MjxEnv`` on MJX's JAX implementation: Playground 0.2 builds its tasks on
-    MuJoCo Warp by default (``registry.load('CartpoleBalance')``), whose step does not run in
-    our vmapped ``jit``. A copy with ``impl`` set to jax in its config and its ``mjx.Model`` put
-    again for it (the same as building it with ``config_overrides={'impl': 'jax'}``, reset and
-    step bit for bit); an env that keeps them elsewhere is one line."""
+    """A user's ``MjxEnv`` on MJX's JAX implementation (``--impl jax``): Playground 0.2 builds
+    its tasks on MuJoCo Warp by default (``registry.load('CartpoleBalance')``), with contact
+    sizes for one batch size. A copy with ``impl`` set to jax in its config and its
+    ``mjx.Model`` put again for it (the same as building it with ``config_overrides={'impl':
+    'jax'}``, reset and step bit for bit); an env that keeps them elsewhere is one line."""
     config = getattr(env, "_config", None)
     impl = getattr(config, "impl", "jax") if config is not None else "jax"
     if str(impl) == "jax":
@@ -64,12 +65,34 @@ def on_jax(env):
     return ours
 
 
+def on_warp(env, worlds: int):
+    """A copy of a user's ``MjxEnv`` on Warp with contact and constraint sizes for calls of
+    ``worlds`` worlds (``envs.warp.capacity``; at least the task config's ``njmax``) and the
+    ``WarpPhysics`` that strips and refills Warp's scratch around each call."""
+    from envs import warp
+    config = getattr(env, "_config", None)
+    if config is None or not hasattr(env, "_mjx_model"):
+        from gnc_brax.errors import ConfigError
+        raise ConfigError(f"{type(env).__name__} keeps no _config and _mjx_model to put on "
+                          f"Warp: build it with config_overrides={{'impl': 'warp'}}")
+    contacts, constraints = warp.capacity(env.mj_model)
+    constraints = max(constraints, int(getattr(config, "njmax", 0) or 0))
+    physics = warp.WarpPhysics.build(env.mj_model, worlds, contacts, constraints)
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        config.impl, config.naconmax, config.njmax = "warp", contacts * worlds, constraints
+    ours = copy.copy(env)
+    ours._config = config.lock()
+    ours._mjx_model = physics.model
+    return ours, physics
+
+
 class PlaygroundEnv:
     """One Playground DM Control task; ``overrides`` go to its config (e.g. ``ctrl_dt``)."""
 
-    def __init__(self, name: str, env=None, **overrides):
+    def __init__(self, name: str, env=None, impl: str = "jax", worlds: int = 1, **overrides):
         """``env``: a Playground ``MjxEnv`` built by the user (a locomotion task, their own
-        subclass) instead of the named DM Control task."""
+        subclass) instead of the named DM Control task. ``impl``: MJX's "jax" or "warp"."""
         with quiet_imports():
             from brax.envs.base import State
             from mujoco_playground._src.mjx_env import State as PlaygroundState
@@ -77,20 +100,30 @@ class PlaygroundEnv:
                 from mujoco_playground import dm_control_suite
                 env = dm_control_suite.load(name, config_overrides={"impl": "jax", **overrides})
         self._brax_state, self._playground_state = State, PlaygroundState
-        self._env = on_jax(env)
+        self._given = env
+        self.warp = None
+        if impl == "warp":
+            self._env, self.warp = on_warp(env, worlds)
+        else:
+            self._env = on_jax(env)
         self.sys = types.SimpleNamespace(mj_model=self._env.mj_model)  # what inspect draws
         self.name = name
 
+    def warp_resized(self, worlds: int) -> "PlaygroundEnv":
+        return PlaygroundEnv(self.name, env=self._given, impl="warp", worlds=worlds)
+
     def _ours(self, s):
-        return self._brax_state(pipeline_state=s.data, obs=s.obs, reward=s.reward, done=s.done,
+        data = s.data if self.warp is None else self.warp.strip(s.data)
+        return self._brax_state(pipeline_state=data, obs=s.obs, reward=s.reward, done=s.done,
                                 metrics=s.metrics, info=s.info)
 
     def reset(self, rng):
         return self._ours(self._env.reset(rng))
 
     def step(self, state, action):
-        theirs = self._playground_state(state.pipeline_state, state.obs, state.reward,
-                                        state.done, state.metrics, state.info)
+        data = state.pipeline_state if self.warp is None else self.warp.fill(state.pipeline_state)
+        theirs = self._playground_state(data, state.obs, state.reward, state.done,
+                                        state.metrics, state.info)
         return self._ours(self._env.step(theirs, action))
 
     @property

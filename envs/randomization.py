@@ -66,6 +66,10 @@ class Physics:
         if not self.batched:
             raise ValueError("randomization_fn: no leaf has in_axes 0, so every env would get "
                              "the same physics; leave randomization_fn out instead")
+        from envs import warp
+        if warp.physics_of(env) is not None:
+            paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(self.own)[0]]
+            warp.check_batchable([paths[i] for i in self.batched])
         for i, (a, new, own) in enumerate(zip(axes, drawn, self.leaves)):
             if a == 0 and np.shape(new)[:1] != (num_envs,):
                 raise ValueError(f"randomization_fn: a leaf with in_axes 0 has shape "

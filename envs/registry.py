@@ -25,32 +25,43 @@ class EnvSpec:
     # Defaults for the env's training run; a flag given on the command line overrides them.
     train_defaults: Dict[str, object] = dataclasses.field(default_factory=dict)
     cpu_sized: bool = False  # compiles in seconds and trains in minutes on a CPU
+    mjx: bool = True  # its physics is MJX's, so it runs on either implementation (--impl)
+
+
+def _on(impl: str, worlds: int, env: Env) -> Env:
+    if impl == "jax":
+        return env
+    from envs import warp
+    with quiet_imports():
+        return warp.on_warp_brax(env, worlds)
 
 
 def _brax(name: str) -> Callable[..., Env]:
-    def make(**kwargs) -> Env:
+    def make(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
         with quiet_imports():
             from brax import envs as brax_envs
-            return brax_envs.get_environment(name, backend="mjx", **kwargs)
+            env = brax_envs.get_environment(name, backend="mjx", **kwargs)
+        return _on(impl, worlds, env)
     return make
 
 
 def _point_mass(pipeline: str, **defaults) -> Callable[..., Env]:
-    def make(**kwargs) -> Env:
+    def make(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
         with quiet_imports():
             from envs.tiny import PointMass
-            return PointMass(pipeline=pipeline, **{**defaults, **kwargs})
+            env = PointMass(pipeline=pipeline, **{**defaults, **kwargs})
+        return _on(impl, worlds, env)
     return make
 
 
-def _drift(**kwargs) -> Env:
+def _drift(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
     with quiet_imports():
         from envs.tiny import Drift
         return Drift(**kwargs)
 
 
 _MUJOCO = dict(episode_length=1000)
-_POINT_MASS = dict(episode_length=100, action_cube=True, obs_size=4, action_size=2,
+_POINT_MASS = dict(episode_length=100, action_cube=True, obs_size=4, action_size=2, mjx=False,
                    train_defaults=dict(num_envs=16, num_timesteps=16000, batch_size=128,
                                        grad_updates_per_step=8, hidden_size=64, num_evals=4,
                                        num_eval_envs=16, buffer_size=20000, learning_starts=400,
@@ -73,10 +84,11 @@ _SPECS = [
     EnvSpec("point_mass", _point_mass("closed_form"), description="tiny: push a point mass to "
             "the origin (tests, CI); MuJoCo's step in closed form", **_POINT_MASS),
     EnvSpec("point_mass_mjx", _point_mass("mjx"), description="point_mass through MJX's "
-            "general pipeline: the same numbers, slower to compile", **_POINT_MASS),
+            "general pipeline: the same numbers, slower to compile",
+            **{**_POINT_MASS, "mjx": True}),
     EnvSpec("drift", _drift, episode_length=50, action_cube=True, obs_size=2, action_size=1,
             description="tiny: the README's first example, a point on a line pushed to 0 "
-            "(Q known in closed form)", cpu_sized=True,
+            "(Q known in closed form)", cpu_sized=True, mjx=False,
             train_defaults=dict(num_envs=16, num_timesteps=4000, batch_size=64, hidden_size=32,
                                 num_evals=4, num_eval_envs=16, buffer_size=4000,
                                 learning_starts=256)),
@@ -89,9 +101,9 @@ _SPECS = [
 
 
 def _dmc(task: str) -> Callable[..., Env]:
-    def make(**kwargs) -> Env:
+    def make(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
         from envs.playground import PlaygroundEnv
-        return PlaygroundEnv(task, **kwargs)
+        return PlaygroundEnv(task, impl=impl, worlds=worlds, **kwargs)
     return make
 
 
@@ -182,14 +194,52 @@ def get_spec(name: str) -> EnvSpec:
             f"package.module:function for an env of yours") from None
 
 
-def make(name: str, **kwargs) -> Env:
-    """Builds the env and checks its sizes against the registry's."""
+def make(name: str, impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
+    """Builds the env on MJX's ``impl`` ("jax" or "warp"; ``worlds``: Warp's buffers are sized
+    for vmapped calls of that many) and checks its sizes against the registry's."""
     spec = get_spec(name)
-    env = spec.make(**kwargs)
+    if impl != "jax" and not spec.mjx:
+        raise UnknownEnvError(f"env {name} has no MJX physics (its step is closed form), so "
+                              f"--impl {impl} would change nothing")
+    env = (spec.make(impl=impl, worlds=worlds, **kwargs) if name in REGISTRY
+           else _user_impl(spec.make(**kwargs), name, impl, worlds))
     if env.action_size != spec.action_size:
         raise RuntimeError(f"{name}: action size {env.action_size}, registry says "
                            f"{spec.action_size}")
     return env
+
+
+def _user_impl(env, name: str, impl: str, worlds: int) -> Env:
+    """A user's env on ``impl``: a Brax MJX ``PipelineEnv`` or a Playground task is put on
+    Warp here; anything else keeps its own physics, refused when Warp is asked for."""
+    if impl == "jax":
+        return env
+    from envs.playground import PlaygroundEnv
+    if isinstance(env, PlaygroundEnv):
+        return PlaygroundEnv(env.name, env=env._given, impl=impl, worlds=worlds)
+    if getattr(env, "backend", None) == "mjx" and hasattr(env, "_pipeline"):
+        return _on(impl, worlds, env)
+    raise UnknownEnvError(f"env {name} ({type(env).__name__}) is neither a Brax MJX env nor a "
+                          f"Playground task, so gnc_brax can't put it on --impl {impl}")
+
+
+def on_impl(env, name: str, impl: str, worlds: int) -> Env:
+    """An env object (the user's, or one built earlier) on ``impl`` with Warp's buffers for
+    ``worlds``: one already on Warp is resized, one on JAX put on Warp (``_user_impl``)."""
+    from envs import warp
+    if warp.physics_of(env) is not None:
+        if impl != "warp":
+            raise UnknownEnvError(f"env {name} was built on MJX's Warp implementation; build "
+                                  f"it on JAX's for --impl {impl}")
+        return warp.for_worlds(env, worlds)
+    return _user_impl(env, name, impl, worlds)
+
+
+def impl_available(impl: str) -> bool:
+    if impl == "jax":
+        return True
+    from envs import warp
+    return warp.installed()
 
 
 def list_envs() -> str:

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs import warp
 from envs.quiet import quiet_imports
 from envs.randomization import Physics, batched_step
 from gnc_brax.types import Transition
@@ -34,6 +35,7 @@ class VecEnvState:
     steps: jax.Array  # env steps into the current episode, int32 [num_envs]
     episode_return: jax.Array  # undiscounted return of the running episode [num_envs]
     physics: Any = None  # each env's randomized physics (envs.randomization), else None
+    overflow: Any = None  # on Warp: the OR of every step's capacity overflow bits (envs.warp)
 
 
 def with_structure(reset_state: State, stepped_state: State) -> State:
@@ -64,6 +66,7 @@ def _select(mask: jax.Array, on_true, on_false):
     return jax.tree_util.tree_map(one, on_true, on_false)
 
 
+START_SLOTS = 2  # start states each env holds between two draws
 START_STREAM = 0x5EED
 PHYSICS_STREAM = 0x5E75  # randomization_fn's key: from the reset's, apart from the starts'
 
@@ -71,7 +74,8 @@ PHYSICS_STREAM = 0x5E75  # randomization_fn's key: from the reset's, apart from 
 class VecEnv:
     """``num_envs`` copies of a Brax env, stepped in lockstep on the device."""
 
-    def __init__(self, env: Env, num_envs: int, episode_length: int, start_slots: int = 2,
+    def __init__(self, env: Env, num_envs: int, episode_length: int,
+                 start_slots: int = START_SLOTS,
                  physics: Optional[Physics] = None):
         self.env = env
         self.num_envs = num_envs
@@ -80,6 +84,7 @@ class VecEnv:
         self.start_slots = start_slots
         self.physics = physics  # randomization_fn's per-env physics, drawn at reset
         self._step = batched_step(env, physics)  # traced once for all programs that step
+        self.on_warp = warp.physics_of(env) is not None
 
     def _draw(self, key: jax.Array, count: int, drawn=None) -> State:
         return self._draw_keys(jax.random.split(key, count), drawn)
@@ -120,7 +125,8 @@ class VecEnv:
         return VecEnvState(core=state, starts=with_structure(starts, slots),
                            next_start=jnp.zeros((n,), jnp.int32),
                            steps=jnp.zeros((n,), jnp.int32),
-                           episode_return=jnp.zeros((n,)), physics=drawn)
+                           episode_return=jnp.zeros((n,)), physics=drawn,
+                           overflow=warp.any_overflow(state) if self.on_warp else None)
 
     def redraw_starts(self, state: VecEnvState, key: jax.Array) -> VecEnvState:
         """New start states for every env's next episodes; the running episodes go on."""
@@ -151,7 +157,9 @@ class VecEnv:
                                 next_start=state.next_start + done.astype(jnp.int32),
                                 steps=jnp.where(done, 0, steps),
                                 episode_return=jnp.where(done, 0.0, episode_return),
-                                physics=state.physics)
+                                physics=state.physics,
+                                overflow=(state.overflow | warp.any_overflow(nxt))
+                                if self.on_warp else None)
         return new_state, transition, done, episode_return
 
 

@@ -34,7 +34,7 @@ def episode_starts(env: Env, key: jax.Array, num_envs: int, physics=None, drawn=
 
 
 def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: int,
-             physics=None, drawn=None, lipschitz=None):
+             physics=None, drawn=None, lipschitz=None, report_overflow: bool = False):
     """Deterministic episodes in ``num_envs`` parallel envs, up to ``episode_length`` steps each.
 
     Stops as soon as every episode has ended, so early evaluations of falling robots are cheap.
@@ -42,7 +42,8 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     (``envs.randomization``). Returns per-episode (returns, lengths). With ``lipschitz(obs) ->
     [num_envs]`` (``mechanism.policy_lipschitz``) also the policy's smoothness on these
     episodes: the mean ``‖a_t - a_{t-1}‖₂`` and the mean and largest ``lipschitz`` over their
-    states.
+    states. With ``report_overflow`` (an env on Warp) that dict also holds ``physics_overflow``,
+    Warp's capacity overflow bits over every episode (``envs.warp``).
     """
     state, step = episode_starts(env, key, num_envs, physics, drawn)
 
@@ -70,12 +71,16 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     smooth = () if lipschitz is None else (
         jnp.zeros((num_envs, env.action_size)), zeros, zeros, zeros, zeros)
     init = (jnp.zeros((), jnp.int32), state, zeros, jnp.ones((num_envs,)), zeros, smooth)
-    _, _, returns, _, lengths, smooth = jax.lax.while_loop(cond, body, init)
+    _, final, returns, _, lengths, smooth = jax.lax.while_loop(cond, body, init)
+    extra = {}
+    if report_overflow:  # Warp's bits stay set until a reset, and evaluation never resets
+        from envs import warp
+        extra["physics_overflow"] = warp.any_overflow(final)
     if lipschitz is None:
-        return returns, lengths
+        return (returns, lengths, extra) if extra else (returns, lengths)
     _, change, changes, lip, lip_max = smooth
     changes = jnp.sum(changes)  # none where every episode ended at its first step: NaN
-    return returns, lengths, {
+    return returns, lengths, {**extra,
         "action_change": jnp.where(changes > 0, jnp.sum(change) / jnp.maximum(changes, 1.0),
                                    jnp.nan),
         "policy_lipschitz": jnp.sum(lip) / jnp.sum(lengths),

@@ -19,6 +19,7 @@ from gnc_brax.agents.base import (CLOSED_UNIT, NON_NEGATIVE, POSITIVE_INT, SEED,
 from gnc_brax.errors import ConfigError  # noqa: F401  (re-exported: the one bad-input error)
 
 ALGOS = agents.ONLINE_ALGOS
+IMPLS = ("auto", "jax", "warp")
 _f = setting
 
 
@@ -71,6 +72,11 @@ class RunFields:
                                             "per device); a 1-device run with the shards of an "
                                             "N-device run draws the same batches",
                                       range=POSITIVE_INT)
+    impl: str = _f("auto", "MJX's implementation the envs step on: warp (MuJoCo Warp, several "
+                           "times faster physics on a GPU), jax, or auto: warp on a GPU where "
+                           "warp-lang is installed and the env's physics is MJX's, else jax "
+                           "(Warp on a CPU steps slower than JAX); config.json records the one "
+                           "used", choices=IMPLS)
     seed: int = _f(0, "random seed", range=SEED)
 
 
@@ -203,6 +209,7 @@ def validate_config(config) -> None:
     if config.buffer_size < config.num_envs:
         raise ConfigError(f"--buffer_size {config.buffer_size} is smaller than --num_envs "
                           f"{config.num_envs}")
+    check_impl(config)
     schedule(config)  # raises if the budget is too small
 
 
@@ -237,6 +244,43 @@ def schedule(config) -> Schedule:
         raise ConfigError(f"--buffer_size {config.buffer_size} is smaller than the "
                           f"{prefill * n} prefill transitions")
     return Schedule(prefill, steps_per_epoch, capacity)
+
+
+def resolve_impl(config) -> str:
+    """``--impl`` as it applies here: auto is warp on a GPU for an MJX env of the registry
+    where warp-lang is installed, else jax."""
+    import jax
+    from envs import get_spec, UnknownEnvError
+    from envs.registry import impl_available
+    if config.impl != "auto":
+        return config.impl
+    try:
+        mjx = get_spec(config.env).mjx
+    except UnknownEnvError:  # an env object handed over in this process: its own physics
+        return "jax"
+    return "warp" if mjx and jax.default_backend() == "gpu" and impl_available("warp") else "jax"
+
+
+def check_impl(config) -> None:
+    """Refuses --impl warp where it can't run or would change nothing, in one line."""
+    from envs import get_spec, UnknownEnvError
+    from envs.registry import impl_available
+    if config.impl != "warp":
+        return
+    if not impl_available("warp"):
+        raise ConfigError("--impl warp needs warp-lang: pip install -c constraints.txt -e "
+                          "'.[warp]'")
+    try:
+        spec = get_spec(config.env)
+    except UnknownEnvError:
+        return  # an env object: make_train says whether it can go on Warp
+    if not spec.mjx:
+        raise ConfigError(f"--impl warp: {config.env} has no MJX physics (its step is closed "
+                          f"form), so it would change nothing; point_mass_mjx is point_mass "
+                          f"through MJX")
+    if config.devices != 1:
+        raise ConfigError("--impl warp runs on one device: Warp's step is a custom call that "
+                          "XLA does not split over devices; pass --devices 1 or --impl jax")
 
 
 def resolve_episode_length(config) -> int:

@@ -9,20 +9,21 @@ with the start-state redraw. The host loops only over epochs. ``hyper`` lives in
 traced arrays, so every function can be vmapped over runs for sweeps.
 """
 import dataclasses
+import functools
 from typing import Any, Dict, Tuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs import make as make_env
+from envs import make as make_env, on_impl, warp
 from envs.randomization import Physics
-from envs.wrappers import VecEnv, VecEnvState
+from envs.wrappers import START_SLOTS, VecEnv, VecEnvState
 from gnc_brax import agents, mechanism, normalizer, replay
 from gnc_brax.acting import eval_key, evaluate
 from gnc_brax.agents.base import Agent
 from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve_episode_length,
-                             schedule)
+                             resolve_impl, schedule)
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
 
@@ -75,9 +76,17 @@ class Trainer:
     eval_env: Any = None  # where the evaluations run (``env`` unless the user gave another)
     eval_physics: Any = None  # the evaluation envs' randomized physics, or None
     given: Dict[str, str] = dataclasses.field(default_factory=dict)  # the user's objects' names
+    impl: str = "jax"  # MJX's implementation the envs step on (--impl, resolved)
+    runs: int = 1  # the runs one vmapped call of its programs may hold (Warp's buffers)
+    remake: Any = None  # (runs=) -> this trainer for that many vmapped runs
 
     def describe_nonfinite(self, mask: int) -> str:
         return describe_nonfinite(mask, self.health_names)
+
+    def for_runs(self, runs: int) -> "Trainer":
+        """This trainer for a sweep of ``runs`` vmapped runs: itself on JAX's implementation,
+        rebuilt with Warp's buffers sized for them on Warp's."""
+        return self if self.impl == "jax" or runs <= self.runs else self.remake(runs=runs)
 
 
 def replay_shards(config: TrainConfig) -> int:
@@ -102,13 +111,21 @@ def given_parts(eval_env, randomization_fn) -> Dict[str, str]:
     return out
 
 
-def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=None) -> Trainer:
+def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=None,
+               runs: int = 1) -> Trainer:
     """``eval_env``: the env the evaluations run in (default ``env``); ``randomization_fn(sys,
     rng) -> (sys, in_axes)``: each training and evaluation env its own physics, drawn from the
-    seed (``envs.randomization``)."""
+    seed (``envs.randomization``); ``runs``: how many runs a sweep vmaps this trainer over (Warp
+    sizes its buffers for them; ``Trainer.for_runs``)."""
     schedule(config)  # its refusals come before the env is built
-    env = env if env is not None else make_env(config.env)
-    eval_env = env if eval_env is None else eval_env
+    given_env, given_eval_env = env, eval_env
+    impl = resolve_impl(config)
+    # Warp's shared buffers hold every world of the largest vmapped call: the reset of the
+    # envs and their start slots (VecEnv), or the evaluation, times the runs of a sweep.
+    worlds = runs * max(config.num_envs * (1 + START_SLOTS), config.num_eval_envs)
+    env = (make_env(config.env, impl=impl, worlds=worlds) if env is None
+           else on_impl(env, config.env, impl, worlds))
+    eval_env = env if eval_env is None else on_impl(eval_env, config.env, impl, worlds)
     physics = eval_physics = None
     if randomization_fn is not None:
         physics = Physics(env, randomization_fn, config.num_envs)
@@ -134,7 +151,10 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
                    policy_fn=steps.policy_fn, saved=steps.saved, sgd_step=steps.sgd_step,
                    trace_counts=steps.trace_counts, eval_env=eval_env,
                    eval_physics=eval_physics, given=given_parts(eval_env is not env and eval_env,
-                                                                randomization_fn))
+                                                                randomization_fn),
+                   impl=impl, runs=runs,
+                   remake=functools.partial(make_train, config, given_env, given_eval_env,
+                                            randomization_fn))
 
 
 class OnlineSteps:
@@ -155,6 +175,7 @@ class OnlineSteps:
         self.shards = replay_shards(config)  # one replay ring per data-parallel device
         self.trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
         self.measures_mechanism = config.mechanism_metrics and agent.critics is not None
+        self.eval_on_warp = warp.physics_of(eval_env) is not None
 
     def init(self, key, hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``; the agent's keys are the first two of its 4-way split."""
@@ -279,6 +300,8 @@ class OnlineSteps:
         out["epoch"] = epochs
         out.update(nonfinite_updates=state.nonfinite_updates,
                    nonfinite_step=state.nonfinite_step, nonfinite_what=state.nonfinite_what)
+        if state.env_state.overflow is not None:
+            out["physics_overflow"] = state.env_state.overflow
         return state.replace(key=key, epochs=epochs), out
 
     def evaluate_policy(self, state: TrainingState):
@@ -297,13 +320,16 @@ class OnlineSteps:
             network = lambda n: self.agent.act(state.agent, state.hyper, n, None)
             lipschitz = lambda o: mechanism.policy_lipschitz(network)(
                 normalizer.apply(state.normalizer, o, self.norm_on))
-        returns, lengths, *smooth = evaluate(
+        returns, lengths, *extra = evaluate(
             self.eval_env, policy, key, self.config.num_eval_envs, self.episode_length,
-            self.eval_physics, drawn, lipschitz=lipschitz)
+            self.eval_physics, drawn, lipschitz=lipschitz, report_overflow=self.eval_on_warp)
         out = {"eval_return": jnp.mean(returns), "eval_return_std": jnp.std(returns),
                "eval_length": jnp.mean(lengths)}
+        extra = extra[0] if extra else {}
+        if "physics_overflow" in extra:
+            out["physics_overflow_eval"] = extra.pop("physics_overflow")
         if self.measures_mechanism:
-            out.update(**smooth[0], **self.value_episodes(
+            out.update(**extra, **self.value_episodes(
                 state, jax.random.fold_in(key, mechanism.VALUE_STREAM), drawn))
         return out
 

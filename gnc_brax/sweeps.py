@@ -138,7 +138,8 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     if pbt_every is not None and batch < len(runs):
         raise ConfigError(f"--pbt trains its {len(runs)} members at once, but only {batch} "
                           f"fit in memory; lower --buffer_size or the population")
-    trainer = trainer or make_train(config)
+    trainer = (trainer or make_train(config, runs=batch)).for_runs(batch)
+    config = dataclasses.replace(config, impl=trainer.impl)  # config.json: the one used
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
     def run_info(r: RunSpec) -> dict:

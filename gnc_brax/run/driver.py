@@ -32,6 +32,11 @@ class NonFiniteError(RuntimeError):
     """A NaN/inf in training under --on_nonfinite stop; the message is one line."""
 
 
+class PhysicsOverflowError(NonFiniteError):
+    """MuJoCo Warp's contacts or constraints outgrew their buffers: the step's physics past
+    them is wrong, so the run stops (exit 3, as a NaN)."""
+
+
 class Interrupted(KeyboardInterrupt):
     """SIGINT/SIGTERM: a checkpoint was written; ``code`` is the exit code. A KeyboardInterrupt,
     so that a script's ``except KeyboardInterrupt`` around ``gnc_brax.train`` catches the stop of
@@ -257,6 +262,16 @@ class RunDriver:
         message = f"{what}; {good}; {hint}"
         runlog.write_json(Path(status_dir) / runlog.STATUS, {"finished": False, "error": message})
         raise NonFiniteError(message)
+
+    def overflowed(self, status_dir: Path, what: str) -> None:
+        """Stops the run whose physics overflowed Warp's buffers (``envs.warp``)."""
+        self.writer.wait()
+        good = (f"the last good checkpoint is {self.writer.path(self.writer.last_epoch)}"
+                if self.writer.last_epoch is not None else "no checkpoint was written yet")
+        message = (f"{what}: its physics past them is wrong, so the run stopped; {good}; a new "
+                   f"run with --impl jax has no such limit")
+        runlog.write_json(Path(status_dir) / runlog.STATUS, {"finished": False, "error": message})
+        raise PhysicsOverflowError(message)
 
     def end_epoch(self, index: int, state: Any, final: bool,
                   on_stop: Callable[[], None] = lambda: None, counts: Optional[dict] = None

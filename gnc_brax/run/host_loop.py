@@ -276,6 +276,12 @@ class HostLoop:
         if r.name in self.diverged:
             record["diverged"] = True
             return record
+        overflow = int(record.get("physics_overflow", 0)) | int(
+            record.get("physics_overflow_eval", 0))
+        if overflow:
+            from envs import warp
+            self.driver.overflowed(self.folder(r), f"{tag}{r.name}: MuJoCo Warp ran out of "
+                                   f"{warp.describe_overflow(overflow)} by epoch {e}")
         where = None
         if int(metrics["nonfinite_step"]) >= 0:
             # Its last line: the evaluation of its last finite parameters.

@@ -173,6 +173,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
     trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
+    config = dataclasses.replace(config, impl=trainer.impl)  # config.json: the one used
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed),
                               make_hyper(config.algo, hyper_values))  # shapes, nothing allocated
     check_memory(config, state_bytes=tree_bytes(template))
