@@ -140,6 +140,12 @@ WARP = [
  ("the contact buffer sized without the start slots' reset", "gnc_brax/loop.py",
   "config.num_envs * (1 + START_SLOTS)", "config.num_envs",
   "tests/test_warp.py -k learns_compiles"),
+ ("a folder from before --impl resumed on auto's choice", "gnc_brax/run/runner.py",
+  'TrainConfig(**{"impl": "jax", **info["config"]})', 'TrainConfig(**info["config"])',
+  "tests/test_warp.py -k before_impl"),
+ ("impl jax kept in the checkpoint's identity", "gnc_brax/run/runlog.py",
+  '                       and not (k == "impl" and v == "jax")}', "                       }",
+  "tests/test_warp.py -k before_impl"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
 

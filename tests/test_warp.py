@@ -215,3 +215,24 @@ def test_randomizing_a_field_warp_keeps_once_is_refused():
     with pytest.raises(ValueError, match="hfield_data can't differ between envs on MuJoCo"):
         Physics(env, own_heights, 8)
     Physics(env, own_friction, 8)
+
+
+def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
+    """A folder written before --impl existed (no impl in its config.json) stepped on MJX's JAX
+    implementation: it resumes there, not on what auto would choose (Warp, on a GPU), whose
+    state its checkpoint could not hold."""
+    from gnc_brax.config import TrainConfig, default_hyper
+    from gnc_brax.run.runner import Interrupted, resume_config, train_run
+    config = TrainConfig(env="point_mass", num_envs=8, num_timesteps=64 + 2 * 8 * 4,
+                         num_evals=2, batch_size=16, learning_starts=64, hidden_size=8,
+                         num_eval_envs=4, buffer_size=512)
+    with pytest.raises(Interrupted):
+        train_run(config, default_hyper("gnc"), tmp_path / "r", stop_after_epochs=1, **QUIET)
+    path = tmp_path / "r" / "config.json"
+    info = json.loads(path.read_text())
+    assert info["config"].pop("impl") == "jax"  # auto, resolved on this CPU
+    path.write_text(json.dumps(info))
+    resumed, hyper, schedule = resume_config(tmp_path / "r")
+    assert resumed.impl == "jax"
+    result = train_run(resumed, hyper, tmp_path / "r", resume=True, checkpoints=schedule, **QUIET)
+    assert [m["epoch"] for m in result["metrics"]] == [1, 2]

@@ -82,7 +82,8 @@ def open_run(run_dir) -> Run:
         print(f"{PROG}: warning: {config_path} has settings this version does not know, "
               f"ignored: {', '.join(unknown)}", file=sys.stderr)
     try:
-        config = TrainConfig(**{k: v for k, v in values.items() if k in known})
+        # A folder from before --impl stepped on MJX's JAX implementation.
+        config = TrainConfig(**{"impl": "jax", **{k: v for k, v in values.items() if k in known}})
         validate_config(config)
     except (TypeError, ValueError) as e:  # ConfigError is a ValueError
         raise InspectError(f"{config_path}: {e}")

@@ -31,8 +31,10 @@ os.umask(_UMASK)
 def identity(config: Dict[str, Any], hyper: Dict[str, Any], **more) -> Dict[str, Any]:
     """What fixes the computation of a run, for its checkpoints to record: every static setting
     but the budget, every traced value, and e.g. a sweep's axes."""
-    return {"config": {k: v for k, v in config.items() if k not in BUDGET}, "hyper": hyper,
-            **more}
+    # impl "jax" is left out: the physics every run before --impl existed stepped on, so their
+    # checkpoints (whose identity has no impl) resume.
+    return {"config": {k: v for k, v in config.items() if k not in BUDGET
+                       and not (k == "impl" and v == "jax")}, "hyper": hyper, **more}
 
 
 def atomic_write(path: Path, data: bytes) -> None:

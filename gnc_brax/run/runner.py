@@ -286,7 +286,8 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
         raise ConfigError(f"--resume {run_dir}: no such folder")
     try:
         info = runlog.read_config(run_dir)
-        config = TrainConfig(**info["config"])
+        # A folder from before --impl stepped on MJX's JAX implementation: resume it there.
+        config = TrainConfig(**{"impl": "jax", **info["config"]})
         hyper = dict(info["hyper"])
         validate_config(config)
         if set(hyper) != set(default_hyper(config.algo)):  # another algo's or version's
