@@ -232,6 +232,11 @@ def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
     info = json.loads(path.read_text())
     assert info["config"].pop("impl") == "jax"  # auto, resolved on this CPU
     path.write_text(json.dumps(info))
+    # And its checkpoint's identity as such a version recorded it: without impl.
+    progress = tmp_path / "r" / "checkpoints" / "1" / "progress" / "metadata"
+    recorded = json.loads(progress.read_text())
+    recorded["identity"]["config"].pop("impl", None)
+    progress.write_text(json.dumps(recorded))
     resumed, hyper, schedule = resume_config(tmp_path / "r")
     assert resumed.impl == "jax"
     result = train_run(resumed, hyper, tmp_path / "r", resume=True, checkpoints=schedule, **QUIET)
