@@ -36,7 +36,7 @@ def describe_overflow(bits: int) -> str:
     return ", ".join(name for bit, name in _CAPACITY_BITS.items() if bits & bit) or "none"
 
 
-def capacity(mj_model, steps: int = 3000, seed: int = 0) -> Tuple[int, int]:
+def capacity(mj_model, steps: int = 3000, seed: int = 0, model=None) -> Tuple[int, int]:
     """(contacts, constraint rows) a world needs, with headroom: twice the most that a MuJoCo
     C rollout of random controls reached (episodes of 500 steps from perturbed starts), at
     least the geom pairs its broadphase may report and MuJoCo Warp's own guess."""
@@ -54,14 +54,16 @@ def capacity(mj_model, steps: int = 3000, seed: int = 0) -> Tuple[int, int]:
         data.ctrl[:] = rng.uniform(low, high)
         mujoco.mj_step(mj_model, data)
         most_con, most_efc = max(most_con, data.ncon), max(most_efc, data.nefc)
-    pairs = _broadphase_pairs(mj_model)  # a world's broadphase fills the contact buffer too
+    pairs = _broadphase_pairs(mj_model, model)  # a world's broadphase fills the buffer too
     return (max(2 * most_con, pairs, mjw_io._default_nconmax(mj_model), 1),
             max(2 * most_efc, mjw_io._default_njmax(mj_model), 1))
 
 
-def _broadphase_pairs(mj_model) -> int:
+def _broadphase_pairs(mj_model, model=None) -> int:
+    """``model``: its Warp model where one is put already."""
     from mujoco import mjx
-    return int(mjx.put_model(mj_model, impl="warp")._impl.nxn_geom_pair_filtered.shape[0])
+    model = model if model is not None else mjx.put_model(mj_model, impl="warp")
+    return int(model._impl.nxn_geom_pair_filtered.shape[0])
 
 
 def _scratch_fields(data) -> Tuple[str, ...]:
@@ -98,10 +100,10 @@ class WarpPhysics:
     def build(cls, mj_model, worlds: int, contacts: Optional[int] = None,
               constraints: Optional[int] = None) -> "WarpPhysics":
         from mujoco import mjx
-        if contacts is None or constraints is None:
-            c, e = capacity(mj_model)
-            contacts, constraints = contacts or c, constraints or e
         model = mjx.put_model(mj_model, impl="warp")
+        if contacts is None or constraints is None:
+            c, e = capacity(mj_model, model=model)
+            contacts, constraints = contacts or c, constraints or e
         # Overflows are read from the overflow bits and stop the run with one message; Warp's
         # own print would repeat for every world of every step until then.
         model = model.replace(opt=model.opt.replace(_impl=model.opt._impl.replace(

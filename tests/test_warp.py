@@ -164,7 +164,7 @@ def test_a_warp_run_resumes_bit_for_bit(runs):
     base, _ = runs
     whole, split = base / "whole", base / "split"
     assert (whole / "params.msgpack").read_bytes() == (split / "params.msgpack").read_bytes()
-    timing = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "compile_s"}
+    from tests.test_checkpoint import TIMING as timing
     a, b = runlog.read_metrics(whole), runlog.read_metrics(split)
     assert [m["epoch"] for m in b] == [1, 2, 3, 4]
     for x, y in zip(a, b):
