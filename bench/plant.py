@@ -146,6 +146,10 @@ WARP = [
  ("impl jax kept in the checkpoint's identity", "gnc_brax/run/runlog.py",
   '                       and not (k == "impl" and v == "jax")}', "                       }",
   "tests/test_warp.py -k before_impl"),
+ ("replay rows gathered through the one-shard block view (a buffer copy per env step)",
+  "gnc_brax/replay.py", "    if shards == 1:\n        return jax.tree_util.tree_map(\n            lambda buf: _take_rows",
+  "    if False:\n        return jax.tree_util.tree_map(\n            lambda buf: _take_rows",
+  "tests/test_replay.py -k in_place"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
 

@@ -62,8 +62,17 @@ def insert(state: ReplayState, batch: Transition, shards: int = 1) -> ReplayStat
 def sample(state: ReplayState, key: jax.Array, batch_size: int, shards: int = 1) -> Transition:
     """``batch_size / shards`` rows drawn uniformly from each shard's written rows."""
     idx = jax.random.randint(key, (shards, batch_size // shards), 0, state.size)
+    if shards == 1:
+        return jax.tree_util.tree_map(lambda buf: _take_rows(buf, idx[0]), state.data)
     take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
     return jax.tree_util.tree_map(lambda buf: _flat(take(_blocks(buf, shards), idx)), state.data)
+
+
+def _take_rows(buf: jax.Array, idx: jax.Array) -> jax.Array:
+    """One shard's rows as a plain gather. The vmapped gather of the [1, rows, ...] view reads
+    the same rows, but XLA then copies the whole buffer on every env step of the epoch's scan
+    (three copies per field on the CPU: the insert can no longer update it in place)."""
+    return jnp.take(buf, idx, axis=0)
 
 
 def sample_many(state: ReplayState, key: jax.Array, num_batches: int, batch_size: int,
@@ -73,6 +82,10 @@ def sample_many(state: ReplayState, key: jax.Array, num_batches: int, batch_size
     draws one (``batch_size / shards`` rows from each shard)."""
     per = batch_size // shards
     idx = jax.random.randint(key, (shards, num_batches * per), 0, state.size)
+    if shards == 1:
+        return jax.tree_util.tree_map(
+            lambda buf: _take_rows(buf, idx[0]).reshape((num_batches, batch_size) + buf.shape[1:]),
+            state.data)
     take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
 
     def one(buf):

@@ -85,3 +85,26 @@ def test_all_batches_of_a_step_drawn_at_once_keep_each_shards_share():
     assert set(rewards[:, 3:].ravel().tolist()) <= {2.0, 3.0}  # second half: shard 1
     assert len(set(map(tuple, rewards.tolist()))) > 1  # the batches differ from each other
     np.testing.assert_array_equal(many.next_obs[..., 0], many.obs[..., 0] + 0.5)
+
+
+def _replay_sized_copies(config) -> int:
+    """Copies of a replay-sized array in the compiled (donated) training epoch."""
+    import re
+    from gnc_brax.config import make_hyper
+    from gnc_brax.loop import make_train
+    trainer = make_train(config)
+    state = jax.eval_shape(lambda k: trainer.prefill(trainer.init(k, make_hyper("gnc", {}))),
+                           jax.random.PRNGKey(0))
+    rows = state.replay.data.reward.shape[0]
+    hlo = jax.jit(trainer.train_epoch, donate_argnums=0).lower(state).compile().as_text()
+    return len(re.findall(rf"= f32\[([0-9,]*,)?{rows}(,[0-9]+)*\]\S* copy\(", hlo))
+
+
+def test_the_epoch_updates_the_replay_buffer_in_place():
+    """Sampling right after the insert must leave XLA free to write the buffer in place: the
+    vmapped gather of the one-shard view made it copy every field three times per env step
+    (1.65-1.85x the epoch on the CPU at 1e6 rows; bench/replay_gather.py)."""
+    config = TrainConfig(env="point_mass", num_envs=16, buffer_size=4000, batch_size=32,
+                         learning_starts=32, steps_per_epoch=4, hidden_size=16,
+                         num_timesteps=32 + 2 * 4 * 16, num_evals=2, num_eval_envs=4)
+    assert _replay_sized_copies(config) == 0
