@@ -27,6 +27,9 @@
 #                                       # humanoid and hopper (TASKS) at 1024 and 8192 envs (SIZES);
 #                                       # needs warp-lang (bench/warp_device.sh). With it installed,
 #                                       # `mainjob` is the main job on Warp (--impl auto)
+#   bash bench/gpu_session.sh gather    # issue 51 part 5 ("rest"): the epoch with replay sampling as
+#                                       # one plain gather and as the vmapped one it replaced, side
+#                                       # by side (bench/replay_gather.py), humanoid then hopper (TASKS)
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -160,6 +163,12 @@ case "${1:-bench}" in
           --json "$OUT/warp_${T}_$N.json" 2>&1 | grep -v -E "Warning|^Module " \
           | tee -a "$OUT/warp_bench.log"
       done
+    done ;;
+  gather)
+    for T in ${TASKS:-humanoid hopper}; do
+      timeout ${EACH_S:-270} python bench/replay_gather.py --env $T $BAR \
+        --json "$OUT/replay_gather_$T.json" 2>&1 | grep -v -E "Warning|^Module " \
+        | tee -a "$OUT/replay_gather.log"
     done ;;
   offline)
     timeout 150 python -m gnc_brax.datasets make --env hopper --kind random --size 1000000 \

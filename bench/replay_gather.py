@@ -39,6 +39,7 @@ def main():
     p.add_argument("--steps_per_epoch", type=int, default=200)
     p.add_argument("--buffer_size", type=int, default=1_000_000)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--impl", default="jax", help="MJX's implementation (the gather is physics-free)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     import jax
@@ -51,7 +52,8 @@ def main():
     config = TrainConfig(env=args.env, num_envs=args.num_envs, batch_size=args.batch_size,
                          grad_updates_per_step=args.grad_updates_per_step,
                          buffer_size=args.buffer_size, learning_starts=8192, steps_per_epoch=n,
-                         num_timesteps=8192 + 4 * n * args.num_envs, num_evals=4)
+                         num_timesteps=8192 + 4 * n * args.num_envs, num_evals=4,
+                         impl=args.impl)
     ours = replay.sample_many
     result = {"device": jax.devices()[0].device_kind, "settings": vars(args), "variants": {}}
     for name, sampler in (("plain gather (ours)", ours), ("vmapped gather (before)",
