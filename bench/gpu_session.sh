@@ -30,6 +30,9 @@
 #   bash bench/gpu_session.sh gather    # issue 51 part 5 ("rest"): the epoch with replay sampling as
 #                                       # one plain gather and as the vmapped one it replaced, side
 #                                       # by side (bench/replay_gather.py), humanoid then hopper (TASKS)
+#   bash bench/gpu_session.sh presets   # issue 51 part 4: hopper (TASK) at its own solver settings
+#                                       # and at Playground's (4, 10), 5 seeds each to STEPS (5M),
+#                                       # returns and steps/s side by side (bench/solver_presets.py)
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -170,6 +173,10 @@ case "${1:-bench}" in
         --json "$OUT/replay_gather_$T.json" 2>&1 | grep -v -E "Warning|^Module " \
         | tee -a "$OUT/replay_gather.log"
     done ;;
+  presets)
+    timeout ${EACH_S:-560} python bench/solver_presets.py --env ${TASK:-hopper} \
+      --num_timesteps ${STEPS:-5000000} --impl ${IMPL:-auto} --json "$OUT/presets_${TASK:-hopper}.json" \
+      2>&1 | grep -v -E "Warning|warn" | tee "$OUT/presets.log" ;;
   offline)
     timeout 150 python -m gnc_brax.datasets make --env hopper --kind random --size 1000000 \
       --out /tmp/ds --overwrite 2>&1 | tee "$OUT/offline_make.log"
