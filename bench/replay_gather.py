@@ -38,6 +38,7 @@ def main():
     p.add_argument("--grad_updates_per_step", type=int, default=8)
     p.add_argument("--steps_per_epoch", type=int, default=200)
     p.add_argument("--buffer_size", type=int, default=1_000_000)
+    p.add_argument("--hidden_size", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--impl", default="jax", help="MJX's implementation (the gather is physics-free)")
     p.add_argument("--json", default=None)
@@ -53,9 +54,10 @@ def main():
                          grad_updates_per_step=args.grad_updates_per_step,
                          buffer_size=args.buffer_size, learning_starts=8192, steps_per_epoch=n,
                          num_timesteps=8192 + 4 * n * args.num_envs, num_evals=4,
-                         impl=args.impl)
+                         hidden_size=args.hidden_size, impl=args.impl)
     ours = replay.sample_many
     result = {"device": jax.devices()[0].device_kind, "settings": vars(args), "variants": {}}
+    programs = {}
     for name, sampler in (("plain gather (ours)", ours), ("vmapped gather (before)",
                                                         vmapped_sample_many)):
         replay.sample_many = sampler  # the loop calls replay.sample_many at trace time
@@ -70,20 +72,23 @@ def main():
                                 epoch.as_text()))
         state, _ = epoch(state)  # warm-up
         jax.block_until_ready(state)
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            state, metrics = epoch(state)
-            jax.block_until_ready(state)
-            best = min(best, time.perf_counter() - t0)
-        result["variants"][name] = {"epoch_s": best, "env_steps_per_s": n * args.num_envs / best,
-                                    "replay_sized_copies": copies, "compile_s": compile_s}
-        print(f"{name:26s} epoch {best:7.3f} s  {n * args.num_envs / best:10.0f} env steps/s  "
-              f"replay-sized copies {copies}  (compile {compile_s:.0f} s)", flush=True)
-        del state, epoch
-        if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=2))
+        programs[name] = [epoch, state, float("inf")]
+        result["variants"][name] = {"replay_sized_copies": copies, "compile_s": compile_s}
     replay.sample_many = ours
+    for _ in range(args.repeats):  # interleaved, so both see the same machine
+        for name, entry in programs.items():
+            t0 = time.perf_counter()
+            entry[1], _ = entry[0](entry[1])
+            jax.block_until_ready(entry[1])
+            entry[2] = min(entry[2], time.perf_counter() - t0)
+    for name, (_, _, best) in programs.items():
+        v = result["variants"][name]
+        v.update(epoch_s=best, env_steps_per_s=n * args.num_envs / best)
+        print(f"{name:26s} epoch {best:7.3f} s  {n * args.num_envs / best:10.0f} env steps/s  "
+              f"replay-sized copies {v['replay_sized_copies']}  (compile {v['compile_s']:.0f} s)",
+              flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
     a, b = (result["variants"][k]["epoch_s"] for k in result["variants"])
     print(f"{result['device']}: {args.env}, {args.num_envs} envs: the plain gather's epoch is "
           f"{b / a:.2f}x as fast")
