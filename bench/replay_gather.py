@@ -74,6 +74,7 @@ def main():
         jax.block_until_ready(state)
         programs[name] = [epoch, state, float("inf")]
         result["variants"][name] = {"replay_sized_copies": copies, "compile_s": compile_s}
+        print(f"{name}: compiled in {compile_s:.0f} s, {copies} replay-sized copies", flush=True)
     replay.sample_many = ours
     for _ in range(args.repeats):  # interleaved, so both see the same machine
         for name, entry in programs.items():
