@@ -150,6 +150,9 @@ WARP = [
   "gnc_brax/replay.py", "    if shards == 1:\n        return jax.tree_util.tree_map(\n            lambda buf: _take_rows",
   "    if False:\n        return jax.tree_util.tree_map(\n            lambda buf: _take_rows",
   "tests/test_replay.py -k in_place"),
+ ("Warp's programs run while others still compile (the main job's crash on a GPU)",
+  "gnc_brax/run/runner.py", '            if trainer.impl == "warp":\n', "            if False:\n",
+  "tests/test_warp.py -k runs_nothing"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
 

@@ -241,3 +241,43 @@ def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
     assert resumed.impl == "jax"
     result = train_run(resumed, hyper, tmp_path / "r", resume=True, checkpoints=schedule, **QUIET)
     assert [m["epoch"] for m in result["metrics"]] == [1, 2]
+
+
+class _FirstRun(Exception):
+    pass
+
+
+@pytest.mark.parametrize("impl", ["warp", "jax"])
+def test_warp_runs_nothing_while_programs_compile(impl, monkeypatch, tmp_path):
+    """On a GPU, Warp's CUDA graph made while XLA autotunes a program still compiling fails
+    ("Red zone modified", then Warp's "invalid argument" in the main job's prefill, H200,
+    2026-12-24): under Warp every program is compiled before the first runs; under JAX the init
+    and the prefill run while the rest compile, as before. Stopped at the first program run."""
+    from gnc_brax.config import TrainConfig, default_hyper
+    from gnc_brax.run import programs, runner
+    events = []
+
+    class Watched(programs.Programs):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            got = self.get
+
+            def get(name):
+                events.append(("get", name))
+                program = got(name)
+
+                def run(*a, **k):
+                    events.append(("run", name))
+                    raise _FirstRun
+                return run
+            self.get = get
+
+    monkeypatch.setattr(runner, "Programs", Watched)
+    config = TrainConfig(**{**TINY, "impl": impl, "num_envs": 4, "num_eval_envs": 2,
+                            "num_timesteps": 400 + 2 * 4 * 100, "num_evals": 2})
+    with pytest.raises(_FirstRun):
+        runner.train_run(config, default_hyper("gnc"), tmp_path / "r", **QUIET)
+    first_run = events.index(("run", "init"))
+    compiled_first = {name for kind, name in events[:first_run] if kind == "get"}
+    everything = {"init", "prefill", "redraw_starts", "train_epoch", "evaluate"}
+    assert compiled_first == (everything if impl == "warp" else {"init", "prefill"}), events

@@ -203,10 +203,16 @@ def single_job(config: TrainConfig, hyper_values: dict, trainer, template, num_d
         resume = state is not None
         console.doing("tracing and compiling the programs")
         t0 = time.perf_counter()
-        programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=(
-            ("redraw_starts", "train_epoch", "evaluate") if resume else NAMES),
-            what=f"{config.env} {config.algo} x{num_devices}")
+        names = ("redraw_starts", "train_epoch", "evaluate") if resume else NAMES
+        programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=names,
+                            what=f"{config.env} {config.algo} x{num_devices}")
         try:
+            if trainer.impl == "warp":
+                # Warp's step launches a CUDA graph; made while XLA autotunes the programs
+                # still compiling on the card, it fails ("Red zone modified", then Warp's
+                # "invalid argument"): nothing runs before every program is compiled.
+                for name in names:
+                    programs.get(name)
             if state is None:
                 state = programs.get("prefill")(programs.get("init")(key, hyper))
             compiled.update(redraw=programs.get("redraw_starts"),
