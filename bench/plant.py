@@ -153,6 +153,9 @@ WARP = [
  ("Warp's programs run while others still compile (the main job's crash on a GPU)",
   "gnc_brax/run/runner.py", '            if trainer.impl == "warp":\n', "            if False:\n",
   "tests/test_warp.py -k runs_nothing"),
+ ("the action dropped from Warp's step, seen by the test of every listed env", "envs/warp.py",
+  "self.fill(data).replace(ctrl=ctrl)", "self.fill(data)",
+  "tests/test_warp.py -k 'every_listed and (hopper or ant or halfcheetah)'"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
 

@@ -281,3 +281,36 @@ def test_warp_runs_nothing_while_programs_compile(impl, monkeypatch, tmp_path):
     compiled_first = {name for kind, name in events[:first_run] if kind == "get"}
     everything = {"init", "prefill", "redraw_starts", "train_epoch", "evaluate"}
     assert compiled_first == (everything if impl == "warp" else {"init", "prefill"}), events
+
+
+def _mjx_names():
+    from envs.registry import REGISTRY
+    return [name for name, spec in REGISTRY.items() if spec.mjx]
+
+
+@pytest.mark.slow  # every MJX env we list, on Warp's CPU kernels: about 8 min
+@pytest.mark.parametrize("name", _mjx_names())
+def test_every_listed_mjx_env_steps_on_warp(name):
+    """Each listed env built with ``impl="warp"`` steps 2 worlds for 10 random-action steps,
+    finite and within its buffers; a Brax env's first 3 steps follow JAX's within 1e-4 of the
+    observations' scale. Brax's ant and humanoid solve with 1 iteration, and the two
+    implementations' unconverged solves part by 1-2% of that scale from the first step (AMD
+    EPYC, 2026-12-24); at 50 iterations and 50 line searches they agree within 3e-7, which is
+    what is checked for them."""
+    import copy
+    from envs import make
+    on_warp = make(name, impl="warp", worlds=2)
+    final, (obs, _, _) = rollout(on_warp, 2, 10)
+    assert bool(jnp.all(jnp.isfinite(obs))) and int(warp.any_overflow(final)) == 0
+    if name.startswith("dmc/") or name == "point_mass_mjx":
+        return  # Playground's tasks: test_a_playground_task_on_warp_follows_jax
+    on_jax = make(name)
+    if int(on_jax.sys.opt.iterations) < 2:
+        converged = {"opt.iterations": 50, "opt.ls_iterations": 50}
+        on_jax = copy.copy(on_jax)
+        on_jax.sys = on_jax.sys.tree_replace(converged)
+        on_warp = warp.on_warp_brax(on_jax, 2)
+        final, (obs, _, _) = rollout(on_warp, 2, 10)
+    _, (obs_jax, _, _) = rollout(on_jax, 2, 10)
+    scale = float(jnp.max(jnp.abs(obs_jax)))
+    assert float(jnp.max(jnp.abs(obs[:, :3] - obs_jax[:, :3]))) < 1e-4 * scale
