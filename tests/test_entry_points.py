@@ -97,3 +97,15 @@ def test_no_entry_point_ends_in_a_traceback(stubbed, capsys, name, pairs, positi
         assert err.count("\n") <= 1 or err.startswith("usage:"), (name, argv, err)
         assert "Traceback" not in err, (name, argv, err)
 
+
+
+@pytest.mark.parametrize("module", ["gnc_brax.inspection", "gnc_brax.compare",
+                                    "gnc_brax.datasets", "gnc_brax.plot"])
+def test_each_program_names_itself_in_its_help(module):
+    """``python -m X --help`` says ``usage: python -m X``, the command the user typed
+    (``gnc_brax.inspection`` said ``usage: train.py --eval`` until 2026-12-24)."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.startswith(f"usage: python -m {module}"), out

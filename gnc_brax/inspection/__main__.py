@@ -4,4 +4,4 @@ import sys
 from gnc_brax.inspection.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m gnc_brax.inspection"))

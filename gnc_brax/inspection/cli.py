@@ -32,8 +32,8 @@ from gnc_brax.inspection.viewer import serve_page, viewer_page, viewer_scene
 DEFAULT_PORT = 8000
 
 
-def build_parser() -> OneLineParser:
-    parser = OneLineParser(prog=PROG, allow_abbrev=False,
+def build_parser(prog: str = PROG) -> OneLineParser:
+    parser = OneLineParser(prog=prog, allow_abbrev=False,
                            description="Evaluate, render and view the final policy of a run.")
     parser.add_argument("--eval", dest="run_dir", default=None, metavar="RUN_DIR",
                         help="a finished run folder")
@@ -70,9 +70,9 @@ def _check_output(path: Optional[str], flag: str, suffix: str) -> Optional[Path]
     return out
 
 
-def parse_args(argv: List[str]):
+def parse_args(argv: List[str], prog: str = PROG):
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(prog).parse_args(argv)
     except ConfigError as e:
         raise InspectError(str(e))
     if (args.run_dir is None) == (args.onnx is None):
@@ -182,7 +182,8 @@ def run_inspect(args) -> int:
     return 0
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: Optional[List[str]] = None, prog: str = PROG) -> int:
+    """``prog``: the program the user typed, for its usage and error lines."""
     from gnc_brax.entry import run_entry
     argv = sys.argv[1:] if argv is None else list(argv)
-    return run_entry(PROG, lambda: run_inspect(parse_args(argv)))
+    return run_entry(prog, lambda: run_inspect(parse_args(argv, prog)))

@@ -26,7 +26,7 @@ from typing import Any, Optional, Tuple
 import jax
 import numpy as np
 
-from gnc_brax.config import ConfigError
+from gnc_brax.errors import ConfigError
 from gnc_brax.run import manifest
 
 FOLDER = "checkpoints"

@@ -16,7 +16,7 @@ from typing import Optional
 import jax
 import numpy as np
 
-from gnc_brax.config import ConfigError
+from gnc_brax.errors import ConfigError
 
 _settings = None
 _joined = False  # set by initialize: single-process code never asks JAX (no early backend start)
