@@ -59,20 +59,20 @@ def insert(state: ReplayState, batch: Transition, shards: int = 1) -> ReplayStat
     return ReplayState(data, (state.position + n) % capacity, jnp.minimum(state.size + n, capacity))
 
 
+def _rows(buf: jax.Array, idx: jax.Array, shards: int) -> jax.Array:
+    """Each shard's rows at ``idx`` [shards, n] -> [shards, n, ...]. One shard is a plain
+    gather: the vmapped gather of its [1, rows, ...] view reads the same rows, but after it
+    XLA's CPU compiler can no longer write the epoch's next insert in place and copies the
+    whole buffer three times per env step (its GPU compiler does not)."""
+    if shards == 1:
+        return jnp.take(buf, idx[0], axis=0)[None]
+    return jax.vmap(lambda b, i: jnp.take(b, i, axis=0))(_blocks(buf, shards), idx)
+
+
 def sample(state: ReplayState, key: jax.Array, batch_size: int, shards: int = 1) -> Transition:
     """``batch_size / shards`` rows drawn uniformly from each shard's written rows."""
     idx = jax.random.randint(key, (shards, batch_size // shards), 0, state.size)
-    if shards == 1:
-        return jax.tree_util.tree_map(lambda buf: _take_rows(buf, idx[0]), state.data)
-    take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
-    return jax.tree_util.tree_map(lambda buf: _flat(take(_blocks(buf, shards), idx)), state.data)
-
-
-def _take_rows(buf: jax.Array, idx: jax.Array) -> jax.Array:
-    """One shard's rows as a plain gather. The vmapped gather of the [1, rows, ...] view reads
-    the same rows, but XLA then copies the whole buffer on every env step of the epoch's scan
-    (three copies per field on the CPU: the insert can no longer update it in place)."""
-    return jnp.take(buf, idx, axis=0)
+    return jax.tree_util.tree_map(lambda buf: _flat(_rows(buf, idx, shards)), state.data)
 
 
 def sample_many(state: ReplayState, key: jax.Array, num_batches: int, batch_size: int,
@@ -82,14 +82,9 @@ def sample_many(state: ReplayState, key: jax.Array, num_batches: int, batch_size
     draws one (``batch_size / shards`` rows from each shard)."""
     per = batch_size // shards
     idx = jax.random.randint(key, (shards, num_batches * per), 0, state.size)
-    if shards == 1:
-        return jax.tree_util.tree_map(
-            lambda buf: _take_rows(buf, idx[0]).reshape((num_batches, batch_size) + buf.shape[1:]),
-            state.data)
-    take = jax.vmap(lambda buf, i: jnp.take(buf, i, axis=0))
 
     def one(buf):
-        rows = take(_blocks(buf, shards), idx)  # [shards, num_batches * per, ...]
+        rows = _rows(buf, idx, shards)  # [shards, num_batches * per, ...]
         rows = rows.reshape((shards, num_batches, per) + rows.shape[2:])
         rows = jnp.swapaxes(rows, 0, 1)  # [num_batches, shards, per, ...]
         return rows.reshape((num_batches, batch_size) + rows.shape[3:])

@@ -103,7 +103,8 @@ def _replay_sized_copies(config) -> int:
 def test_the_epoch_updates_the_replay_buffer_in_place():
     """Sampling right after the insert must leave XLA free to write the buffer in place: the
     vmapped gather of the one-shard view made it copy every field three times per env step
-    (1.65-1.85x the epoch on the CPU at 1e6 rows; bench/replay_gather.py)."""
+    (hopper's epoch 1.20-1.72x as fast without them on a 2-core CPU at 1e6 rows;
+    bench/replay_gather.py, BENCHMARKS.md)."""
     config = TrainConfig(env="point_mass", num_envs=16, buffer_size=4000, batch_size=32,
                          learning_starts=32, steps_per_epoch=4, hidden_size=16,
                          num_timesteps=32 + 2 * 4 * 16, num_evals=2, num_eval_envs=4)

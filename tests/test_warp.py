@@ -264,7 +264,7 @@ def test_warp_runs_nothing_while_programs_compile(impl, monkeypatch, tmp_path):
 
             def get(name):
                 events.append(("get", name))
-                program = got(name)
+                got(name)  # waits for its compile, as the runner's get does
 
                 def run(*a, **k):
                     events.append(("run", name))
