@@ -33,6 +33,11 @@
 #   bash bench/gpu_session.sh presets   # issue 51 part 4: hopper (TASK) at its own solver settings
 #                                       # and at Playground's (4, 10), 5 seeds each to STEPS (5M),
 #                                       # returns and steps/s side by side (bench/solver_presets.py)
+#   bash bench/gpu_session.sh physics   # issue 51: raw MJX steps/s, jax against warp, humanoid and
+#                                       # hopper at 1024 and 8192 worlds, under each of SOLVERS
+#                                       # (brax cg xml: bench/physics_settings.py); needs warp-lang
+#   bash bench/gpu_session.sh profile   # issue 51 part 5: one humanoid epoch traced, device time by
+#                                       # op and idle time (bench/epoch_profile.py), IMPLS (jax warp)
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -172,6 +177,19 @@ case "${1:-bench}" in
       timeout ${EACH_S:-270} python bench/replay_gather.py --env $T $BAR \
         --json "$OUT/replay_gather_$T.json" 2>&1 | grep -v -E "Warning|^Module " \
         | tee -a "$OUT/replay_gather.log"
+    done ;;
+  physics)
+    date -u +%FT%TZ | tee "$OUT/date.txt"
+    for S in ${SOLVERS:-brax cg xml}; do
+      SOLVER=$S MODELS=${MODELS:-humanoid,hopper} timeout ${EACH_S:-180} python \
+        bench/physics_settings.py 1024 8192 2>&1 | grep -E "nworld|^[a-z0-9_]+ solver " \
+        | tee -a "$OUT/physics_settings.log"
+    done ;;
+  profile)
+    for I in ${IMPLS:-jax warp}; do
+      timeout ${EACH_S:-280} python bench/epoch_profile.py --env ${TASK:-humanoid} $BAR \
+        --config "{\"impl\": \"$I\"}" --json "$OUT/epoch_profile_$I.json" 2>&1 \
+        | grep -v -E "Warning|^Module " | tee -a "$OUT/epoch_profile.log"
     done ;;
   presets)
     timeout ${EACH_S:-560} python bench/solver_presets.py --env ${TASK:-hopper} \
