@@ -10,12 +10,12 @@
 # A cell already finished in the folder is kept (compare resumes); delete its folder to redo it.
 # Settings are the same for every algorithm and task (Table 1's, except as said below); every
 # run makes 100K env steps. Results, without checkpoints or parameters, go under
-# bench/results/cpu-suite-DATE-CPU/TASK/ (RESULTS= overrides it).
+# measurements/cpu-suite-DATE-CPU/TASK/ (RESULTS= overrides it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
 CPU=$(python3 bench/machine_name.py --cpu)
-RESULTS=${RESULTS:-bench/results/cpu-suite-$(date -u +%F)-$CPU}
+RESULTS=${RESULTS:-measurements/cpu-suite-$(date -u +%F)-$CPU}
 # Table 1 but the network width: 64 units, not 256 (256 is 16x the work per update; a 10-run
 # dmc/CartpoleSwingup cell took over 4 min per 4K steps per run here, three hours a cell).
 # 16 envs and 8 updates per env step (0.5 updates per transition); 10 evaluation episodes

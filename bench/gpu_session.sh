@@ -114,10 +114,10 @@ case "${1:-bench}" in
     # Part 2's peer first (one run, beta 0.05, seed 0), then part 1's cell: the 10-run sweep of the
     # same settings as one program. Cold compile for both; run folders outside $OUT, their
     # metrics and configs come back as one tarball. ALGOS=td3,ddpg (later calls): those cells
-    # only, added to the cells kept in bench/results/compare/TASK-STEPS (the tarball of an earlier
+    # only, added to the cells kept in measurements/compare/TASK-STEPS (the tarball of an earlier
     # call, unpacked and committed there), so the table holds every row; no single-run peer.
     T=${TASK:-hopper}; S=${STEPS:-5000000}; A=${ALGOS:-gnc}; R=/tmp/cmp; rm -rf $R; mkdir -p $R
-    K=bench/results/compare/$T-$S
+    K=measurements/compare/$T-$S
     date -u +%FT%TZ | tee "$OUT/date.txt"
     if [ "$A" = gnc ]; then
       timeout ${SINGLE_S:-150} python train.py --env $T --algo gnc --beta 0.05 --seed 0 --num_envs 1024 \

@@ -9,13 +9,13 @@
 #                                                # cells, then point_mass at U = 1 and 32
 # Settings are bench/cpu_suite.sh's (Table 1's but 64 units), 100K env steps a run. A finished
 # cell is kept. Results (no checkpoints or parameters) go under
-# bench/results/mechanism-DATE-MACHINE/ (RESULTS= overrides it); each cell's folder gets
+# measurements/mechanism-DATE-MACHINE/ (RESULTS= overrides it); each cell's folder gets
 # mechanism.md and mechanism_TASK.png (python -m gnc_brax.mechanism_report).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
 MACHINE=${MACHINE:-$(python3 bench/machine_name.py)}
-RESULTS=${RESULTS:-bench/results/mechanism-$(date -u +%F)-$MACHINE}
+RESULTS=${RESULTS:-measurements/mechanism-$(date -u +%F)-$MACHINE}
 SUITE="--num_envs 16 --hidden_size 64 --batch_size 256 --num_eval_envs 10 --num_evals 10 \
 --buffer_size 1000000 --learning_starts 8192 --mechanism_metrics true"
 

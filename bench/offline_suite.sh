@@ -8,14 +8,14 @@
 # TASKS: point_mass inverted_double_pendulum dmc/CartpoleSwingup. A dataset or cell already
 # finished is kept; delete it to redo it. Datasets (tens of MB) go to $DATASETS, outside git;
 # their records (python -m gnc_brax.datasets info --json) and every cell's metrics and configs
-# go under bench/results/offline-DATE-CPU/ (RESULTS= overrides it). The cells are committed
+# go under measurements/offline-DATE-CPU/ (RESULTS= overrides it). The cells are committed
 # packed, as cells.tar.gz (two thousand small files otherwise); `table` unpacks it when the
 # folder is missing, `cells` packs it again after each task.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
 CPU=$(python3 bench/machine_name.py --cpu)
-RESULTS=${RESULTS:-bench/results/offline-$(date -u +%F)-$CPU}
+RESULTS=${RESULTS:-measurements/offline-$(date -u +%F)-$CPU}
 DATASETS=${DATASETS:-datasets/offline-suite}
 TASKS=${TASKS:-"point_mass inverted_double_pendulum dmc/CartpoleSwingup"}
 KINDS="medium medium-replay expert medium-expert"

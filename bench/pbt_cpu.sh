@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
 TASK=$1
-RESULTS=${RESULTS:-bench/results/pbt-cpu}
+RESULTS=${RESULTS:-measurements/pbt-cpu}
 case $TASK in
   drift) BUDGET="--num_timesteps 60000 --num_evals 20" ;;
   point_mass) BUDGET="--num_timesteps 24000 --num_evals 12" ;;

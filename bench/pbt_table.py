@@ -2,7 +2,7 @@
 training against the plain sweep of the same 8 members, over the repeats: the best member's
 final return, the population's mean final return, the best member's final β.
 
-    python bench/pbt_table.py bench/results/pbt-cpu [--json OUT.json]
+    python bench/pbt_table.py measurements/pbt-cpu [--json OUT.json]
 
 A diverged member scores its last finite evaluation and is counted. Welch's t between the two
 modes' repeats (``gnc_brax.verdict.compare_pair``)."""

@@ -1,7 +1,7 @@
 """A uniform random policy's return on each task: the lower reference of the cross-task view's
 normalized scores (``gnc_brax.cross_task``).
 
-    python bench/random_scores.py point_mass drift ... --json bench/results/random_scores.json
+    python bench/random_scores.py point_mass drift ... --json measurements/random_scores.json
 
 Each task: ``--envs`` envs, each env's first whole episode of uniform actions in [-1, 1]
 (``offline.collect``'s random reference, the one the datasets record), at the task's own

@@ -1,7 +1,7 @@
 """The paper's online comparison (Fig. 2) as one rerunnable command.
 
     python -m gnc_brax.compare --envs hopper,walker2d --algos gnc,td3,ddpg \
-        --sweep beta=0,0.05 --seeds 5 --num_timesteps 3000000 --out bench/results/compare
+        --sweep beta=0,0.05 --seeds 5 --num_timesteps 3000000 --out measurements/compare
 
 For each (env, algo) cell the seeds run vmapped in one program (``gnc_brax.sweeps``); with
 ``--sweep`` an algo that reads the swept values runs them in the same program (``beta=0`` is
