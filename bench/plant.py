@@ -5,6 +5,7 @@ then the file restored.
     python bench/plant.py mechanism [INDEX...]   # the mechanism metrics and their reports
     python bench/plant.py offline [INDEX...]     # the offline datasets' records and table
     python bench/plant.py warp [INDEX...]        # MuJoCo Warp (--impl warp)
+    python bench/plant.py layout [INDEX...]      # the layers' import test (issue 53)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -157,7 +158,21 @@ WARP = [
   "self.fill(data).replace(ctrl=ctrl)", "self.fill(data)",
   "tests/test_warp.py -k 'every_listed and (hopper or ant or halfcheetah)'"),
 ]
-GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP}
+LAYOUT = [
+ ("a record imports the console (runfolder -> console, issue 53)", "gnc_brax/run/runfolder.py",
+  "from gnc_brax.run import distributed, manifest\n",
+  "from gnc_brax.run import console, distributed, manifest\n",
+  "tests/test_layout.py -k back_up"),
+ ("the offline trainer (the compiled loop) imports the datasets module (records)",
+  "gnc_brax/offline/trainer.py", "from gnc_brax.types import Dataset, Transition\n",
+  "from gnc_brax.datasets import Dataset\nfrom gnc_brax.types import Transition\n",
+  "tests/test_layout.py -k back_up"),
+ ("a function of the compiled loop imports a run kind", "gnc_brax/loop.py",
+  "    def epoch(self, state: TrainingState):\n",
+  "    def epoch(self, state: TrainingState):\n        from gnc_brax.run import runner  # noqa\n",
+  "tests/test_layout.py"),
+]
+GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

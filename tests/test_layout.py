@@ -1,5 +1,6 @@
-"""The shape of the code (issue 13): no import cycle among our modules, no module over about a
-page-and-a-half (400 lines), and no branch on an algorithm's name outside the agents."""
+"""The shape of the code (issue 13): no import cycle among our modules, layers that read top-down
+(issue 53), no module over about a page-and-a-half (400 lines), and no branch on an algorithm's
+name outside the agents."""
 import ast
 import re
 from pathlib import Path
@@ -53,6 +54,64 @@ def test_no_import_cycle(inside_functions):
 
     for m in sorted(graph):
         visit(m)
+
+
+# Issue 53 part 4, lowest first: a module imports only from its own layer and those below it,
+# through a function's imports too. A new module must be placed here (the first pattern that
+# matches it); ARCHITECTURE.md draws the same layers.
+LAYERS = (
+    ("maths", ("gnc_brax.errors", "gnc_brax.types", "gnc_brax.gnc", "gnc_brax.networks",
+               "gnc_brax.updates", "gnc_brax.normalizer", "gnc_brax.verdict", "gnc_brax.launch",
+               "envs.quiet")),
+    ("agents", ("gnc_brax.agents",)),
+    ("envs and the compiled loop", ("envs", "gnc_brax.config", "gnc_brax.replay",
+                                    "gnc_brax.acting", "gnc_brax.mechanism", "gnc_brax.loop",
+                                    "gnc_brax.pbt", "gnc_brax.offline.config",
+                                    "gnc_brax.offline.trainer", "gnc_brax.offline$",
+                                    "gnc_brax.run.distributed")),
+    ("records", ("gnc_brax.run$", "gnc_brax.run.records", "gnc_brax.run.manifest",
+                 "gnc_brax.run.runlog", "gnc_brax.run.runfolder", "gnc_brax.run.checkpoint",
+                 "gnc_brax.run.provenance", "gnc_brax.run.compile_times",
+                 "gnc_brax.datasets$", "gnc_brax.datasets.minari", "gnc_brax.logs")),
+    ("run kinds and console", ("gnc_brax.run", "gnc_brax.sweeps", "gnc_brax.summary",
+                               "gnc_brax.stats", "gnc_brax.pbt_report",
+                               "gnc_brax.offline.collect", "gnc_brax.entry")),
+    ("entry points", ("gnc_brax",)),
+)
+
+
+def layer_of(module: str) -> int:
+    for i, (_, patterns) in enumerate(LAYERS):
+        for p in patterns:
+            exact = p.endswith("$")
+            p = p.rstrip("$")
+            if module == p or (not exact and module.startswith(p + ".")):
+                return i
+    raise AssertionError(f"{module} is in no layer of tests/test_layout.py's LAYERS")
+
+
+def imported_modules(path: Path, known) -> set:
+    """Our modules ``path`` imports anywhere in it: ``from P import m`` is ``P.m`` where that is a
+    module (not the package P: importing a submodule runs P's __init__, which imports nothing
+    of ours that sits higher, checked by the same test), else ``P``."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for a in node.names:
+                full = f"{node.module}.{a.name}"
+                out.add(full if full in known else node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out & known
+
+
+def test_no_import_runs_back_up_a_layer():
+    found = dict(modules())
+    up = [f"{m} ({LAYERS[layer_of(m)][0]}) imports {d} ({LAYERS[layer_of(d)][0]})"
+          for m, path in sorted(found.items())
+          for d in sorted(imported_modules(path, set(found)) - {m})
+          if layer_of(d) > layer_of(m)]
+    assert not up, up
 
 
 def test_no_module_is_over_400_lines():

@@ -15,7 +15,6 @@ episode (``observations`` [T+1, S], ``actions`` [T, A], ``rewards``, ``terminati
 ``truncations`` [T]) and ``data/metadata.json``; ``load`` flattens it to the same arrays and
 ``save_minari`` writes one.
 """
-import dataclasses
 import os
 import json
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from gnc_brax.errors import ConfigError
+from gnc_brax.types import Dataset  # noqa: F401  (datasets.Dataset: the type lives below the loop)
 from gnc_brax.run import manifest, records
 
 FLOAT_FIELDS = ("observations", "actions", "rewards", "next_observations")
@@ -34,28 +34,6 @@ KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 
 class DatasetError(ConfigError):
     """A dataset that can't be used: reported in one line, exit code 2."""
-
-
-@dataclasses.dataclass
-class Dataset:
-    observations: np.ndarray  # float32 [N, S]
-    actions: np.ndarray  # float32 [N, A]
-    rewards: np.ndarray  # float32 [N]
-    next_observations: np.ndarray  # float32 [N, S], the true next state, also at time limits
-    terminals: np.ndarray  # bool [N]: the episode ended in a terminal state
-    timeouts: np.ndarray  # bool [N]: a time limit (or the end of a stream) ended the episode
-    metadata: Dict[str, object] = dataclasses.field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.rewards)
-
-    @property
-    def obs_size(self) -> int:
-        return self.observations.shape[1]
-
-    @property
-    def action_size(self) -> int:
-        return self.actions.shape[1]
 
 
 def normalized_score(ret, random_return: float, expert_return: float):

@@ -16,9 +16,8 @@ from envs import get_spec
 from gnc_brax import agents
 from gnc_brax.acting import eval_key, evaluate
 from gnc_brax.agents.base import Agent
-from gnc_brax.datasets import Dataset
 from gnc_brax.offline.config import OfflineConfig
-from gnc_brax.types import Transition
+from gnc_brax.types import Dataset, Transition
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
 

@@ -9,6 +9,7 @@ Ctrl-C, ``| head``) never costs a run: the stream's descriptor is pointed at /de
 no later write raises (a print, the exit's flush), and the lines go on into the held run
 folder's ``console.log``, which says when and why (``write``, ``guarded``).
 """
+import contextlib
 import errno
 import os
 import shutil
@@ -40,6 +41,16 @@ LOG = "console.log"
 def closed() -> bool:
     """Whether an output's reader has gone (its lines go to console.log since)."""
     return bool(_CLOSED)
+
+
+@contextlib.contextmanager
+def holding(folder: Path):
+    """``hold(folder)`` while inside: the run folder where the lines go if the output closes."""
+    hold(folder)
+    try:
+        yield folder
+    finally:
+        hold(None)
 
 
 def hold(folder: Optional[Path]) -> None:

@@ -23,7 +23,7 @@ from flax import serialization
 
 from gnc_brax import logs
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import checkpoint, console, distributed, runfolder, runlog
+from gnc_brax.run import checkpoint, console, distributed, interrupts, runfolder, runlog
 from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
@@ -41,7 +41,11 @@ def run_job(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
     for the job's life. ``loggers``: where each run's records go beside its metrics.jsonl (a
     resume keeps the job's own); ``on_record``: called with each record once it is written;
     ``clock``: ``driver.run_clock()``'s (start, words), taken by the caller before its set-up."""
-    with runfolder.claim(root, fresh=not resume, overwrite=overwrite) as root:
+    created = not Path(root).exists()  # a fresh run stopped untrained removes what it made
+    with runfolder.claim(root, fresh=not resume, overwrite=overwrite) as root, \
+            console.holding(root):
+        interrupts.keeping((lambda: runfolder.discard_untrained(root, created)) if not resume
+                           else f"{root} is as it was: the same --resume continues it")
         loop = HostLoop(job, runs, root, batch, root_info, checkpoints or checkpoint.Schedule(),
                         print_fn, tuple(loggers), on_record, clock or run_clock())
         try:

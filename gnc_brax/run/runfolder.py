@@ -14,7 +14,8 @@ root, an offline run, a comparison's cell) holds while it writes:
   a mistyped ``--out``, is ever deleted: the folder is refused untouched instead. The lock is
   ours only where the manifest names it.
 
-In a multi-process run process 0 holds the lock, and every process learns its outcome.
+In a multi-process run process 0 holds the lock, and every process learns its outcome. What a
+stop keeps and where the console's lines go are the host loop's, not the folder's.
 """
 import contextlib
 import fcntl
@@ -24,7 +25,7 @@ import socket
 import time
 from pathlib import Path
 
-from gnc_brax.run import console, distributed, interrupts, manifest
+from gnc_brax.run import distributed, manifest
 from gnc_brax.errors import ConfigError
 
 LOCK = ".lock"
@@ -209,7 +210,6 @@ def claim(out, fresh: bool, overwrite: bool = False):
     empty, or replaced with ``overwrite``); otherwise a resume of the run in it."""
     out = Path(out)
     fd, error = None, ""
-    created = not out.exists()
     if distributed.is_primary():
         try:
             if fresh:
@@ -232,15 +232,11 @@ def claim(out, fresh: bool, overwrite: bool = False):
         if fd is not None:
             os.close(fd)
         raise ConfigError(error or f"process 0 could not claim {out}")
-    interrupts.keeping((lambda: discard_untrained(out, created)) if fresh else
-                       f"{out} is as it was: the same --resume continues it")
     held = out.resolve()
     _HELD.add(held)
-    console.hold(out)  # where the lines go if the output closes
     try:
         yield out
     finally:
-        console.hold(None)
         _HELD.discard(held)
         if fd is not None:
             os.close(fd)  # closing the last descriptor drops the lock
