@@ -167,6 +167,10 @@ LAYOUT = [
   "gnc_brax/offline/trainer.py", "from gnc_brax.types import Dataset, Transition\n",
   "from gnc_brax.datasets import Dataset\nfrom gnc_brax.types import Transition\n",
   "tests/test_layout.py -k back_up"),
+ ("make_datasets with its record inlined again (85 lines)", "gnc_brax/offline/collect.py",
+  "    base = base_record(config, hyper, episode_length, collect_envs, medium_fraction, command)\n",
+  "    base = base_record(config, hyper, episode_length, collect_envs, medium_fraction, command)\n"
+  + "    pass\n" * 5, "tests/test_layout.py -k 80_lines"),
  ("a function of the compiled loop imports a run kind", "gnc_brax/loop.py",
   "    def epoch(self, state: TrainingState):\n",
   "    def epoch(self, state: TrainingState):\n        from gnc_brax.run import runner  # noqa\n",

@@ -120,6 +120,15 @@ def test_no_module_is_over_400_lines():
     assert not long, long
 
 
+def test_no_function_is_over_80_lines():
+    """Issue 53: a function a reader can hold (its docstring counted)."""
+    long = [f"{p.relative_to(ROOT)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for _, p in modules() for n in ast.walk(ast.parse(p.read_text()))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.end_lineno - n.lineno + 1 > 80]
+    assert not long, long
+
+
 def test_no_branch_on_an_algorithm_name_outside_the_agents():
     from gnc_brax import agents
     names = "|".join(re.escape(a) for a in agents.REGISTRY)

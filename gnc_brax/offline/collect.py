@@ -171,6 +171,17 @@ def train_behaviour(config, hyper: dict, env, key, keep_replay: bool, print_fn):
     return trainer, snapshots, returns, env_steps, history
 
 
+def base_record(config, hyper: dict, episode_length: int, collect_envs: int,
+                medium_fraction: float, command: str) -> dict:
+    """What every dataset of one ``make`` records of how it was made."""
+    from gnc_brax.run.provenance import device_description, versions
+    return dict(env=config.env, env_version=env_version(config.env, episode_length),
+                episode_length=episode_length, seed=config.seed, command=command,
+                medium_fraction=medium_fraction, collect_envs=collect_envs,
+                train_config=dataclasses.asdict(config), train_hyper=dict(hyper),
+                versions=versions(), device=device_description())
+
+
 def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs: int,
                   medium_fraction: float, print_fn=print,
                   command: str = "python -m gnc_brax.datasets make") -> Dict[str, Dataset]:
@@ -189,12 +200,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     steps = -(-size // collect_envs)
     collect_fn = jax.jit(lambda act, params, key, n: collect(venv, act, params, key, n),
                          static_argnums=(0, 3))
-    from gnc_brax.run.provenance import device_description, versions
-    base = dict(env=config.env, env_version=env_version(config.env, episode_length),
-                episode_length=episode_length, seed=config.seed, command=command,
-                medium_fraction=medium_fraction, collect_envs=collect_envs,
-                train_config=dataclasses.asdict(config), train_hyper=dict(hyper),
-                versions=versions(), device=device_description())
+    base = base_record(config, hyper, episode_length, collect_envs, medium_fraction, command)
 
     # The random reference: first episodes of uniform actions (all of them end in time).
     t0 = time.perf_counter()
