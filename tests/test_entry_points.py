@@ -100,7 +100,8 @@ def test_no_entry_point_ends_in_a_traceback(stubbed, capsys, name, pairs, positi
 
 
 @pytest.mark.parametrize("module", ["gnc_brax.inspection", "gnc_brax.compare",
-                                    "gnc_brax.datasets", "gnc_brax.plot"])
+                                    "gnc_brax.datasets", "gnc_brax.plot", "gnc_brax.cross_task",
+                                    "gnc_brax.mechanism_report", "gnc_brax.offline_report"])
 def test_each_program_names_itself_in_its_help(module):
     """``python -m X --help`` says ``usage: python -m X``, the command the user typed
     (``gnc_brax.inspection`` said ``usage: train.py --eval`` until 2026-12-24)."""
