@@ -13,6 +13,7 @@ import copy
 import types
 
 from envs.quiet import quiet_imports
+from gnc_brax.errors import ConfigError
 
 PREFIX = "dmc/"
 EXTRA = 'pip install -e ".[playground]"'
@@ -51,7 +52,6 @@ def on_jax(env):
     if str(impl) == "jax":
         return env
     if not hasattr(env, "_mjx_model"):
-        from gnc_brax.errors import ConfigError
         raise ConfigError(f"{type(env).__name__} runs on MJX's {impl!r} implementation and keeps "
                           f"no _mjx_model to rebuild for JAX's: build it with "
                           f"config_overrides={{'impl': 'jax'}}")
@@ -72,7 +72,6 @@ def on_warp(env, worlds: int):
     from envs import warp
     config = getattr(env, "_config", None)
     if config is None or not hasattr(env, "_mjx_model"):
-        from gnc_brax.errors import ConfigError
         raise ConfigError(f"{type(env).__name__} keeps no _config and _mjx_model to put on "
                           f"Warp: build it with config_overrides={{'impl': 'warp'}}")
     contacts, constraints = warp.capacity(env.mj_model)

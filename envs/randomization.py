@@ -13,6 +13,7 @@ from typing import Callable, List
 import jax
 import jax.numpy as jnp
 import numpy as np
+from envs import warp
 
 
 def _home(env):
@@ -66,7 +67,6 @@ class Physics:
         if not self.batched:
             raise ValueError("randomization_fn: no leaf has in_axes 0, so every env would get "
                              "the same physics; leave randomization_fn out instead")
-        from envs import warp
         if warp.physics_of(env) is not None:
             paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(self.own)[0]]
             warp.check_batchable([paths[i] for i in self.batched])

@@ -7,6 +7,7 @@ Env = "brax.envs.base.Env"  # brax is imported only when an env is built: errors
 
 from envs import playground
 from envs.quiet import quiet_imports
+from envs.playground import PlaygroundEnv
 
 
 class UnknownEnvError(ValueError):
@@ -102,7 +103,6 @@ _SPECS = [
 
 def _dmc(task: str) -> Callable[..., Env]:
     def make(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
-        from envs.playground import PlaygroundEnv
         return PlaygroundEnv(task, impl=impl, worlds=worlds, **kwargs)
     return make
 
@@ -126,7 +126,6 @@ def adapt(env) -> Env:
         with quiet_imports():
             from mujoco_playground._src.mjx_env import MjxEnv
         if isinstance(env, MjxEnv):
-            from envs.playground import PlaygroundEnv
             return PlaygroundEnv(type(env).__name__, env=env)
     for need in ("reset", "step", "observation_size", "action_size"):
         if not hasattr(env, need):
@@ -214,7 +213,6 @@ def _user_impl(env, name: str, impl: str, worlds: int) -> Env:
     Warp here; anything else keeps its own physics, refused when Warp is asked for."""
     if impl == "jax":
         return env
-    from envs.playground import PlaygroundEnv
     if isinstance(env, PlaygroundEnv):
         return PlaygroundEnv(env.name, env=env._given, impl=impl, worlds=worlds)
     if getattr(env, "backend", None) == "mjx" and hasattr(env, "_pipeline"):

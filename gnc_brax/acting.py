@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from envs.quiet import quiet_imports
 from envs.randomization import batched, batched_step
 from envs.wrappers import VecEnv, with_structure
+from envs import warp
 
 with quiet_imports():
     from brax.envs.base import Env
@@ -74,7 +75,6 @@ def evaluate(env: Env, policy, key: jax.Array, num_envs: int, episode_length: in
     _, final, returns, _, lengths, smooth = jax.lax.while_loop(cond, body, init)
     extra = {}
     if report_overflow:  # Warp's bits stay set until a reset, and evaluation never resets
-        from envs import warp
         extra["physics_overflow"] = warp.any_overflow(final)
     if lipschitz is None:
         return (returns, lengths, extra) if extra else (returns, lengths)

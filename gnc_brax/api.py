@@ -19,6 +19,7 @@ from typing import Any, Callable, Optional, Union
 
 from gnc_brax.errors import ConfigError
 from gnc_brax.run import console
+from envs import registry
 
 # Brax's SAC argument -> ours. Where Brax's default differs from Table 1's, ours stands.
 BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma",),
@@ -29,7 +30,6 @@ BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma
 def env_name(environment) -> tuple:
     """-> (name recorded in config.json, env object or None). A string is a registry name or
     ``package.module:function``; an object is registered for this process."""
-    from envs import registry
     if isinstance(environment, str):
         return environment, None
     cls = type(environment)
@@ -44,7 +44,6 @@ def checked_given(eval_env, randomization_fn):
         raise TypeError(f"randomization_fn: {randomization_fn!r} is not callable")
     if eval_env is None:
         return None
-    from envs import registry
     try:
         return registry.adapt(eval_env)
     except TypeError as e:

@@ -8,10 +8,12 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from gnc_brax import logs
+from gnc_brax import logs, pbt
 from gnc_brax.run.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
                              default_hyper, hyper_fields, validate_config, validate_hyper)
+from envs.registry import REGISTRY
+from envs import UnknownEnvError, get_spec
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -78,7 +80,6 @@ def env_default(spec, name: str, training: bool = True):
 def defaults_text(name: str, default, algos, training: bool = True) -> str:
     """'[default: 2; ddpg: 1; point_mass, point_mass_mjx: 64]': the field's default (or, where
     the env decides, most envs' value), then the algorithms and the envs that change it."""
-    from envs.registry import REGISTRY
     per_env = {n: env_default(spec, name, training) for n, spec in REGISTRY.items()}
     if default is None:  # the env's: say the most common value, then the others
         values = [v for v in per_env.values() if v is not None]
@@ -217,7 +218,6 @@ def given_flags(args: argparse.Namespace, config_cls, algos) -> dict:
 def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     """Flags over the env's registry defaults over the algorithm's over the fields'; a flag the
     algorithm does not read is refused; then everything is validated."""
-    from envs import UnknownEnvError, get_spec
     algo = args.algo or TrainConfig().algo
     if algo not in ALGOS:
         raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
@@ -329,7 +329,6 @@ def parse(argv: Optional[List[str]] = None):
         raise ConfigError("--pbt_every sets --pbt's exploits; without --pbt it would change "
                           "nothing")
     if args.pbt:
-        from gnc_brax import pbt
         args.pbt_every = PBT_EVERY if args.pbt_every is None else args.pbt_every
         members = int(np.prod([len(v) for _, v in axes])) * args.seeds
         pbt.check(args.pbt_every, axes, members, config.num_evals, args.runs_per_batch,

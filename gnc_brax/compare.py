@@ -21,17 +21,21 @@ from typing import Dict, List
 import numpy as np
 
 from gnc_brax import stats, verdict
-from gnc_brax.run import manifest, runlog
+from gnc_brax.run import manifest, runlog, checkpoint, records
 from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
 from gnc_brax.run.driver import Interrupted
+from gnc_brax.cli import OneLineParser, parse_int, parse
+from gnc_brax.sweeps import resume_sweep_args, run_sweep, exact_text
+from gnc_brax.run.jobs import run_status
+from gnc_brax.run.runner import resume_config
+from envs import get_spec, UnknownEnvError
 
 SETTINGS = ("seeds", "num_timesteps", "flags", "sweep")  # what a folder's cells were run with
 CLAIMED = "gnc"  # the row whose claim is checked: gnc at its own (Table 1's) traced values
 
 
 def parse_args(argv: List[str]):
-    from gnc_brax.cli import OneLineParser, parse_int
     p = OneLineParser(prog="python -m gnc_brax.compare", description=__doc__.split("\n")[0])
     p.add_argument("--envs", required=True, help="comma-separated env names (required)")
     p.add_argument("--algos", default=",".join(ALGOS),
@@ -70,11 +74,7 @@ def cell_argv(env: str, algo: str, args) -> List[str]:
 
 
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
-    from gnc_brax.run import checkpoint
-    from gnc_brax.cli import parse
-    from gnc_brax.sweeps import resume_sweep_args, run_sweep
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
-        from gnc_brax.run.runner import resume_config
         config, hyper, checkpoints = resume_config(cell_dir)
         axes, seeds, per_batch, _ = resume_sweep_args(runlog.read_config(cell_dir))
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
@@ -88,14 +88,12 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
 
 def variant(algo: str, swept: Dict[str, float]) -> str:
     """A table row's name: the algo and its swept values (gnc beta=0 is SAC in our loop)."""
-    from gnc_brax.sweeps import exact_text
     return " ".join([algo] + [f"{k}={exact_text(v)}" for k, v in sorted(swept.items())])
 
 
 def collect(out: Path, envs, algos):
     """Per env, per row: final returns over all seeds (a diverged seed scores its last finite
     evaluation), how many diverged, the curves and whether it is the claim's GNC row."""
-    from gnc_brax.run.jobs import run_status
     cells = {}
     for env in envs:
         rows = {}
@@ -224,7 +222,6 @@ def check_ours(out: Path) -> None:
 
 
 def read_compare(out: Path) -> dict:
-    from gnc_brax.run import records
     return records.read_file(out / "compare.json", records.CompareFile)
 
 
@@ -244,7 +241,6 @@ def check_settings(out: Path, args) -> None:
 def main(argv=None, print_fn=print) -> int:
     try:
         args = parse_args(sys.argv[1:] if argv is None else argv)
-        from envs import get_spec, UnknownEnvError
         envs = [e for e in args.envs.split(",") if e]
         algos = [a for a in args.algos.split(",") if a]
         for flag, names in (("envs", envs), ("algos", algos)):
@@ -260,7 +256,6 @@ def main(argv=None, print_fn=print) -> int:
                 raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
         if args.seeds <= 0:
             raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
-        from gnc_brax.cli import parse
         if args.sweep and not any(swept_by(a, args.sweep) for a in algos):
             raise ConfigError(f"--sweep {' '.join(args.sweep)}: no algo of {','.join(algos)} "
                               f"reads it, so it would change nothing")

@@ -17,6 +17,8 @@ from gnc_brax import agents
 from gnc_brax.agents.base import (CLOSED_UNIT, NON_NEGATIVE, POSITIVE_INT, SEED, check_value,
                                   readers, setting)
 from gnc_brax.errors import ConfigError  # noqa: F401  (re-exported: the one bad-input error)
+from envs import get_spec, UnknownEnvError
+from envs.registry import impl_available
 
 ALGOS = agents.ONLINE_ALGOS
 IMPLS = ("auto", "jax", "warp")
@@ -187,7 +189,6 @@ def validate_fields(config) -> None:
 
 
 def validate_config(config) -> None:
-    from envs import get_spec, UnknownEnvError
     try:
         get_spec(config.env)
     except UnknownEnvError as e:
@@ -250,8 +251,6 @@ def resolve_impl(config) -> str:
     """``--impl`` as it applies here: auto is warp on a GPU for an MJX env of the registry
     where warp-lang is installed, else jax."""
     import jax
-    from envs import get_spec, UnknownEnvError
-    from envs.registry import impl_available
     if config.impl != "auto":
         return config.impl
     try:
@@ -263,8 +262,6 @@ def resolve_impl(config) -> str:
 
 def check_impl(config) -> None:
     """Refuses --impl warp where it can't run or would change nothing, in one line."""
-    from envs import get_spec, UnknownEnvError
-    from envs.registry import impl_available
     if config.impl != "warp":
         return
     if not impl_available("warp"):

@@ -26,6 +26,7 @@ from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve
                              resolve_impl, schedule)
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
+from gnc_brax.run.distributed import device_count
 
 EVAL_PHYSICS_STREAM = 0xE75E  # the evaluation envs' randomized physics: from the seed alone
 
@@ -94,7 +95,6 @@ def replay_shards(config: TrainConfig) -> int:
     if config.replay_shards is not None:
         return config.replay_shards
     if config.devices == 0:
-        from gnc_brax.run.distributed import device_count
         return device_count()
     return config.devices
 

@@ -23,7 +23,9 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from gnc_brax.errors import one_line
-from gnc_brax.run import runlog
+from gnc_brax.run import runlog, manifest
+from gnc_brax.stats import mean_ci, MIN_SEEDS_FOR_BAND, curve_band, spread_words, run_score
+from gnc_brax.verdict import compare_pair
 
 METRICS = {  # name -> what the figure and the table call it
     "eval_return": "final eval return",
@@ -88,7 +90,6 @@ def run_mean(records: List[dict], name: str) -> float:
     """A run's score on a metric: the mean over its evaluations (NaN: never measured); on the
     return, its final evaluation as the comparisons score it (a diverged run's last finite)."""
     if name == "eval_return":
-        from gnc_brax.stats import run_score
         return run_score(records)
     values = column(records, name)
     values = values[np.isfinite(values)]
@@ -102,7 +103,6 @@ def seeds_of(row: dict, name: str) -> np.ndarray:
 def cell(values: np.ndarray) -> str:
     """mean [95% CI] over the seeds with a finite score; the others counted, never hidden (a
     final evaluation that came out non-finite, say)."""
-    from gnc_brax.stats import mean_ci
     finite = values[np.isfinite(values)]
     lost = f" ({values.size - finite.size} of {values.size} not finite)" if (
         finite.size < values.size) else ""
@@ -119,7 +119,6 @@ def baseline_label(labels) -> Optional[str]:
 
 
 def table(env: str, rows: Dict[str, dict]) -> str:
-    from gnc_brax.verdict import compare_pair
     names = [n for n in METRICS if any(np.isfinite(seeds_of(r, n)).any() for r in rows.values())]
     lines = [f"### {env}", "",
              "| row | seeds | " + " | ".join(METRICS[n] for n in names) + " |",
@@ -160,7 +159,6 @@ def figure(path: Path, env: str, rows: Dict[str, dict]) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from gnc_brax.stats import MIN_SEEDS_FOR_BAND, curve_band, spread_words
     names = [n for n in METRICS if any(np.isfinite(seeds_of(r, n)).any() for r in rows.values())]
     cols = 4
     fig, axes = plt.subplots(math.ceil(len(names) / cols), cols, dpi=100, squeeze=False,
@@ -196,7 +194,6 @@ def figure_name(env: str) -> str:
 def report(runs: List[Path], out: Path) -> str:
     """mechanism.md and one figure per env in ``out`` (made if missing; a file of those names
     that is a user's is refused, never replaced) -> the tables."""
-    from gnc_brax.run import manifest
     rows = read_rows(runs)
     manifest.claim_outputs(out, ["mechanism.md"] + [figure_name(env) for env in rows])
     text = "\n".join(table(env, env_rows) for env, env_rows in rows.items())

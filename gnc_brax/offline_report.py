@@ -31,6 +31,9 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from gnc_brax.errors import ConfigError, one_line
+from gnc_brax.stats import padded_curve, run_score, mean_ci, curve_band
+from gnc_brax import verdict
+from gnc_brax.run import manifest
 
 CLAIMED = "gnc-bc"
 BASELINES = ("td3-bc", "iql", "bcq")
@@ -50,7 +53,6 @@ class ReportError(ConfigError):
 def read_cell(folder: Path) -> dict:
     """One cell: each seed's final normalized score, curve, and whether it diverged."""
     from gnc_brax.run import runlog
-    from gnc_brax.stats import padded_curve, run_score
     runs = sorted((folder / "runs").glob("*/metrics.jsonl")) if (folder / "runs").is_dir() \
         else ([folder / "metrics.jsonl"] if (folder / "metrics.jsonl").is_file() else [])
     if not runs:
@@ -110,8 +112,6 @@ def read_cells(root: Path, pending: Optional[List[str]] = None
 
 
 def table_rows(setting_cells: Dict[str, Dict[str, dict]]) -> List[dict]:
-    from gnc_brax import verdict
-    from gnc_brax.stats import mean_ci
     rows = []
     for dataset, algos in sorted(setting_cells.items()):
         stats = {a: mean_ci(c["final"]) for a, c in algos.items()}
@@ -249,7 +249,6 @@ def figures(setting: str, setting_cells, out: Path) -> List[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from gnc_brax.stats import curve_band
     names = []
     by_task: Dict[str, List[str]] = {}
     for dataset in sorted(setting_cells):
@@ -279,7 +278,6 @@ def figures(setting: str, setting_cells, out: Path) -> List[str]:
 
 
 def report(root: Path, out: Path, reps: int = REPS) -> str:
-    from gnc_brax.run import manifest
     started: List[str] = []  # cells started, without an evaluation yet
     cells = read_cells(root, started)
     tasks = {task_of(d) for s in cells.values() for d in s}

@@ -10,12 +10,12 @@ import numpy as np
 
 from gnc_brax import stats
 from gnc_brax.pbt import ranking
-from gnc_brax.run import runlog
+from gnc_brax.run import runlog, records
+from gnc_brax.run.jobs import run_status
 
 
 def read(root: Path) -> dict:
     """pbt.json, through its schema."""
-    from gnc_brax.run import records
     return records.read_file(Path(root) / "pbt.json", records.PbtFile)
 
 
@@ -45,7 +45,6 @@ def schedule(records: Dict[str, List[dict]], segments: List[dict], names) -> Dic
 
 
 def summarize(root: Path, runs: Sequence, plan, title: str, print_fn=print) -> List[dict]:
-    from gnc_brax.run.jobs import run_status
     root = Path(root)
     records = {r.name: runlog.read_metrics(root / "runs" / r.name) for r in runs}
     diverged = {r.name: any(m.get("diverged") for m in records[r.name]) for r in runs}

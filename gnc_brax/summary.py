@@ -8,6 +8,7 @@ import numpy as np
 
 from gnc_brax import stats
 from gnc_brax.run import runlog
+from gnc_brax.run.jobs import run_status
 
 LABELS = {"eval_return": "eval return", "normalized_score": "normalized score"}
 PREFIX = {"eval_return": "", "normalized_score": "score_"}  # summary.csv's column names
@@ -19,7 +20,6 @@ def summarize(root: Path, runs: Sequence, axes, title: str, *, x_field: str = "e
     """One row per setting of the swept values: seeds, diverged, and per score its mean, std
     and 95% CI over the seeds. The curves and the plot show the last of ``scores`` that is
     finite (an offline dataset without reference returns has no normalized score)."""
-    from gnc_brax.run.jobs import run_status
     names = [n for n, _ in axes]
     groups: Dict[Tuple, list] = {}
     for r in runs:

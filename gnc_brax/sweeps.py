@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gnc_brax import logs, pbt
+from gnc_brax import logs, pbt, pbt_report
 from gnc_brax.run import distributed, runlog
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
@@ -154,7 +154,6 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                           "runs_per_batch": batch, "devices": num_devices}
     between = summary_fn = None
     if pbt_every is not None:
-        from gnc_brax import pbt_report
         plan = pbt.make_plan(pbt_every, axes, config.algo, config.seed)
         root_info["sweep"]["pbt"] = {"every": pbt_every}
         between = pbt.make_between(plan, config.num_evals)

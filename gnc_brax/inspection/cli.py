@@ -28,6 +28,8 @@ from gnc_brax.inspection.render import choose_gl_backend, render_frames, write_m
 from gnc_brax.inspection.run import PROG, InspectError, code_changed, load_params, open_run, restore
 from gnc_brax.inspection.scene import frame_episode, geom_poses
 from gnc_brax.inspection.viewer import serve_page, viewer_page, viewer_scene
+from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache, use_compile_cache, run_entry
+from gnc_brax.export import export_onnx
 
 DEFAULT_PORT = 8000
 
@@ -54,7 +56,6 @@ def build_parser(prog: str = PROG) -> OneLineParser:
                         help="serve that viewer on localhost until Ctrl-C")
     parser.add_argument("--port", type=parse_int, default=None, metavar="P",
                         help=f"port for --serve; 0 picks a free one [default: {DEFAULT_PORT}]")
-    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
     parser.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     return parser
 
@@ -114,7 +115,6 @@ def describe_lengths(lengths: np.ndarray) -> str:
 
 def run_inspect(args) -> int:
     if args.onnx is not None:
-        from gnc_brax.export import export_onnx
         try:
             path = export_onnx(*args.onnx)
         except ValueError as e:  # ConfigError, or load_policy's one line
@@ -132,7 +132,6 @@ def run_inspect(args) -> int:
         choose_gl_backend()
     import jax
     from gnc_brax.acting import eval_key
-    from gnc_brax.entry import use_compile_cache
     use_compile_cache(args.compile_cache)
     config = run.config
     trainer, params = restore(run, state_dict)
@@ -184,6 +183,5 @@ def run_inspect(args) -> int:
 
 def main(argv: Optional[List[str]] = None, prog: str = PROG) -> int:
     """``prog``: the program the user typed, for its usage and error lines."""
-    from gnc_brax.entry import run_entry
     argv = sys.argv[1:] if argv is None else list(argv)
     return run_entry(prog, lambda: run_inspect(parse_args(argv, prog)))

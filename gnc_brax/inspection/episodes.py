@@ -5,6 +5,7 @@ from typing import Tuple
 import numpy as np
 
 from gnc_brax.inspection.run import InspectError, policy_of
+from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes, tree_bytes
 
 
 EVAL_COPIES = 4  # env states the evaluation's loop holds at once (carry, step, probe, reset)
@@ -13,7 +14,6 @@ EVAL_COPIES = 4  # env states the evaluation's loop holds at once (carry, step, 
 def check_eval_memory(trainer, episodes: int) -> None:
     """``episodes`` parallel envs against the device's free memory, before anything compiles."""
     import jax
-    from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes, tree_bytes
     env = trainer.eval_env or trainer.env
     per_env = tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0)))
     need, have = EVAL_COPIES * episodes * per_env, device_memory_bytes()

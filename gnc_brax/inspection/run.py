@@ -11,12 +11,14 @@ from typing import List
 import numpy as np
 
 from gnc_brax.run import runlog
-from gnc_brax.config import TrainConfig, validate_config
+from gnc_brax.config import TrainConfig, validate_config, default_hyper, make_hyper
 
 PROG = "train.py --eval"
 
 
 from gnc_brax.errors import ConfigError
+from gnc_brax.run.provenance import code_version
+from gnc_brax import normalizer
 
 
 class InspectError(ConfigError):
@@ -30,7 +32,6 @@ class InspectError(ConfigError):
 
 def code_changed(info: dict) -> str:
     """Why a re-evaluation may differ from the run's own: the commit it was trained at."""
-    from gnc_brax.run.provenance import code_version
     then, now = info.get("code") or {}, code_version()
     if not then.get("git_commit"):
         return "has the env's or the policy's code changed since the run?"
@@ -119,7 +120,6 @@ def restore(run: Run, state_dict: dict):
     version saved beside them are ignored; the policy and the normalizer must be there."""
     import jax
     from flax import serialization
-    from gnc_brax.config import default_hyper, make_hyper
     from gnc_brax.loop import make_train
     trainer = make_train(run.config)
     own = default_hyper(run.config.algo)
@@ -145,7 +145,6 @@ def restore(run: Run, state_dict: dict):
 def policy_of(trainer, params):
     """The deterministic policy ``obs -> action`` that the run's evaluations used
     (``Trainer.policy_fn`` on the saved parts instead of a training state)."""
-    from gnc_brax import normalizer
     norm_on = trainer.config.normalize_obs
     return lambda obs: trainer.agent.act(
         params, None, normalizer.apply(params["normalizer"], obs, norm_on), None)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 from urllib.parse import urlparse
 
-from gnc_brax.run import manifest, runlog
+from gnc_brax.run import manifest, runlog, records
 from gnc_brax.errors import ConfigError
 from gnc_brax.logs.events import scalars
 
@@ -113,7 +113,6 @@ class WandbRun:
                 self.write(record)
 
     def _read_state(self) -> Optional[dict]:
-        from gnc_brax.run import records
         try:  # damaged: a new W&B run, as with none
             return records.read_file(self._state_path, records.WandbState)
         except ValueError:

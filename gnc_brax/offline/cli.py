@@ -24,7 +24,8 @@ from gnc_brax import datasets, logs
 from gnc_brax.run import checkpoint, runlog
 from gnc_brax.run.console import Console, watch
 from gnc_brax.run.programs import RUN_ONCE
-from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
+from gnc_brax.entry import (diverged_exit, run_entry, use_compile_cache, COMPILE_CACHE_HELP,
+                            default_compile_cache)
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
@@ -34,6 +35,8 @@ from gnc_brax.run.host_loop import run_job
 from gnc_brax.run.jobs import Job
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes
+from gnc_brax.run.runner import cpu_hint
+from gnc_brax.run.runlog import read_run_config
 
 PROG = "train.py"
 
@@ -58,7 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace the run in --out, checkpoints included (only a folder that "
                         "one of our runs wrote)")
     p.add_argument("--logger", default=None, metavar="NAMES", help=logs.HELP)
-    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
     p.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     return p
 
@@ -209,7 +211,6 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device
 
-    from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn)  # its evaluation steps the env, compiled whole
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
@@ -277,7 +278,6 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
 def resume_offline(run_dir: Path, print_fn=print) -> dict:
     """``train.py --resume RUN_DIR`` of an offline run or sweep: its saved config and
     hyperparameters, its dataset read again from the path it names (refused if it changed)."""
-    from gnc_brax.run.runlog import read_run_config
     info = read_run_config(run_dir)
     try:
         config = OfflineConfig(**info["config"])

@@ -26,8 +26,11 @@ from envs.wrappers import VecEnv
 from gnc_brax.acting import collect
 from gnc_brax.types import Transition
 from gnc_brax import datasets, normalizer
-from gnc_brax.config import ConfigError
+from gnc_brax.config import ConfigError, make_hyper, resolve_episode_length
 from gnc_brax.datasets import Dataset
+from gnc_brax.loop import make_train
+from gnc_brax.run.provenance import device_description, versions
+from gnc_brax.run.runner import cpu_hint
 
 TRAINED_KINDS = ("medium", "medium-replay", "expert", "medium-expert")
 
@@ -145,8 +148,6 @@ def train_behaviour(config, hyper: dict, env, key, keep_replay: bool, print_fn):
     """The online run whose policies the trained kinds collect with: -> (trainer, each
     epoch's (agent, normalizer, hyper) on the host, eval returns, env steps, and with
     ``keep_replay`` the replay buffer's history)."""
-    from gnc_brax.config import make_hyper
-    from gnc_brax.loop import make_train
     trainer = make_train(config, env)
     history = (ReplayHistory(trainer.schedule.buffer_capacity, config.num_envs)
                if keep_replay else None)
@@ -174,7 +175,6 @@ def train_behaviour(config, hyper: dict, env, key, keep_replay: bool, print_fn):
 def base_record(config, hyper: dict, episode_length: int, collect_envs: int,
                 medium_fraction: float, command: str) -> dict:
     """What every dataset of one ``make`` records of how it was made."""
-    from gnc_brax.run.provenance import device_description, versions
     return dict(env=config.env, env_version=env_version(config.env, episode_length),
                 episode_length=episode_length, seed=config.seed, command=command,
                 medium_fraction=medium_fraction, collect_envs=collect_envs,
@@ -188,8 +188,6 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one.
     Each one's record names what remakes it: the command, the online run's settings, the
     versions and the device (bitwise only on the same machine and versions)."""
-    from gnc_brax.config import resolve_episode_length
-    from gnc_brax.run.runner import cpu_hint
     cpu_hint(config.env, print_fn, max(config.num_envs, collect_envs or 0))
     env = make_env(config.env)
     episode_length = resolve_episode_length(config)

@@ -9,13 +9,15 @@ import shlex
 from pathlib import Path
 from typing import List
 
-from gnc_brax import datasets
+from gnc_brax import datasets, cli as online_cli
 from gnc_brax.cli import OneLineParser, parse_float, parse_int
 from gnc_brax.config import ConfigError
 from gnc_brax.datasets import KINDS
 from gnc_brax.offline import collect
 from gnc_brax.offline.collect import COLLECT_ENVS, TRAINED_KINDS, policy_words
 from gnc_brax.run import manifest
+from envs import get_spec
+from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes
 
 
 def file_stem(env: str) -> str:
@@ -61,7 +63,6 @@ RANDOM_READS = ("--seed", "--episode_length", "--compile_cache")  # what a rando
 
 
 def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
-    from gnc_brax import cli as online_cli
     args, rest = build_parser(prog).parse_known_args(argv)
     kinds = parse_kinds(args.kind)
     if args.size <= 0 or (args.collect_envs is not None and args.collect_envs <= 0):
@@ -115,8 +116,6 @@ ROW_COPIES = 3  # a dataset's rows held at once: the collected ones, the numpy c
 
 def check_size(size: int, env: str, kinds: int) -> None:
     """--size against the memory its rows take, before anything compiles."""
-    from envs import get_spec
-    from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes
     spec = get_spec(env)
     row = 4 * (2 * spec.obs_size + spec.action_size + 3)  # obs, next_obs, action, r, flags
     need, have = ROW_COPIES * size * row, device_memory_bytes()

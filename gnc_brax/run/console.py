@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional, TextIO
+from gnc_brax.run import manifest
 
 BAR_WIDTH = 20
 CLEAR = "\r\x1b[K"  # to the line's start, erase it
@@ -81,7 +82,6 @@ def log_line(text: str) -> None:
     """``text`` into the held run folder's console.log (once its output has closed)."""
     if not (_HELD or _LAST):
         return
-    from gnc_brax.run import manifest
     folder = (_HELD or _LAST)[-1]
     try:
         manifest.enter(folder, LOG)

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from gnc_brax.errors import ConfigError
+from envs.quiet import quiet_imports
 
 _settings = None
 _joined = False  # set by initialize: single-process code never asks JAX (no early backend start)
@@ -82,7 +83,6 @@ def _mjx_on_local_devices() -> None:
     traced resets). Each process keeps its own copy of the model on its own first device."""
     import functools
 
-    from envs.quiet import quiet_imports
     with quiet_imports():  # this may be MJX's first import: without its start-up noise
         from mujoco import mjx
 

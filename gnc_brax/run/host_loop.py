@@ -30,6 +30,7 @@ from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_sk
 from gnc_brax.run.jobs import (Job, RunSpec, check_member, describe, job_identity,
                                member_folder, run_index, run_sharding, run_status)
 from gnc_brax.run.programs import still_compiling
+from envs import warp
 
 
 def run_job(job: Job, runs: Sequence[RunSpec], root: Path, batch: int, *,
@@ -283,7 +284,6 @@ class HostLoop:
         overflow = int(record.get("physics_overflow", 0)) | int(
             record.get("physics_overflow_eval", 0))
         if overflow:
-            from envs import warp
             self.driver.overflowed(self.folder(r), f"{tag}{r.name}: MuJoCo Warp ran out of "
                                    f"{warp.describe_overflow(overflow)} by epoch {e}")
         where = None

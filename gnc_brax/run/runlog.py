@@ -15,6 +15,7 @@ import numpy as np
 from gnc_brax.run import manifest, records
 from gnc_brax.run.distributed import is_primary
 from gnc_brax.errors import ConfigError
+from envs.registry import PYTHON_PREFIX
 
 STATUS = "status.json"
 CONFIG = "config.json"
@@ -168,7 +169,6 @@ def resume_hint(run_dir, info: dict, call: str = "gnc_brax.train") -> str:
     """How to continue the run or sweep whose config.json is ``info``: the command line, or
     the Python call where only Python can rebuild what it was given (an env object, an
     ``eval_env``, a ``randomization_fn``)."""
-    from envs.registry import PYTHON_PREFIX
     given = info.get("given", {})
     if not str(info.get("config", {}).get("env", "")).startswith(PYTHON_PREFIX) and not given:
         return f"python train.py --resume {run_dir}"

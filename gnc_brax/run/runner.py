@@ -12,9 +12,10 @@ import numpy as np
 
 from envs import get_spec
 from gnc_brax import logs, replay
-from gnc_brax.run import console, distributed, runlog
+from gnc_brax.run import console, distributed, runlog, checkpoint
 from gnc_brax.run.provenance import code_version, device_description, versions
-from gnc_brax.config import ConfigError, TrainConfig, make_hyper, schedule
+from gnc_brax.config import (ConfigError, TrainConfig, make_hyper, schedule, default_hyper,
+                             validate_config, validate_hyper)
 from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: F401 (re-exported)
 from gnc_brax.run.host_loop import run_job
 from gnc_brax.run.jobs import Job, RunSpec
@@ -286,7 +287,6 @@ def closing_line(run_dir, record: dict, wall_s: float) -> str:
 def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
     program and the steps done are the same; more epochs are added."""
-    from gnc_brax.config import default_hyper, validate_config, validate_hyper
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
@@ -308,7 +308,6 @@ def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
     except Exception:
         raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
                           f"(config.json missing or foreign)") from None
-    from gnc_brax.run import checkpoint
     if checkpoint.latest(run_dir) is None:
         raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
     if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
