@@ -175,6 +175,9 @@ LAYOUT = [
   "    def epoch(self, state: TrainingState):\n",
   "    def epoch(self, state: TrainingState):\n        from gnc_brax.run import runner  # noqa\n",
   "tests/test_layout.py"),
+ ("an import kept in a function without its reason", "gnc_brax/__init__.py",
+  "        from gnc_brax import export  # lazy: jax\n", "        from gnc_brax import export\n",
+  "tests/test_layout.py -k says_why"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT}
 

@@ -69,7 +69,7 @@ def on_warp(env, worlds: int):
     """A copy of a user's ``MjxEnv`` on Warp with contact and constraint sizes for calls of
     ``worlds`` worlds (``envs.warp.capacity``; at least the task config's ``njmax``) and the
     ``WarpPhysics`` that strips and refills Warp's scratch around each call."""
-    from envs import warp
+    from envs import warp  # lazy: jax
     config = getattr(env, "_config", None)
     if config is None or not hasattr(env, "_mjx_model"):
         raise ConfigError(f"{type(env).__name__} keeps no _config and _mjx_model to put on "

@@ -32,7 +32,7 @@ class EnvSpec:
 def _on(impl: str, worlds: int, env: Env) -> Env:
     if impl == "jax":
         return env
-    from envs import warp
+    from envs import warp  # lazy: jax
     with quiet_imports():
         return warp.on_warp_brax(env, worlds)
 
@@ -49,7 +49,7 @@ def _brax(name: str) -> Callable[..., Env]:
 def _point_mass(pipeline: str, **defaults) -> Callable[..., Env]:
     def make(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
         with quiet_imports():
-            from envs.tiny import PointMass
+            from envs.tiny import PointMass  # lazy: jax
             env = PointMass(pipeline=pipeline, **{**defaults, **kwargs})
         return _on(impl, worlds, env)
     return make
@@ -57,7 +57,7 @@ def _point_mass(pipeline: str, **defaults) -> Callable[..., Env]:
 
 def _drift(impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
     with quiet_imports():
-        from envs.tiny import Drift
+        from envs.tiny import Drift  # lazy: jax
         return Drift(**kwargs)
 
 
@@ -224,7 +224,7 @@ def _user_impl(env, name: str, impl: str, worlds: int) -> Env:
 def on_impl(env, name: str, impl: str, worlds: int) -> Env:
     """An env object (the user's, or one built earlier) on ``impl`` with Warp's buffers for
     ``worlds``: one already on Warp is resized, one on JAX put on Warp (``_user_impl``)."""
-    from envs import warp
+    from envs import warp  # lazy: jax
     if warp.physics_of(env) is not None:
         if impl != "warp":
             raise UnknownEnvError(f"env {name} was built on MJX's Warp implementation; build "
@@ -236,7 +236,7 @@ def on_impl(env, name: str, impl: str, worlds: int) -> Env:
 def impl_available(impl: str) -> bool:
     if impl == "jax":
         return True
-    from envs import warp
+    from envs import warp  # lazy: jax
     return warp.installed()
 
 

@@ -23,12 +23,12 @@ __all__ = ["train", "sweep", "load_policy", "export_onnx", "Interrupted"]
 
 def __getattr__(name):  # imported on first use, so that importing the package stays cheap
     if name == "Interrupted":  # a Ctrl-C's stop at an epoch's end, with a checkpoint
-        from gnc_brax.run.driver import Interrupted
+        from gnc_brax.run.driver import Interrupted  # lazy: jax
         return Interrupted
     if name == "export_onnx":
-        from gnc_brax import export
+        from gnc_brax import export  # lazy: jax
         return export.export_onnx
     if name in __all__:
-        from gnc_brax import api
+        from gnc_brax import api  # lazy: api's modules import this package first
         return getattr(api, name)
     raise AttributeError(f"module 'gnc_brax' has no attribute {name!r}")

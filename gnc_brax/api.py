@@ -139,7 +139,7 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
                      **same: Any):
     """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints): the run's own; ``given``,
     the keywords that would change it, refused; ``same`` (algo, seed), where given, its own."""
-    from gnc_brax.run.runner import resume_config
+    from gnc_brax.run.runner import resume_config  # lazy: jax
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
                           f"num_timesteps may raise its budget); drop {', '.join(given)}")
@@ -190,10 +190,10 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     ``params``: what the run saves (policy, critics, normalizer). ``make_policy(params, deterministic=True)`` ->
     a jittable ``policy(obs, key) -> (action, {})`` with the normalizer inside.
     """
-    from gnc_brax import logs
-    from gnc_brax.run import runlog
-    from gnc_brax.cli import checkpoint_schedule, parse
-    from gnc_brax.run.runner import train_run
+    from gnc_brax import logs  # lazy: jax
+    from gnc_brax.run import runlog  # lazy: jax
+    from gnc_brax.cli import checkpoint_schedule, parse  # lazy: jax
+    from gnc_brax.run.runner import train_run  # lazy: jax
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
     print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
     check_overwrite(overwrite)
@@ -251,13 +251,13 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     -> ``{"members": {name: {"swept", "seed", "status", "metrics"}}, "summary": [one row per
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
-    from gnc_brax import logs, pbt_report
-    from gnc_brax.pbt import flags as pbt_flags
-    from gnc_brax.run import runlog
-    from gnc_brax.run.jobs import run_status
-    from gnc_brax.cli import checkpoint_schedule, parse
-    from gnc_brax.loop import make_train
-    from gnc_brax.sweeps import run_sweep
+    from gnc_brax import logs, pbt_report  # lazy: jax
+    from gnc_brax.pbt import flags as pbt_flags  # lazy: jax
+    from gnc_brax.run import runlog  # lazy: jax
+    from gnc_brax.run.jobs import run_status  # lazy: jax
+    from gnc_brax.cli import checkpoint_schedule, parse  # lazy: jax
+    from gnc_brax.loop import make_train  # lazy: jax
+    from gnc_brax.sweeps import run_sweep  # lazy: jax
     check_callables(print_fn=print_fn)
     print_fn = console.guarded(print_fn)
     check_overwrite(overwrite)
@@ -316,9 +316,9 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
 
 def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
     """(config, hyper, axes, seeds, runs_per_batch, checkpoints) of the sweep in ``resume``."""
-    from gnc_brax.run.runlog import read_run_config
-    from gnc_brax.run.runner import resume_config
-    from gnc_brax.sweeps import resume_sweep_args
+    from gnc_brax.run.runlog import read_run_config  # lazy: jax
+    from gnc_brax.run.runner import resume_config  # lazy: jax
+    from gnc_brax.sweeps import resume_sweep_args  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
         raise ConfigError(f"resume continues the sweep as it was configured; drop "
@@ -335,8 +335,8 @@ def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
 
 def make_policy_fn(trainer, hyper_values: dict):
     """Brax's ``make_policy``: ``(params, deterministic=True) -> policy(obs, key)``."""
-    from gnc_brax import normalizer
-    from gnc_brax.config import make_hyper
+    from gnc_brax import normalizer  # lazy: jax
+    from gnc_brax.config import make_hyper  # lazy: jax
     hyper = make_hyper(trainer.config.algo, hyper_values)
     norm_on = trainer.config.normalize_obs
 
@@ -355,9 +355,9 @@ def load_policy(run_dir, environment=None):
     parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
     running run). ``environment``: for an env the registry does not know, the object that
     ``gnc_brax.train`` was given; a name or object of another env than the run's is refused."""
-    from gnc_brax.run import runlog
-    from gnc_brax.config import default_hyper
-    from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
+    from gnc_brax.run import runlog  # lazy: jax
+    from gnc_brax.config import default_hyper  # lazy: jax
+    from gnc_brax.inspection.run import InspectError, load_params, open_run, restore  # lazy: jax
     name = environment if environment is None or isinstance(environment, str) else \
         env_name(environment)[0]  # (registered for this process: open_run's check knows it)
     try:
@@ -378,17 +378,17 @@ def load_policy(run_dir, environment=None):
 
 
 def _has_checkpoint(run_dir: Path) -> bool:
-    from gnc_brax.run import checkpoint
+    from gnc_brax.run import checkpoint  # lazy: jax
     return checkpoint.latest(run_dir) is not None
 
 
 def _from_checkpoint(run, hyper_values: dict):
     """(trainer, saved parts) of the run's latest checkpoint, verified as a resume verifies it."""
     import jax
-    from gnc_brax.run import checkpoint
-    from gnc_brax.config import make_hyper
-    from gnc_brax.loop import make_train
-    from gnc_brax.run.runner import run_identity
+    from gnc_brax.run import checkpoint  # lazy: jax
+    from gnc_brax.config import make_hyper  # lazy: jax
+    from gnc_brax.loop import make_train  # lazy: jax
+    from gnc_brax.run.runner import run_identity  # lazy: jax
     trainer = make_train(run.config)
     hyper = make_hyper(run.config.algo, hyper_values)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)

@@ -203,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="processes in the run [env GNC_NUM_PROCESSES]")
     launch.add_argument("--process_id", type=parse_int, default=None, metavar="I",
                         help="this process's index, 0 to N-1 [env GNC_PROCESS_ID]")
-    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache
+    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache  # lazy: pydantic
     parser.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     parser.argument_default = None
     return parser
@@ -274,7 +274,7 @@ def default_out(config: TrainConfig, sweep: bool = False) -> str:
 
 def parse(argv: Optional[List[str]] = None):
     """-> (args, config, hyper, sweep axes or None)."""
-    from gnc_brax.sweeps import parse_axes
+    from gnc_brax.sweeps import parse_axes  # lazy: pydantic
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.list_envs:

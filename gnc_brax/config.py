@@ -281,10 +281,8 @@ def check_impl(config) -> None:
 
 
 def resolve_episode_length(config) -> int:
-    from envs import get_spec
     return config.episode_length or get_spec(config.env).episode_length
 
 
 def resolve_action_cube(config) -> bool:
-    from envs import get_spec
     return get_spec(config.env).action_cube if config.action_cube is None else config.action_cube

@@ -41,7 +41,7 @@ class CrossTaskError(Exception):
 
 def read_tasks(folders: List[Path]) -> Dict[str, Dict[str, List[float]]]:
     """tasks[env][row] = every seed's final return, from each comparison's cells."""
-    from gnc_brax.compare import collect, read_compare
+    from gnc_brax.compare import collect, read_compare  # lazy: jax
     tasks: Dict[str, Dict[str, List[float]]] = {}
     for folder in folders:
         if not (folder / "compare.json").is_file():
@@ -185,10 +185,10 @@ def figure(path: Path, result) -> None:
 def report(folders: List[Path], references: Path, out: Path, reps: int = REPS) -> str:
     """cross_task.{md,json,png} in ``out`` (made if missing) -> the tables. ``references``:
     bench/random_scores.py's file."""
-    from gnc_brax.run import records
+    from gnc_brax.run import records  # lazy: pydantic
     refs = records.read_file(references, records.ReferencesFile)
     normalized = normalize(read_tasks(folders), refs)
-    from gnc_brax.run import manifest, runlog
+    from gnc_brax.run import manifest, runlog  # lazy: jax
     manifest.claim_outputs(out, list(OUTPUTS))
     print(f"cross_task: {len(normalized)} tasks, rliable's stratified bootstrap, {reps} draws "
           f"(a minute or two on a CPU at the default)", file=sys.stderr, flush=True)

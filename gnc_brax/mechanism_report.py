@@ -66,7 +66,7 @@ def row_of(run_dir: Path):
     info = runlog.read_run_config(run_dir)
     config = info.get("config", {})
     swept = info.get("sweep_run", {}).get("swept", {})
-    from gnc_brax.compare import variant
+    from gnc_brax.compare import variant  # lazy: flax
     return config.get("env", "?"), variant(config.get("algo", "?"), swept), info.get("hyper", {})
 
 

@@ -52,7 +52,7 @@ class ReportError(ConfigError):
 
 def read_cell(folder: Path) -> dict:
     """One cell: each seed's final normalized score, curve, and whether it diverged."""
-    from gnc_brax.run import runlog
+    from gnc_brax.run import runlog  # lazy: jax
     runs = sorted((folder / "runs").glob("*/metrics.jsonl")) if (folder / "runs").is_dir() \
         else ([folder / "metrics.jsonl"] if (folder / "metrics.jsonl").is_file() else [])
     if not runs:
@@ -237,7 +237,7 @@ def setting_text(setting: str, rows: List[dict], agg: dict) -> str:
 
 
 def task_of(dataset: str) -> str:
-    from gnc_brax.datasets import KINDS
+    from gnc_brax.datasets import KINDS  # lazy: jax
     for kind in sorted(KINDS, key=len, reverse=True):
         if dataset.endswith(f"-{kind}"):
             return dataset[:-len(kind) - 1]

@@ -55,7 +55,7 @@ def check(every: Optional[int], axes, num_runs: int, num_evals: int,
     one line for a setting under which it would do nothing, or could not work."""
     if every is None:
         return
-    from gnc_brax.config import hyper_fields
+    from gnc_brax.config import hyper_fields  # lazy: flax
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ConfigError(f"--pbt_every must be a positive integer, got {every!r}")
     if not axes:
@@ -91,7 +91,7 @@ def flags(pbt) -> List[str]:
 
 
 def make_plan(every: int, axes, algo: str, seed: int):
-    from gnc_brax.config import hyper_fields
+    from gnc_brax.config import hyper_fields  # lazy: flax
     fields = hyper_fields([algo])
     names = tuple(n for n, _ in axes)
     return Plan(every, names, tuple(fields[n][0].metadata["range"] for n in names), seed)

@@ -129,7 +129,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
     there, for tests. ``pbt_every``: population-based training (``gnc_brax.pbt``), an exploit
     every that many evaluations."""
-    from gnc_brax.loop import make_train
+    from gnc_brax.loop import make_train  # lazy: mujoco
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = distributed.device_count()
     pbt.check(pbt_every, axes, len(runs), config.num_evals, runs_per_batch, config.algo,

@@ -114,6 +114,38 @@ def test_no_import_runs_back_up_a_layer():
     assert not up, up
 
 
+def lazy_imports(path: Path, known):
+    """(node, our modules it imports, its first line) of each import of ours inside a function
+    (or under ``if __name__ == "__main__"``, which runs once, at the end)."""
+    tree = ast.parse(path.read_text())
+    lines = path.read_text().split("\n")
+    at_top = set(map(id, tree.body))
+    main = [n for n in tree.body if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)]
+    in_main = {id(x) for n in main for x in ast.walk(n)}
+    for node in ast.walk(tree):
+        if id(node) in at_top or id(node) in in_main:
+            continue
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            targets = {f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known
+                       else node.module for a in node.names} & known
+        elif isinstance(node, ast.Import):
+            targets = {a.name for a in node.names} & known
+        else:
+            continue
+        if targets:
+            yield node, targets, lines[node.lineno - 1]
+
+
+def test_every_import_left_in_a_function_says_why():
+    """Issue 53 part 5: imports sit at the top unless importing them costs (jax, mujoco, ...);
+    each one kept in a function says what it would load, "# lazy: jax" (measured by
+    ``bench/import_costs.py``, which also lists any that would cost nothing)."""
+    found = dict(modules())
+    silent = [f"{p.relative_to(ROOT)}:{node.lineno}" for _, p in found.items()
+              for node, _, line in lazy_imports(p, set(found)) if "lazy" not in line]
+    assert not silent, silent
+
+
 def test_no_module_is_over_400_lines():
     long = {str(p.relative_to(ROOT)): n for _, p in modules()
             if (n := len(p.read_text().splitlines())) > 400}

@@ -41,7 +41,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     prog = "python -m gnc_brax.datasets"
     try:
         if argv[:1] == ["make"]:
-            from gnc_brax.offline.make_cli import make_main
+            from gnc_brax.offline.make_cli import make_main  # lazy: mujoco
             return make_main(argv[1:], prog=f"{prog} make")
         if argv[:1] == ["info"]:
             return info(argv[1:], f"{prog} info")

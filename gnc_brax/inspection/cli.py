@@ -131,7 +131,7 @@ def run_inspect(args) -> int:
     if args.render:  # before anything imports MuJoCo
         choose_gl_backend()
     import jax
-    from gnc_brax.acting import eval_key
+    from gnc_brax.acting import eval_key  # lazy: mujoco
     use_compile_cache(args.compile_cache)
     config = run.config
     trainer, params = restore(run, state_dict)

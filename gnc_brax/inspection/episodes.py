@@ -27,7 +27,7 @@ def check_eval_memory(trainer, episodes: int) -> None:
 def evaluate_policy(trainer, params, key, episodes: int) -> Tuple[np.ndarray, np.ndarray]:
     """Per-episode (returns, lengths), exactly as the run's evaluations compute them."""
     import jax
-    from gnc_brax.acting import evaluate
+    from gnc_brax.acting import evaluate  # lazy: mujoco
     check_eval_memory(trainer, episodes)
 
     @jax.jit

@@ -120,7 +120,7 @@ def restore(run: Run, state_dict: dict):
     version saved beside them are ignored; the policy and the normalizer must be there."""
     import jax
     from flax import serialization
-    from gnc_brax.loop import make_train
+    from gnc_brax.loop import make_train  # lazy: mujoco
     trainer = make_train(run.config)
     own = default_hyper(run.config.algo)
     hyper = make_hyper(run.config.algo, {k: v for k, v in run.info.get("hyper", {}).items()

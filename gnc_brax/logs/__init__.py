@@ -24,7 +24,7 @@ def parse_loggers(text: str) -> Tuple[str, ...]:
         raise ConfigError(f"--logger {text!r}: give tensorboard, wandb, both comma-separated, "
                           f"or none")
     if "wandb" in names:
-        from gnc_brax.logs.weights_biases import check_ready
+        from gnc_brax.logs.weights_biases import check_ready  # lazy: tensorboardX
         check_ready()
     return names
 
@@ -34,7 +34,7 @@ def recorded(run_info: dict) -> Tuple[str, ...]:
     as the flag is (W&B's mode and server) before a resume compiles."""
     names = tuple(run_info.get("run", {}).get("loggers", DEFAULT))
     if "wandb" in names:
-        from gnc_brax.logs.weights_biases import check_ready
+        from gnc_brax.logs.weights_biases import check_ready  # lazy: tensorboardX
         check_ready()
     return names
 
@@ -51,10 +51,10 @@ class RunLogs:
         try:
             for name in loggers:
                 if name == "tensorboard":
-                    from gnc_brax.logs.events import EventFile
+                    from gnc_brax.logs.events import EventFile  # lazy: tensorboardX
                     self.sinks.append(EventFile(folder, info, step_field, kept))
                 elif name == "wandb":
-                    from gnc_brax.logs.weights_biases import WandbRun
+                    from gnc_brax.logs.weights_biases import WandbRun  # lazy: tensorboardX
                     self.sinks.append(WandbRun(folder, info, step_field, kept, print_fn))
         except BaseException:
             self.close()

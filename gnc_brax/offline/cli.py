@@ -209,7 +209,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
     ``host_loop.run_job`` (checkpoints, ``resume``, signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
-    from gnc_brax.offline.trainer import make_offline_train, to_device
+    from gnc_brax.offline.trainer import make_offline_train, to_device  # lazy: mujoco
 
     cpu_hint(config.env, print_fn)  # its evaluation steps the env, compiled whole
     runs = expand(axes, num_seeds, config.seed, hyper)

@@ -121,7 +121,7 @@ def checksums(payload: dict) -> dict:
 
 def plain_identity(identity: dict) -> dict:
     """The identity as JSON gives it back (tuples as lists, floats as written)."""
-    from gnc_brax.run.runlog import plain
+    from gnc_brax.run.runlog import plain  # lazy: pydantic
     return json.loads(json.dumps(plain(identity), sort_keys=True))
 
 

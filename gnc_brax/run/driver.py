@@ -155,7 +155,6 @@ MIN_APPLIED = 0.01  # of a run's updates: fewer applied is a diverged run under 
 def run_clock() -> Tuple[float, str]:
     """Where a run's wall clock starts (``time.perf_counter`` units) and its words: a command's
     launch, so that its start-up lines and the epochs' "wall" read one clock; else the call."""
-    from gnc_brax.run import interrupts
     if interrupts.installed():  # only commands install it
         return time.perf_counter() - max(time.time() - LAUNCHED_AT, 0.0), "launch"
     return time.perf_counter(), "the call"

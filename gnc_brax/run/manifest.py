@@ -42,14 +42,14 @@ def kept(folder) -> bool:
 def entries(folder) -> Optional[Dict[str, str]]:
     """The folder's entries, or None where it has no manifest; a damaged one is a
     ConfigError (nothing is deleted on a guess)."""
-    from gnc_brax.run import records
+    from gnc_brax.run import records  # lazy: pydantic
     if not kept(folder):
         return None
     return records.read_file(_path(folder), records.ManifestFile)["entries"]
 
 
 def _write(folder: Path, table: Dict[str, str]) -> None:
-    from gnc_brax.run.distributed import is_primary
+    from gnc_brax.run.distributed import is_primary  # lazy: jax
     if not is_primary():
         return
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{NAME}.")

@@ -220,9 +220,9 @@ def read_config(path, settings: bool = True) -> dict:
         return info
     where = f"{path}: field config"
     if info.get("offline"):
-        from gnc_brax.offline.config import OfflineConfig as cls
+        from gnc_brax.offline.config import OfflineConfig as cls  # lazy: jax
     else:
-        from gnc_brax.config import TrainConfig as cls
+        from gnc_brax.config import TrainConfig as cls  # lazy: jax
     _settings_schema(cls)(info["config"], where)
     return info
 
@@ -231,7 +231,7 @@ def read_config(path, settings: bool = True) -> dict:
 def _settings_schema(cls):
     """A checker of a config dataclass's fields by their annotations (strict), then by the
     range and choices in their metadata; a name the dataclass lacks is refused."""
-    from gnc_brax.agents.base import check_value
+    from gnc_brax.agents.base import check_value  # lazy: jax
     fields = {f.name: f for f in dataclasses.fields(cls)}
     # A field whose default is None takes None, whatever its annotation says.
     adapters = {n: pydantic.TypeAdapter(Optional[f.type] if f.default is None else f.type)

@@ -56,7 +56,7 @@ def foreign_entries(path: Path) -> list:
 def _our_config(path: Path):
     """The folder's config.json if it is one of our runs' (its sections checked; its settings
     may be another version's), else None."""
-    from gnc_brax.run import records
+    from gnc_brax.run import records  # lazy: pydantic
     try:
         info = records.read_config(path / "config.json", settings=False)
     except ConfigError:
@@ -89,7 +89,7 @@ def _clear(path: Path) -> None:
 def _check_replaceable(out: Path, overwrite: bool) -> None:
     if not _contents(out):
         return
-    from gnc_brax.run import runlog
+    from gnc_brax.run import runlog  # lazy: pydantic
     if not overwrite and (_has_our_config(out) or runlog.is_finished(out)):
         what = "a finished run" if runlog.is_finished(out) else "files of another run"
         raise ConfigError(f"--out {out} already holds {what}; pass --overwrite to replace it")

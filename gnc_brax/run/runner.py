@@ -169,7 +169,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
     ``on_record`` is called with each epoch's record once it is written. ``eval_env``,
     ``randomization_fn``: as ``loop.make_train``'s."""
-    from gnc_brax.loop import make_train
+    from gnc_brax.loop import make_train  # lazy: mujoco
     clock = run_clock()  # (start, its words)
     num_devices = resolve_devices(config)
     check_memory(config)  # the replay buffer alone: refused before the env is even built
