@@ -64,29 +64,20 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
 
 def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
     from gnc_brax.cli import checkpoint_schedule, default_out
-    from gnc_brax.config import ConfigError
     if args.resume is not None:
-        from gnc_brax.run import runlog
-        from gnc_brax.run.runner import resume_config
-        from gnc_brax.run.runlog import read_run_config
-        info = read_run_config(args.resume)
-        if info.get("offline"):
-            if args.num_timesteps is not None:
-                raise ConfigError("an offline run's budget can't be raised on --resume")
+        from gnc_brax.run.resumed import resumed
+        r = resumed(args.resume, args.num_timesteps)
+        if r.kind == "offline":
             from gnc_brax.offline.cli import resume_offline
             return diverged_exit(resume_offline(args.resume, print_fn=print_fn))
-        config, hyper, checkpoints = resume_config(args.resume, args.num_timesteps)
-        if "sweep" in info:
-            from gnc_brax.sweeps import resume_sweep_args, run_sweep
-            if args.num_timesteps is not None:
-                raise ConfigError("a sweep's budget can't be raised on --resume")
-            axes, seeds, per_batch, pbt_every = resume_sweep_args(info)
+        if r.kind == "sweep":
+            from gnc_brax.sweeps import run_sweep
             return diverged_exit(run_sweep(
-                config, hyper, axes, seeds, args.resume, runs_per_batch=per_batch,
-                resume=True, checkpoints=checkpoints, print_fn=print_fn,
-                pbt_every=pbt_every))
+                r.config, r.hyper, r.axes, r.seeds, args.resume, runs_per_batch=r.runs_per_batch,
+                resume=True, checkpoints=r.checkpoints, print_fn=print_fn,
+                pbt_every=r.pbt_every))
         from gnc_brax.run.runner import train_run
-        train_run(config, hyper, args.resume, resume=True, checkpoints=checkpoints,
+        train_run(r.config, r.hyper, args.resume, resume=True, checkpoints=r.checkpoints,
                   print_fn=print_fn)
         return 0
     if axes is not None:

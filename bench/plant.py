@@ -178,6 +178,13 @@ LAYOUT = [
  ("an import kept in a function without its reason", "gnc_brax/__init__.py",
   "        from gnc_brax import export  # lazy: jax\n", "        from gnc_brax import export\n",
   "tests/test_layout.py -k says_why"),
+ ("a sweep's budget raised on --resume (the rule dropped from run/resumed.py)",
+  "gnc_brax/run/resumed.py",
+  "    if num_timesteps is not None:\n        raise ConfigError(\"a sweep's budget",
+  "    if False:\n        raise ConfigError(\"a sweep's budget",
+  "tests/test_sweep.py -k own_request"),
+ ("a single run's resume of a sweep's folder let through", "gnc_brax/api.py",
+  '    if r.kind != "run":', "    if False:", "tests/test_sweep.py -k own_request"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT}
 

@@ -139,11 +139,14 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
                      **same: Any):
     """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints): the run's own; ``given``,
     the keywords that would change it, refused; ``same`` (algo, seed), where given, its own."""
-    from gnc_brax.run.runner import resume_config  # lazy: jax
+    from gnc_brax.run.resumed import resumed  # lazy: jax
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
                           f"num_timesteps may raise its budget); drop {', '.join(given)}")
-    config, hyper, checkpoints = resume_config(resume, num_timesteps)
+    r = resumed(resume, num_timesteps)
+    if r.kind != "run":  # gnc_brax.sweep resumes a sweep; train.py --resume an offline run
+        raise ConfigError(f"resume {resume}: a folder of a {r.kind}, not of one online run")
+    config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
     if config.env != name:
         raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
     for key, value in same.items():
@@ -317,20 +320,17 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
 def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
     """(config, hyper, axes, seeds, runs_per_batch, checkpoints) of the sweep in ``resume``."""
     from gnc_brax.run.runlog import read_run_config  # lazy: jax
-    from gnc_brax.run.runner import resume_config  # lazy: jax
-    from gnc_brax.sweeps import resume_sweep_args  # lazy: jax
+    from gnc_brax.run.resumed import resumed  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
         raise ConfigError(f"resume continues the sweep as it was configured; drop "
                           f"{', '.join(given)}")
-    info = read_run_config(resume)
-    if "sweep" not in info:
+    if "sweep" not in read_run_config(resume):
         raise ConfigError(f"resume {resume}: not a sweep's folder (gnc_brax.train resumes a run)")
-    config, hyper, checkpoints = resume_config(resume, None)
-    if config.env != name:
-        raise ConfigError(f"resume {resume}: the sweep trained env {config.env}, not {name}")
-    axes, seeds, per_batch, pbt_every = resume_sweep_args(info)
-    return config, hyper, axes, seeds, per_batch, checkpoints, pbt_every
+    r = resumed(resume)
+    if r.config.env != name:
+        raise ConfigError(f"resume {resume}: the sweep trained env {r.config.env}, not {name}")
+    return r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every
 
 
 def make_policy_fn(trainer, hyper_values: dict):

@@ -26,9 +26,9 @@ from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
 from gnc_brax.run.driver import Interrupted
 from gnc_brax.cli import OneLineParser, parse_int, parse
-from gnc_brax.sweeps import resume_sweep_args, run_sweep, exact_text
+from gnc_brax.sweeps import run_sweep, exact_text
 from gnc_brax.run.jobs import run_status
-from gnc_brax.run.runner import resume_config
+from gnc_brax.run.resumed import resumed
 from envs import get_spec, UnknownEnvError
 
 SETTINGS = ("seeds", "num_timesteps", "flags", "sweep")  # what a folder's cells were run with
@@ -75,8 +75,9 @@ def cell_argv(env: str, algo: str, args) -> List[str]:
 
 def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
     if (cell_dir / runlog.CONFIG).exists() and checkpoint.latest(cell_dir) is not None:
-        config, hyper, checkpoints = resume_config(cell_dir)
-        axes, seeds, per_batch, _ = resume_sweep_args(runlog.read_config(cell_dir))
+        r = resumed(cell_dir)
+        config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
+        axes, seeds, per_batch = r.axes, r.seeds, r.runs_per_batch
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
         run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch, resume=True,
                   checkpoints=checkpoints, print_fn=print_fn)

@@ -351,6 +351,32 @@ def test_a_resume_checks_every_member_as_a_single_run_is_checked(stopped_sweep, 
     assert digest(root) == before
 
 
+def test_a_sweeps_folder_resumes_by_its_own_request_and_nothing_else(stopped_sweep, tmp_path,
+                                                                     capsys):
+    """Issue 53 part 3: ``run.resumed`` reads a folder's config.json once into what continuing
+    it needs (its kind, axes, seeds, batches), for every entry point; a sweep's budget is not
+    raised and a single run's resume is refused for it, in one line, nothing changed."""
+    import gnc_brax
+    import train
+    from gnc_brax.run.resumed import resumed
+    from tests.test_run_safety import digest
+    root = tmp_path / "sweep"
+    shutil.copytree(stopped_sweep, root)
+    r = resumed(root)
+    assert (r.kind, r.axes, r.seeds, r.runs_per_batch, r.pbt_every) == (
+        "sweep", [("beta", [0.0, 0.2])], 2, 2, None)
+    assert r.config == TrainConfig(**{**TINY, "impl": "jax",  # auto, resolved and recorded
+                                      "steps_per_epoch": r.config.steps_per_epoch})
+    before = digest(root)
+    assert train.main(["--resume", str(root), "--num_timesteps", "100000",
+                       "--compile_cache", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a sweep's budget can't be raised" in err, err
+    with pytest.raises(ConfigError, match="a folder of a sweep, not of one online run"):
+        gnc_brax.train("point_mass", resume=str(root))
+    assert digest(root) == before
+
+
 def test_no_single_run_writes_into_a_sweep(stopped_sweep, tmp_path, capsys):
     """Into a member's folder, idle or not, and under a folder another run holds: refused
     before anything is written."""

@@ -20,6 +20,7 @@ from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: 
 from gnc_brax.run.host_loop import run_job
 from gnc_brax.run.jobs import Job, RunSpec
 from gnc_brax.run.programs import NAMES, Programs
+from gnc_brax.run.resumed import resume_config  # noqa: F401  (re-exported: its old home)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 
@@ -284,56 +285,3 @@ def closing_line(run_dir, record: dict, wall_s: float) -> str:
             f"{runlog.format_duration(wall_s)}; results in {run_dir}")
 
 
-def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
-    """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
-    program and the steps done are the same; more epochs are added."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ConfigError(f"--resume {run_dir}: no such folder")
-    try:
-        info = runlog.read_config(run_dir)
-        # A folder from before --impl stepped on MJX's JAX implementation: resume it there.
-        config = TrainConfig(**{"impl": "jax", **info["config"]})
-        hyper = dict(info["hyper"])
-        validate_config(config)
-        if set(hyper) != set(default_hyper(config.algo)):  # another algo's or version's
-            raise ConfigError(f"--resume {run_dir}: its config.json's traced values "
-                              f"({', '.join(sorted(hyper))}) are not those of its algo "
-                              f"{config.algo}: the file was edited, or written by an older "
-                              f"version of gnc_brax; its checkpoint can't be resumed (the run "
-                              f"still evaluates with --eval)")
-        validate_hyper(config.algo, hyper)
-    except ConfigError:
-        raise
-    except Exception:
-        raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
-                          f"(config.json missing or foreign)") from None
-    if checkpoint.latest(run_dir) is None:
-        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
-    if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
-                                        or "sweep" in info):
-        raise ConfigError(f"--resume {run_dir}: the {'sweep' if 'sweep' in info else 'run'} "
-                          f"is finished, nothing to resume"
-                          + ("" if "sweep" in info else "; a raised --num_timesteps trains it "
-                             "further"))
-    sched = schedule(config)
-    config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
-    if num_timesteps is not None and num_timesteps != config.num_timesteps:
-        done = sched.total_env_steps(config)
-        per_epoch = sched.steps_per_epoch * config.num_envs
-        evals = (num_timesteps - sched.prefill_steps * config.num_envs) // per_epoch
-        if evals < config.num_evals:
-            raise ConfigError(f"--num_timesteps {num_timesteps} is below the run's budget "
-                              f"({done} env steps); it may only be raised")
-        config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
-    run = info.get("run", {})
-    try:
-        if "checkpoint" in run:
-            schedule_ = checkpoint.Schedule.checked(**run["checkpoint"])
-        else:  # folders written before the time-based schedule
-            schedule_ = checkpoint.Schedule.checked(every=run.get("checkpoint_every", 1),
-                                                    keep=run.get("keep_checkpoints", 2))
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
-                          f"resume") from None
-    return config, hyper, schedule_

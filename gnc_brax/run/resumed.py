@@ -1,0 +1,112 @@
+"""Resume in one place (issue 53 part 3): a run folder's config.json read once, checked, into
+what continuing it needs, whatever kind of run it holds. ``train.py --resume``,
+``gnc_brax.train(resume=)``, ``gnc_brax.sweep(resume=)`` and a comparison's cells all call
+``resumed``; the rules of a resume (no such folder, not ours, finished, no checkpoint, a budget
+that may only be raised, and only for a single run) are written here and nowhere else."""
+import dataclasses
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, validate_config,
+                             validate_hyper)
+from gnc_brax.run import checkpoint, runlog
+
+KINDS = ("run", "sweep", "offline")
+
+
+@dataclasses.dataclass(frozen=True)
+class Resumed:
+    """What a run folder asks for when it is continued (its config.json, read once)."""
+    folder: Path
+    kind: str  # one of KINDS
+    info: dict  # the checked config.json
+    config: Optional[TrainConfig] = None  # online runs and sweeps
+    hyper: Optional[dict] = None
+    checkpoints: Optional[checkpoint.Schedule] = None
+    axes: List[Tuple[str, List[float]]] = dataclasses.field(default_factory=list)  # a sweep's
+    seeds: int = 1
+    runs_per_batch: Optional[int] = None
+    pbt_every: Optional[int] = None
+
+
+def resumed(run_dir, num_timesteps: Optional[int] = None) -> Resumed:
+    """``run_dir``'s own request, checked; ``num_timesteps`` raises a single run's budget."""
+    run_dir = Path(run_dir)
+    info = runlog.read_run_config(run_dir)
+    if info.get("offline"):
+        if num_timesteps is not None:
+            raise ConfigError("an offline run's budget can't be raised on --resume")
+        return Resumed(run_dir, "offline", info)
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such folder")
+    config, hyper, checkpoints = settings_of(run_dir, info, num_timesteps)
+    if "sweep" not in info:
+        return Resumed(run_dir, "run", info, config, hyper, checkpoints)
+    if num_timesteps is not None:
+        raise ConfigError("a sweep's budget can't be raised on --resume")
+    sweep = info["sweep"]
+    return Resumed(run_dir, "sweep", info, config, hyper, checkpoints,
+                   axes=[(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]],
+                   seeds=int(sweep["seeds"]), runs_per_batch=int(sweep["runs_per_batch"]),
+                   pbt_every=(sweep.get("pbt") or {}).get("every"))
+
+
+def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
+    """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
+    program and the steps done are the same; more epochs are added."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such folder")
+    return settings_of(run_dir, runlog.read_run_config(run_dir), num_timesteps)
+
+
+def settings_of(run_dir: Path, info: dict, num_timesteps: Optional[int] = None):
+    """``resume_config`` of a config.json already read (``info``; {} where there is none)."""
+    try:
+        if not info:  # none there: reading it says so in its one line
+            info = runlog.read_config(run_dir)
+        # A folder from before --impl stepped on MJX's JAX implementation: resume it there.
+        config = TrainConfig(**{"impl": "jax", **info["config"]})
+        hyper = dict(info["hyper"])
+        validate_config(config)
+        if set(hyper) != set(default_hyper(config.algo)):  # another algo's or version's
+            raise ConfigError(f"--resume {run_dir}: its config.json's traced values "
+                              f"({', '.join(sorted(hyper))}) are not those of its algo "
+                              f"{config.algo}: the file was edited, or written by an older "
+                              f"version of gnc_brax; its checkpoint can't be resumed (the run "
+                              f"still evaluates with --eval)")
+        validate_hyper(config.algo, hyper)
+    except ConfigError:
+        raise
+    except Exception:
+        raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
+                          f"(config.json missing or foreign)") from None
+    if checkpoint.latest(run_dir) is None:
+        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
+    if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
+                                        or "sweep" in info):
+        raise ConfigError(f"--resume {run_dir}: the {'sweep' if 'sweep' in info else 'run'} "
+                          f"is finished, nothing to resume"
+                          + ("" if "sweep" in info else "; a raised --num_timesteps trains it "
+                             "further"))
+    sched = schedule(config)
+    config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
+    if num_timesteps is not None and num_timesteps != config.num_timesteps:
+        done = sched.total_env_steps(config)
+        per_epoch = sched.steps_per_epoch * config.num_envs
+        evals = (num_timesteps - sched.prefill_steps * config.num_envs) // per_epoch
+        if evals < config.num_evals:
+            raise ConfigError(f"--num_timesteps {num_timesteps} is below the run's budget "
+                              f"({done} env steps); it may only be raised")
+        config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
+    run = info.get("run", {})
+    try:
+        if "checkpoint" in run:
+            schedule_ = checkpoint.Schedule.checked(**run["checkpoint"])
+        else:  # folders written before the time-based schedule
+            schedule_ = checkpoint.Schedule.checked(every=run.get("checkpoint_every", 1),
+                                                    keep=run.get("keep_checkpoints", 2))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
+                          f"resume") from None
+    return config, hyper, schedule_
