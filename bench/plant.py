@@ -184,7 +184,8 @@ LAYOUT = [
   "    if False:\n        raise ConfigError(\"a sweep's budget",
   "tests/test_sweep.py -k own_request"),
  ("a single run's resume of a sweep's folder let through", "gnc_brax/api.py",
-  '    if r.kind != "run":', "    if False:", "tests/test_sweep.py -k own_request"),
+  '        for kind in ("sweep", "offline")})', '        for kind in ()})',
+  "tests/test_sweep.py -k own_request"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT}
 

@@ -143,9 +143,9 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
                           f"num_timesteps may raise its budget); drop {', '.join(given)}")
-    r = resumed(resume, num_timesteps)
-    if r.kind != "run":  # gnc_brax.sweep resumes a sweep; train.py --resume an offline run
-        raise ConfigError(f"resume {resume}: a folder of a {r.kind}, not of one online run")
+    r = resumed(resume, num_timesteps, refused={  # gnc_brax.sweep, train.py --resume do those
+        kind: f"resume {resume}: a folder of a {kind}, not of one online run"
+        for kind in ("sweep", "offline")})
     config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
     if config.env != name:
         raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
@@ -319,15 +319,13 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
 
 def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
     """(config, hyper, axes, seeds, runs_per_batch, checkpoints) of the sweep in ``resume``."""
-    from gnc_brax.run.runlog import read_run_config  # lazy: jax
     from gnc_brax.run.resumed import resumed  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
         raise ConfigError(f"resume continues the sweep as it was configured; drop "
                           f"{', '.join(given)}")
-    if "sweep" not in read_run_config(resume):
-        raise ConfigError(f"resume {resume}: not a sweep's folder (gnc_brax.train resumes a run)")
-    r = resumed(resume)
+    not_a_sweep = f"resume {resume}: not a sweep's folder (gnc_brax.train resumes a run)"
+    r = resumed(resume, refused={"run": not_a_sweep, "offline": not_a_sweep})
     if r.config.env != name:
         raise ConfigError(f"resume {resume}: the sweep trained env {r.config.env}, not {name}")
     return r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every

@@ -184,12 +184,3 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
                          checkpoints=checkpoints, resume=resume, overwrite=overwrite,
                          stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)
     return {**result, "sweep_dir": result["root"]}
-
-
-def resume_sweep_args(info: dict):
-    """The saved sweep's (axes, seeds, runs_per_batch, pbt_every or None) from its
-    config.json."""
-    sweep = info["sweep"]
-    axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]]
-    every = (sweep.get("pbt") or {}).get("every")
-    return axes, int(sweep["seeds"]), int(sweep["runs_per_batch"]), every

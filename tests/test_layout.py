@@ -94,15 +94,17 @@ def imported_modules(path: Path, known) -> set:
     """Our modules ``path`` imports anywhere in it: ``from P import m`` is ``P.m`` where that is a
     module (not the package P: importing a submodule runs P's __init__, which imports nothing
     of ours that sits higher, checked by the same test), else ``P``."""
-    out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            for a in node.names:
-                full = f"{node.module}.{a.name}"
-                out.add(full if full in known else node.module)
-        elif isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
-    return out & known
+    return set().union(*(targets(n, known) for n in ast.walk(ast.parse(path.read_text()))))
+
+
+def targets(node, known) -> set:
+    """Our modules one import statement imports (none for another node)."""
+    if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+        return {f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known else node.module
+                for a in node.names} & known
+    if isinstance(node, ast.Import):
+        return {a.name for a in node.names} & known
+    return set()
 
 
 def test_no_import_runs_back_up_a_layer():
@@ -123,17 +125,9 @@ def lazy_imports(path: Path, known):
     main = [n for n in tree.body if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)]
     in_main = {id(x) for n in main for x in ast.walk(n)}
     for node in ast.walk(tree):
-        if id(node) in at_top or id(node) in in_main:
-            continue
-        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            targets = {f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known
-                       else node.module for a in node.names} & known
-        elif isinstance(node, ast.Import):
-            targets = {a.name for a in node.names} & known
-        else:
-            continue
-        if targets:
-            yield node, targets, lines[node.lineno - 1]
+        ours = set() if id(node) in at_top or id(node) in in_main else targets(node, known)
+        if ours:
+            yield node, ours, lines[node.lineno - 1]
 
 
 def test_every_import_left_in_a_function_says_why():

@@ -5,7 +5,7 @@ what continuing it needs, whatever kind of run it holds. ``train.py --resume``,
 that may only be raised, and only for a single run) are written here and nowhere else."""
 import dataclasses
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import List, Mapping, Optional, Tuple
 
 from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, validate_config,
                              validate_hyper)
@@ -29,18 +29,23 @@ class Resumed:
     pbt_every: Optional[int] = None
 
 
-def resumed(run_dir, num_timesteps: Optional[int] = None) -> Resumed:
-    """``run_dir``'s own request, checked; ``num_timesteps`` raises a single run's budget."""
+def resumed(run_dir, num_timesteps: Optional[int] = None,
+            refused: Mapping[str, str] = {}) -> Resumed:
+    """``run_dir``'s own request, checked; ``num_timesteps`` raises a single run's budget;
+    ``refused``: kind -> the one line for a folder of that kind, said before any other check."""
     run_dir = Path(run_dir)
     info = runlog.read_run_config(run_dir)
-    if info.get("offline"):
+    kind = "offline" if info.get("offline") else "sweep" if "sweep" in info else "run"
+    if kind in refused:
+        raise ConfigError(refused[kind])
+    if kind == "offline":
         if num_timesteps is not None:
             raise ConfigError("an offline run's budget can't be raised on --resume")
         return Resumed(run_dir, "offline", info)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
     config, hyper, checkpoints = settings_of(run_dir, info, num_timesteps)
-    if "sweep" not in info:
+    if kind == "run":
         return Resumed(run_dir, "run", info, config, hyper, checkpoints)
     if num_timesteps is not None:
         raise ConfigError("a sweep's budget can't be raised on --resume")

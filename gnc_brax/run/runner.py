@@ -14,8 +14,7 @@ from envs import get_spec
 from gnc_brax import logs, replay
 from gnc_brax.run import console, distributed, runlog, checkpoint
 from gnc_brax.run.provenance import code_version, device_description, versions
-from gnc_brax.config import (ConfigError, TrainConfig, make_hyper, schedule, default_hyper,
-                             validate_config, validate_hyper)
+from gnc_brax.config import ConfigError, TrainConfig, make_hyper, schedule
 from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: F401 (re-exported)
 from gnc_brax.run.host_loop import run_job
 from gnc_brax.run.jobs import Job, RunSpec
