@@ -38,6 +38,9 @@
 #                                       # (brax cg xml: bench/physics_settings.py); needs warp-lang
 #   bash bench/gpu_session.sh profile   # issue 51 part 5: one humanoid epoch traced, device time by
 #                                       # op and idle time (bench/epoch_profile.py), IMPLS (jax warp)
+#   bash bench/gpu_session.sh ratio     # Algorithm 1's update ratio: gnc beta=0,0.05 x 5 seeds, 32
+#                                       # envs x 32 updates per step, to STEPS (300000), TASK (hopper),
+#                                       # --mechanism_metrics true; the cell's records, no parameters
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -191,6 +194,17 @@ case "${1:-bench}" in
         --config "{\"impl\": \"$I\"}" --json "$OUT/epoch_profile_$I.json" 2>&1 \
         | grep -v -E "Warning|^Module " | tee -a "$OUT/epoch_profile.log"
     done ;;
+  ratio)
+    D=/tmp/ratio_${TASK:-hopper}
+    date -u +%FT%TZ | tee "$OUT/date.txt"
+    timeout ${EACH_S:-560} python train.py --env ${TASK:-hopper} --algo gnc --sweep beta=0,0.05 \
+      --seeds 5 --num_envs 32 --grad_updates_per_step 32 --num_timesteps ${STEPS:-300000} \
+      --num_evals 6 --mechanism_metrics true --out $D --overwrite 2>&1 \
+      | grep -v -E -i "warn|^Module " | tee "$OUT/ratio_${TASK:-hopper}.log"
+    find $D -name checkpoints -type d -prune -exec rm -rf {} +
+    find $D \( -name params.msgpack -o -name .lock \) -delete
+    python -m gnc_brax.mechanism_report $D --out $D > /dev/null
+    tar czf "$OUT/ratio_${TASK:-hopper}.tgz" -C /tmp "ratio_${TASK:-hopper}" ;;
   presets)
     timeout ${EACH_S:-560} python bench/solver_presets.py --env ${TASK:-hopper} \
       --num_timesteps ${STEPS:-5000000} --impl ${IMPL:-auto} --json "$OUT/presets_${TASK:-hopper}.json" \
