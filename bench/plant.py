@@ -6,6 +6,7 @@ then the file restored.
     python bench/plant.py offline [INDEX...]     # the offline datasets' records and table
     python bench/plant.py warp [INDEX...]        # MuJoCo Warp (--impl warp)
     python bench/plant.py layout [INDEX...]      # the layers' import test (issue 53)
+    python bench/plant.py request [INDEX...]     # the API's typed request (issue 53 part 1)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -187,7 +188,23 @@ LAYOUT = [
   '        for kind in ("sweep", "offline")})', '        for kind in ()})',
   "tests/test_sweep.py -k own_request"),
 ]
-GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT}
+REQUEST = [
+ ("a string taken for a bool (bool('false') is True)", "gnc_brax/request.py",
+  "        if is_bool(value):\n            return bool(value)",
+  "        if is_bool(value) or isinstance(value, str):\n            return bool(value)",
+  "tests/test_request.py"),
+ ("Brax's learning_rate sets the actor's only", "gnc_brax/request.py",
+  '"learning_rate": ("lr_actor", "lr_critic")', '"learning_rate": ("lr_actor",)',
+  "tests/test_request.py -k cli_parse"),
+ ("the request parsed from a command line again", "gnc_brax/request.py",
+  "    args = parser.parse_args([])", '    args = parser.parse_args(["--env", env])',
+  "tests/test_request.py -k command_line"),
+ ("a swept list dropped from the API's sweep", "gnc_brax/api.py",
+  "**fixed), swept=swept, pbt=pbt)", "**fixed), swept={}, pbt=pbt)",
+  "tests/test_api.py -k sweep_returns_every_member"),
+]
+GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
+          "request": REQUEST}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -4,8 +4,10 @@
                                                   progress_fn=lambda step, m: print(step, m))
     policy = jax.jit(make_policy(params))          # (obs, key) -> (action, extras)
 
-The same flags, checks, loop and run folder as ``train.py`` (the arguments become its flags and
-go through its parser, so a bad one raises the ``ValueError`` the CLI would print). Every
+The same settings, checks, loop and run folder as ``train.py``: the keywords' values are checked
+by the kind of the flag each stands for and go through the rules the CLI's flags go through
+(``request.from_keywords``, a ``RunRequest``; no command line is made of them), so a bad one
+raises the ``ValueError`` the CLI would print, in the keyword's words. Every
 keyword is checked before anything compiles: a callback that is not callable, a flag of
 ``train.py`` that no keyword stands for (``eval``, ``compile_cache``, ...), a run's own
 setting given beside ``resume``, a Brax name given beside ours are refused, naming it.
@@ -19,13 +21,8 @@ from typing import Any, Callable, Optional, Union
 
 from gnc_brax.errors import ConfigError
 from gnc_brax.run import console
+from gnc_brax.request import BRAX_NAMES
 from envs import registry
-
-# Brax's SAC argument -> ours. Where Brax's default differs from Table 1's, ours stands.
-BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma",),
-              "normalize_observations": ("normalize_obs",), "min_replay_size": ("learning_starts",),
-              "max_replay_size": ("buffer_size",), "reward_scaling": ("reward_scale",)}
-
 
 def env_name(environment) -> tuple:
     """-> (name recorded in config.json, env object or None). A string is a registry name or
@@ -124,17 +121,6 @@ def in_keywords(fn):
     return call
 
 
-def flags(**values) -> list:
-    out = []
-    for name, value in values.items():
-        if value is None:
-            continue
-        for ours in BRAX_NAMES.get(name, (name,)):
-            text = ("true" if value else "false") if isinstance(value, bool) else str(value)
-            out += [f"--{ours}", text]
-    return out
-
-
 def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given: list,
                      **same: Any):
     """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints): the run's own; ``given``,
@@ -195,7 +181,7 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     """
     from gnc_brax import logs  # lazy: jax
     from gnc_brax.run import runlog  # lazy: jax
-    from gnc_brax.cli import checkpoint_schedule, parse  # lazy: jax
+    from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.run.runner import train_run  # lazy: jax
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
     print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
@@ -215,11 +201,10 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
                                                       algo=algo, seed=seed)
         out, loggers = Path(resume), logs.DEFAULT  # (a resume keeps the run's own loggers)
     else:
-        args, config, hyper, axes = parse(["--env", name] + flags(
-            algo=algo, seed=seed, num_timesteps=num_timesteps, **values))
-        if axes:
-            raise ConfigError("gnc_brax.train is one run; gnc_brax.sweep runs several")
-        checkpoints, loggers = checkpoint_schedule(args), args.logger
+        request = from_keywords(name, dict(algo=algo, seed=seed, num_timesteps=num_timesteps,
+                                           **values))
+        config, hyper = request.config, request.hyper
+        checkpoints, loggers = request.checkpoints, request.loggers
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
@@ -255,10 +240,9 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax import logs, pbt_report  # lazy: jax
-    from gnc_brax.pbt import flags as pbt_flags  # lazy: jax
     from gnc_brax.run import runlog  # lazy: jax
     from gnc_brax.run.jobs import run_status  # lazy: jax
-    from gnc_brax.cli import checkpoint_schedule, parse  # lazy: jax
+    from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.loop import make_train  # lazy: jax
     from gnc_brax.sweeps import run_sweep  # lazy: jax
     check_callables(print_fn=print_fn)
@@ -271,7 +255,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                           f"{seeds!r}")
     name, env = env_name(environment)
     eval_env = checked_given(eval_env, randomization_fn)
-    pbt_argv, again = pbt_flags(pbt), resume is not None
+    again = resume is not None
     if again:
         given = {**({"seeds": seeds} if seeds is not None else {}),
                  **({"overwrite": True} if overwrite else {}),
@@ -284,13 +268,11 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     else:
         swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
         fixed = {k: v for k, v in values.items() if k not in swept}
-        argv = ["--env", name, "--seeds", str(1 if seeds is None else int(seeds))] + flags(
-            algo=algo, **fixed) + pbt_argv
-        for k, v in swept.items():
-            argv += ["--sweep", f"{k}=" + ",".join(repr(float(x)) for x in v)]
-        args, config, hyper, axes = parse(argv)
-        seeds, per_batch, pbt_every = args.seeds, args.runs_per_batch, args.pbt_every
-        checkpoints, loggers = checkpoint_schedule(args), args.logger
+        r = from_keywords(name, dict(algo=algo, seeds=1 if seeds is None else int(seeds),
+                                     **fixed), swept=swept, pbt=pbt)
+        config, hyper, axes, seeds, per_batch, pbt_every = (
+            r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.pbt_every)
+        checkpoints, loggers = r.checkpoints, r.loggers
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
         root = Path(temporary.name) / "sweep" if temporary else Path(out)

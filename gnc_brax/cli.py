@@ -272,13 +272,7 @@ def default_out(config: TrainConfig, sweep: bool = False) -> str:
     return f"runs/{'sweep-' if sweep else ''}{env}-{config.algo}-{stamp}"
 
 
-def parse(argv: Optional[List[str]] = None):
-    """-> (args, config, hyper, sweep axes or None)."""
-    from gnc_brax.sweeps import parse_axes  # lazy: pydantic
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.list_envs:
-        return args, None, None, None
+def check_schedule_flags(args: argparse.Namespace) -> None:
     for name, field in SCHEDULE_FLAGS.items():  # the rule a resume reads config.json by
         value = getattr(args, name)
         if value is not None and not Schedule.fits(field, value):
@@ -288,6 +282,15 @@ def parse(argv: Optional[List[str]] = None):
     if args.checkpoint_every is not None and args.checkpoint_interval is not None:
         raise ConfigError("--checkpoint_every and --checkpoint_interval are two ways to say "
                           "when to write; give one")
+
+
+def parse(argv: Optional[List[str]] = None):
+    """-> (args, config, hyper, sweep axes or None)."""
+    from gnc_brax.sweeps import sweep_pairs  # lazy: pydantic
+    args = build_parser().parse_args(argv)
+    if args.list_envs:
+        return args, None, None, None
+    check_schedule_flags(args)
     if args.resume is not None:
         given = [n for n in given_flags(args, TrainConfig, ALGOS) if n != "num_timesteps"]
         given += ["sweep"] if args.sweep else []
@@ -301,6 +304,15 @@ def parse(argv: Optional[List[str]] = None):
             raise ConfigError(f"--resume continues the run as it was configured; "
                               f"{', '.join('--' + g for g in given)} would change it")
         return args, None, None, None
+    return (args,) + checked(args, sweep_pairs(args.sweep))
+
+
+def checked(args: argparse.Namespace, sweep) -> tuple:
+    """A new run's flags, parsed from argv (``parse``) or set from Python values
+    (``request.from_keywords``), and ``sweep``'s (name, values) pairs -> (config, hyper, sweep
+    axes or None), every rule checked; ``args``' seeds, logger and pbt_every filled in."""
+    from gnc_brax.sweeps import checked_axes  # lazy: pydantic
+    check_schedule_flags(args)
     args.logger = logs.DEFAULT if args.logger is None else logs.parse_loggers(args.logger)
     args.seeds = 1 if args.seeds is None else args.seeds
     config, hyper = resolve(args)
@@ -318,7 +330,7 @@ def parse(argv: Optional[List[str]] = None):
     if tiny:  # the run computes in float32: such a value would train as 0
         raise ConfigError(f"--{tiny[0]} {hyper[tiny[0]]!r} is 0 in float32, the run's "
                           f"precision; give 0 or a value of at least 1.2e-38")
-    axes = parse_axes(args.sweep, config.algo, settings=dataclasses.asdict(config))
+    axes = checked_axes(sweep, config.algo, settings=dataclasses.asdict(config))
     is_sweep = bool(axes) or args.seeds > 1
     if args.runs_per_batch is not None and not is_sweep:
         raise ConfigError("--runs_per_batch splits a sweep's runs into batches; this is one run")
@@ -333,4 +345,4 @@ def parse(argv: Optional[List[str]] = None):
         members = int(np.prod([len(v) for _, v in axes])) * args.seeds
         pbt.check(args.pbt_every, axes, members, config.num_evals, args.runs_per_batch,
                   config.algo, dataclasses.asdict(config))
-    return args, config, hyper, (axes if is_sweep else None)
+    return config, hyper, (axes if is_sweep else None)

@@ -23,18 +23,31 @@ from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
 
+def sweep_pairs(items: Sequence[str]) -> List[Tuple[str, List[str]]]:
+    """``["beta=0,0.1"]`` -> ``[("beta", ["0", "0.1"])]``: --sweep's text split, not checked."""
+    pairs = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not values.strip():
+            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
+        pairs.append((name.strip().lstrip("-"), values.split(",")))
+    return pairs
+
+
 def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
                settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
-    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``;
-    only traced hyperparameters that ``algo`` reads with ``settings`` (the run's config)."""
+    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``."""
+    return checked_axes(sweep_pairs(items), algo, config_cls, settings)
+
+
+def checked_axes(pairs, algo: str, config_cls=TrainConfig,
+                 settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
+    """(name, values) pairs, each value a number or its text -> the sweep's axes; only traced
+    hyperparameters that ``algo`` reads with ``settings`` (the run's config)."""
     static = {f.name for f in dataclasses.fields(config_cls)}
     sweepable = ", ".join(default_hyper(algo))
     axes, seen = [], set()
-    for item in items:
-        name, sep, values = item.partition("=")
-        name = name.strip().lstrip("-")
-        if not sep or not values.strip():
-            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
+    for name, values in pairs:
         if name in static:
             raise ConfigError(
                 f"--sweep {name}: can't be swept, it is static (it fixes array shapes or the "
@@ -46,11 +59,13 @@ def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
             raise ConfigError(f"--sweep {name} given twice")
         seen.add(name)
         parsed = []
-        for text in values.split(","):
+        for given in values:
             try:
-                value = float(text)
-            except ValueError:
-                raise ConfigError(f"--sweep {name}: not a number: {text!r}") from None
+                if isinstance(given, bool):  # float(True) is 1.0: a slip, not a value
+                    raise ValueError
+                value = float(given)
+            except (TypeError, ValueError):
+                raise ConfigError(f"--sweep {name}: not a number: {given!r}") from None
             validate_hyper(algo, {name: value})
             twin = [v for v in parsed if np.float32(v) == np.float32(value)]
             if twin:

@@ -224,12 +224,13 @@ def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
     """No params.msgpack yet: load_policy reads the latest checkpoint; the policy it gives
     scores, in the run's own evaluation episodes, what metrics.jsonl recorded for that epoch."""
     from gnc_brax.acting import eval_key, evaluate
-    from gnc_brax.cli import parse
+    from gnc_brax.request import from_keywords
     from gnc_brax.run.runner import train_run
     out = tmp_path / "run"
     name, env = api.env_name(Drift())
     settings = {k: v for k, v in TINY.items() if k != "print_fn"}
-    _, config, hyper, _ = parse(["--env", name] + api.flags(**settings))
+    r = from_keywords(name, settings)
+    config, hyper = r.config, r.hyper
     try:  # issue 42 part 4: a script's own `except KeyboardInterrupt` catches the stop
         train_run(config, hyper, out, env=env, stop_after_epochs=1, print_fn=lambda _: None)
     except KeyboardInterrupt as stop:

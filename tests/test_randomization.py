@@ -134,12 +134,12 @@ def factory_module():
 
 @pytest.fixture(scope="module")
 def randomized(tmp_path_factory):
-    from gnc_brax.cli import parse
+    from gnc_brax.request import from_keywords
     from gnc_brax.run.runner import train_run
     out = tmp_path_factory.mktemp("randomized") / "run"
     # By its importable name, so that another process (train.py --eval) can rebuild the env.
-    _, config, hyper, _ = parse(["--env", FACTORY] + api.flags(
-        **{k: v for k, v in TINY.items() if k != "print_fn"}))
+    r = from_keywords(FACTORY, {k: v for k, v in TINY.items() if k != "print_fn"})
+    config, hyper = r.config, r.hyper
     result = train_run(config, hyper, out, randomization_fn=factory_module().random_gain,
                        print_fn=lambda _: None)
     return out, result
@@ -206,12 +206,13 @@ def test_a_sweep_gives_each_member_its_own_physics_and_resumes_only_with_it(tmp_
     member saved holds the mean and spread of the gains its envs stepped with (the gain is the
     observation's second entry, constant through an env's episodes)."""
     from flax import serialization
-    from gnc_brax.cli import parse
+    from gnc_brax.request import from_keywords
     from gnc_brax.loop import make_train
     from gnc_brax.sweeps import run_sweep
     out = tmp_path / "sweep"
-    _, config, hyper, axes = parse(["--env", FACTORY, "--sweep", "beta=0,0.05"] + api.flags(
-        **{k: v for k, v in TINY.items() if k != "print_fn"}))
+    r = from_keywords(FACTORY, {k: v for k, v in TINY.items() if k != "print_fn"},
+                      swept={"beta": [0, 0.05]})
+    config, hyper, axes = r.config, r.hyper, r.axes
     trainer = make_train(config, randomization_fn=factory_module().random_gain)
     from gnc_brax.run.driver import Interrupted
     with pytest.raises(Interrupted, match=r"continue with: gnc_brax.sweep\(env, resume='.*', "
@@ -300,11 +301,11 @@ def random_gear(model, rng):
 @needs_playground
 @pytest.mark.slow  # an MJX model's compile: in CI's slow pass
 def test_a_playground_env_of_this_file_trains_with_a_gear_per_env(tmp_path):
-    from gnc_brax.cli import parse
+    from gnc_brax.request import from_keywords
     from gnc_brax.run.runner import train_run
     name, env = api.env_name(make_slider())
-    _, config, hyper, _ = parse(["--env", name] + api.flags(
-        **{k: v for k, v in TINY.items() if k != "print_fn"}))
+    r = from_keywords(name, {k: v for k, v in TINY.items() if k != "print_fn"})
+    config, hyper = r.config, r.hyper
     result = train_run(config, hyper, tmp_path / "run", env=env, randomization_fn=random_gear,
                        print_fn=lambda _: None)
     state = result["state"]
