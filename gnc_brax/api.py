@@ -14,6 +14,7 @@ setting given beside ``resume``, a Brax name given beside ours are refused, nami
 """
 import functools
 import numbers
+import os
 import re
 import tempfile
 from pathlib import Path
@@ -59,9 +60,13 @@ def check_callables(**given) -> None:
             raise NotCallable(f"{name}: {value!r} is not callable")
 
 
-def check_overwrite(overwrite) -> None:
+def check_overwrite(overwrite, **folders) -> None:
+    """``overwrite`` a bool, each of ``folders`` (out, resume) a path or None."""
     if not isinstance(overwrite, bool):
         raise ConfigError(f"overwrite must be True or False, got {overwrite!r}")
+    for name, folder in folders.items():
+        if folder is not None and not isinstance(folder, (str, os.PathLike)):
+            raise ConfigError(f"{name} must be a folder's path (a str or Path), got {folder!r}")
 
 
 # train.py's flags that no keyword of gnc_brax.train or gnc_brax.sweep stands for (each would
@@ -185,7 +190,7 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     from gnc_brax.run.runner import train_run  # lazy: jax
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
     print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
-    check_overwrite(overwrite)
+    check_overwrite(overwrite, out=out, resume=resume)
     values = dict(episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,
                   learning_rate=learning_rate, discounting=discounting, batch_size=batch_size,
                   num_evals=num_evals, normalize_observations=normalize_observations, tau=tau,
@@ -247,7 +252,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     from gnc_brax.sweeps import run_sweep  # lazy: jax
     check_callables(print_fn=print_fn)
     print_fn = console.guarded(print_fn)
-    check_overwrite(overwrite)
+    check_overwrite(overwrite, out=out, resume=resume)
     check_keywords(values, "gnc_brax.sweep")
     if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, numbers.Integral)
                               or seeds < 1):

@@ -73,3 +73,16 @@ def test_no_api_path_parses_a_command_line(monkeypatch):
         gnc_brax.sweep("point_mass", beta=[0.0, 0.1], seeds=2, num_envs=4, pbt=True,
                        print_fn=None)
     assert seen and all(a == [] for a in seen), seen
+
+
+def test_a_folder_that_is_not_a_path_is_refused_in_words(monkeypatch):
+    """``train(out=5)`` raised a bare TypeError from pathlib, after the run's set-up."""
+    from gnc_brax.run import runner
+
+    def started(*args, **kwargs):
+        raise AssertionError("a run started: the input was not refused before it")
+    monkeypatch.setattr(runner, "train_run", started)
+    with pytest.raises(ConfigError, match=r"^out must be a folder's path \(a str or Path\), got 5$"):
+        gnc_brax.train("point_mass", out=5, print_fn=None)
+    with pytest.raises(ConfigError, match=r"^resume must be a folder's path .*, got \[\]$"):
+        gnc_brax.sweep("point_mass", resume=[], print_fn=None)
