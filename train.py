@@ -66,7 +66,7 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
     from gnc_brax.cli import checkpoint_schedule, default_out
     if args.resume is not None:
         from gnc_brax.run.resumed import resumed
-        r = resumed(args.resume, args.num_timesteps)
+        r = resumed(args.resume, args.num_timesteps, env=args.env)  # --env: named again
         if r.kind == "offline":
             from gnc_brax.offline.cli import resume_offline
             return diverged_exit(resume_offline(args.resume, print_fn=print_fn))

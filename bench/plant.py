@@ -7,6 +7,7 @@ then the file restored.
     python bench/plant.py warp [INDEX...]        # MuJoCo Warp (--impl warp)
     python bench/plant.py layout [INDEX...]      # the layers' import test (issue 53)
     python bench/plant.py request [INDEX...]     # the API's typed request (issue 53 part 1)
+    python bench/plant.py folder_code [INDEX...] # no code run from a run folder (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -206,8 +207,25 @@ REQUEST = [
   "**fixed), swept=swept, pbt=pbt)", "**fixed), swept={}, pbt=pbt)",
   "tests/test_api.py -k sweep_returns_every_member"),
 ]
+FOLDER_CODE = [
+ ("a factory a run folder names imported unnamed", "envs/registry.py",
+  "        if name not in NAMED:\n", "        if False:\n",
+  "tests/test_run_folder_code.py -k never_called"),
+ ("--eval --env of another env let through", "gnc_brax/inspection/run.py",
+  '    if env is not None and named(env) != values.get("env"):',
+  '    if env is not None and named(env) is None:', "tests/test_run_folder_code.py -k named_again"),
+ ("--resume --env of another env let through", "gnc_brax/run/resumed.py",
+  "    if env is not None and env != trained:",
+  "    if env is None and env != trained:", "tests/test_run_folder_code.py -k named_again"),
+ ("--resume --env not naming the factory", "gnc_brax/cli.py",
+  "                 if n not in (\"num_timesteps\", \"env\")]\n        named(args.env)",
+  "                 if n not in (\"num_timesteps\", \"env\")]", "tests/test_run_folder_code.py -k named_again"),
+ ("the API's string env not named", "gnc_brax/api.py",
+  "        return registry.named(environment), None", "        return environment, None",
+  "tests/test_run_folder_code.py -k load_policy"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
-          "request": REQUEST}
+          "request": REQUEST, "folder_code": FOLDER_CODE}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

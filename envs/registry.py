@@ -114,6 +114,17 @@ _SPECS += [EnvSpec(playground.PREFIX + task, _dmc(task), episode_length=length,
            for task, (obs, act, length) in playground.SIZES.items()]
 REGISTRY: Dict[str, EnvSpec] = {spec.name: spec for spec in _SPECS}
 USERS: Dict[str, EnvSpec] = {}  # envs of the user's, this process only (not listed)
+# The package.module:function names the user gave in this process (a flag, an argument). A
+# name read from a run folder's or a dataset's files alone is never imported: such a file may
+# come from someone else, and importing its name runs its code.
+NAMED: set = set()
+
+
+def named(name):
+    """``name`` (an env name the user gave, or None) -> itself, its factory importable."""
+    if isinstance(name, str):
+        NAMED.add(name)
+    return name
 
 
 PYTHON_PREFIX = "python:"  # an env object handed over in this process (gnc_brax.train)
@@ -177,6 +188,11 @@ def get_spec(name: str) -> EnvSpec:
         return USERS[name]
     if name not in REGISTRY and ":" in name and not name.startswith(
             (playground.PREFIX, PYTHON_PREFIX)):
+        if name not in NAMED:
+            raise UnknownEnvError(
+                f"env {name!r} is code (package.module:function) that files named, not you: it "
+                f"is imported only when you name it: --env {name} (from Python, the name as "
+                f"environment)")
         return _factory(name)
     if name.startswith(PYTHON_PREFIX):
         raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "

@@ -29,7 +29,7 @@ def env_name(environment) -> tuple:
     """-> (name recorded in config.json, env object or None). A string is a registry name or
     ``package.module:function``; an object is registered for this process."""
     if isinstance(environment, str):
-        return environment, None
+        return registry.named(environment), None
     cls = type(environment)
     name = f"{registry.PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
     registry.register(environment, name)
@@ -343,8 +343,7 @@ def load_policy(run_dir, environment=None):
     from gnc_brax.run import runlog  # lazy: jax
     from gnc_brax.config import default_hyper  # lazy: jax
     from gnc_brax.inspection.run import InspectError, load_params, open_run, restore  # lazy: jax
-    name = environment if environment is None or isinstance(environment, str) else \
-        env_name(environment)[0]  # (registered for this process: open_run's check knows it)
+    name = None if environment is None else env_name(environment)[0]  # (registered for this process: open_run's check knows it)
     try:
         run = open_run(run_dir)
         if name is not None and name != run.config.env:  # never ignored

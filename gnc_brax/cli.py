@@ -12,7 +12,7 @@ from gnc_brax import logs, pbt
 from gnc_brax.run.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
                              default_hyper, hyper_fields, validate_config, validate_hyper)
-from envs.registry import REGISTRY
+from envs.registry import REGISTRY, named
 from envs import UnknownEnvError, get_spec
 
 
@@ -168,7 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
                              f"{PBT_EVERY}]")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue RUN_DIR from its latest checkpoint with its saved "
-                             "config; only --num_timesteps may be given beside it (raised)")
+                             "config; only --num_timesteps may be given beside it (raised), and "
+                             "--env naming the run's own env again (a package.module:function "
+                             "of yours is imported only when you name it)")
     parser.add_argument("--checkpoint_every", type=parse_int, default=None, metavar="N",
                         help="write a full checkpoint every N evaluations instead of by wall "
                              "clock [default: off, see --checkpoint_interval]")
@@ -222,7 +224,7 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     if algo not in ALGOS:
         raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
     try:
-        spec = get_spec(args.env or TrainConfig().env)
+        spec = get_spec(named(args.env) or TrainConfig().env)
     except UnknownEnvError as e:
         raise ConfigError(str(e)) from None
     given = given_flags(args, TrainConfig, ALGOS)
@@ -292,7 +294,10 @@ def parse(argv: Optional[List[str]] = None):
         return args, None, None, None
     check_schedule_flags(args)
     if args.resume is not None:
-        given = [n for n in given_flags(args, TrainConfig, ALGOS) if n != "num_timesteps"]
+        # --env names the run's own env again: a factory's code is imported only when named.
+        given = [n for n in given_flags(args, TrainConfig, ALGOS)
+                 if n not in ("num_timesteps", "env")]
+        named(args.env)
         given += ["sweep"] if args.sweep else []
         given += ["out"] if args.out else []
         given += ["pbt"] if args.pbt else []

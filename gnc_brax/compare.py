@@ -30,6 +30,7 @@ from gnc_brax.sweeps import run_sweep, exact_text
 from gnc_brax.run.jobs import run_status
 from gnc_brax.run.resumed import resumed
 from envs import get_spec, UnknownEnvError
+from envs.registry import named
 
 SETTINGS = ("seeds", "num_timesteps", "flags", "sweep")  # what a folder's cells were run with
 CLAIMED = "gnc"  # the row whose claim is checked: gnc at its own (Table 1's) traced values
@@ -249,7 +250,7 @@ def main(argv=None, print_fn=print) -> int:
                 raise ConfigError(f"--{flag} {getattr(args, flag)!r} names none")
         for env in envs:
             try:
-                get_spec(env)
+                get_spec(named(env))
             except UnknownEnvError as e:
                 raise ConfigError(str(e)) from None
         for algo in algos:

@@ -42,6 +42,10 @@ def build_parser(prog: str = PROG) -> OneLineParser:
     parser.add_argument("--onnx", nargs=2, default=None, metavar=("RUN_DIR", "OUT.onnx"),
                         help="write the run's deterministic policy (normalizer inside) as an "
                              "ONNX file: obs [batch, obs_size] -> action (the onnx extra)")
+    parser.add_argument("--env", default=None, metavar="PACKAGE.MODULE:FUNCTION",
+                        help="the run's env, where it is a factory of yours: named here, it is "
+                             "imported (a name in a run folder alone never is: its code would "
+                             "run) [default: none needed for a registry env]")
     parser.add_argument("--episodes", type=parse_int, default=None, metavar="N",
                         help="deterministic episodes [default: the run's num_eval_envs]")
     parser.add_argument("--seed", type=parse_int, default=None, metavar="S",
@@ -116,13 +120,13 @@ def describe_lengths(lengths: np.ndarray) -> str:
 def run_inspect(args) -> int:
     if args.onnx is not None:
         try:
-            path = export_onnx(*args.onnx)
+            path = export_onnx(*args.onnx, environment=args.env)
         except ValueError as e:  # ConfigError, or load_policy's one line
             raise InspectError(str(e)) from None
         print(f"wrote {path}: obs [batch, {obs_width(path)}] float32 -> action (ONNX, "
               f"{path.stat().st_size / 1024:.0f} KiB)")
         return 0
-    run = open_run(args.run_dir)
+    run = open_run(args.run_dir, env=args.env)
     if run.info.get("given"):  # code the folder names but cannot hold
         parts = ", ".join(f"{k} {v}" for k, v in sorted(run.info["given"].items()))
         raise InspectError(f"{run.path} was trained from Python with {parts}: its evaluations "

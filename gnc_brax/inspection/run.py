@@ -6,7 +6,7 @@ and its evaluation policy.
 import dataclasses
 import sys
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import numpy as np
 
@@ -19,6 +19,7 @@ PROG = "train.py --eval"
 from gnc_brax.errors import ConfigError
 from gnc_brax.run.provenance import code_version
 from gnc_brax import normalizer
+from envs.registry import named
 
 
 class InspectError(ConfigError):
@@ -55,8 +56,9 @@ class Run:
         return int(self.metrics[-1]["epoch"]) if self.metrics else self.config.num_evals
 
 
-def open_run(run_dir) -> Run:
-    """Cheap checks and the run's config; nothing traced or compiled yet."""
+def open_run(run_dir, env: Optional[str] = None) -> Run:
+    """Cheap checks and the run's config; nothing traced or compiled yet. ``env``: the run's
+    env as the user named it (``--env``), which makes a factory of theirs importable."""
     path = Path(run_dir)
     if not path.exists():
         raise InspectError(f"no such run folder: {path}")
@@ -77,6 +79,8 @@ def open_run(run_dir) -> Run:
         raise InspectError(f"{path} is an offline run ({values.get('algo')}); --eval replays "
                            f"online runs: its evaluations and normalized scores are in "
                            f"{path / runlog.METRICS}")
+    if env is not None and named(env) != values.get("env"):
+        raise InspectError(f"--env {env}: the run in {path} trained {values.get('env')}")
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(values) - known)
     if unknown:  # a run of another version of the code: its other settings still apply

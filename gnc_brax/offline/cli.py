@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import UnknownEnvError, get_spec, make as make_env
+from envs.registry import named
 from gnc_brax import datasets, logs
 from gnc_brax.run import checkpoint, runlog
 from gnc_brax.run.console import Console, watch
@@ -95,7 +96,7 @@ def iql_reward_scale(data: datasets.Dataset) -> float:
 
 def load_for_env(path: str, env_name: Optional[str]):
     data = datasets.load(path)
-    name = env_name or data.metadata.get("env")
+    name = named(env_name) or data.metadata.get("env")
     if not name:
         raise ConfigError(f"dataset {path} does not name its env; pass --env")
     try:

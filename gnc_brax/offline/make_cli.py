@@ -17,6 +17,7 @@ from gnc_brax.offline import collect
 from gnc_brax.offline.collect import COLLECT_ENVS, TRAINED_KINDS, policy_words
 from gnc_brax.run import manifest
 from envs import get_spec
+from envs.registry import named
 from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes
 
 
@@ -81,7 +82,7 @@ def make_main(argv: List[str], prog: str = "make", print_fn=print) -> int:
         raise ConfigError(f"--kind {args.kind} trains no policy, so the online run's flags "
                           f"({' '.join(unread)}) would change nothing")
     out = Path(args.out)
-    stem = file_stem(args.env)
+    stem = file_stem(named(args.env))
     suffix = ".hdf5" if args.format == "d4rl" else ""  # Minari's: a folder per dataset
     paths = {k: out / f"{stem}-{k}{suffix}" for k in kinds}
     existing = [p for p in paths.values() if p.exists()]

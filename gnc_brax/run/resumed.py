@@ -30,14 +30,18 @@ class Resumed:
 
 
 def resumed(run_dir, num_timesteps: Optional[int] = None,
-            refused: Mapping[str, str] = {}) -> Resumed:
+            refused: Mapping[str, str] = {}, env: Optional[str] = None) -> Resumed:
     """``run_dir``'s own request, checked; ``num_timesteps`` raises a single run's budget;
-    ``refused``: kind -> the one line for a folder of that kind, said before any other check."""
+    ``refused``: kind -> the one line for a folder of that kind, said before any other check;
+    ``env``: the run's env named again by the user (``--env``), nothing else."""
     run_dir = Path(run_dir)
     info = runlog.read_run_config(run_dir)
     kind = "offline" if info.get("offline") else "sweep" if "sweep" in info else "run"
     if kind in refused:
         raise ConfigError(refused[kind])
+    trained = (info.get("config") or {}).get("env")
+    if env is not None and env != trained:
+        raise ConfigError(f"--env {env}: the run in {run_dir} trained {trained}")
     if kind == "offline":
         if num_timesteps is not None:
             raise ConfigError("an offline run's budget can't be raised on --resume")
