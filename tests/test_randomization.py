@@ -101,7 +101,8 @@ def test_the_randomized_step_is_traced_once_for_every_program_that_steps_it():
     one jitted step with each env's physics; the evaluation's envs trace theirs once."""
     from gnc_brax.config import TrainConfig
     from tests.test_envs import step_traces
-    config = TrainConfig(env=FACTORY, num_envs=4, batch_size=8, num_eval_envs=2, buffer_size=64,
+    from envs.registry import named
+    config = TrainConfig(env=named(FACTORY), num_envs=4, batch_size=8, num_eval_envs=2, buffer_size=64,
                          learning_starts=8, num_timesteps=32, num_evals=2, hidden_size=8,
                          episode_length=10)
     assert step_traces(Pushed(), config, randomization_fn=random_gain) == (1, 2)

@@ -126,11 +126,7 @@ def run_inspect(args) -> int:
         print(f"wrote {path}: obs [batch, {obs_width(path)}] float32 -> action (ONNX, "
               f"{path.stat().st_size / 1024:.0f} KiB)")
         return 0
-    run = open_run(args.run_dir, env=args.env)
-    if run.info.get("given"):  # code the folder names but cannot hold
-        parts = ", ".join(f"{k} {v}" for k, v in sorted(run.info["given"].items()))
-        raise InspectError(f"{run.path} was trained from Python with {parts}: its evaluations "
-                           f"can't be replayed here; load it with gnc_brax.load_policy")
+    run = open_run(args.run_dir, env=args.env, replayed=True)
     state_dict = load_params(run)
     if args.render:  # before anything imports MuJoCo
         choose_gl_backend()

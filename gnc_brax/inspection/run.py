@@ -56,9 +56,11 @@ class Run:
         return int(self.metrics[-1]["epoch"]) if self.metrics else self.config.num_evals
 
 
-def open_run(run_dir, env: Optional[str] = None) -> Run:
+def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
     """Cheap checks and the run's config; nothing traced or compiled yet. ``env``: the run's
-    env as the user named it (``--env``), which makes a factory of theirs importable."""
+    env as the user named it (``--env``), which makes a factory of theirs importable;
+    ``replayed``: its evaluations are to be replayed (``--eval``), which code handed over
+    from Python (``given``) rules out, said before anything else of its env."""
     path = Path(run_dir)
     if not path.exists():
         raise InspectError(f"no such run folder: {path}")
@@ -79,6 +81,10 @@ def open_run(run_dir, env: Optional[str] = None) -> Run:
         raise InspectError(f"{path} is an offline run ({values.get('algo')}); --eval replays "
                            f"online runs: its evaluations and normalized scores are in "
                            f"{path / runlog.METRICS}")
+    if replayed and info.get("given"):  # code the folder names but cannot hold
+        parts = ", ".join(f"{k} {v}" for k, v in sorted(info["given"].items()))
+        raise InspectError(f"{path} was trained from Python with {parts}: its evaluations "
+                           f"can't be replayed here; load it with gnc_brax.load_policy")
     if env is not None and named(env) != values.get("env"):
         raise InspectError(f"--env {env}: the run in {path} trained {values.get('env')}")
     known = {f.name for f in dataclasses.fields(TrainConfig)}
