@@ -21,7 +21,6 @@ The exploit is one jitted gather along the run axis: nothing recompiles, whateve
 """
 import dataclasses
 import functools
-import numbers
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import jax
@@ -79,15 +78,6 @@ def check(every: Optional[int], axes, num_runs: int, num_evals: int,
         if learned and (settings or {}).get(learned):
             raise ConfigError(f"--pbt can't move {name} under --{learned}: it is only the "
                               f"initial value there, the run learns its own")
-
-
-def flags(pbt) -> List[str]:
-    """``gnc_brax.sweep``'s ``pbt`` (False, True, or the evaluations between exploits) as
-    train.py's flags."""
-    if not isinstance(pbt, (bool, numbers.Integral)) or (not isinstance(pbt, bool) and pbt < 1):
-        raise ConfigError(f"pbt must be True, False or a positive integer (evaluations between "
-                          f"exploits), got {pbt!r}")
-    return [] if pbt is False else ["--pbt"] + ([] if pbt is True else ["--pbt_every", str(pbt)])
 
 
 def make_plan(every: int, axes, algo: str, seed: int):
