@@ -286,6 +286,38 @@ def test_a_truncated_checkpoint_is_one_line_and_no_traceback(stopped, tmp_path):
     assert done.stderr.count("\n") == 1 and "is damaged" in done.stderr, done.stderr[-2000:]
 
 
+def test_closed_loop_reports_are_dropped_before_the_first_read(stopped, tmp_path, monkeypatch,
+                                                               capsys):
+    """The test above, made certain: CI once saw those reports printed, since they can come from
+    tensorstore's threads before the failure reaches us. The drop must be there when orbax's
+    first read starts, and drop only that report."""
+    import sys
+    seen, printed = [], []
+    monkeypatch.setattr(sys, "unraisablehook", lambda report: printed.append(report.exc_value))
+    real = checkpoint._manager
+
+    def watched(*a, **k):
+        manager = real(*a, **k)
+        restore = manager.restore
+
+        def first_read(*a, **k):
+            seen.append(getattr(sys.unraisablehook, "drops_closed_loop", False))
+            return restore(*a, **k)
+        manager.restore = first_read
+        return manager
+    monkeypatch.setattr(checkpoint, "_manager", watched)
+    run = copy(stopped, tmp_path / "run")
+    biggest = max((p for p in (run / "checkpoints" / "2").rglob("*") if p.is_file()),
+                  key=lambda p: p.stat().st_size)
+    os.truncate(biggest, biggest.stat().st_size // 3)
+    assert train.main(["--resume", str(run), "--compile_cache", ""]) == 2
+    assert "is damaged" in capsys.readouterr().err
+    assert len(seen) == 2 and all(seen), seen  # progress, then the arrays
+    for error in (RuntimeError("Event loop is closed"), RuntimeError("another"), ValueError()):
+        sys.unraisablehook(type("Report", (), {"exc_value": error})())
+    assert [str(e) for e in printed] == ["another", ""]
+
+
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
     from gnc_brax.run import runfolder
     run = copy(stopped, tmp_path / "run")

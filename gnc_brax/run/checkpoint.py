@@ -263,7 +263,8 @@ OLDER = " (delete that folder to resume from an older checkpoint)"
 def _drop_closed_loop_reports() -> None:
     """After a failed read, tensorstore's reads still in flight finish into orbax's event loop,
     already closed: each is a 'RuntimeError: Event loop is closed' through sys.unraisablehook
-    (a traceback under our one line, nothing lost). Those alone are dropped from then on."""
+    from tensorstore's threads (a traceback around our one line, nothing lost). Those alone are
+    dropped. Installed before the first read: a report can come before the failure reaches us."""
     previous = sys.unraisablehook
     if getattr(previous, "drops_closed_loop", False):
         return
@@ -287,6 +288,7 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
     if epoch is None:
         raise ConfigError(f"{run_dir} has no checkpoint to resume from")
     where = Path(run_dir) / FOLDER / str(epoch)
+    _drop_closed_loop_reports()
     manager = _manager(run_dir, create=False)
     if shardings is not None:
         template = jax.tree_util.tree_map(
@@ -298,7 +300,6 @@ def restore(run_dir: Path, template: Any, identity: dict, epoch: Optional[int] =
         try:
             return manager.restore(epoch, args=ocp.args.Composite(**items))
         except Exception as e:  # orbax raises many kinds; all mean "not our checkpoint"
-            _drop_closed_loop_reports()
             first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
             if ours:  # its progress said it is this run's: unreadable arrays are damage
                 raise ConfigError(f"checkpoint {where} is damaged: its arrays can't be read "
