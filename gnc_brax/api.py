@@ -246,7 +246,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax import logs, pbt_report  # lazy: jax
     from gnc_brax.run import runlog  # lazy: jax
-    from gnc_brax.run.jobs import run_status  # lazy: jax
+    from gnc_brax.run.members import run_status  # lazy: jax
     from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.loop import make_train  # lazy: jax
     from gnc_brax.sweeps import run_sweep  # lazy: jax

@@ -27,7 +27,7 @@ from gnc_brax.errors import one_line
 from gnc_brax.run.driver import Interrupted
 from gnc_brax.cli import OneLineParser, parse_int, parse
 from gnc_brax.sweeps import run_sweep, exact_text
-from gnc_brax.run.jobs import run_status
+from gnc_brax.run.members import run_status
 from gnc_brax.run.resumed import resumed
 from envs import get_spec, UnknownEnvError
 from envs.registry import named

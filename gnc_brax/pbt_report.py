@@ -11,7 +11,7 @@ import numpy as np
 from gnc_brax import stats
 from gnc_brax.pbt import ranking
 from gnc_brax.run import runlog, records
-from gnc_brax.run.jobs import run_status
+from gnc_brax.run.members import run_status
 
 
 def read(root: Path) -> dict:

@@ -17,8 +17,9 @@ from gnc_brax.run import distributed, runlog
 from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.run.host_loop import run_job
-from gnc_brax.run.jobs import Job, RunSpec
+from gnc_brax.run.host_loop import drive
+from gnc_brax.run.kind import RunKind
+from gnc_brax.run.members import RunSpec
 from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
@@ -138,7 +139,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
               resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT, pbt_every: Optional[int] = None) -> dict:
-    """All runs, batch by batch (``host_loop.run_job``); the batch's vmapped state is
+    """All runs, batch by batch (``host_loop.drive``); the batch's vmapped state is
     checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
@@ -157,35 +158,15 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     config = dataclasses.replace(config, impl=trainer.impl)  # config.json: the one used
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
-    def run_info(r: RunSpec) -> dict:
-        info = resolved_config(config, r.hyper, trainer)
-        info["config"]["seed"] = r.seed
-        info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
-        return info
-
     root_info = resolved_config(config, base_hyper, trainer)
     root_info["sweep"] = {"axes": [{"name": n, "values": v} for n, v in axes],
                           "seeds": num_seeds, "runs": [r.name for r in runs],
                           "runs_per_batch": batch, "devices": num_devices}
-    between = summary_fn = None
-    if pbt_every is not None:
-        plan = pbt.make_plan(pbt_every, axes, config.algo, config.seed)
+    if pbt_every is None:
+        kind = Sweep(config, trainer, axes, (init, prefill, epoch))
+    else:
         root_info["sweep"]["pbt"] = {"every": pbt_every}
-        between = pbt.make_between(plan, config.num_evals)
-        summary_fn = lambda root, runs, print_fn: pbt_report.summarize(
-            root, runs, plan, f"{config.algo} on {config.env}", print_fn=print_fn)
-    kind = "population-based training" if pbt_every else "sweep"
-    job = Job(label=f"{kind} of {config.algo} on {config.env}", num_epochs=config.num_evals,
-              steps_per_epoch=trainer.schedule.steps_per_epoch * config.num_envs,
-              step_field="env_steps", init=init, prefill=prefill, epoch=epoch,
-              hypers=lambda padded: stack_hypers(config.algo, padded),
-              saved=jax.vmap(trainer.saved), describe_nonfinite=trainer.describe_nonfinite,
-              run_info=run_info,
-              record=lambda record: {**record, "grad_steps": int(record["grad_steps"])},
-              max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None,
-              summarize=summary_fn or (lambda root, runs, print_fn: summarize(
-                  root, runs, axes, f"{config.algo} on {config.env}", print_fn=print_fn)),
-              between=between)
+        kind = PopulationSweep(config, trainer, axes, (init, prefill, epoch), pbt_every)
     every = "every evaluation" if pbt_every == 1 else f"every {pbt_every} evaluations"
     what = (f"population-based training of {len(runs)} members (an exploit after {every}, "
             if pbt_every else f"sweep of {len(runs)} runs (")
@@ -195,7 +176,58 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
              f"{runlog.format_count(trainer.schedule.total_env_steps(config))}"
              f" steps per run; folder {out}")
     cpu_hint(config.env, print_fn, config.num_envs)
-    result = run_job(job, runs, Path(out), batch, root_info=root_info,
-                         checkpoints=checkpoints, resume=resume, overwrite=overwrite,
-                         stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)
+    result = drive(kind, runs, Path(out), batch, root_info=root_info, checkpoints=checkpoints,
+                   resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
+                   print_fn=print_fn, loggers=loggers)
     return {**result, "sweep_dir": result["root"]}
+
+
+class Sweep(RunKind):
+    """Members of (axes x seeds) in vmapped batches, each in ``runs/NAME``; a diverged member
+    is frozen and counted."""
+    what = "sweep"
+
+    def __init__(self, config: TrainConfig, trainer, axes, fns):
+        self.config, self.trainer, self.axes = config, trainer, axes
+        self.init, self.prefill, self.epoch = fns  # jit(vmap(...)): ``make_sweep_fns``
+        self.label = f"{self.what} of {config.algo} on {config.env}"
+        self.num_epochs = config.num_evals
+        self.steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
+        self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
+        self.saved = jax.vmap(trainer.saved)
+
+    def hypers(self, padded):
+        return stack_hypers(self.config.algo, padded)
+
+    def describe_nonfinite(self, mask):
+        return self.trainer.describe_nonfinite(mask)
+
+    def run_info(self, r: RunSpec) -> dict:
+        info = resolved_config(self.config, r.hyper, self.trainer)
+        info["config"]["seed"] = r.seed
+        info["sweep_run"] = {"swept": r.swept, "seed": r.seed}
+        return info
+
+    def record(self, record):
+        return {**record, "grad_steps": int(record["grad_steps"])}
+
+    def summarize(self, root, runs, print_fn):
+        return summarize(root, runs, self.axes, f"{self.config.algo} on {self.config.env}",
+                         print_fn=print_fn)
+
+
+class PopulationSweep(Sweep):
+    """A sweep trained as one population (``gnc_brax.pbt``): after every ``every``-th
+    evaluation, the worst members take the state of the best with perturbed values. Every
+    member records every epoch (a diverged one may be replaced and learn again)."""
+    what, records_every_run = "population-based training", True
+
+    def __init__(self, config: TrainConfig, trainer, axes, fns, every: int):
+        super().__init__(config, trainer, axes, fns)
+        self.plan = pbt.make_plan(every, axes, config.algo, config.seed)
+        self.between = pbt.make_between(self.plan, config.num_evals)
+
+    def summarize(self, root, runs, print_fn):
+        return pbt_report.summarize(root, runs, self.plan,
+                                    f"{self.config.algo} on {self.config.env}",
+                                    print_fn=print_fn)

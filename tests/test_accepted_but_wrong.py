@@ -47,7 +47,7 @@ def write_run(path, env="point_mass", **extra):
 
 
 def write_sweep(root):
-    """A sweep's root and its one member, as run_job writes them."""
+    """A sweep's root and its one member, as host_loop.drive writes them."""
     write_run(root, sweep={"axes": [{"name": "beta", "values": [0.0]}], "seeds": 1,
                            "runs": ["beta=0_seed=0"], "runs_per_batch": 1, "devices": 1})
     from gnc_brax.run import manifest

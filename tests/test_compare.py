@@ -166,7 +166,7 @@ def test_a_non_finite_evaluation_mid_run_is_a_gap_not_a_crash(tmp_path):
     at 82K steps while its parameters stayed finite): the sweep's summary and the comparison
     plot it as a gap, keep the seed, and score it by its last evaluation."""
     from gnc_brax import stats, summary
-    from gnc_brax.run.jobs import RunSpec
+    from gnc_brax.run.members import RunSpec
     returns = {"seed=0": [10.0, None, 30.0], "seed=1": [12.0, 20.0, 28.0]}
     for name, ys in returns.items():
         d = tmp_path / "cells" / "point_mass" / "sac" / "runs" / name

@@ -187,7 +187,7 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     state handed in is not changed."""
     from envs import make as make_env
     from gnc_brax.config import default_hyper, make_hyper
-    from gnc_brax.offline.cli import PROBE_FROM, PROBE_UPDATES, probe_fn
+    from gnc_brax.offline.cli import PROBE_FROM, PROBE_UPDATES, OfflineRuns
     from gnc_brax.offline.config import OfflineConfig
     from gnc_brax.offline.trainer import make_offline_train, to_device
     from gnc_brax import datasets
@@ -205,12 +205,13 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
                                                                  default_hyper("td3-bc")))
     state = jax.vmap(trainer.init)(jax.random.PRNGKey(0)[None], hyper)
     before = jax.device_get(state)
-    steps, seconds = probe_fn(trainer, device_data, config)(state)
+    kind = lambda config: OfflineRuns(config, trainer, device_data, {}, [], 1, True, None, None)
+    steps, seconds = kind(config).probe(state, lambda line: None)
     assert steps == PROBE_UPDATES and seconds > 0
     jax.tree_util.tree_map(np.testing.assert_array_equal, before, jax.device_get(state))
     short = OfflineConfig(algo="td3-bc", env="point_mass", eval_every=PROBE_FROM - 1,
                           num_updates=2 * PROBE_FROM)
-    assert probe_fn(trainer, device_data, short) is None  # its first line comes soon anyway
+    assert kind(short).probe(state, lambda line: None) is None  # its first line comes soon
 
 
 def test_the_heartbeat_speaks_after_a_silence_in_any_phase(monkeypatch):

@@ -19,7 +19,7 @@ TINY_ONLINE = ["--env", "point_mass", "--num_envs", "2", "--num_timesteps", "64"
 
 def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
     """train.py, gnc_brax.train, gnc_brax.sweep, train.py --sweep, python -m gnc_brax.compare
-    and train.py --offline each run one ``HostLoop`` of ``host_loop.run_job`` (the
+    and train.py --offline each run one ``HostLoop`` of ``host_loop.drive`` (the
     loop stubbed: nothing trains); and no other module drives epochs (``RunDriver`` is made in
     host_loop.py alone). Seen to fail with a single run through its own loop (the code before
     the one host loop: train.py and gnc_brax.train never entered it)."""
@@ -31,7 +31,7 @@ def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
     seen = []
 
     def stub(self, resume, stop_after):
-        seen.append((self.job.lone, self.job.batched, len(self.runs)))
+        seen.append((self.kind.lone, self.kind.batched, len(self.runs), type(self.kind).__name__))
         raise Reached
 
     monkeypatch.setattr(host_loop.HostLoop, "run", stub)
@@ -67,6 +67,8 @@ def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
     lone = [s[0] for s in seen]
     assert lone == [True, True, False, False, False, True], seen
     assert [s[1] for s in seen] == [False, False, True, True, True, True], seen  # single: unvmapped
+    assert [s[3] for s in seen] == ["SingleRun", "SingleRun", "Sweep", "Sweep", "Sweep",
+                                    "OfflineRuns"], seen
     drivers = [p.relative_to(ROOT) for p in (ROOT / "gnc_brax").rglob("*.py")
                if "RunDriver(" in p.read_text() and p.name != "driver.py"]
     assert drivers == [Path("gnc_brax/run/host_loop.py")], drivers

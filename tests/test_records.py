@@ -196,7 +196,7 @@ def test_a_dataset_attribute_of_the_wrong_type_is_named(attrs, says):
 NOT_A_RECORD = {
     "gnc_brax/run/compile_times.py": "the compile-time table in the XLA cache folder",
     "gnc_brax/run/checkpoint.py": "a JSON round trip of the identity, no file",
-    "gnc_brax/run/jobs.py": "a JSON round trip of a value, no file",
+    "gnc_brax/run/members.py": "a JSON round trip of a value, no file",
     "gnc_brax/datasets/__init__.py": "the JSON of an HDF5 attribute save wrote: checked as the "
                                      "dataset's attributes right after",
     "gnc_brax/datasets/minari.py": "Minari's metadata.json and env_spec: checked as the "

@@ -24,7 +24,7 @@ from envs.registry import named
 from gnc_brax import datasets, logs
 from gnc_brax.run import checkpoint, runlog
 from gnc_brax.run.console import Console, watch
-from gnc_brax.run.programs import RUN_ONCE
+from gnc_brax.run.programs import RUN_ONCE, still_compiling
 from gnc_brax.entry import (diverged_exit, run_entry, use_compile_cache, COMPILE_CACHE_HELP,
                             default_compile_cache)
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
@@ -32,8 +32,8 @@ from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyp
                              validate_hyper)
 from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
 from gnc_brax.run.provenance import device_description, versions
-from gnc_brax.run.host_loop import run_job
-from gnc_brax.run.jobs import Job
+from gnc_brax.run.host_loop import drive
+from gnc_brax.run.kind import RunKind
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes
 from gnc_brax.run.runner import cpu_hint
@@ -164,27 +164,66 @@ PROBE_UPDATES = 100
 PROBE_FROM = 2500
 
 
-def probe_fn(trainer, device_data, config):
-    """Where the first evaluation is far off (``eval_every`` of PROBE_FROM or more): the
-    timing of PROBE_UPDATES updates on a copy of the state (its own small program), so the
-    rate and ETA come at once; the run itself is untouched."""
-    if config.eval_every < PROBE_FROM:
-        return None
-    run = jax.jit(jax.vmap(lambda s: trainer.updates(s, device_data, PROBE_UPDATES)))
+class OfflineRuns(RunKind):
+    """Runs of (axes x seeds) on one dataset, as one vmapped program sharing it: one run writes
+    into its root folder (``lone``), a sweep's into ``runs/NAME``. Its step is an update; where
+    the first evaluation is far off (``eval_every`` of PROBE_FROM or more), the rate of
+    PROBE_UPDATES updates timed on a copy of the state comes first, with the ETA."""
+    step_field = update_field = "updates"
+    resume_call = "gnc_brax.sweep"
 
-    def probe(state):
-        jax.block_until_ready(run(state))  # the first call compiles and sets the program up
+    def __init__(self, config: OfflineConfig, trainer, device_data, info: dict, axes,
+                 batch: int, single: bool, random_return, expert_return):
+        self.config, self.trainer, self.data, self.info = config, trainer, device_data, info
+        self.axes, self.batch, self.lone = axes, batch, single
+        self.random_return, self.expert_return = random_return, expert_return
+        self.label = f"{config.algo} on {config.env} (offline)"
+        self.num_epochs, self.steps_per_epoch = config.num_epochs, config.eval_every
+        self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
+        self.init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
+        self._epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
+
+    def epoch(self, state):
+        return self._epoch(state, self.data)
+
+    def hypers(self, padded):
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[
+            make_hyper(self.config.algo, r.hyper) for r in padded])
+
+    def saved(self, state):
+        shaped = lambda x: jnp.broadcast_to(x, (self.batch,) + x.shape)
+        return {"params": state.agent, "obs_mean": shaped(self.data.obs_mean),
+                "obs_std": shaped(self.data.obs_std)}
+
+    def describe_nonfinite(self, mask):
+        return self.trainer.describe_nonfinite(mask)
+
+    def run_info(self, r):
+        return {**self.info, "hyper": r.hyper, "config": {**self.info["config"], "seed": r.seed},
+                "sweep_run": {"swept": r.swept, "seed": r.seed}}
+
+    def probe(self, state, print_fn):
+        if self.config.eval_every < PROBE_FROM:
+            return None
+        run = jax.jit(jax.vmap(lambda s: self.trainer.updates(s, self.data, PROBE_UPDATES)))
+        with still_compiling(print_fn, "a copy of the updates, to time them"):
+            jax.block_until_ready(run(state))  # the first call compiles and sets the program up
         t = time.perf_counter()
         jax.block_until_ready(run(state))
         return PROBE_UPDATES, time.perf_counter() - t
 
-    return probe
+    def record(self, r):
+        return {**r, "updates_per_s": r["sps"], "normalized_score": float(
+            datasets.normalized_score(r["eval_return"], self.random_return,
+                                      self.expert_return))}
 
+    def final(self, r):
+        return {"final_eval_return": r.get("eval_return"),
+                "final_normalized_score": r.get("normalized_score"), "updates": r.get("updates")}
 
-def final_status(r: dict) -> dict:
-    """A finished offline run's status.json fields, from its last record."""
-    return {"final_eval_return": r.get("eval_return"),
-            "final_normalized_score": r.get("normalized_score"), "updates": r.get("updates")}
+    def summarize(self, root, runs, print_fn):
+        return summarize(root, runs, self.axes, self.label, x_field="updates",
+                         scores=("eval_return", "normalized_score"), print_fn=print_fn)
 
 
 def offline_info(config: OfflineConfig, data: datasets.Dataset, dataset_path: str,
@@ -208,7 +247,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   stop_after_epochs: Optional[int] = None,
                   loggers: Sequence[str] = logs.DEFAULT) -> dict:
     """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
-    ``host_loop.run_job`` (checkpoints, ``resume``, signals, non-finite stop, as online);
+    ``host_loop.drive`` (checkpoints, ``resume``, signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device  # lazy: mujoco
 
@@ -221,41 +260,13 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     device_data = to_device(data, config.normalize_obs)
     info = offline_info(config, data, dataset_path, random_return, expert_return)
 
-    def run_info(r):
-        return {**info, "hyper": r.hyper, "config": {**info["config"], "seed": r.seed},
-                "sweep_run": {"swept": r.swept, "seed": r.seed}}
-
     root_info = {**info, "hyper": hyper, **({} if single else {"sweep": {
         "axes": [{"name": n, "values": v} for n, v in axes], "seeds": num_seeds,
         "runs": [r.name for r in runs]}})}
     num_devices = jax.local_device_count()
     batch = len(runs) + (-len(runs) % num_devices)  # equal shards
-    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
-
-    def record(r):
-        return {**r, "updates_per_s": r["sps"], "normalized_score": float(
-            datasets.normalized_score(r["eval_return"], random_return, expert_return))}
-
-    def saved(state):
-        return {"params": state.agent,
-                "obs_mean": jnp.broadcast_to(device_data.obs_mean, (batch,) + device_data.obs_mean.shape),
-                "obs_std": jnp.broadcast_to(device_data.obs_std, (batch,) + device_data.obs_std.shape)}
-
-    job = Job(label=f"{config.algo} on {config.env} (offline)", num_epochs=config.num_epochs,
-              steps_per_epoch=config.eval_every, step_field="updates",
-              init=jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE),
-              prefill=lambda state: state,
-              epoch=lambda state: epoch(state, device_data),
-              hypers=lambda padded: jax.tree_util.tree_map(
-                  lambda *x: jnp.stack(x), *[make_hyper(config.algo, r.hyper) for r in padded]),
-              saved=saved, describe_nonfinite=trainer.describe_nonfinite, run_info=run_info,
-              summarize=lambda root, runs, print_fn: summarize(
-                  root, runs, axes, f"{config.algo} on {config.env} (offline)",
-                  x_field="updates", scores=("eval_return", "normalized_score"),
-                  print_fn=print_fn),
-              record=record, final=final_status, lone=single, update_field="updates",
-              max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None)
-    job = dataclasses.replace(job, probe=probe_fn(trainer, device_data, config))
+    kind = OfflineRuns(config, trainer, device_data, info, axes, batch, single, random_return,
+                       expert_return)
     made = config.num_epochs * config.eval_every  # whole evaluation periods
     print_fn(f"{config.algo} on {len(data)} transitions of {config.env}: {len(runs)} run"
              f"{'s' if len(runs) > 1 else ''}, {made} updates"
@@ -266,9 +277,9 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     if random_return is None or expert_return is None:
         print_fn("no normalized score: the dataset records no random and expert returns "
                  "(--random_return and --expert_return give them)")
-    result = run_job(job, runs, Path(out), batch, root_info=root_info,
-                         checkpoints=checkpoints, resume=resume, overwrite=overwrite,
-                         stop_after=stop_after_epochs, print_fn=print_fn, loggers=loggers)
+    result = drive(kind, runs, Path(out), batch, root_info=root_info, checkpoints=checkpoints,
+                   resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
+                   print_fn=print_fn, loggers=loggers)
     root = Path(result["root"])
     run_dirs = [root] if single else [root / "runs" / r.name for r in runs]
     last = [(runlog.read_metrics(d) or [{}])[-1] for d in run_dirs]

@@ -1,5 +1,5 @@
-"""One online run: its checks (devices, memory), its config.json and its job for the one host
-loop (``host_loop.run_job``): unvmapped, its programs compiled side by side; a resume's config."""
+"""One online run: its checks (devices, memory), its config.json and its run kind for the one
+host loop (``host_loop.drive``): unvmapped, its programs compiled side by side."""
 import dataclasses
 import os
 import sys
@@ -16,8 +16,9 @@ from gnc_brax.run import console, distributed, runlog, checkpoint
 from gnc_brax.run.provenance import code_version, device_description, versions
 from gnc_brax.config import ConfigError, TrainConfig, make_hyper, schedule
 from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: F401 (re-exported)
-from gnc_brax.run.host_loop import run_job
-from gnc_brax.run.jobs import Job, RunSpec
+from gnc_brax.run.host_loop import drive
+from gnc_brax.run.kind import RunKind
+from gnc_brax.run.members import RunSpec
 from gnc_brax.run.programs import NAMES, Programs
 from gnc_brax.run.resumed import resume_config  # noqa: F401  (re-exported: its old home)
 
@@ -163,7 +164,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
               randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume``, through the one host loop (``host_loop.run_job``) as a batch of
+    checkpoint with ``resume``, through the one host loop (``host_loop.drive``) as a batch of
     one. ``checkpoints`` says when to write (default: every 10 minutes of wall clock, after the
     last epoch and on a stop). ``stop_after_epochs`` acts like a SIGTERM there (for tests).
     ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
@@ -178,37 +179,59 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed),
                               make_hyper(config.algo, hyper_values))  # shapes, nothing allocated
     check_memory(config, state_bytes=tree_bytes(template))
-    job, root_info = single_job(config, hyper_values, trainer, template, num_devices, clock,
-                                print_fn)
+    kind = SingleRun(config, hyper_values, trainer, template, num_devices, clock, print_fn)
     run = RunSpec(name="run", seed=config.seed, hyper=hyper_values, swept={})
-    result = run_job(job, [run], Path(out), 1, root_info=root_info, checkpoints=checkpoints,
-                     resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
-                     print_fn=print_fn, loggers=loggers, on_record=on_record, clock=clock)
+    result = drive(kind, [run], Path(out), 1, root_info=kind.root_info, checkpoints=checkpoints,
+                   resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
+                   print_fn=print_fn, loggers=loggers, on_record=on_record, clock=clock)
     return {"run_dir": result["root"], "state": result["state"],
             "metrics": runlog.read_metrics(Path(result["root"])), "trainer": trainer}
 
 
-def single_job(config: TrainConfig, hyper_values: dict, trainer, template, num_devices: int,
-               clock, print_fn):
-    """One online run as the host loop's job: unvmapped (a vmapped matmul rounds differently:
-    a single run keeps its own numbers, which the golden records hold bit for bit), its envs
-    and replay rows over ``num_devices`` (data parallel), its five programs compiled side by
-    side (``Programs``). -> (job, the run's config.json)."""
-    shardings, same = (data_parallel_sharding(template, num_devices) if num_devices > 1
-                       else (None, None))
-    root_info = resolved_config(config, hyper_values, trainer)
-    total_steps = trainer.schedule.total_env_steps(config)
-    compiled = {}  # the programs and their compile seconds, once started
+class SingleRun(RunKind):
+    """One online run: unvmapped (a vmapped matmul rounds differently: a single run keeps its
+    own numbers, which the golden records hold bit for bit), its envs and replay rows over
+    ``num_devices`` (data parallel), its five programs compiled side by side (``Programs``),
+    stopped at a divergence; written into its root folder."""
+    step_field, lone, batched, compiles_ahead = "env_steps", True, False, True
+    stop_on_diverged, resume_call = True, "gnc_brax.train"
 
-    def start(key, hyper, state, wall_offset):
+    def __init__(self, config: TrainConfig, hyper_values: dict, trainer, template,
+                 num_devices: int, clock, print_fn):
+        self.config, self.hyper_values, self.trainer = config, hyper_values, trainer
+        self.num_devices, self.clock, self.print_fn = num_devices, clock, print_fn
+        self.shardings, self.same = (data_parallel_sharding(template, num_devices)
+                                     if num_devices > 1 else (None, None))
+        self.root_info = resolved_config(config, hyper_values, trainer)  # its config.json
+        self.total_steps = trainer.schedule.total_env_steps(config)
+        self.label = f"{config.algo} on {config.env}"
+        self.num_epochs = config.num_evals
+        self.steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
+        self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
+        self.compiled = {}  # the programs and their compile seconds, once started
+
+    def init(self, key, hyper):
+        return self.trainer.init(key, hyper)
+
+    def hypers(self, runs):
+        return make_hyper(self.config.algo, runs[0].hyper)
+
+    def saved(self, state):
+        return self.trainer.saved(state)
+
+    def describe_nonfinite(self, mask):
+        return self.trainer.describe_nonfinite(mask)
+
+    def start(self, key, hyper, state, wall_offset, print_fn, tag, first):
         resume = state is not None
         console.doing("tracing and compiling the programs")
         t0 = time.perf_counter()
         names = ("redraw_starts", "train_epoch", "evaluate") if resume else NAMES
-        programs = Programs(trainer, key, hyper, shardings, same, print_fn, names=names,
-                            what=f"{config.env} {config.algo} x{num_devices}")
+        programs = Programs(self.trainer, key, hyper, self.shardings, self.same, print_fn,
+                            names=names, what=f"{self.config.env} {self.config.algo} "
+                                              f"x{self.num_devices}")
         try:
-            if trainer.impl == "warp":
+            if self.trainer.impl == "warp":
                 # Warp's step launches a CUDA graph; made while XLA autotunes the programs
                 # still compiling on the card, it fails ("Red zone modified", then Warp's
                 # "invalid argument"): nothing runs before every program is compiled.
@@ -216,52 +239,60 @@ def single_job(config: TrainConfig, hyper_values: dict, trainer, template, num_d
                     programs.get(name)
             if state is None:
                 state = programs.get("prefill")(programs.get("init")(key, hyper))
-            compiled.update(redraw=programs.get("redraw_starts"),
-                            train=programs.get("train_epoch"), evaluate=programs.get("evaluate"))
+            self.compiled.update(redraw=programs.get("redraw_starts"),
+                                 train=programs.get("train_epoch"),
+                                 evaluate=programs.get("evaluate"))
             jax.block_until_ready(state)
         except BaseException:
             programs.abandon()
             raise
-        compiled["s"] = time.perf_counter() - t0
-        since = time.perf_counter() - clock[0]
-        print_fn(f"compiled{'' if resume else ' and prefilled'} in {compiled['s']:.1f}s; "
-                 f"training {'resumes' if resume else 'starts'} {since:.1f}s after {clock[1]}"
-                 + (f", at {runlog.format_duration(wall_offset + since)} of the run's wall "
-                    f"clock" if resume else ""))
+        self.compiled["s"] = time.perf_counter() - t0
+        since = time.perf_counter() - self.clock[0]
+        print_fn(f"compiled{'' if resume else ' and prefilled'} in {self.compiled['s']:.1f}s; "
+                 f"training {'resumes' if resume else 'starts'} {since:.1f}s after "
+                 f"{self.clock[1]}" + (f", at {runlog.format_duration(wall_offset + since)} of "
+                                       f"the run's wall clock" if resume else ""))
         return state
 
-    def epoch(state):
-        state, metrics = compiled["train"](compiled["redraw"](state))
-        return state, {**metrics, **compiled["evaluate"](state)}
+    def epoch(self, state):
+        state, metrics = self.compiled["train"](self.compiled["redraw"](state))
+        return state, {**metrics, **self.compiled["evaluate"](state)}
 
-    def announce(run_dir):
-        print_fn(run_header(config, root_info, total_steps, num_devices))
-        print_fn(f"run folder: {run_dir}")
-        cpu_hint(config.env, print_fn, config.num_envs)
+    def placement(self, template, sharding):
+        return self.shardings
 
-    def on_resume(run_dir, done, progress):
-        expected = trainer.schedule.env_steps_after(config, done)
+    def run_info(self, r):
+        return self.root_info
+
+    def identity(self, root_info):
+        return run_identity(self.config, self.hyper_values)
+
+    def check_resume(self, run_dir, done, progress):
+        expected = self.trainer.schedule.env_steps_after(self.config, done)
         if progress.get("env_steps", expected) != expected:
             raise ConfigError(f"checkpoint {done} records {progress['env_steps']} env steps "
                               f"where its run has {expected}; refusing it")
 
-    job = Job(
-        label=f"{config.algo} on {config.env}", num_epochs=config.num_evals,
-        steps_per_epoch=trainer.schedule.steps_per_epoch * config.num_envs,
-        step_field="env_steps", init=trainer.init, prefill=trainer.prefill, epoch=epoch,
-        hypers=lambda runs: make_hyper(config.algo, runs[0].hyper), saved=trainer.saved,
-        describe_nonfinite=trainer.describe_nonfinite, run_info=lambda r: root_info,
-        summarize=lambda root, runs, print_fn: [],
-        record=lambda r: {**r, "grad_steps": int(r["grad_steps"]), "compile_s": compiled["s"]},
-        final=lambda r: {"final_eval_return": r.get("eval_return"),
-                         "env_steps": r.get("env_steps"), "compile_s": compiled.get("s")},
-        lone=True, max_skipped=config.max_skipped if config.on_nonfinite == "skip" else None,
-        batched=False, start=start, shardings=lambda template: shardings,
-        identity=run_identity(config, hyper_values), stop_on_diverged=True, announce=announce,
-        on_resume=on_resume, closing=closing_line, resume_call="gnc_brax.train",
-        progress=lambda i, record, left: runlog.progress_line(i, config.num_evals, record,
-                                                              total_steps, left))
-    return job, root_info
+    def record(self, record):
+        return {**record, "grad_steps": int(record["grad_steps"]),
+                "compile_s": self.compiled["s"]}
+
+    def final(self, record):
+        return {"final_eval_return": record.get("eval_return"),
+                "env_steps": record.get("env_steps"), "compile_s": self.compiled.get("s")}
+
+    def announce(self, run_dir):
+        self.print_fn(run_header(self.config, self.root_info, self.total_steps,
+                                 self.num_devices))
+        self.print_fn(f"run folder: {run_dir}")
+        cpu_hint(self.config.env, self.print_fn, self.config.num_envs)
+
+    def progress(self, epoch, record, seconds_left):
+        return runlog.progress_line(epoch, self.config.num_evals, record, self.total_steps,
+                                    seconds_left)
+
+    def closing(self, run_dir, record, wall_s):
+        return closing_line(run_dir, record, wall_s)
 
 
 def run_header(config: TrainConfig, root_info: dict, total_steps: int, num_devices: int) -> str:
