@@ -69,7 +69,7 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
         r = resumed(args.resume, args.num_timesteps, env=args.env)  # --env: named again
         if r.kind == "offline":
             from gnc_brax.offline.cli import resume_offline
-            return diverged_exit(resume_offline(args.resume, print_fn=print_fn))
+            return diverged_exit(resume_offline(r, print_fn=print_fn))
         if r.kind == "sweep":
             from gnc_brax.sweeps import run_sweep
             return diverged_exit(run_sweep(

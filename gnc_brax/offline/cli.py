@@ -37,7 +37,6 @@ from gnc_brax.run.kind import RunKind
 from gnc_brax.summary import summarize
 from gnc_brax.sweeps import expand, parse_axes
 from gnc_brax.run.runner import cpu_hint
-from gnc_brax.run.runlog import read_run_config
 
 PROG = "train.py"
 
@@ -287,32 +286,15 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
             "trainer": trainer}
 
 
-def resume_offline(run_dir: Path, print_fn=print) -> dict:
-    """``train.py --resume RUN_DIR`` of an offline run or sweep: its saved config and
-    hyperparameters, its dataset read again from the path it names (refused if it changed)."""
-    info = read_run_config(run_dir)
-    try:
-        config = OfflineConfig(**info["config"])
-        ds = info["dataset"]
-        validate_config(config)  # config.json edited by hand: checked as its flags were
-        validate_hyper(config.algo, info["hyper"])
-    except (KeyError, TypeError, AttributeError):
-        raise ConfigError(f"--resume {run_dir}: not an offline run folder of this version") from None
-    if runlog.is_finished(run_dir):
-        raise ConfigError(f"--resume {run_dir}: the run is finished, nothing to resume")
-    data, _ = load_for_env(ds["path"], config.env)
+def resume_offline(r, print_fn=print) -> dict:
+    """``train.py --resume RUN_DIR`` of an offline run or sweep, as ``run.resumed`` read and
+    checked it (``r``): its dataset read again from the path it names (refused if it changed)."""
+    ds = r.info["dataset"]
+    data, _ = load_for_env(ds["path"], r.config.env)
     if len(data) != ds["transitions"] or datasets.checksum(data) != ds.get("sha256"):
-        raise ConfigError(f"--resume {run_dir}: its dataset {ds['path']} has changed since the "
+        raise ConfigError(f"--resume {r.folder}: its dataset {ds['path']} has changed since the "
                           f"run began ({len(data)} transitions now, {ds['transitions']} then)")
-    sweep = info.get("sweep", {})
-    axes = [(a["name"], [float(v) for v in a["values"]]) for a in sweep.get("axes", [])]
-    try:
-        schedule = checkpoint.Schedule.checked(**info.get("run", {}).get("checkpoint", {}))
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
-                          f"resume") from None
-    return train_offline(config, info["hyper"], axes, int(sweep.get("seeds", 1)), data,
-                         Path(run_dir), dataset_path=ds["path"],
-                         random_return=ds["ref_random_return"],
+    return train_offline(r.config, r.hyper, r.axes, r.seeds, data, Path(r.folder),
+                         dataset_path=ds["path"], random_return=ds["ref_random_return"],
                          expert_return=ds["ref_expert_return"], resume=True,
-                         checkpoints=schedule, print_fn=print_fn)
+                         checkpoints=r.checkpoints, print_fn=print_fn)

@@ -229,7 +229,7 @@ class HostLoop:
             if r.name in replaced and self.diverged.pop(r.name, None) is not None:
                 runlog.write_json(self.folder(r) / runlog.STATUS, {"finished": False})
         total_epochs = len(self.chunks) * kind.num_epochs
-        line = kind.progress(e, records[0], driver.seconds_left(total_epochs - self.done - 1))
+        line = kind.progress(e, records, driver.seconds_left(total_epochs - self.done - 1))
         show_progress(self.print_fn, line if line is not None else
                       self.batch_line(chunk, metrics, rates, e, tag),
                       (self.done + 1) / total_epochs)

@@ -123,8 +123,9 @@ class RunKind:
     def announce(self, root: Path) -> None:
         """Its first lines, once its folder is held."""
 
-    def progress(self, epoch: int, record: dict, seconds_left) -> Optional[str]:
-        """An epoch's line; None: the batch's line (``HostLoop.batch_line``)."""
+    def progress(self, epoch: int, records: List[dict], seconds_left) -> Optional[str]:
+        """An epoch's line from its records (none where every run is frozen); None: the
+        batch's line (``HostLoop.batch_line``)."""
         return None
 
     def summarize(self, root: Path, runs, print_fn) -> list:

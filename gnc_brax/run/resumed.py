@@ -5,13 +5,15 @@ what continuing it needs, whatever kind of run it holds. ``train.py --resume``,
 that may only be raised, and only for a single run) are written here and nowhere else."""
 import dataclasses
 from pathlib import Path
-from typing import List, Mapping, Optional, Tuple
+from typing import Any, List, Mapping, Optional, Tuple
 
 from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, validate_config,
                              validate_hyper)
+from gnc_brax.offline.config import OfflineConfig, validate_config as validate_offline
 from gnc_brax.run import checkpoint, runlog
 
 KINDS = ("run", "sweep", "offline")
+DATASET_FIELDS = {"path", "transitions", "ref_random_return", "ref_expert_return"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,7 +22,7 @@ class Resumed:
     folder: Path
     kind: str  # one of KINDS
     info: dict  # the checked config.json
-    config: Optional[TrainConfig] = None  # online runs and sweeps
+    config: Any = None  # a TrainConfig (online runs and sweeps) or an OfflineConfig
     hyper: Optional[dict] = None
     checkpoints: Optional[checkpoint.Schedule] = None
     axes: List[Tuple[str, List[float]]] = dataclasses.field(default_factory=list)  # a sweep's
@@ -45,7 +47,7 @@ def resumed(run_dir, num_timesteps: Optional[int] = None,
     if kind == "offline":
         if num_timesteps is not None:
             raise ConfigError("an offline run's budget can't be raised on --resume")
-        return Resumed(run_dir, "offline", info)
+        return offline_resumed(run_dir, info)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
     config, hyper, checkpoints = settings_of(run_dir, info, num_timesteps)
@@ -58,6 +60,31 @@ def resumed(run_dir, num_timesteps: Optional[int] = None,
                    axes=[(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]],
                    seeds=int(sweep["seeds"]), runs_per_batch=int(sweep["runs_per_batch"]),
                    pbt_every=(sweep.get("pbt") or {}).get("every"))
+
+
+def offline_resumed(run_dir: Path, info: dict) -> Resumed:
+    """An offline run's or sweep's resume: its config and values checked as their flags were
+    (config.json edited by hand), not finished; its dataset is ``info["dataset"]``, read again
+    and compared by the caller (``offline.cli.resume_offline``)."""
+    try:
+        config = OfflineConfig(**info["config"])
+        if not DATASET_FIELDS <= set(info["dataset"]):
+            raise KeyError("dataset")
+        validate_offline(config)
+        validate_hyper(config.algo, info["hyper"])
+    except (KeyError, TypeError, AttributeError):
+        raise ConfigError(f"--resume {run_dir}: not an offline run folder of this version") from None
+    if runlog.is_finished(run_dir):
+        raise ConfigError(f"--resume {run_dir}: the run is finished, nothing to resume")
+    sweep = info.get("sweep", {})
+    try:
+        schedule_ = checkpoint.Schedule.checked(**info.get("run", {}).get("checkpoint", {}))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
+                          f"resume") from None
+    return Resumed(run_dir, "offline", info, config, dict(info["hyper"]), schedule_,
+                   axes=[(a["name"], [float(v) for v in a["values"]])
+                         for a in sweep.get("axes", [])], seeds=int(sweep.get("seeds", 1)))
 
 
 def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):

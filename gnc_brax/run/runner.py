@@ -287,8 +287,8 @@ class SingleRun(RunKind):
         self.print_fn(f"run folder: {run_dir}")
         cpu_hint(self.config.env, self.print_fn, self.config.num_envs)
 
-    def progress(self, epoch, record, seconds_left):
-        return runlog.progress_line(epoch, self.config.num_evals, record, self.total_steps,
+    def progress(self, epoch, records, seconds_left):  # a diverged run stopped: one record
+        return runlog.progress_line(epoch, self.config.num_evals, records[0], self.total_steps,
                                     seconds_left)
 
     def closing(self, run_dir, record, wall_s):
