@@ -8,6 +8,7 @@ then the file restored.
     python bench/plant.py layout [INDEX...]      # the layers' import test (issue 53)
     python bench/plant.py request [INDEX...]     # the API's typed request (issue 53 part 1)
     python bench/plant.py folder_code [INDEX...] # no code run from a run folder (issue 54)
+    python bench/plant.py user_files [INDEX...]  # no user file replaced (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -225,8 +226,35 @@ FOLDER_CODE = [
   "        return registry.named(environment), None", "        return environment, None",
   "tests/test_run_folder_code.py -k load_policy"),
 ]
+USER_FILES = [
+ ("a checkpoint not sealed once written (a user's file inside it deleted by rotation and "
+  "--overwrite)", "gnc_brax/run/checkpoint.py",
+  "            manifest.seal(self.run_dir / FOLDER, str(epoch))\n", "            pass\n",
+  "tests/test_run_safety.py -k user_file_in_a_checkpoint"),
+ ("a rotated checkpoint deleted whatever it holds", "gnc_brax/run/checkpoint.py",
+  "            if theirs:\n                self.spared[step] = theirs",
+  "            if False:\n                self.spared[step] = theirs",
+  "tests/test_run_safety.py -k user_file_in_a_checkpoint"),
+ ("a sealed tree's extra files not foreign (--overwrite deletes them)", "gnc_brax/run/manifest.py",
+  "            out += [f\"{prefix}{name}/{f}\" for f in foreign_in_tree(folder, name)]",
+  "            out += []", "tests/test_run_safety.py -k user_file_in_a_checkpoint"),
+ ("a resume's check of the names it writes dropped", "gnc_brax/run/runfolder.py",
+  "            if not fresh and manifest.kept(out):\n                check_resumable(out)",
+  "            if False:\n                check_resumable(out)",
+  "tests/test_run_safety.py -k never_replaces_a_user_file"),
+ ("members' files left out of that check (the root's alone)", "gnc_brax/run/runfolder.py",
+  "    theirs = [f for f in foreign_entries(out) if WRITTEN.fullmatch(f.rstrip(\"/\").split(\"/\")[-1])]",
+  "    theirs = [f for f in foreign_entries(out) if \"/\" not in f and WRITTEN.fullmatch(f)]",
+  "tests/test_run_safety.py -k never_replaces_a_user_file"),
+ ("plot's check of the file it replaces dropped", "gnc_brax/plot.py",
+  "        check_replaceable(out, given=args.out is not None)\n", "",
+  "tests/test_inspect.py -k never_replaces"),
+ ("plot's default in a folder of no manifest replaced", "gnc_brax/plot.py",
+  "    if manifest.kept(out.parent) or not given:", "    if manifest.kept(out.parent):",
+  "tests/test_inspect.py -k never_replaces"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
-          "request": REQUEST, "folder_code": FOLDER_CODE}
+          "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -114,6 +114,16 @@ def plot(curves: List[Curve], out: Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def check_replaceable(out: Path, given: bool) -> None:
+    """A file at ``out`` is replaced only where it is ours: named by its folder's manifest, or
+    named by the user (``given``) in a folder of no manifest (not a run's)."""
+    if not out.exists() or manifest.names(out.parent, out.name):
+        return
+    if manifest.kept(out.parent) or not given:
+        raise PlotError(f"{out} exists and gnc_brax did not write it; nothing of yours is "
+                        f"replaced: move it, or name another file with --out")
+
+
 def _title(folders: List[Path]) -> str:
     envs = []
     for folder in folders:
@@ -143,6 +153,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise PlotError(f"--out writes PNG: give a path ending in .png, got {out}")
         if not out.parent.is_dir():
             raise PlotError(f"--out {out}: no such folder {out.parent}")
+        check_replaceable(out, given=args.out is not None)
         curves = [read_curve(f, label) for f, label in zip(folders, labels_for(folders))]
         try:
             plot(curves, out, title=_title(folders))

@@ -193,6 +193,35 @@ def test_plot_writes_curves_of_two_runs(run_dir, tmp_path):
     assert _png_size(out.read_bytes()) == (int(width * plot.DPI), int(height * plot.DPI))
 
 
+def test_plot_never_replaces_a_curves_png_it_did_not_write(run_dir, tmp_path, capsys,
+                                                           monkeypatch):
+    """Issue 54: ``plot RUN`` replaced a user's RUN/curves.png (and then named it ours in the
+    manifest), and the default ./curves.png of several runs was replaced silently. Ours is
+    replaced; theirs refused in one line; a file the user names with --out outside a run's
+    folder is theirs to replace."""
+    from gnc_brax.run import manifest
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    manifest._write(run, {k: v for k, v in manifest.entries(run).items() if k != "curves.png"})
+    (run / "curves.png").write_bytes(b"mine")
+    assert plot.main([str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "did not write" in err, err
+    assert (run / "curves.png").read_bytes() == b"mine"
+    (run / "curves.png").unlink()
+    assert plot.main([str(run)]) == 0 and (run / "curves.png").stat().st_size > 1000
+    assert plot.main([str(run)]) == 0  # ours: replaced
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    (here / "curves.png").write_bytes(b"mine")
+    assert plot.main([str(run_dir), str(run_dir)]) == 2  # the default, in a folder not ours
+    assert "did not write" in capsys.readouterr().err
+    assert (here / "curves.png").read_bytes() == b"mine"
+    assert plot.main([str(run_dir), str(run_dir), "--out", "curves.png"]) == 0  # named: theirs
+    assert (here / "curves.png").stat().st_size > 1000
+
+
 def _bad_runs(run_dir: Path, root: Path):
     missing = root / "missing"
     not_a_run = root / "not_a_run"

@@ -318,6 +318,53 @@ def test_closed_loop_reports_are_dropped_before_the_first_read(stopped, tmp_path
     assert [str(e) for e in printed] == ["another", ""]
 
 
+def test_a_user_file_in_a_checkpoint_is_never_deleted(stopped, tmp_path, capsys):
+    """Issue 54: checkpoint rotation on --resume, and --overwrite, deleted a user's file inside
+    a checkpoint (the manifest named the checkpoint as a whole tree). A checkpoint is sealed
+    once written: its rotation spares the one holding a user's file, saying so, and --overwrite
+    refuses it."""
+    run = copy(stopped, tmp_path / "run")
+    (run / "checkpoints" / "1" / "my_notes.txt").write_text("mine")
+    assert train.main(["--resume", str(run), "--compile_cache", ""]) == 0
+    out = capsys.readouterr().out
+    assert (run / "checkpoints" / "1" / "my_notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()
+                  if not p.name.startswith(".")) == ["1", "3", "4"]  # 2 rotated away, 1 spared
+    assert "checkpoints/1 is kept past the 2 newest checkpoints" in out and "my_notes.txt" in out
+    (run / "checkpoints" / "4" / "state" / "more_notes.txt").write_text("mine too")
+    (run / "checkpoints" / "1" / "my_notes.txt").unlink()
+    before = digest(run)
+    assert train.main(FLAGS + ["--out", str(run), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "checkpoints/4/state/more_notes.txt" in err, err
+    assert digest(run) == before
+
+
+def test_a_resume_never_replaces_a_user_file_of_a_name_it_writes(stopped, tmp_path, capsys):
+    """Issue 54: --resume replaced a params.msgpack the manifest does not name (a sweep's, its
+    summary.csv, curves.png, pbt.json... and a member's params.msgpack): refused at once, in one
+    line naming them, nothing changed. A file of another name is left alone and resumes."""
+    run = copy(stopped, tmp_path / "run")
+    (run / runlog.PARAMS).write_bytes(b"mine")
+    refused(run, capsys, "params.msgpack", "did not write")
+    from gnc_brax.run import manifest, runfolder
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    manifest.start(sweep)
+    member = manifest.subfolder(manifest.subfolder(sweep, "runs"), "beta=0_seed=0")
+    manifest.enter(member, runlog.CONFIG)
+    (member / runlog.CONFIG).write_text("{}")
+    (member / runlog.PARAMS).write_bytes(b"mine")
+    (sweep / "pbt_values.png").write_bytes(b"mine")
+    (sweep / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="pbt_values.png, runs/beta=0_seed=0/params.msgpack, "
+                                          "which gnc_brax did not write"):
+        runfolder.check_resumable(sweep)
+    (sweep / "pbt_values.png").unlink()
+    (member / runlog.PARAMS).unlink()
+    runfolder.check_resumable(sweep)  # notes.txt and our config.json: nothing it replaces
+
+
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
     from gnc_brax.run import runfolder
     run = copy(stopped, tmp_path / "run")

@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import jax
 import numpy as np
@@ -74,11 +74,13 @@ class Schedule:
         return cls(every=every, interval_s=float(interval_s), keep=keep)
 
 
-def _manager(run_dir: Path, keep: int = 2, create: bool = True):
+def _manager(run_dir: Path, create: bool = True):
+    """Orbax's manager of the run's checkpoints; it deletes none (``Writer.rotate`` does, a
+    checkpoint holding a user's file spared)."""
     import orbax.checkpoint as ocp
     if create:  # each checkpoint is entered in the folder's own manifest as it is written
         manifest.subfolder(run_dir, FOLDER)
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
+    options = ocp.CheckpointManagerOptions(max_to_keep=None, create=create,
                                            enable_async_checkpointing=False)
     return ocp.CheckpointManager(Path(run_dir).absolute() / FOLDER, options=options)
 
@@ -162,8 +164,9 @@ class Writer:
             for torn in (self.run_dir / FOLDER).glob("*" + manifest.ORBAX_TEMPORARY + "*"):
                 if manifest.names(self.run_dir / FOLDER, torn.name):
                     shutil.rmtree(torn, ignore_errors=True)
-        self._manager = _manager(run_dir, keep)
+        self._manager, self.keep = _manager(run_dir), keep
         self.last_epoch = self._manager.latest_step()  # the newest complete checkpoint
+        self.spared: Dict[int, List[str]] = {}  # old checkpoints kept for a user's files in them
         self._thread: Optional[threading.Thread] = None
         self._error: Optional[BaseException] = None
 
@@ -206,7 +209,20 @@ class Writer:
         self._manager.save(epoch, args=ocp.args.Composite(
             state=ocp.args.StandardSave(payload), progress=ocp.args.JsonSave(progress)))
         self._manager.wait_until_finished()
+        if jax.process_index() == 0:
+            manifest.seal(self.run_dir / FOLDER, str(epoch))
         self.last_epoch = epoch
+        self.rotate()
+
+    def rotate(self) -> None:
+        """The ``keep`` newest checkpoints stay; an older one goes unless it holds a file that
+        its seal does not list (a user's, never deleted: that checkpoint stays, in ``spared``)."""
+        for step in sorted(self._manager.all_steps())[:-self.keep]:
+            theirs = manifest.foreign_in_tree(self.run_dir / FOLDER, str(step))
+            if theirs:
+                self.spared[step] = theirs
+            else:
+                self._manager.delete(step)
 
     def _write_or_keep_error(self, *args) -> None:
         try:

@@ -358,6 +358,11 @@ class HostLoop:
                                                      "runs": len(self.runs),
                                                      "diverged": len(lost)})
         distributed.barrier(f"finished {root}")  # no process reads the folder before it is whole
+        for step, theirs in sorted(self.driver.writer.spared.items()):
+            self.print_fn(f"{root / checkpoint.FOLDER / str(step)} is kept past the "
+                          f"{self.checkpoints.keep} newest checkpoints: it holds "
+                          f"{', '.join(theirs[:3])}{' and more' if len(theirs) > 3 else ''}, "
+                          f"which gnc_brax did not write (delete that folder yourself)")
         last = self.last.get(self.runs[-1].name, {})
         closing = kind.closing(root, last, self.driver.wall())
         if closing is not None:

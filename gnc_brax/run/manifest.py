@@ -6,7 +6,9 @@ What we delete or replace is what a manifest names, never what a name looks like
 a dataset maker's ``--out``) maps a name to its kind: ``file`` (with its temporaries
 ``.NAME.*``, which an atomic write leaves when a crash cuts it), ``tree`` (a folder another
 library writes whole: one orbax checkpoint, one W&B run's files) or ``folder`` (one of ours,
-with a manifest of its own). W&B's names are entered as they appear in ``wandb/`` (after
+with a manifest of its own). A tree once complete is sealed: the files its library wrote are
+listed (``trees``), and a file put in it later is the user's, refused and never deleted (a
+checkpoint rotated away is kept for it). W&B's names are entered as they appear in ``wandb/`` (after
 ``wandb.init`` and at the end), so a file put there while its run is live is taken for W&B's. An entry is written
 atomically before its file, so a crash leaves at most an entry for a file that was never
 written, and never a file without one.
@@ -42,20 +44,36 @@ def kept(folder) -> bool:
 def entries(folder) -> Optional[Dict[str, str]]:
     """The folder's entries, or None where it has no manifest; a damaged one is a
     ConfigError (nothing is deleted on a guess)."""
+    read = _read(folder)
+    return None if read is None else read["entries"]
+
+
+def _read(folder) -> Optional[dict]:
     from gnc_brax.run import records  # lazy: pydantic
     if not kept(folder):
         return None
-    return records.read_file(_path(folder), records.ManifestFile)["entries"]
+    return records.read_file(_path(folder), records.ManifestFile)
 
 
-def _write(folder: Path, table: Dict[str, str]) -> None:
+def _trees(folder) -> Dict[str, List[str]]:
+    read = _read(folder)
+    return {} if read is None else read.get("trees", {})
+
+
+def _write(folder: Path, table: Dict[str, str],
+           trees: Optional[Dict[str, List[str]]] = None) -> None:
+    """The manifest, atomically; ``trees`` (the seals) kept as they are unless given, and
+    only for the entries still there."""
     from gnc_brax.run.distributed import is_primary  # lazy: jax
     if not is_primary():
         return
+    trees = {k: v for k, v in (_trees(folder) if trees is None else trees).items()
+             if table.get(k) == "tree"}
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{NAME}.")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump({"gnc_brax_manifest": 1, "entries": table}, f, indent=1, sort_keys=True)
+            json.dump({"gnc_brax_manifest": 1, "entries": table,
+                       **({"trees": trees} if trees else {})}, f, indent=1, sort_keys=True)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -80,6 +98,36 @@ def enter(folder, name: str, kind: str = "file") -> None:
         table = entries(folder)
         if table is not None and table.get(name) != kind:
             _write(Path(folder), {**table, name: kind})
+
+
+def tree_files(path: Path) -> List[str]:
+    """Every file under ``path``, relative to it (links as files, never followed)."""
+    out = []
+    for root, dirs, files in os.walk(path):
+        rel = Path(root).relative_to(path)
+        out += [str(rel / f) if str(rel) != "." else f for f in files]
+        out += [str(rel / d) if str(rel) != "." else d for d in dirs
+                if (Path(root) / d).is_symlink()]
+    return sorted(out)
+
+
+def seal(folder, name: str) -> None:
+    """Tree ``name`` complete: its files listed, so that one put there later is known as not
+    ours."""
+    with _LOCK:
+        table = entries(folder)
+        if table is not None and table.get(name) == "tree":
+            _write(Path(folder), table, {**_trees(folder), name: tree_files(Path(folder) / name)})
+
+
+def foreign_in_tree(folder, name: str) -> List[str]:
+    """The files inside tree ``name`` that its seal does not list (none where unsealed: a tree
+    of an older version, or one cut short, is its library's whole)."""
+    listed = _trees(folder).get(name)
+    path = Path(folder) / name
+    if listed is None or not path.is_dir() or path.is_symlink():
+        return []
+    return sorted(set(tree_files(path)) - set(listed))
 
 
 def claim_outputs(folder, names_: List[str]) -> None:
@@ -142,6 +190,7 @@ def foreign(folder, prefix: str = "") -> List[str]:
     names = sorted(p.name for p in folder.iterdir() if p.name != NAME)
     if table is None:
         return [prefix + n for n in names]
+    trees = _trees(folder)
     out = []
     for name in names:
         entry, path = _covered(name, table), folder / name
@@ -152,6 +201,8 @@ def foreign(folder, prefix: str = "") -> List[str]:
                 out += foreign(path, f"{prefix}{name}/")
             else:
                 out.append(prefix + name)  # a file where our folder was
+        elif table[entry] == "tree" and entry == name and name in trees:
+            out += [f"{prefix}{name}/{f}" for f in foreign_in_tree(folder, name)]
     return out
 
 

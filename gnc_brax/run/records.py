@@ -166,6 +166,7 @@ class WandbState(_Record):  # wandb_run.json: the W&B run a resume continues
 class ManifestFile(_Record):  # gnc_brax/run/manifest.py
     gnc_brax_manifest: Literal[1]
     entries: Dict[str, Literal["file", "tree", "folder"]]
+    trees: Dict[str, List[str]] = {}  # a sealed tree's files, as its library wrote them
 
 
 class DatasetAttrs(_Record):

@@ -31,6 +31,11 @@ from gnc_brax.errors import ConfigError
 LOCK = ".lock"
 MEMBERS = "runs"  # a sweep's or many-seed run's members: each one a run folder of ours
 LOCK_LINE = re.compile(r"pid \d+ on \S+ since [0-9-]+ [0-9:]+\n?")  # what _lock writes
+# The names a run, sweep or PBT writes in its folders (and rewrites on a resume): one of them
+# there that the manifest does not name is the user's, and a resume is refused before it starts.
+WRITTEN = re.compile(r"config\.json|metrics\.jsonl|status\.json|params\.msgpack|console\.log|"
+                     r"summary\.csv|curves\.png|pbt\.json|pbt_values\.png|wandb_run\.json|"
+                     r".+_vs_.+\.png")
 
 
 def _lock_is_ours(path: Path) -> bool:
@@ -51,6 +56,18 @@ def foreign_entries(path: Path) -> list:
     that no manifest names, as paths relative to it; a lock of ours aside."""
     found = manifest.foreign(path)
     return [f for f in found if not (f == LOCK and _lock_is_ours(Path(path)))]
+
+
+def check_resumable(out: Path) -> None:
+    """Before a resume writes anything: no file of a name it writes (``WRITTEN``), here or in a
+    member's folder, is one that no manifest names (a user's: it would be replaced)."""
+    theirs = [f for f in foreign_entries(out) if WRITTEN.fullmatch(f.rstrip("/").split("/")[-1])]
+    if theirs:
+        more = f" and {len(theirs) - 3} more" if len(theirs) > 3 else ""
+        raise ConfigError(f"--resume {out}: it holds {', '.join(theirs[:3])}{more}, which "
+                          f"gnc_brax did not write and the run would replace; nothing of yours "
+                          f"is replaced: move {'it' if len(theirs) == 1 else 'them'} out, then "
+                          f"resume")
 
 
 def _our_config(path: Path):
@@ -220,6 +237,8 @@ def claim(out, fresh: bool, overwrite: bool = False):
             if fresh:
                 _check_replaceable(out, overwrite)  # before a lock file is put in it
             lock_ours = not (out / LOCK).exists() or _lock_is_ours(out)
+            if not fresh and manifest.kept(out):
+                check_resumable(out)
             if fresh or _has_our_config(out):  # a resume of a folder from before manifests
                 manifest.start(out)
             fd = _lock(out, lock_ours)
