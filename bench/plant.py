@@ -9,6 +9,7 @@ then the file restored.
     python bench/plant.py request [INDEX...]     # the API's typed request (issue 53 part 1)
     python bench/plant.py folder_code [INDEX...] # no code run from a run folder (issue 54)
     python bench/plant.py user_files [INDEX...]  # no user file replaced (issue 54)
+    python bench/plant.py no_op_flags [INDEX...] # flags that change nothing, refused (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -220,8 +221,8 @@ FOLDER_CODE = [
   "    if env is not None and env != trained:",
   "    if env is None and env != trained:", "tests/test_run_folder_code.py -k named_again"),
  ("--resume --env not naming the factory", "gnc_brax/cli.py",
-  "                 if n not in (\"num_timesteps\", \"env\")]\n        named(args.env)",
-  "                 if n not in (\"num_timesteps\", \"env\")]", "tests/test_run_folder_code.py -k named_again"),
+  "        given = run_flags(args, besides=(\"num_timesteps\", \"env\"))\n        named(args.env)",
+  "        given = run_flags(args, besides=(\"num_timesteps\", \"env\"))", "tests/test_run_folder_code.py -k named_again"),
  ("the API's string env not named", "gnc_brax/api.py",
   "        return registry.named(environment), None", "        return environment, None",
   "tests/test_run_folder_code.py -k load_policy"),
@@ -232,8 +233,8 @@ USER_FILES = [
   "            manifest.seal(self.run_dir / FOLDER, str(epoch))\n", "            pass\n",
   "tests/test_run_safety.py -k user_file_in_a_checkpoint"),
  ("a rotated checkpoint deleted whatever it holds", "gnc_brax/run/checkpoint.py",
-  "            if theirs:\n                self.spared[step] = theirs",
-  "            if False:\n                self.spared[step] = theirs",
+  "            if theirs or not manifest.names(folder, str(step)):",
+  "            if not manifest.names(folder, str(step)):",
   "tests/test_run_safety.py -k user_file_in_a_checkpoint"),
  ("a sealed tree's extra files not foreign (--overwrite deletes them)", "gnc_brax/run/manifest.py",
   "            out += [f\"{prefix}{name}/{f}\" for f in foreign_in_tree(folder, name)]",
@@ -253,8 +254,25 @@ USER_FILES = [
   "    if manifest.kept(out.parent) or not given:", "    if manifest.kept(out.parent):",
   "tests/test_inspect.py -k never_replaces"),
 ]
+NO_OP_FLAGS = [
+ ("--list_envs beside training flags let through", "gnc_brax/cli.py",
+  "        if given or args.resume is not None:\n", "        if False:\n",
+  "tests/test_accepted_but_wrong.py -k change_nothing"),
+ ("--runs_per_batch above the sweep's runs let through", "gnc_brax/cli.py",
+  "args.runs_per_batch > runs:", "args.runs_per_batch > 10 ** 9:",
+  "tests/test_accepted_but_wrong.py -k change_nothing"),
+ ("--pbt with one evaluation told to give fewer than 1", "gnc_brax/pbt.py",
+  "fix = (f\"give fewer than {num_evals}\" if num_evals > 1 else", "fix = (f\"give fewer than {num_evals}\" if True else",
+  "tests/test_accepted_but_wrong.py -k change_nothing"),
+ ("--resume --num_timesteps of the run's own epochs let through", "gnc_brax/run/resumed.py",
+  "        if evals == config.num_evals:  #", "        if False:  #",
+  "tests/test_accepted_but_wrong.py -k own_budget"),
+ ("--eval of a sweep's folder: 'has no params.msgpack'", "gnc_brax/inspection/run.py",
+  "    if members:\n", "    if False:\n", "tests/test_accepted_but_wrong.py -k names_its_runs"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
-          "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES}
+          "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,
+          "no_op_flags": NO_OP_FLAGS}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -291,25 +291,36 @@ def parse(argv: Optional[List[str]] = None):
     from gnc_brax.sweeps import sweep_pairs  # lazy: pydantic
     args = build_parser().parse_args(argv)
     if args.list_envs:
+        given = run_flags(args, besides=())
+        if given or args.resume is not None:
+            raise ConfigError(f"--list_envs lists the envs and trains nothing; "
+                              f"{', '.join('--' + g for g in given or ['resume'])} would "
+                              f"change nothing: drop it")
         return args, None, None, None
     check_schedule_flags(args)
     if args.resume is not None:
         # --env names the run's own env again: a factory's code is imported only when named.
-        given = [n for n in given_flags(args, TrainConfig, ALGOS)
-                 if n not in ("num_timesteps", "env")]
+        given = run_flags(args, besides=("num_timesteps", "env"))
         named(args.env)
-        given += ["sweep"] if args.sweep else []
-        given += ["out"] if args.out else []
-        given += ["pbt"] if args.pbt else []
-        given += [n for n in ("seeds", "runs_per_batch", "pbt_every", *SCHEDULE_FLAGS)
-                  if getattr(args, n) is not None]
-        given += ["overwrite"] if args.overwrite else []
-        given += ["logger"] if args.logger is not None else []
         if given:
             raise ConfigError(f"--resume continues the run as it was configured; "
                               f"{', '.join('--' + g for g in given)} would change it")
         return args, None, None, None
     return (args,) + checked(args, sweep_pairs(args.sweep))
+
+
+def run_flags(args: argparse.Namespace, besides=()) -> List[str]:
+    """The flags given that say how a run trains (its settings, sweep, folder, checkpoints,
+    loggers), ``besides`` aside."""
+    given = [n for n in given_flags(args, TrainConfig, ALGOS) if n not in besides]
+    given += ["sweep"] if args.sweep else []
+    given += ["out"] if args.out else []
+    given += ["pbt"] if args.pbt else []
+    given += [n for n in ("seeds", "runs_per_batch", "pbt_every", *SCHEDULE_FLAGS)
+              if getattr(args, n) is not None]
+    given += ["overwrite"] if args.overwrite else []
+    given += ["logger"] if args.logger is not None else []
+    return given
 
 
 def checked(args: argparse.Namespace, sweep) -> tuple:
@@ -339,6 +350,11 @@ def checked(args: argparse.Namespace, sweep) -> tuple:
     is_sweep = bool(axes) or args.seeds > 1
     if args.runs_per_batch is not None and not is_sweep:
         raise ConfigError("--runs_per_batch splits a sweep's runs into batches; this is one run")
+    runs = int(np.prod([len(v) for _, v in axes])) * args.seeds
+    if args.runs_per_batch is not None and args.runs_per_batch > runs:
+        raise ConfigError(f"--runs_per_batch {args.runs_per_batch} is more than the sweep's "
+                          f"{runs} runs, which train at once without it: it would change "
+                          f"nothing; drop it")
     if is_sweep and config.devices != 1:
         raise ConfigError("a sweep spreads its runs over the local devices by itself; "
                           "--devices is for single runs")
@@ -347,7 +363,6 @@ def checked(args: argparse.Namespace, sweep) -> tuple:
                           "nothing")
     if args.pbt:
         args.pbt_every = PBT_EVERY if args.pbt_every is None else args.pbt_every
-        members = int(np.prod([len(v) for _, v in axes])) * args.seeds
-        pbt.check(args.pbt_every, axes, members, config.num_evals, args.runs_per_batch,
+        pbt.check(args.pbt_every, axes, runs, config.num_evals, args.runs_per_batch,
                   config.algo, dataclasses.asdict(config))
     return config, hyper, (axes if is_sweep else None)

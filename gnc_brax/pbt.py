@@ -64,8 +64,11 @@ def check(every: Optional[int], axes, num_runs: int, num_evals: int,
         raise ConfigError(f"--pbt needs a population of at least 4 members (its bottom quarter "
                           f"copies its top quarter); this sweep has {num_runs}")
     if every >= num_evals:
+        fix = (f"give fewer than {num_evals}" if num_evals > 1 else
+               "an exploit needs at least 2 evaluations: raise --num_evals")
         raise ConfigError(f"--pbt_every {every}: no exploit comes before the last of "
-                          f"--num_evals {num_evals} evaluations; give fewer than {num_evals}")
+                          f"--num_evals {num_evals} evaluation{'s' if num_evals > 1 else ''}; "
+                          f"{fix}")
     if runs_per_batch is not None and runs_per_batch < num_runs:
         raise ConfigError(f"--pbt trains its {num_runs} members at once: --runs_per_batch "
                           f"{runs_per_batch} would split the population")

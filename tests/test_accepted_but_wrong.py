@@ -263,3 +263,42 @@ def test_overwrite_true_replaces_a_run_and_the_schedule_keywords_are_kept(tmp_pa
     with pytest.raises(ValueError, match="already holds a finished run; pass overwrite=True "
                                          "to replace it$"):
         gnc_brax.train(Drift(), **kwargs)
+
+
+# --- flags that change nothing, and messages in the user's words (issue 54) ----------------
+
+def test_flags_that_change_nothing_are_refused(no_start, capsys):
+    """``--list_envs`` beside training flags, ``--runs_per_batch`` above the sweep's runs and
+    ``--pbt`` with one evaluation: each one line, before anything starts."""
+    import train
+    assert train.main(["--list_envs", "--num_envs", "4"]) == 2
+    assert "--list_envs lists the envs and trains nothing; --num_envs" in one_line(capsys)
+    assert train.main(["--list_envs"]) == 0 and "point_mass" in capsys.readouterr().out
+    assert train.main(CLI_TINY + ["--seeds", "2", "--runs_per_batch", "3"]) == 2
+    assert "--runs_per_batch 3 is more than the sweep's 2 runs" in one_line(capsys)
+    assert train.main(CLI_TINY + ["--sweep", "beta=0,0.1", "--seeds", "2", "--pbt",
+                                  "--num_evals", "1"]) == 2
+    err = one_line(capsys)
+    assert "raise --num_evals" in err and "fewer than 1" not in err, err
+
+
+def test_resume_with_its_own_budget_is_refused(tmp_path, no_start, capsys):
+    """``--resume RUN --num_timesteps N`` where N makes the run's own epochs changes nothing,
+    as ``--beta`` at its own value would: refused, as every other flag beside --resume."""
+    import train
+    from gnc_brax.run import checkpoint as ckpt
+    run = write_run(tmp_path / "run", run={"checkpoint": ckpt.Schedule().as_dict()})
+    (run / "checkpoints" / "1").mkdir(parents=True)  # a step folder: "has a checkpoint"
+    own = runlog.read_config(run)["config"]["num_timesteps"]
+    for n in (own, own + 1):
+        assert train.main(["--resume", str(run), "--num_timesteps", str(n)]) == 2
+        assert f"--num_timesteps {n} changes nothing" in one_line(capsys)
+
+
+def test_eval_of_a_sweep_folder_names_its_runs(tmp_path, capsys):
+    import train
+    root = write_sweep(tmp_path / "sweep")
+    assert train.main(["--eval", str(root), "--compile_cache", ""]) == 2
+    err = one_line(capsys)
+    assert "is a sweep's folder of 1 runs; pass one of them" in err and \
+        "runs/beta=0_seed=0" in err, err

@@ -77,6 +77,10 @@ def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
         values = dict(info["config"])
     except ConfigError as e:
         raise InspectError(str(e)) from None
+    members = (info.get("sweep") or {}).get("runs") or []
+    if members:
+        raise InspectError(f"{path} is a sweep's folder of {len(members)} runs; pass one of "
+                           f"them, e.g. {path / 'runs' / members[0]}")
     if isinstance(info, dict) and info.get("offline"):
         raise InspectError(f"{path} is an offline run ({values.get('algo')}); --eval replays "
                            f"online runs: its evaluations and normalized scores are in "

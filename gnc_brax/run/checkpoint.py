@@ -215,11 +215,14 @@ class Writer:
         self.rotate()
 
     def rotate(self) -> None:
-        """The ``keep`` newest checkpoints stay; an older one goes unless it holds a file that
-        its seal does not list (a user's, never deleted: that checkpoint stays, in ``spared``)."""
+        """The ``keep`` newest checkpoints stay; an older one goes only where the manifest
+        names it and it holds no file that its seal does not list (a user's, never deleted:
+        that checkpoint stays, in ``spared``, with those files, or [] where it is not named:
+        a folder from before manifests, or one whose manifest was edited)."""
+        folder = self.run_dir / FOLDER
         for step in sorted(self._manager.all_steps())[:-self.keep]:
-            theirs = manifest.foreign_in_tree(self.run_dir / FOLDER, str(step))
-            if theirs:
+            theirs = manifest.foreign_in_tree(folder, str(step))
+            if theirs or not manifest.names(folder, str(step)):
                 self.spared[step] = theirs
             else:
                 self._manager.delete(step)

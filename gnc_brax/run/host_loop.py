@@ -359,10 +359,12 @@ class HostLoop:
                                                      "diverged": len(lost)})
         distributed.barrier(f"finished {root}")  # no process reads the folder before it is whole
         for step, theirs in sorted(self.driver.writer.spared.items()):
+            what = (f"it holds {', '.join(theirs[:3])}{' and more' if len(theirs) > 3 else ''},"
+                    f" which gnc_brax did not write" if theirs else
+                    "no manifest names it as gnc_brax's (an older version's, or edited)")
             self.print_fn(f"{root / checkpoint.FOLDER / str(step)} is kept past the "
-                          f"{self.checkpoints.keep} newest checkpoints: it holds "
-                          f"{', '.join(theirs[:3])}{' and more' if len(theirs) > 3 else ''}, "
-                          f"which gnc_brax did not write (delete that folder yourself)")
+                          f"{self.checkpoints.keep} newest checkpoints: {what}; delete it "
+                          f"yourself if you no longer need it")
         last = self.last.get(self.runs[-1].name, {})
         closing = kind.closing(root, last, self.driver.wall())
         if closing is not None:

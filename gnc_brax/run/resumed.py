@@ -127,13 +127,18 @@ def settings_of(run_dir: Path, info: dict, num_timesteps: Optional[int] = None):
                              "further"))
     sched = schedule(config)
     config = dataclasses.replace(config, steps_per_epoch=sched.steps_per_epoch)
-    if num_timesteps is not None and num_timesteps != config.num_timesteps:
+    if num_timesteps is not None:
         done = sched.total_env_steps(config)
         per_epoch = sched.steps_per_epoch * config.num_envs
         evals = (num_timesteps - sched.prefill_steps * config.num_envs) // per_epoch
         if evals < config.num_evals:
             raise ConfigError(f"--num_timesteps {num_timesteps} is below the run's budget "
                               f"({done} env steps); it may only be raised")
+        if evals == config.num_evals:  # one rule with every other flag beside --resume
+            raise ConfigError(f"--num_timesteps {num_timesteps} changes nothing: the run's "
+                              f"budget is {done} env steps in {config.num_evals} epochs of "
+                              f"{per_epoch}; resume without it, or raise it by an epoch or "
+                              f"more to train further")
         config = dataclasses.replace(config, num_timesteps=num_timesteps, num_evals=evals)
     run = info.get("run", {})
     try:
