@@ -253,6 +253,12 @@ USER_FILES = [
  ("plot's default in a folder of no manifest replaced", "gnc_brax/plot.py",
   "    if manifest.kept(out.parent) or not given:", "    if manifest.kept(out.parent):",
   "tests/test_inspect.py -k never_replaces"),
+ ("a user's checkpoints/4/ taken for a checkpoint (absl warnings, then 'can't be read')",
+  "gnc_brax/run/checkpoint.py", "        if theirs:\n            raise ConfigError(f\"{folder / theirs[0]}",
+  "        if False:\n            raise ConfigError(f\"{folder / theirs[0]}",
+  "tests/test_run_safety.py -k cannot_do"),
+ ("a live run's folder without a checkpoint: 'no checkpoint', not the process", "gnc_brax/run/resumed.py",
+  "        if live:\n", "        if False:\n", "tests/test_run_safety.py -k cannot_do"),
 ]
 NO_OP_FLAGS = [
  ("--list_envs beside training flags let through", "gnc_brax/cli.py",

@@ -365,6 +365,25 @@ def test_a_resume_never_replaces_a_user_file_of_a_name_it_writes(stopped, tmp_pa
     runfolder.check_resumable(sweep)  # notes.txt and our config.json: nothing it replaces
 
 
+def test_a_resume_it_cannot_do_says_why_and_the_way_out(stopped, tmp_path, capsys):
+    """Issue 54: a user's ``checkpoints/4/`` made --resume print absl warnings, then a line
+    about an unreadable checkpoint 4; a run killed before its first checkpoint said only "no
+    checkpoint", also while that run was still running."""
+    run = copy(stopped, tmp_path / "run")
+    (run / "checkpoints" / "4").mkdir()
+    (run / "checkpoints" / "4" / "notes.txt").write_text("mine")
+    refused(run, capsys, "checkpoints/4 is not a checkpoint gnc_brax wrote", "move it out")
+    early = copy(stopped, tmp_path / "early")
+    shutil.rmtree(early / "checkpoints")
+    refused(early, capsys, "no checkpoint to resume from (the run stopped before its first",
+            "--overwrite")
+    from gnc_brax.run import runfolder
+    with runfolder.claim(early, fresh=False):  # a live run, before its first checkpoint
+        assert train.main(["--resume", str(early), "--compile_cache", ""]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "is still running (pid " in err, err
+
+
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
     from gnc_brax.run import runfolder
     run = copy(stopped, tmp_path / "run")

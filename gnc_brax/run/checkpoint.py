@@ -268,8 +268,20 @@ class Writer:
 
 
 def latest(run_dir: Path) -> Optional[int]:
-    if not (Path(run_dir) / FOLDER).is_dir():
+    """The newest complete checkpoint's epoch, or None; a folder of a checkpoint's name that
+    the manifest does not name (a user's ``checkpoints/4/``) is refused in one line, before
+    orbax reads it: the run would write its own checkpoint there."""
+    folder = Path(run_dir) / FOLDER
+    if not folder.is_dir():
         return None
+    table = manifest.entries(folder) or {}
+    if "tree" in table.values():  # older folders name none: orbax's steps are theirs
+        theirs = sorted((p.name for p in folder.iterdir() if p.name.isdigit()
+                         and table.get(p.name) != "tree"), key=int)
+        if theirs:
+            raise ConfigError(f"{folder / theirs[0]} is not a checkpoint gnc_brax wrote (the "
+                              f"folder's manifest does not name it), and the run writes its "
+                              f"checkpoints there by epoch: move it out, then resume")
     manager = _manager(run_dir, create=False)
     step = manager.latest_step()
     manager.close()

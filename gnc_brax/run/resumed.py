@@ -10,7 +10,7 @@ from typing import Any, List, Mapping, Optional, Tuple
 from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, validate_config,
                              validate_hyper)
 from gnc_brax.offline.config import OfflineConfig, validate_config as validate_offline
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.run import checkpoint, runfolder, runlog
 
 KINDS = ("run", "sweep", "offline")
 DATASET_FIELDS = {"path", "transitions", "ref_random_return", "ref_expert_return"}
@@ -118,7 +118,13 @@ def settings_of(run_dir: Path, info: dict, num_timesteps: Optional[int] = None):
         raise ConfigError(f"--resume {run_dir}: not a run folder of this version "
                           f"(config.json missing or foreign)") from None
     if checkpoint.latest(run_dir) is None:
-        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from")
+        live = runfolder.holder(run_dir)
+        if live:
+            raise ConfigError(f"--resume {run_dir}: the run is still running ({live}) and "
+                              f"has written no checkpoint yet; wait for it, or stop it")
+        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from (the run stopped "
+                          f"before its first was written); start it again with its command "
+                          f"and --overwrite, which replaces only what the run wrote")
     if runlog.is_finished(run_dir) and (num_timesteps in (None, config.num_timesteps)
                                         or "sweep" in info):
         raise ConfigError(f"--resume {run_dir}: the {'sweep' if 'sweep' in info else 'run'} "

@@ -24,6 +24,7 @@ import re
 import socket
 import time
 from pathlib import Path
+from typing import Optional
 
 from gnc_brax.run import distributed, manifest
 from gnc_brax.errors import ConfigError
@@ -196,6 +197,22 @@ def _check_not_inside_another_run(out: Path) -> None:
             what = "the sweep" if part == "sweep" else "the sweep member"
             raise ConfigError(f"--out {out} is inside {what} in {parent}, whose folder holds "
                               f"only its own runs: pick another --out")
+
+
+def holder(path: Path) -> Optional[str]:
+    """Who holds ``path``'s lock now (its line: pid, host, since), or None where no process
+    does."""
+    try:
+        fd = os.open(Path(path) / LOCK, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return None
+    except OSError:
+        return os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+    finally:
+        os.close(fd)  # a shared lock taken only to look is dropped with it
 
 
 def _lock(out: Path, ours: bool):
