@@ -10,6 +10,7 @@ then the file restored.
     python bench/plant.py folder_code [INDEX...] # no code run from a run folder (issue 54)
     python bench/plant.py user_files [INDEX...]  # no user file replaced (issue 54)
     python bench/plant.py no_op_flags [INDEX...] # flags that change nothing, refused (issue 54)
+    python bench/plant.py damaged [INDEX...]     # damaged values and swapped files (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -276,9 +277,26 @@ NO_OP_FLAGS = [
  ("--eval of a sweep's folder: 'has no params.msgpack'", "gnc_brax/inspection/run.py",
   "    if members:\n", "    if False:\n", "tests/test_accepted_but_wrong.py -k names_its_runs"),
 ]
+DAMAGED = [
+ ("status.json's epoch not typed (\"2\" accepted)", "gnc_brax/run/records.py",
+  "    epoch: Optional[Positive] = None  # where it stopped or diverged\n", "",
+  "tests/test_records.py -k damaged_status"),
+ ("PBT's pbt_exploit not typed (\"x\" accepted)", "gnc_brax/run/records.py",
+  "    pbt_exploit: Optional[Count] = None  # PBT's fields (pbt_report.py)\n", "",
+  "tests/test_records.py -k bad_metrics_line"),
+ ("a step count edited backwards resumed", "gnc_brax/run/driver.py",
+  "        if any(b < a for a, b in zip(counts, counts[1:])):", "        if False:",
+  "tests/test_records.py -k edited_backwards"),
+ ("another run's params.msgpack of the same shape scored by --eval", "gnc_brax/inspection/run.py",
+  "    if written is not None and hashlib.sha256(data).hexdigest() != written:",
+  "    if False:", "tests/test_inspect.py -k bad_run_folder"),
+ ("a user's .lock in a run to resume: 'pick another --out'", "gnc_brax/run/runfolder.py",
+  "+ (\" or pick another --out\" if fresh else \", then resume\"))", "+ \" or pick another --out\")",
+  "tests/test_run_safety.py -k lock_file_in_a_run"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
           "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,
-          "no_op_flags": NO_OP_FLAGS}
+          "no_op_flags": NO_OP_FLAGS, "damaged": DAMAGED}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -168,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
                              f"{PBT_EVERY}]")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue RUN_DIR from its latest checkpoint with its saved "
-                             "config; only --num_timesteps may be given beside it (raised), and "
+                             "config; only --num_timesteps may be given beside it (a single "
+                             "run's budget raised by an epoch or more; a sweep's is fixed), and "
                              "--env naming the run's own env again (a package.module:function "
                              "of yours is imported only when you name it)")
     parser.add_argument("--checkpoint_every", type=parse_int, default=None, metavar="N",

@@ -15,6 +15,7 @@ import threading
 import urllib.request
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -234,8 +235,15 @@ def _bad_runs(run_dir: Path, root: Path):
     shutil.copytree(run_dir, unfinished)
     (unfinished / runlog.PARAMS).unlink()
     runlog.write_json(unfinished / runlog.STATUS, {"finished": False})
+    swapped = root / "swapped"  # issue 54: another run's params of the same shape, scored
+    shutil.copytree(run_dir, swapped)
+    from flax import serialization
+    state = serialization.msgpack_restore((swapped / runlog.PARAMS).read_bytes())
+    other = jax.tree_util.tree_map(lambda x: np.asarray(x) * 0.5, state)
+    (swapped / runlog.PARAMS).write_bytes(serialization.msgpack_serialize(other))
     return [(missing, "no such run folder"), (not_a_run, "is not a run folder"),
-            (corrupt, "params.msgpack is corrupt"), (unfinished, "the run has not finished")]
+            (corrupt, "params.msgpack is corrupt"), (unfinished, "the run has not finished"),
+            (swapped, "params.msgpack is not the file this run wrote")]
 
 
 def test_bad_run_folder_is_one_line_and_exit_2(run_dir, tmp_path, capsys):

@@ -169,11 +169,37 @@ def test_each_wrong_field_is_named(tmp_path, path, value, says):
     ("42", "line 2: not a JSON object"), ("[1, 2]", "line 2: not a JSON object"),
     ('{"epoch": 2, "eval_return": "x"}', "line 2: field eval_return"),
     ('{"epoch": 2, "critic_loss": [1]}', "line 2: field critic_loss"),
+    ('{"epoch": 2, "pbt_exploit": "x"}', "line 2: field pbt_exploit"),  # issue 54
+    ('{"epoch": 2, "grad_steps": 1.5}', "line 2: field grad_steps"),
 ])
 def test_a_bad_metrics_line_is_named_by_its_number(line, says):
     text = "\n".join([json.dumps(METRICS), line, json.dumps({**METRICS, "epoch": 3})])
     with pytest.raises(ConfigError, match=re.escape(f"metrics.jsonl: {says}")):
         records.parse_metrics(text, "metrics.jsonl")
+
+
+@pytest.mark.parametrize("status, says", [
+    ({"finished": False, "status": "diverged", "epoch": "2"}, "field epoch"),  # issue 54
+    ({"finished": False, "status": "stoped"}, "field status"),
+    ({"finished": False, "status": "diverged", "epoch": 2, "env_step": -1}, "field env_step"),
+])
+def test_a_damaged_status_file_is_named(tmp_path, status, says):
+    (tmp_path / "status.json").write_text(json.dumps(status))
+    with pytest.raises(ConfigError, match=re.escape(says)):
+        records.read_file(tmp_path / "status.json", records.StatusFile)
+
+
+def test_a_count_edited_backwards_is_refused_on_resume(tmp_path):
+    from gnc_brax.run import runlog
+    from gnc_brax.run.driver import kept_metrics
+    lines = [{"epoch": e, "env_steps": 100 * e} for e in (1, 2, 3)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+    assert len(kept_metrics(tmp_path, 3)) == 3
+    lines[1]["env_steps"] = 500
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+    with pytest.raises(ConfigError, match="env_steps go back from one epoch to the next"):
+        kept_metrics(tmp_path, 3)
+    assert runlog.METRICS == "metrics.jsonl"
 
 
 def test_a_torn_last_metrics_line_is_left_out():

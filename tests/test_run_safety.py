@@ -164,6 +164,17 @@ def test_a_users_lock_file_is_neither_taken_nor_deleted(tmp_path, capsys):
     assert (out / ".lock").read_text() == "my lock"
 
 
+def test_a_users_lock_file_in_a_run_to_resume_is_refused_in_its_words(stopped, tmp_path,
+                                                                     capsys):
+    """Issue 54: the refusal told a --resume to "pick another --out"; its folder is its own."""
+    from gnc_brax.run import manifest
+    run = copy(stopped, tmp_path / "run")
+    manifest._write(run, {k: v for k, v in manifest.entries(run).items() if k != ".lock"})
+    (run / ".lock").write_text("my lock")
+    err = refused(run, capsys, "holds a .lock that gnc_brax did not write", "then resume")
+    assert "--out" not in err, err
+
+
 def test_a_folder_from_before_manifests_resumes_but_is_not_overwritten(stopped, tmp_path,
                                                                          capsys):
     """The rule for folders written before 2026-12-21: a resume starts a manifest (it deletes

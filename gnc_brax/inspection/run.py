@@ -4,6 +4,7 @@
 and its evaluation policy.
 """
 import dataclasses
+import hashlib
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -119,12 +120,21 @@ def load_params(run: Run) -> dict:
         finished = runlog.is_finished(run.path)
         raise InspectError(f"{run.path} has no {runlog.PARAMS}"
                            + ("" if finished else " (the run has not finished)"))
+    data = params_path.read_bytes()
     try:
-        state_dict = serialization.msgpack_restore(params_path.read_bytes())
+        state_dict = serialization.msgpack_restore(data)
     except Exception as e:  # msgpack raises many kinds on bad bytes
         raise InspectError(f"{params_path} is corrupt ({type(e).__name__}: {e})")
     if not isinstance(state_dict, dict):
         raise InspectError(f"{params_path} is corrupt (not a state dict)")
+    try:
+        written = runlog.read_status(run.path).get("params_sha256")
+    except (ConfigError, OSError):
+        written = None  # a status.json missing or damaged: its own checks say so
+    if written is not None and hashlib.sha256(data).hexdigest() != written:
+        raise InspectError(f"{params_path} is not the file this run wrote (its sha256 is not "
+                           f"the one status.json records): copied from another run? Evaluate "
+                           f"that run's own folder")
     return state_dict
 
 

@@ -95,6 +95,13 @@ def kept_metrics(run_dir: Path, last_epoch: int, complete: bool = True) -> list:
         raise ConfigError(f"{Path(run_dir) / runlog.METRICS} does not hold the records of "
                           f"epochs 1 to {last_epoch} that its checkpoint follows; refusing to "
                           f"resume")
+    for field in ("env_steps", "updates"):  # a count edited by hand breaks the order
+        counts = [m[field] for m in lines if m.get(field) is not None]
+        if any(b < a for a, b in zip(counts, counts[1:])):
+            more = "..." if len(counts) > 6 else ""
+            raise ConfigError(f"{Path(run_dir) / runlog.METRICS}: its {field} go back from "
+                              f"one epoch to the next ({counts[:6]}{more}); edited by hand? "
+                              f"refusing to resume")
     return lines
 
 

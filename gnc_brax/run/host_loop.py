@@ -7,6 +7,7 @@ batch padded to its compiled size, per-run records, diverged runs stopped or fro
 (as the kind says), checkpoints of the whole batch (index = epochs done over all batches, so a
 resume continues the kind's runs as a whole), signals, the summary.
 """
+import hashlib
 import time
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
@@ -330,8 +331,9 @@ class HostLoop:
             self.open_logs.pop(r.name).close()
         for j, r in enumerate(chunk):
             # A diverged run's parameters are its last finite ones (frozen when it diverged).
-            runlog.atomic_write(self.folder(r) / runlog.PARAMS, serialization.msgpack_serialize(
-                serialization.to_state_dict(self.member(saved, j))))
+            params = serialization.msgpack_serialize(
+                serialization.to_state_dict(self.member(saved, j)))
+            runlog.atomic_write(self.folder(r) / runlog.PARAMS, params)
             if r.name in self.diverged:
                 status = {"finished": False, "status": "diverged", **self.diverged[r.name]}
             else:
@@ -339,6 +341,7 @@ class HostLoop:
                           **self.kind.final(self.last.get(r.name, {}))}
                 if self.kind.lone:
                     status["wall_s"] = self.driver.wall() if wall is None else wall
+            status["params_sha256"] = hashlib.sha256(params).hexdigest()  # --eval checks it
             runlog.write_json(self.folder(r) / runlog.STATUS, status)
 
     def summary(self, last_state) -> dict:

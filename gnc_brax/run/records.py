@@ -111,6 +111,9 @@ class MetricsLine(_Record):
     sps: Optional[float] = None
     normalized_score: Optional[float] = None
     diverged: Optional[bool] = None
+    grad_steps: Optional[Count] = None
+    pbt_exploit: Optional[Count] = None  # PBT's fields (pbt_report.py)
+    pbt_copied_from: Optional[str] = None
 
 
 class TaskReference(_Record):  # bench/random_scores.py's file, one entry a task
@@ -126,10 +129,15 @@ class ReferencesFile(pydantic.RootModel):  # the cross-task view's normalization
 class StatusFile(_Record):
     __pydantic_extra__: Dict[str, Scalar]
     finished: bool = False
-    status: Optional[str] = None
+    status: Optional[Literal["finished", "stopped", "diverged"]] = None
     diverged: Optional[Count] = None
     runs: Optional[Count] = None
     wall_s: Optional[float] = None
+    epoch: Optional[Positive] = None  # where it stopped or diverged
+    env_step: Optional[Count] = None  # where it diverged (online; offline: update)
+    update: Optional[Count] = None
+    quantity: Optional[str] = None
+    params_sha256: Optional[str] = None  # of the params.msgpack the run wrote (--eval checks)
 
 
 class CompareFile(_Record):

@@ -215,14 +215,14 @@ def holder(path: Path) -> Optional[str]:
         os.close(fd)  # a shared lock taken only to look is dropped with it
 
 
-def _lock(out: Path, ours: bool):
+def _lock(out: Path, ours: bool, fresh: bool = True):
     """-> the open lock file, or raises ConfigError naming the process that holds it. A
     ``.lock`` that is not ``ours`` (``_lock_is_ours``, judged before the manifest was started)
-    is the user's: refused."""
+    is the user's: refused (a resume's folder is the run's own: no other --out to pick)."""
     if not ours:
         raise ConfigError(f"{out} holds a {LOCK} that gnc_brax did not write (its manifest does "
-                          f"not name it); nothing of yours is replaced: move it or pick "
-                          f"another --out")
+                          f"not name it); nothing of yours is replaced: move it"
+                          + (" or pick another --out" if fresh else ", then resume"))
     manifest.enter(out, LOCK)
     fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -258,7 +258,7 @@ def claim(out, fresh: bool, overwrite: bool = False):
                 check_resumable(out)
             if fresh or _has_our_config(out):  # a resume of a folder from before manifests
                 manifest.start(out)
-            fd = _lock(out, lock_ours)
+            fd = _lock(out, lock_ours, fresh)
             if fresh and _contents(out):
                 _check_replaceable(out, overwrite)  # again, now that no one else writes
                 _clear(out)
