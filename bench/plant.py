@@ -293,6 +293,12 @@ DAMAGED = [
  ("a user's .lock in a run to resume: 'pick another --out'", "gnc_brax/run/runfolder.py",
   "+ (\" or pick another --out\" if fresh else \", then resume\"))", "+ \" or pick another --out\")",
   "tests/test_run_safety.py -k lock_file_in_a_run"),
+ ("Brax's spellings refused by train.py (as before 2026-12-24)", "gnc_brax/cli.py",
+  "    return [f\"--{brax}\" for brax, ours in BRAX_NAMES.items() if ours == (name,)]",
+  "    return []", "tests/test_request.py -k brax_spellings"),
+ ("--learning_rate beside --lr_critic given after it: the last one wins", "gnc_brax/cli.py",
+  "    if rate is not None and not args.lr_actor == args.lr_critic == rate:",
+  "    if False:", "tests/test_request.py -k brax_spellings"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
           "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,

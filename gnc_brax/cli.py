@@ -13,6 +13,7 @@ from gnc_brax.run.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
                              default_hyper, hyper_fields, validate_config, validate_hyper)
 from envs.registry import REGISTRY, named
+from gnc_brax.brax_names import BRAX_NAMES
 from envs import UnknownEnvError, get_spec
 
 
@@ -102,6 +103,12 @@ def _own_default(help_text: str):
     return help_text[:found.start()] + help_text[found.end():], found.group(1)
 
 
+def brax_spellings(name: str) -> List[str]:
+    """Brax's flag for our setting ``name`` where it names that one alone (``--discounting``
+    for ``--gamma``); ``--learning_rate``, both learning rates, is ``build_parser``'s."""
+    return [f"--{brax}" for brax, ours in BRAX_NAMES.items() if ours == (name,)]
+
+
 def add_config_flags(parser, config_cls, algos, training: bool = True) -> None:
     """A flag per static field of ``config_cls`` and per traced field of ``algos``' families,
     with the field's help, the algorithms that read it, and its defaults (``training``: the
@@ -118,18 +125,20 @@ def add_config_flags(parser, config_cls, algos, training: bool = True) -> None:
                      + " " + (f"[default: {said}]" if said and "default: None" in default
                               else default))
         kwargs = dict(default=None, help=help_text, dest=f.name)
+        flags = [f"--{f.name}", *brax_spellings(f.name)]
         if kind is bool:
-            parser.add_argument(f"--{f.name}", type=parse_bool, metavar="BOOL", **kwargs)
+            parser.add_argument(*flags, type=parse_bool, metavar="BOOL", **kwargs)
         elif f.name == "devices":
-            parser.add_argument(f"--{f.name}", type=parse_devices, metavar="N|all", **kwargs)
+            parser.add_argument(*flags, type=parse_devices, metavar="N|all", **kwargs)
         elif kind is int:
-            parser.add_argument(f"--{f.name}", type=parse_int, metavar="N", **kwargs)
+            parser.add_argument(*flags, type=parse_int, metavar="N", **kwargs)
         elif kind is float:
-            parser.add_argument(f"--{f.name}", type=parse_float, metavar="X", **kwargs)
+            parser.add_argument(*flags, type=parse_float, metavar="X", **kwargs)
         else:
-            parser.add_argument(f"--{f.name}", choices=f.metadata.get("choices"), **kwargs)
+            parser.add_argument(*flags, choices=f.metadata.get("choices"), **kwargs)
     for name, (f, who) in hyper_fields(algos).items():
-        parser.add_argument(f"--{name}", type=parse_hyper, default=None, metavar="X",
+        parser.add_argument(f"--{name}", *brax_spellings(name), type=parse_hyper, default=None,
+                            metavar="X", dest=name,
                             help=f.metadata["help"] + ("" if set(who) == everyone else
                                                        f" (read by {', '.join(who)})")
                             + " " + defaults_text(name, f.default, who, training))
@@ -143,11 +152,23 @@ def parse_hyper(text: str):
 PBT_EVERY = 2  # --pbt_every's default
 
 
+class BothRates(argparse.Action):
+    """``--learning_rate X`` (Brax's one rate): ``--lr_actor X --lr_critic X``; beside either
+    of them it is refused, here or in ``checked``, whichever comes last."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        if namespace.lr_actor is not None or namespace.lr_critic is not None:
+            parser.error("--learning_rate sets --lr_actor and --lr_critic both; give it or them")
+        namespace.learning_rate = namespace.lr_actor = namespace.lr_critic = value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="train.py", description="Train GNC (or a baseline) on Brax/MJX environments.",
         allow_abbrev=False)
     add_config_flags(parser, TrainConfig, ALGOS)
+    parser.add_argument("--learning_rate", action=BothRates, type=parse_float, default=None,
+                        metavar="X", help="Brax's name: sets --lr_actor and --lr_critic to X")
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                         help="sweep a traced hyperparameter that the algorithm reads ("
                              + ", ".join(hyper_fields(ALGOS)) + ") in one compiled program; "
@@ -330,6 +351,9 @@ def checked(args: argparse.Namespace, sweep) -> tuple:
     axes or None), every rule checked; ``args``' seeds, logger and pbt_every filled in."""
     from gnc_brax.sweeps import checked_axes  # lazy: pydantic
     check_schedule_flags(args)
+    rate = getattr(args, "learning_rate", None)
+    if rate is not None and not args.lr_actor == args.lr_critic == rate:
+        raise ConfigError("--learning_rate sets --lr_actor and --lr_critic both; give it or them")
     args.logger = logs.DEFAULT if args.logger is None else logs.parse_loggers(args.logger)
     args.seeds = 1 if args.seeds is None else args.seeds
     config, hyper = resolve(args)

@@ -11,12 +11,9 @@ import math
 import numbers
 from typing import Any, Optional, Tuple
 
+from gnc_brax.brax_names import BRAX_NAMES  # noqa: F401 (api's, and its own)
 from gnc_brax.errors import ConfigError
 
-# Brax's SAC argument -> ours. Where Brax's default differs from Table 1's, ours stands.
-BRAX_NAMES = {"learning_rate": ("lr_actor", "lr_critic"), "discounting": ("gamma",),
-              "normalize_observations": ("normalize_obs",), "min_replay_size": ("learning_starts",),
-              "max_replay_size": ("buffer_size",), "reward_scaling": ("reward_scale",)}
 # Set by the entry point itself, not by a keyword of the run's settings.
 NOT_SETTINGS = ("env", "sweep", "resume", "out", "overwrite", "eval", "offline", "list_envs",
                 "pbt", "help")

@@ -62,7 +62,7 @@ def test_no_import_cycle(inside_functions):
 LAYERS = (
     ("maths", ("gnc_brax.errors", "gnc_brax.types", "gnc_brax.gnc", "gnc_brax.networks",
                "gnc_brax.updates", "gnc_brax.normalizer", "gnc_brax.verdict", "gnc_brax.launch",
-               "envs.quiet")),
+               "gnc_brax.brax_names", "envs.quiet")),
     ("agents", ("gnc_brax.agents",)),
     ("envs and the compiled loop", ("envs", "gnc_brax.config", "gnc_brax.replay",
                                     "gnc_brax.acting", "gnc_brax.mechanism", "gnc_brax.loop",

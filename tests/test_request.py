@@ -48,6 +48,21 @@ def test_a_request_is_the_cli_parse_of_the_same_flags():
     assert request.loggers == tuple(args.logger) == ()
 
 
+def test_brax_spellings_on_the_command_line_are_ours():
+    """Issue 54: train.py refused --max_replay_size and --discounting, which the API takes."""
+    ours = cli.parse(["--env", "point_mass", "--gamma", "0.9", "--buffer_size", "4000",
+                      "--learning_starts", "64", "--normalize_obs", "false",
+                      "--reward_scale", "2", "--lr_actor", "0.001", "--lr_critic", "0.001"])
+    brax = cli.parse(["--env", "point_mass", "--discounting", "0.9", "--max_replay_size", "4000",
+                      "--min_replay_size", "64", "--normalize_observations", "false",
+                      "--reward_scaling", "2", "--learning_rate", "0.001"])
+    assert ours[1:] == brax[1:]
+    for argv in (["--learning_rate", "1e-3", "--lr_actor", "1e-4"],
+                 ["--lr_critic", "1e-4", "--learning_rate", "1e-3"]):
+        with pytest.raises((ConfigError, SystemExit)):
+            cli.parse(["--env", "point_mass"] + argv)
+
+
 def test_no_api_path_parses_a_command_line(monkeypatch):
     """Every parse the API makes is of no flags at all (the defaults it then sets by value)."""
     from gnc_brax import sweeps
