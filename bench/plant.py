@@ -198,7 +198,7 @@ REQUEST = [
   "        if is_bool(value):\n            return bool(value)",
   "        if is_bool(value) or isinstance(value, str):\n            return bool(value)",
   "tests/test_request.py"),
- ("Brax's learning_rate sets the actor's only", "gnc_brax/request.py",
+ ("Brax's learning_rate sets the actor's only", "gnc_brax/brax_names.py",
   '"learning_rate": ("lr_actor", "lr_critic")', '"learning_rate": ("lr_actor",)',
   "tests/test_request.py -k cli_parse"),
  ("the request parsed from a command line again", "gnc_brax/request.py",
