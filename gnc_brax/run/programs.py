@@ -2,9 +2,9 @@
 training epoch and the evaluation.
 
 XLA compiles each program on one thread, and most of a GPU run's start-up is compilation, so
-the four compile concurrently (tracing, which holds Python's lock, stays serial). Each accessor
-waits only for its own program: the run initializes and prefills while the epoch compiles, and
-trains its first epoch while the evaluation compiles.
+the five compile concurrently (tracing, which holds Python's lock, stays serial). Each accessor
+waits only for its own program: the run initializes and prefills while the epoch and the
+evaluation compile (on Warp, only once all five are: ``runner.SingleRun.start``).
 """
 import threading
 import time
