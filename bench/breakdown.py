@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import epoch_job  # noqa: E402 (bench/, this script's folder)
 
 
 def timed(fn, *args, repeats: int = 3) -> float:
@@ -40,16 +41,7 @@ def timed(fn, *args, repeats: int = 3) -> float:
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="humanoid")
-    p.add_argument("--algo", default="gnc")
-    p.add_argument("--num_envs", type=int, default=1024)
-    p.add_argument("--batch_size", type=int, default=512)
-    p.add_argument("--grad_updates_per_step", type=int, default=8)
-    p.add_argument("--steps_per_epoch", type=int, default=200)
-    p.add_argument("--num_eval_envs", type=int, default=128)
-    p.add_argument("--buffer_size", type=int, default=1_000_000)
-    p.add_argument("--learning_starts", type=int, default=8192)
-    p.add_argument("--config", default="{}", help="JSON of extra TrainConfig fields")
+    epoch_job.add_flags(p)
     p.add_argument("--runs", type=int, default=1, help="also time every stage over N runs")
     p.add_argument("--json", default=None)
     args = p.parse_args()
@@ -60,17 +52,11 @@ def main():
     import jax.numpy as jnp
     from gnc_brax.acting import evaluate
     from gnc_brax import normalizer, replay
-    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
 
     n = args.steps_per_epoch
-    config = TrainConfig(env=args.env, algo=args.algo, num_envs=args.num_envs,
-                         batch_size=args.batch_size,
-                         grad_updates_per_step=args.grad_updates_per_step,
-                         num_eval_envs=args.num_eval_envs, buffer_size=args.buffer_size,
-                         learning_starts=args.learning_starts, steps_per_epoch=n,
-                         num_timesteps=args.learning_starts + 4 * n * args.num_envs,
-                         num_evals=4, num_critics=2, **json.loads(args.config))
+    config = epoch_job.config_of(args, num_critics=2)
     trainer = make_train(config)
     hyper = make_hyper(config.algo, {})
     venv, size = trainer.venv, trainer.action_size

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import epoch_job  # noqa: E402 (bench/, this script's folder)
 
 
 def device_events(xspace_path: str):
@@ -53,31 +54,17 @@ def busy_ns(events) -> float:
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="humanoid")
-    p.add_argument("--algo", default="gnc")
-    p.add_argument("--num_envs", type=int, default=1024)
-    p.add_argument("--batch_size", type=int, default=512)
-    p.add_argument("--grad_updates_per_step", type=int, default=8)
-    p.add_argument("--steps_per_epoch", type=int, default=200)
-    p.add_argument("--buffer_size", type=int, default=1_000_000)
-    p.add_argument("--learning_starts", type=int, default=8192)
-    p.add_argument("--config", default="{}", help="JSON of extra TrainConfig fields")
+    epoch_job.add_flags(p)
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--json", default=None)
     args = p.parse_args()
 
     import jax
-    from gnc_brax.config import TrainConfig, make_hyper
+    from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
 
     n = args.steps_per_epoch
-    config = TrainConfig(env=args.env, algo=args.algo, num_envs=args.num_envs,
-                         batch_size=args.batch_size,
-                         grad_updates_per_step=args.grad_updates_per_step,
-                         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-                         steps_per_epoch=n,
-                         num_timesteps=args.learning_starts + 4 * n * args.num_envs,
-                         num_evals=4, **json.loads(args.config))
+    config = epoch_job.config_of(args)
     trainer = make_train(config)
     say = lambda what: print(f"[{time.strftime('%H:%M:%S')}] {what}", flush=True)
     say("building")  # progress lines, so a call cut off at its limit shows where it stood
