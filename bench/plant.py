@@ -11,6 +11,7 @@ then the file restored.
     python bench/plant.py user_files [INDEX...]  # no user file replaced (issue 54)
     python bench/plant.py no_op_flags [INDEX...] # flags that change nothing, refused (issue 54)
     python bench/plant.py damaged [INDEX...]     # damaged values and swapped files (issue 54)
+    python bench/plant.py playground_config [INDEX...]  # a Playground env's own config (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -300,9 +301,20 @@ DAMAGED = [
   "    if rate is not None and not args.lr_actor == args.lr_critic == rate:",
   "    if False:", "tests/test_request.py -k brax_spellings"),
 ]
+PLAYGROUND_CONFIG = [
+ ("a Playground object's own episode_length ignored (1000 trained; as before 2026-12-24)",
+  "envs/playground.py", '    return {} if length is None else {"episode_length": int(length)}',
+  "    return {}", "tests/test_playground.py -k own_config"),
+ ("a keyword contradicting the env's own config let through", "gnc_brax/cli.py",
+  "        if name in given and given[name] != value:", "        if False:",
+  "tests/test_playground.py -k own_config"),
+ ("a Playground action_repeat the run does not honour let through", "envs/playground.py",
+  "    if repeat != 1:", "    if False:", "tests/test_playground.py -k own_config"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
           "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,
-          "no_op_flags": NO_OP_FLAGS, "damaged": DAMAGED}
+          "no_op_flags": NO_OP_FLAGS, "damaged": DAMAGED,
+          "playground_config": PLAYGROUND_CONFIG}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -41,6 +41,23 @@ def installed() -> bool:
     return importlib.util.find_spec("mujoco_playground") is not None
 
 
+def own_settings(env: "PlaygroundEnv") -> dict:
+    """What a user's Playground env's own config fixes for the run: its ``episode_length``.
+    An ``action_repeat`` above 1 (Playground's training wrapper repeats each action) is one
+    line: the run steps the env once per action, so it would train another task."""
+    config = getattr(env._given, "_config", None)
+    if config is None:
+        return {}
+    repeat = config.get("action_repeat", 1)
+    if repeat != 1:
+        raise ConfigError(f"{env.name}: its config's action_repeat is {repeat}; gnc_brax steps "
+                          f"the env once per action (Playground's action_repeat is a wrapper of "
+                          f"its own training): build it with config_overrides={{'action_repeat': "
+                          f"1}}, or lower ctrl_dt")
+    length = config.get("episode_length")
+    return {} if length is None else {"episode_length": int(length)}
+
+
 def on_jax(env):
     """A user's ``MjxEnv`` on MJX's JAX implementation (``--impl jax``): Playground 0.2 builds
     its tasks on MuJoCo Warp by default (``registry.load('CartpoleBalance')``), with contact

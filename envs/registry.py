@@ -1,6 +1,6 @@
 """Name -> environment, with the per-env defaults that the paper and the loop need."""
 import dataclasses
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional
 
 Env = "brax.envs.base.Env"  # brax is imported only when an env is built: errors stay fast
 
@@ -27,6 +27,9 @@ class EnvSpec:
     train_defaults: Dict[str, object] = dataclasses.field(default_factory=dict)
     cpu_sized: bool = False  # compiles in seconds and trains in minutes on a CPU
     mjx: bool = True  # its physics is MJX's, so it runs on either implementation (--impl)
+    # Settings the env's own config fixes (a Playground env's episode_length): the run's
+    # values, recorded as such; a flag that contradicts one is refused.
+    own: Dict[str, object] = dataclasses.field(default_factory=dict)
 
 
 def _on(impl: str, worlds: int, env: Env) -> Env:
@@ -145,19 +148,23 @@ def adapt(env) -> Env:
     return env
 
 
-def register(env, name: str, *, episode_length: int = 1000, action_cube: bool = True,
+def register(env, name: str, *, episode_length: Optional[int] = None, action_cube: bool = True,
              description: str = "") -> EnvSpec:
     """Puts an env of the user's under ``name`` for this process: ``make(name)`` returns it
-    (``env`` an object) or calls it (a factory), and every check that reads the registry works."""
+    (``env`` an object) or calls it (a factory), and every check that reads the registry works.
+    Its episode length: ``episode_length``, else its own config's (a Playground env's), else
+    1000."""
     factory = callable(env) and (isinstance(env, type) or not hasattr(env, "reset"))
     built = adapt(env() if factory else env)
     obs = built.observation_size
     if not isinstance(obs, int):
         raise TypeError(f"environment {type(built).__name__}: observation_size {obs!r}; "
                         f"only flat observations (an int size) are supported")
+    own = playground.own_settings(built) if isinstance(built, PlaygroundEnv) else {}
     make_env = (lambda **kw: adapt(env(**kw))) if factory else (lambda **kw: built)
-    spec = EnvSpec(name, make_env, episode_length=episode_length, action_cube=action_cube,
-                   obs_size=int(obs), action_size=int(built.action_size),
+    spec = EnvSpec(name, make_env, action_cube=action_cube, obs_size=int(obs),
+                   episode_length=episode_length or own.get("episode_length", 1000),
+                   action_size=int(built.action_size), own=own,
                    description=description or f"{type(built).__name__} (the user's)")
     USERS[name] = spec
     return spec

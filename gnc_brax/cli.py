@@ -256,7 +256,12 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     # Env defaults only where the algorithm reads them (e.g. a network size).
     env_defaults = {k: v for k, v in spec.train_defaults.items()
                     if algo in readers.get(k, ()) or k in traced}
-    merged = {**algo_defaults(algo), **env_defaults, **given}
+    for name, value in spec.own.items():  # the env's own config's: the run's, recorded
+        if name in given and given[name] != value:
+            raise ConfigError(f"--{name} {given[name]} contradicts {spec.name}'s own config "
+                              f"({name} {value}): leave it out, or build the env with the one "
+                              f"you want")
+    merged = {**algo_defaults(algo), **env_defaults, **spec.own, **given}
     check_read(TrainConfig, algo, given, merged)
     config = TrainConfig(**{k: v for k, v in merged.items() if k in static})
     hyper = {**traced, **{k: v for k, v in merged.items() if k in traced}}

@@ -138,3 +138,24 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
                                         episode_length=20, out=str(tmp_path / "run"),
                                         print_fn=None)
     assert np.isfinite(metrics["eval_return"])
+
+
+def test_a_playground_objects_own_config_is_the_runs():
+    """Issue 54: ``registry.load("CartpoleBalance", config_overrides={"episode_length": 50})``
+    trained and evaluated 1000-step episodes (config.json: episode_length null). Its own
+    episode length is the run's, recorded; a keyword that contradicts it is refused, and an
+    ``action_repeat`` the run would not honour is refused too."""
+    from mujoco_playground import registry
+    from gnc_brax.api import env_name
+    from gnc_brax.config import ConfigError
+    from gnc_brax.request import from_keywords
+    env = registry.load("CartpoleBalance", config_overrides={"episode_length": 50})
+    name, _ = env_name(env)
+    assert from_keywords(name, dict(num_envs=4)).config.episode_length == 50
+    assert from_keywords(name, dict(num_envs=4, episode_length=50)).config.episode_length == 50
+    with pytest.raises(ConfigError, match="--episode_length 1000 contradicts .*own config "
+                                          r"\(episode_length 50\)"):
+        from_keywords(name, dict(episode_length=1000))
+    repeated = registry.load("CartpoleBalance", config_overrides={"action_repeat": 2})
+    with pytest.raises(ConfigError, match="action_repeat is 2"):
+        env_name(repeated)
