@@ -144,8 +144,9 @@ def exploit_with_data(state, source, values: Dict[str, jax.Array], data_source):
 
 
 def make_between(plan: Plan, num_epochs: int):
-    """The host loop's step between epochs (``Job.between``): each record's values, and the
-    exploit where it is due, with a line saying who took whose state."""
+    """The host loop's step between epochs (``sweeps.PopulationSweep.between``): each
+    record's values, and the exploit where it is due, with a line saying who took whose
+    state."""
     def between(state, epoch: int, chunk, records: List[dict], diverged: set):
         n = len(chunk)
         hyper = distributed.to_host({k: getattr(state.hyper, k) for k in plan.names})
