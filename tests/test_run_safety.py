@@ -213,6 +213,9 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     # A checkpoint folder renamed from 2 to 26.
     renamed = copy(stopped, tmp_path / "renamed")
     (renamed / "checkpoints" / "2").rename(renamed / "checkpoints" / "26")
+    refused(renamed, capsys, "checkpoints/26 is not a checkpoint gnc_brax wrote")  # no entry
+    from gnc_brax.run import manifest
+    manifest.enter(renamed / "checkpoints", "26", "tree")  # its manifest edited to match too
     refused(renamed, capsys, "records epoch 2, not 26")
     # config.json edited: another algo of the same family, another beta, another algo family.
     for key, value, message in (("algo", "gnc-vp", "config.algo: 'gnc' in the checkpoint, "
