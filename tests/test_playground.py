@@ -119,7 +119,8 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
     JAX implementation: its first steps equal those of the env built with impl 'jax'."""
     import gnc_brax
     from mujoco_playground import registry
-    env = registry.load("CartpoleBalance")
+    # Its own short episodes (a time limit it records; a keyword may not contradict it).
+    env = registry.load("CartpoleBalance", config_overrides={"episode_length": 20})
     assert str(env._config.impl) != "jax"  # what makes this test the user's case
     ours = playground.on_jax(env)
     ref = registry.load("CartpoleBalance", config_overrides={"impl": "jax"})
@@ -135,9 +136,10 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
     _, params, metrics = gnc_brax.train(env, num_envs=4, num_timesteps=512, num_evals=2,
                                         batch_size=16, grad_updates_per_step=1, hidden_size=16,
                                         num_eval_envs=2, learning_starts=64, buffer_size=1024,
-                                        episode_length=20, out=str(tmp_path / "run"),
-                                        print_fn=None)
+                                        out=str(tmp_path / "run"), print_fn=None)
     assert np.isfinite(metrics["eval_return"])
+    from gnc_brax.run import runlog
+    assert runlog.read_config(tmp_path / "run")["config"]["episode_length"] == 20
 
 
 def test_a_playground_objects_own_config_is_the_runs():
