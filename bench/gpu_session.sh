@@ -38,9 +38,12 @@
 #                                       # (brax cg xml: bench/physics_settings.py); needs warp-lang
 #   bash bench/gpu_session.sh profile   # issue 51 part 5: one humanoid epoch traced, device time by
 #                                       # op and idle time (bench/epoch_profile.py), IMPLS (jax warp)
+#   bash bench/gpu_session.sh mechanism # the 5M-step humanoid (TASK) gnc beta=0,0.05 x 5 seeds at the
+#                                       # brief's settings, --mechanism_metrics true; the cell's records
 #   bash bench/gpu_session.sh ratio     # Algorithm 1's update ratio: gnc beta=0,0.05 x 5 seeds, 32
 #                                       # envs x 32 updates per step, to STEPS (300000), TASK (hopper),
-#                                       # --mechanism_metrics true; the cell's records, no parameters
+#                                       # --mechanism_metrics true; the cell's records, no parameters;
+#                                       # RESUME=1 (the next call, warm) continues it toward STEPS
 # Logs and JSON go to $OUT (default ./gpu_out). Settings are the brief's: 1024 envs, batch 512,
 # 8 updates per env step.
 set -uo pipefail
@@ -194,17 +197,32 @@ case "${1:-bench}" in
         --config "{\"impl\": \"$I\"}" --json "$OUT/epoch_profile_$I.json" 2>&1 \
         | grep -v -E "Warning|^Module " | tee -a "$OUT/epoch_profile.log"
     done ;;
-  ratio)
-    D=/tmp/ratio_${TASK:-hopper}
+  mechanism)
+    D=/tmp/mechanism_${TASK:-humanoid}
     date -u +%FT%TZ | tee "$OUT/date.txt"
-    timeout ${EACH_S:-560} python train.py --env ${TASK:-hopper} --algo gnc --sweep beta=0,0.05 \
-      --seeds 5 --num_envs 32 --grad_updates_per_step 32 --num_timesteps ${STEPS:-300000} \
-      --num_evals 6 --mechanism_metrics true --out $D --overwrite 2>&1 \
-      | grep -v -E -i "warn|^Module " | tee "$OUT/ratio_${TASK:-hopper}.log"
+    timeout ${EACH_S:-560} python train.py --env ${TASK:-humanoid} --algo gnc --sweep beta=0,0.05 \
+      --seeds 5 $BAR --num_timesteps ${STEPS:-5000000} --num_evals 10 --mechanism_metrics true \
+      --impl ${IMPL:-jax} --out $D --overwrite 2>&1 | grep -v -E -i "warn|^Module " \
+      | tee "$OUT/mechanism_${TASK:-humanoid}.log"
     find $D -name checkpoints -type d -prune -exec rm -rf {} +
     find $D \( -name params.msgpack -o -name .lock \) -delete
     python -m gnc_brax.mechanism_report $D --out $D > /dev/null
-    tar czf "$OUT/ratio_${TASK:-hopper}.tgz" -C /tmp "ratio_${TASK:-hopper}" ;;
+    tar czf "$OUT/mechanism_${TASK:-humanoid}.tgz" -C /tmp "mechanism_${TASK:-humanoid}" ;;
+  ratio)
+    # The folder lives under runs/ (ignored) so that a warm machine keeps it for the next call:
+    # past one call's length (10^6 steps is ~17 min of hopper on an H100), RESUME=1 continues it.
+    # timeout's SIGTERM stops at the end of the epoch with a checkpoint; EACH_S + 150 s must hold
+    # that epoch (~2 min of hopper at 100K steps), or the kill loses it.
+    T=${TASK:-hopper}; D=runs/ratio_$T
+    date -u +%FT%TZ | tee -a "$OUT/date.txt"
+    if [ -n "${RESUME:-}" ]; then RUN="--resume $D"; else RUN="--env $T --algo gnc \
+      --sweep beta=0,0.05 --seeds 5 --num_envs 32 --grad_updates_per_step 32 \
+      --num_timesteps ${STEPS:-300000} --num_evals ${EVALS:-6} --mechanism_metrics true --out $D --overwrite"; fi
+    timeout -k 150 ${EACH_S:-400} python train.py $RUN 2>&1 | grep -v -E -i "warn|^Module " \
+      | tee -a "$OUT/ratio_$T.log"
+    python -m gnc_brax.mechanism_report $D --out $D > /dev/null
+    tar czf "$OUT/ratio_$T.tgz" --exclude=checkpoints --exclude=params.msgpack --exclude=.lock \
+      -C runs "ratio_$T" ;;
   presets)
     timeout ${EACH_S:-560} python bench/solver_presets.py --env ${TASK:-hopper} \
       --num_timesteps ${STEPS:-5000000} --impl ${IMPL:-auto} --json "$OUT/presets_${TASK:-hopper}.json" \
