@@ -11,7 +11,7 @@ import math
 import numbers
 from typing import Any, Optional, Tuple
 
-from gnc_brax.brax_names import BRAX_NAMES  # noqa: F401 (api's, and its own)
+from gnc_brax.brax_names import BRAX_NAMES, playground_keys  # noqa: F401 (api's, and its own)
 from gnc_brax.errors import ConfigError
 
 # Set by the entry point itself, not by a keyword of the run's settings.
@@ -83,7 +83,7 @@ def from_keywords(env: str, values: dict, *, swept: dict = None, pbt=False) -> R
     parser = cli.build_parser()
     args = parser.parse_args([])
     actions = {a.dest: a for a in parser._actions}
-    for given, value in values.items():
+    for given, value in playground_keys(values).items():
         if value is None:
             continue
         for name in BRAX_NAMES.get(given, (given,)):

@@ -161,3 +161,52 @@ def test_a_playground_objects_own_config_is_the_runs():
     repeated = registry.load("CartpoleBalance", config_overrides={"action_repeat": 2})
     with pytest.raises(ConfigError, match="action_repeat is 2"):
         env_name(repeated)
+
+
+def test_playgrounds_brax_sac_config_is_taken_under_its_names():
+    """Issue 54: Playground's ``brax_sac_config`` (its settings for Brax's SAC on this task)
+    was refused key by key. Each key is read as Brax's ``sac.train`` documents it, written out
+    here apart from the code: the run's settings are the config's values; the keys with no
+    meaning here are refused in one line, naming the key."""
+    import functools
+    from brax.training.agents.sac import networks as sac_networks
+    from mujoco_playground.config import dm_control_suite_params
+    from gnc_brax.config import ConfigError
+    from gnc_brax.request import from_keywords
+    given = dict(dm_control_suite_params.brax_sac_config("CartpoleBalance"))
+    with pytest.raises(ConfigError, match="num_resets_per_eval 10 is Brax's PPO's"):
+        from_keywords(TASK, given)
+    resets = given.pop("num_resets_per_eval")
+    assert resets == 10  # the key above is Playground's own, not one we made up
+    config = from_keywords(TASK, given).config
+    brax_meaning = {"num_envs": "num_envs", "batch_size": "batch_size",
+                    "num_timesteps": "num_timesteps", "num_evals": "num_evals",
+                    "grad_updates_per_step": "grad_updates_per_step",
+                    "episode_length": "episode_length", "discounting": "gamma",
+                    "learning_rate": ("lr_actor", "lr_critic"), "reward_scaling": "reward_scale",
+                    "max_replay_size": "buffer_size", "min_replay_size": "learning_starts",
+                    "normalize_observations": "normalize_obs"}
+    hyper = from_keywords(TASK, given).hyper
+    for key, ours in brax_meaning.items():
+        for name in (ours if isinstance(ours, tuple) else (ours,)):
+            got = getattr(config, name) if hasattr(config, name) else hyper[name]
+            assert got == given[key], (key, name, got, given[key])
+    assert config.layer_norm is True and given["network_factory"]["q_network_layer_norm"]
+    assert given["action_repeat"] == 1  # accepted: one env step per action, as here
+    # Playground's notebooks pass the factory as a partial of Brax's make_sac_networks
+    partial = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(64, 64),
+                                q_network_layer_norm=False)
+    config = from_keywords(TASK, dict(network_factory=partial)).config
+    assert (config.hidden_size, config.critic_layers, config.policy_layers,
+            config.layer_norm) == (64, 2, 2, False)
+    for bad, words in [(dict(action_repeat=2), "action_repeat 2: gnc_brax steps the env once"),
+                       (dict(network_factory=sac_networks.make_sac_networks),
+                        "a function that builds Brax's networks has no meaning here"),
+                       (dict(network_factory={"hidden_layer_sizes": (64, 32)}),
+                        "hidden_layer_sizes=.*one width"),
+                       (dict(network_factory={"policy_network_layer_norm": True}),
+                        "the policy has no LayerNorm"),
+                       (dict(network_factory={"q_network_layer_norm": True}, layer_norm=False),
+                        "network_factory and layer_norm both set layer_norm")]:
+        with pytest.raises(ConfigError, match=words):
+            from_keywords(TASK, bad)
