@@ -194,11 +194,11 @@ def test_playgrounds_brax_sac_config_is_taken_under_its_names():
     assert config.layer_norm is True and given["network_factory"]["q_network_layer_norm"]
     assert given["action_repeat"] == 1  # accepted: one env step per action, as here
     # Playground's notebooks pass the factory as a partial of Brax's make_sac_networks
-    partial = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(64, 64),
+    partial = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(64,) * 4,
                                 q_network_layer_norm=False)
     config = from_keywords(TASK, dict(network_factory=partial)).config
     assert (config.hidden_size, config.critic_layers, config.policy_layers,
-            config.layer_norm) == (64, 2, 2, False)
+            config.layer_norm) == (64, 4, 4, False)
     for bad, words in [(dict(action_repeat=2), "action_repeat 2: gnc_brax steps the env once"),
                        (dict(network_factory=sac_networks.make_sac_networks),
                         "a function that builds Brax's networks has no meaning here"),
