@@ -300,6 +300,9 @@ DAMAGED = [
  ("--learning_rate beside --lr_critic given after it: the last one wins", "gnc_brax/cli.py",
   "    if rate is not None and not args.lr_actor == args.lr_critic == rate:",
   "    if False:", "tests/test_request.py -k brax_spellings"),
+ ("a count edited upward let through on resume", "gnc_brax/run/host_loop.py",
+  "                if int(last[field]) != own:", "                if False:",
+  "tests/test_run_safety.py -k edited_upward"),
 ]
 PLAYGROUND_CONFIG = [
  ("a Playground object's own episode_length ignored (1000 trained; as before 2026-12-24)",

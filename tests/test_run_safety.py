@@ -427,6 +427,19 @@ def test_a_torn_metrics_line_is_dropped_and_damage_before_it_refused(stopped, tm
     refused(damaged, capsys, "line 1 is damaged")
 
 
+@pytest.mark.parametrize("field", ["env_steps", "grad_steps"])
+def test_a_count_edited_upward_is_refused_on_resume(stopped, tmp_path, capsys, field):
+    """Issue 54: an edited ``env_steps`` passed the strict readers; one that still rises from
+    epoch to epoch passed the order check too. The checkpoint's epoch's record must count what
+    the checkpoint holds."""
+    edited = copy(stopped, tmp_path / "edited")
+    lines = [json.loads(x) for x in (edited / "metrics.jsonl").read_text().splitlines()]
+    lines[-1][field] += 16
+    (edited / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    refused(edited, capsys, f"epoch 2's {field} is {lines[-1][field]}, its checkpoint's "
+                            f"{lines[-1][field] - 16}", "refusing to resume")
+
+
 def test_sweep_names_are_exact_and_duplicates_refused(capsys):
     from gnc_brax.sweeps import exact_text, expand, parse_axes
     for axis, message in (("beta=0.1,0.1", "0.1 and 0.1 are the same value"),

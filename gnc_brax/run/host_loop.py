@@ -162,6 +162,7 @@ class HostLoop:
         chunk = self.chunks[c_done]
         kept = [kept_metrics(self.folder(r), e_done + 1, complete=kind.stop_on_diverged)
                 for r in chunk]
+        self.check_counts(state, chunk, kept, e_done + 1)
         jax.block_until_ready(state)
         restore_s = time.perf_counter() - t
         if kind.lone:  # a raised budget is the run's from now on
@@ -185,6 +186,21 @@ class HostLoop:
         if e_done + 1 == kind.num_epochs:  # that batch had finished: close it, start the next
             self.finish(chunk, wall=self.wall_offset)
             self.state, self.diverged = None, {}
+
+    def check_counts(self, state, chunk, kept, epoch: int) -> None:
+        """The record of the checkpoint's epoch counts the steps and updates the checkpoint
+        holds: a count edited by hand (upward too) is refused before anything is written."""
+        for field in dict.fromkeys((self.kind.step_field, self.kind.update_field)):
+            counts = np.asarray(distributed.to_host(getattr(state, field)))
+            for j, r in enumerate(chunk):
+                last = kept[j][-1] if kept[j] else {}
+                if last.get("epoch") != epoch or last.get(field) is None:
+                    continue  # a member that diverged before it: its records end there
+                own = int(self.member(counts, j))
+                if int(last[field]) != own:
+                    raise ConfigError(f"{self.folder(r) / runlog.METRICS}: epoch {epoch}'s "
+                                      f"{field} is {last[field]}, its checkpoint's {own} "
+                                      f"(edited by hand?); refusing to resume")
 
     def begin(self, chunk: List[RunSpec], tag: str) -> None:
         """A batch's folders and state: started (or restored), and its programs compiled."""
