@@ -324,6 +324,13 @@ PLAYGROUND_CONFIG = [
  ("a network_factory beside layer_norm: the factory wins silently", "gnc_brax/brax_names.py",
   "            if values.get(key) is not None:", "            if False:",
   "tests/test_playground.py -k brax_sac_config"),
+ ("a Playground object's recipe matched by class and config alone (Sparse taken for dense)",
+  "envs/playground.py",
+  "        if ours.keys() == theirs.keys() and all(_same(ours[k], theirs[k]) for k in ours):",
+  "        if True:", "tests/test_playground.py -k recorded_as_data"),
+ ("a recipe's overrides not checked against the task's config keys", "envs/playground.py",
+  "    if not all(k in keys and isinstance(v, PLAIN) for k, v in overrides.items()):",
+  "    if False:", "tests/test_playground.py -k recorded_as_data"),
 ]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
           "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,

@@ -58,6 +58,75 @@ def own_settings(env: "PlaygroundEnv") -> dict:
     return {} if length is None else {"episode_length": int(length)}
 
 
+# The physics' placement, set by the run (``on_jax``, ``on_warp``), not a part of the task.
+PLACEMENT = ("impl", "naconmax", "njmax")
+PLAIN = (bool, int, float, str)
+
+
+def _same(a, b) -> bool:
+    """Two attributes of a task object alike: a bound method by its function, an array by
+    its values, the rest by ``==``."""
+    import inspect
+    import numpy as np
+    if inspect.ismethod(a) or inspect.ismethod(b):
+        return getattr(a, "__func__", a) is getattr(b, "__func__", b)
+    if isinstance(a, (np.ndarray, np.generic)) or isinstance(b, (np.ndarray, np.generic)):
+        return np.shape(a) == np.shape(b) and bool(np.all(np.asarray(a) == np.asarray(b)))
+    try:
+        return bool(a == b)
+    except Exception:  # a type whose == is not a bool: not shown alike
+        return False
+
+
+def _task_attributes(env) -> dict:
+    return {k: v for k, v in vars(env).items() if not k.startswith(("_mj", "_config"))}
+
+
+def recipe(env) -> "dict | None":
+    """How to build a user's Playground object again from data alone: ``{"suite": NAME,
+    "config_overrides": {...}}`` where exactly one DM Control task ``NAME``, loaded with those
+    overrides (plain values of its config's own keys), has the object's class, config and every
+    other attribute (``CartpoleBalance`` and ``CartpoleBalanceSparse`` share a class and differ
+    in a method); None where no task or several do, or an override is not plain data."""
+    from mujoco_playground import dm_control_suite
+    config = getattr(env, "_config", None)
+    if config is None or not hasattr(config, "to_dict"):
+        return None
+    given, theirs, found = config.to_dict(), _task_attributes(env), []
+    for name, build in getattr(dm_control_suite, "_envs", {}).items():
+        if type(env) is not getattr(build, "func", build):
+            continue
+        default = dm_control_suite.get_default_config(name).to_dict()
+        if set(default) != set(given):
+            continue
+        overrides = {k: v for k, v in given.items() if k not in PLACEMENT and v != default[k]}
+        if not all(isinstance(v, PLAIN) for v in overrides.values()):
+            continue
+        with quiet_imports():
+            ours = _task_attributes(dm_control_suite.load(
+                name, config_overrides={**overrides, "impl": "jax"}))
+        if ours.keys() == theirs.keys() and all(_same(ours[k], theirs[k]) for k in ours):
+            found.append({"suite": name, "config_overrides": overrides})
+    return found[0] if len(found) == 1 else None
+
+
+def rebuilt(recipe: dict):
+    """The object ``recipe`` describes (a run's config.json holds it), on MJX's JAX
+    implementation; a recipe that is not one of the suite's tasks with plain overrides of its
+    config's keys is one line (it is data, never code: nothing in it is imported)."""
+    from mujoco_playground import dm_control_suite
+    name, overrides = (recipe or {}).get("suite"), (recipe or {}).get("config_overrides", {})
+    if name not in dm_control_suite.ALL_ENVS or not isinstance(overrides, dict):
+        raise ConfigError(f"env_build {recipe!r}: not a DM Control task of Playground's with its "
+                          f"config_overrides (edited?)")
+    keys = set(dm_control_suite.get_default_config(name).to_dict()) - set(PLACEMENT)
+    if not all(k in keys and isinstance(v, PLAIN) for k, v in overrides.items()):
+        raise ConfigError(f"env_build {recipe!r}: its config_overrides are not plain values of "
+                          f"{name}'s config keys (edited?)")
+    with quiet_imports():
+        return dm_control_suite.load(name, config_overrides={**overrides, "impl": "jax"})
+
+
 def on_jax(env):
     """A user's ``MjxEnv`` on MJX's JAX implementation (``--impl jax``): Playground 0.2 builds
     its tasks on MuJoCo Warp by default (``registry.load('CartpoleBalance')``), with contact

@@ -30,6 +30,9 @@ class EnvSpec:
     # Settings the env's own config fixes (a Playground env's episode_length): the run's
     # values, recorded as such; a flag that contradicts one is refused.
     own: Dict[str, object] = dataclasses.field(default_factory=dict)
+    # How a user's Playground object is built again from data (``playground.recipe``), for
+    # config.json: --eval and --resume rebuild it from there. None: only the object rebuilds it.
+    rebuild: Optional[dict] = None
 
 
 def _on(impl: str, worlds: int, env: Env) -> Env:
@@ -131,6 +134,16 @@ def named(name):
 
 
 PYTHON_PREFIX = "python:"  # an env object handed over in this process (gnc_brax.train)
+RECIPES: Dict[str, dict] = {}  # python: names a run folder read here says how to rebuild
+
+
+def recorded(info: dict) -> None:
+    """A run's config.json (``info``) read for --eval or --resume: its env, where it was a
+    Playground object the run recorded a recipe for (``env_build``), is rebuilt from that data
+    when asked for (``get_spec``), unless the object was handed over in this process."""
+    name, build = (info.get("config") or {}).get("env"), info.get("env_build")
+    if isinstance(name, str) and name.startswith(PYTHON_PREFIX) and isinstance(build, dict):
+        RECIPES.setdefault(name, build)
 
 
 def adapt(env) -> Env:
@@ -149,7 +162,7 @@ def adapt(env) -> Env:
 
 
 def register(env, name: str, *, episode_length: Optional[int] = None, action_cube: bool = True,
-             description: str = "") -> EnvSpec:
+             description: str = "", rebuild: Optional[dict] = None) -> EnvSpec:
     """Puts an env of the user's under ``name`` for this process: ``make(name)`` returns it
     (``env`` an object) or calls it (a factory), and every check that reads the registry works.
     Its episode length: ``episode_length``, else its own config's (a Playground env's), else
@@ -161,10 +174,12 @@ def register(env, name: str, *, episode_length: Optional[int] = None, action_cub
         raise TypeError(f"environment {type(built).__name__}: observation_size {obs!r}; "
                         f"only flat observations (an int size) are supported")
     own = playground.own_settings(built) if isinstance(built, PlaygroundEnv) else {}
+    if rebuild is None and isinstance(built, PlaygroundEnv) and name.startswith(PYTHON_PREFIX):
+        rebuild = playground.recipe(built._given)
     make_env = (lambda **kw: adapt(env(**kw))) if factory else (lambda **kw: built)
     spec = EnvSpec(name, make_env, action_cube=action_cube, obs_size=int(obs),
                    episode_length=episode_length or own.get("episode_length", 1000),
-                   action_size=int(built.action_size), own=own,
+                   action_size=int(built.action_size), own=own, rebuild=rebuild,
                    description=description or f"{type(built).__name__} (the user's)")
     USERS[name] = spec
     return spec
@@ -201,6 +216,8 @@ def get_spec(name: str) -> EnvSpec:
                 f"is imported only when you name it: --env {name} (from Python, the name as "
                 f"environment)")
         return _factory(name)
+    if name.startswith(PYTHON_PREFIX) and name in RECIPES:
+        return register(playground.rebuilt(RECIPES[name]), name, rebuild=RECIPES[name])
     if name.startswith(PYTHON_PREFIX):
         raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "
                               f"again: gnc_brax.train(env, resume=RUN_DIR) trains on, "

@@ -189,12 +189,24 @@ class Sweep(RunKind):
 
     def __init__(self, config: TrainConfig, trainer, axes, fns):
         self.config, self.trainer, self.axes = config, trainer, axes
-        self.init, self.prefill, self.epoch = fns  # jit(vmap(...)): ``make_sweep_fns``
+        self._init, self._prefill, self._epoch = fns  # jit(vmap(...)): ``make_sweep_fns``
         self.label = f"{self.what} of {config.algo} on {config.env}"
         self.num_epochs = config.num_evals
         self.steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
         self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
-        self.saved = jax.vmap(trainer.saved)
+        self._saved = jax.vmap(trainer.saved)
+
+    def init(self, keys, hypers):
+        return self._init(keys, hypers)
+
+    def prefill(self, state):
+        return self._prefill(state)
+
+    def epoch(self, state):
+        return self._epoch(state)
+
+    def saved(self, state):
+        return self._saved(state)
 
     def hypers(self, padded):
         return stack_hypers(self.config.algo, padded)
@@ -225,7 +237,10 @@ class PopulationSweep(Sweep):
     def __init__(self, config: TrainConfig, trainer, axes, fns, every: int):
         super().__init__(config, trainer, axes, fns)
         self.plan = pbt.make_plan(every, axes, config.algo, config.seed)
-        self.between = pbt.make_between(self.plan, config.num_evals)
+        self._between = pbt.make_between(self.plan, config.num_evals)
+
+    def between(self, state, epoch, chunk, records, diverged):
+        return self._between(state, epoch, chunk, records, diverged)
 
     def summarize(self, root, runs, print_fn):
         return pbt_report.summarize(root, runs, self.plan,

@@ -139,7 +139,20 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
                                         out=str(tmp_path / "run"), print_fn=None)
     assert np.isfinite(metrics["eval_return"])
     from gnc_brax.run import runlog
-    assert runlog.read_config(tmp_path / "run")["config"]["episode_length"] == 20
+    info = runlog.read_config(tmp_path / "run")
+    assert info["config"]["episode_length"] == 20
+    # Issue 54: such a run could not be evaluated or resumed from the CLI. Its folder says how
+    # to build the object again (data, not code); a new process, which never saw the object,
+    # evaluates it and resumes it with a raised budget.
+    assert info["env_build"] == {"suite": "CartpoleBalance",
+                                 "config_overrides": {"episode_length": 20}}
+    from envs import registry as ours_registry
+    ours_registry.USERS.pop(info["config"]["env"])
+    assert train.main(["--eval", str(tmp_path / "run"), "--episodes", "2"]) == 0
+    ours_registry.USERS.pop(info["config"]["env"]), ours_registry.RECIPES.clear()
+    assert train.main(["--resume", str(tmp_path / "run"), "--num_timesteps", "768",
+                       "--compile_cache", ""]) == 0
+    assert [m["epoch"] for m in runlog.read_metrics(tmp_path / "run")] == [1, 2, 3]
 
 
 def test_a_playground_objects_own_config_is_the_runs():
@@ -210,3 +223,40 @@ def test_playgrounds_brax_sac_config_is_taken_under_its_names():
                         "network_factory and layer_norm both set layer_norm")]:
         with pytest.raises(ConfigError, match=words):
             from_keywords(TASK, bad)
+
+
+def test_a_playground_object_is_recorded_as_data_that_rebuilds_it():
+    """Issue 54: the recipe a run of a Playground object records (``env_build``) names the one
+    DM Control task, with the config overrides it was loaded with, that matches the object in
+    class, config and every other attribute; it is rebuilt from that data alone, and a recipe
+    that is not such data (edited) is one line, nothing imported."""
+    from mujoco_playground import registry
+    from mujoco_playground._src.dm_control_suite import cartpole
+    from envs import registry as ours
+    from gnc_brax.api import env_name
+    from gnc_brax.config import ConfigError
+    short = registry.load("CartpoleBalance", config_overrides={"episode_length": 50})
+    sparse = registry.load("CartpoleBalanceSparse")  # the same class and config: a method differs
+    assert playground.recipe(short) == {"suite": "CartpoleBalance",
+                                        "config_overrides": {"episode_length": 50}}
+    assert playground.recipe(sparse) == {"suite": "CartpoleBalanceSparse", "config_overrides": {}}
+
+    class Theirs(cartpole.Balance):  # a subclass of the user's: no task of the suite is it
+        pass
+    assert playground.recipe(Theirs(swing_up=False, sparse=False)) is None
+    name, _ = env_name(short)
+    recipe = ours.USERS.pop(name).rebuild
+    ours.recorded({"config": {"env": name}, "env_build": recipe})  # as a new process reads it
+    try:
+        spec = ours.get_spec(name)
+        assert spec.episode_length == 50 and spec.own == {"episode_length": 50}
+        assert playground.recipe(spec.make()._given) == recipe
+    finally:
+        ours.USERS.pop(name, None), ours.RECIPES.clear()
+    for bad, says in [({"suite": "os:system", "config_overrides": {}}, "not a DM Control task"),
+                      ({"suite": "CartpoleBalance", "config_overrides": {"rm": 1}},
+                       "not plain values of CartpoleBalance's config keys"),
+                      ({"suite": "CartpoleBalance", "config_overrides": {"impl": "warp"}},
+                       "not plain values")]:
+        with pytest.raises(ConfigError, match=says):
+            playground.rebuilt(bad)

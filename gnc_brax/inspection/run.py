@@ -20,6 +20,7 @@ PROG = "train.py --eval"
 from gnc_brax.errors import ConfigError
 from gnc_brax.run.provenance import code_version
 from gnc_brax import normalizer
+from envs import registry
 from envs.registry import named
 
 
@@ -76,6 +77,7 @@ def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
     try:
         info = runlog.read_config(path)
         values = dict(info["config"])
+        registry.recorded(info)  # a Playground object's run: rebuilt from its recipe
     except ConfigError as e:
         raise InspectError(str(e)) from None
     members = (info.get("sweep") or {}).get("runs") or []

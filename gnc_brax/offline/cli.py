@@ -179,8 +179,11 @@ class OfflineRuns(RunKind):
         self.label = f"{config.algo} on {config.env} (offline)"
         self.num_epochs, self.steps_per_epoch = config.num_epochs, config.eval_every
         self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
-        self.init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
+        self._init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
         self._epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
+
+    def init(self, keys, hypers):
+        return self._init(keys, hypers)
 
     def epoch(self, state):
         return self._epoch(state, self.data)

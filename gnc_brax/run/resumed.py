@@ -11,6 +11,7 @@ from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, 
                              validate_hyper)
 from gnc_brax.offline.config import OfflineConfig, validate_config as validate_offline
 from gnc_brax.run import checkpoint, runfolder, runlog
+from envs import registry
 
 KINDS = ("run", "sweep", "offline")
 DATASET_FIELDS = {"path", "transitions", "ref_random_return", "ref_expert_return"}
@@ -38,6 +39,7 @@ def resumed(run_dir, num_timesteps: Optional[int] = None,
     ``env``: the run's env named again by the user (``--env``), nothing else."""
     run_dir = Path(run_dir)
     info = runlog.read_run_config(run_dir)
+    registry.recorded(info)  # a Playground object's run: rebuilt from its recipe
     kind = "offline" if info.get("offline") else "sweep" if "sweep" in info else "run"
     if kind in refused:
         raise ConfigError(refused[kind])

@@ -174,20 +174,10 @@ def _check_not_inside_another_run(out: Path) -> None:
         raise ConfigError(f"--out {out} is a member of the runs in {root}: resume those with "
                           f"train.py --resume {root}, or pick another --out")
     for parent in out.parents:
-        if parent in _HELD or not (parent / LOCK).is_file():
-            continue
-        try:
-            fd = os.open(parent / LOCK, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        who = None if parent in _HELD else holder(parent)
+        if who is not None:
             raise ConfigError(f"--out {out} is inside {parent}, which is in use by another run "
-                              f"({holder})") from None
-        finally:
-            os.close(fd)  # a shared lock taken only to look is dropped with it
+                              f"({who})")
     for parent in out.parents:
         part = _sweep_part(parent)
         if part == "member" and parent.parent.name == MEMBERS and _sweep_part(

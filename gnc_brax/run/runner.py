@@ -10,7 +10,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from envs import get_spec
+from envs import get_spec, registry
 from gnc_brax import logs, replay
 from gnc_brax.run import console, distributed, runlog, checkpoint
 from gnc_brax.run.provenance import code_version, device_description, versions
@@ -134,6 +134,8 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
         "device": device_description(),
         "command": " ".join(sys.argv),
         **({"given": trainer.given} if trainer.given else {}),
+        **({"env_build": spec.rebuild} if (spec := registry.USERS.get(config.env)) is not None
+           and spec.rebuild else {}),
     }
 
 
