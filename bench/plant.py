@@ -303,6 +303,10 @@ DAMAGED = [
  ("a count edited upward let through on resume", "gnc_brax/run/host_loop.py",
   "                if int(last[field]) != own:", "                if False:",
   "tests/test_run_safety.py -k edited_upward"),
+ ("Ctrl-C through a pipe: its lines to console.log alone (as before 2026-12-24)",
+  "gnc_brax/run/interrupts.py",
+  "        if signum == signal.SIGINT and not closed() and reader_gone(2, wait_s=GONE_WAIT_S):",
+  "        if False:", "tests/test_interrupts.py -k through_a_pipe"),
 ]
 PLAYGROUND_CONFIG = [
  ("a Playground object's own episode_length ignored (1000 trained; as before 2026-12-24)",

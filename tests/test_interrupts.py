@@ -245,6 +245,47 @@ def test_ctrl_c_after_the_pipe_s_reader_died_keeps_the_checkpoint(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
 
 
+def test_ctrl_c_through_a_pipe_says_so_on_the_terminal(tmp_path):
+    """Issue 54: Ctrl-C through `train.py ... 2>&1 | tee log` (tee ends with it) showed
+    nothing: the stop's notice and the resume line went to console.log alone. The command runs
+    here with a pseudo-terminal as its controlling terminal and its output into a pipe whose
+    reader leaves as the signal comes: the notice, and then the line that says how to resume,
+    reach the terminal; console.log has them too."""
+    import fcntl
+    import pty
+    import termios
+    argv = TRAIN + replaced(ONLINE, num_timesteps=16 + 40 * 20, num_evals=20) + [
+        "--algo", "gnc", "--out", str(tmp_path / "run"), "--checkpoint_every", "1"]
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(argv, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True, pass_fds=(slave,),
+                            preexec_fn=lambda: fcntl.ioctl(slave, termios.TIOCSCTTY, 0))
+    os.close(slave)
+    for line in proc.stdout:
+        if "2/20]" in line:
+            break
+    proc.stdout.close()  # tee, ended by the same Ctrl-C
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=120) == 130
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # EIO: the terminal's last writer has gone
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(master)
+    shown = shown.decode(errors="replace")
+    notice = shown.find("signal 2: stopping at the end of this epoch")
+    resume = shown.find("continue with: python train.py --resume")
+    assert 0 <= notice < resume, shown
+    log = (tmp_path / "run" / "console.log").read_text()
+    assert "ended with the signal" in log and "continue with" in log, log
+
+
 def test_a_script_piped_to_a_reader_that_left_trains_to_the_end(tmp_path):
     """The same for gnc_brax.train(print_fn=print) in a script whose stdout reader is gone."""
     script = (f"import gnc_brax\n"

@@ -78,8 +78,57 @@ def _silence(stream, why: str) -> None:
     _CLOSED.setdefault(fd, why)
 
 
+_TERMINAL: list = []  # the controlling terminal, once a signal's lines must reach it
+
+
+def left_with_the_signal() -> None:
+    """A Ctrl-C ended the reader of our pipe with us (``| tee log``): both outputs are
+    silenced where they are that pipe, and from now on the lines that go to console.log go to
+    the controlling terminal too, so that the user sees the stop's lines (that it is stopping,
+    how to resume) where they pressed Ctrl-C."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            if reader_gone(stream.fileno()):
+                _silence(stream, f"{getattr(stream, 'name', 'output')}: its reader ended "
+                                 f"with the signal")
+        except (OSError, ValueError, AttributeError):
+            pass
+    if not _TERMINAL:
+        try:
+            _TERMINAL.append(os.open("/dev/tty", os.O_WRONLY | os.O_NOCTTY))
+        except OSError:  # no controlling terminal (a service, CI): console.log alone
+            pass
+
+
+def reader_gone(fd: int, wait_s: float = 0.0) -> bool:
+    """Whether ``fd`` is a pipe whose reader has gone, waiting up to ``wait_s`` for it to go
+    (Linux's poll reports POLLERR on a pipe's write end with no reader)."""
+    import select
+    import stat
+    try:
+        if not stat.S_ISFIFO(os.fstat(fd).st_mode):
+            return False
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        deadline = time.monotonic() + wait_s
+        while True:
+            if any(event & select.POLLERR for _, event in poller.poll(0)):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+    except (OSError, ValueError):
+        return False
+
+
 def log_line(text: str) -> None:
-    """``text`` into the held run folder's console.log (once its output has closed)."""
+    """``text`` into the held run folder's console.log (once its output has closed), and to
+    the terminal where a signal ended the pipe's reader (``left_with_the_signal``)."""
+    for fd in _TERMINAL:
+        try:
+            os.write(fd, text.replace("\n", "\r\n").encode())
+        except OSError:
+            pass
     if not (_HELD or _LAST):
         return
     folder = (_HELD or _LAST)[-1]

@@ -30,10 +30,11 @@ import time
 from typing import Callable, Optional, Union
 
 from gnc_brax.run.console import (OUTPUT, bar_open, closed,  # stdlib only: cheap before the
-                                  log_line)  # heavy imports
+                                  left_with_the_signal, log_line, reader_gone)  # heavy imports
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 ECHO_S = 0.5  # a repeat of the first signal this soon is the same one, not "again"
+GONE_WAIT_S = 0.3  # a terminal's Ctrl-C ends `| tee` too: how long it may take to go
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
 
 
@@ -60,6 +61,8 @@ class _Guard:
 
     def on_signal(self, signum: int) -> None:
         now = time.monotonic()
+        if signum == signal.SIGINT and not closed() and reader_gone(2, wait_s=GONE_WAIT_S):
+            left_with_the_signal()  # Ctrl-C through `| tee log`: the lines go to the terminal
         if self.stop is not None and not self.asked:
             self.asked, self.first = True, (signum, now)
             say(f"{self.prog}: signal {signum}: {self.notice} (again to stop at once)")
