@@ -189,21 +189,15 @@ class Sweep(RunKind):
 
     def __init__(self, config: TrainConfig, trainer, axes, fns):
         self.config, self.trainer, self.axes = config, trainer, axes
-        self._init, self._prefill, self._epoch = fns  # jit(vmap(...)): ``make_sweep_fns``
+        # jit(vmap(...)) (``make_sweep_fns``) as attributes, not methods that call them:
+        # ``jax.eval_shape(kind.init, ...)`` must see the jit itself (its compiler options are
+        # a top-level jit's only).
+        self.init, self.prefill, self.epoch = fns
         self.label = f"{self.what} of {config.algo} on {config.env}"
         self.num_epochs = config.num_evals
         self.steps_per_epoch = trainer.schedule.steps_per_epoch * config.num_envs
         self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
         self._saved = jax.vmap(trainer.saved)
-
-    def init(self, keys, hypers):
-        return self._init(keys, hypers)
-
-    def prefill(self, state):
-        return self._prefill(state)
-
-    def epoch(self, state):
-        return self._epoch(state)
 
     def saved(self, state):
         return self._saved(state)

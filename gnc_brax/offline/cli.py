@@ -179,11 +179,9 @@ class OfflineRuns(RunKind):
         self.label = f"{config.algo} on {config.env} (offline)"
         self.num_epochs, self.steps_per_epoch = config.num_epochs, config.eval_every
         self.max_skipped = config.max_skipped if config.on_nonfinite == "skip" else None
-        self._init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
+        # a jit as an attribute: ``jax.eval_shape(kind.init, ...)`` must see the jit itself
+        self.init = jax.jit(jax.vmap(trainer.init), compiler_options=RUN_ONCE)
         self._epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, None)), donate_argnums=0)
-
-    def init(self, keys, hypers):
-        return self._init(keys, hypers)
 
     def epoch(self, state):
         return self._epoch(state, self.data)
