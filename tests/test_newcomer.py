@@ -164,7 +164,7 @@ def test_the_steps_shown_are_the_steps_the_run_makes(tmp_path):
                                 **tiny)
     made = int(last["env_steps"])
     assert made < 170  # 16 prefill + 2 epochs of whole vectorized steps: 160
-    header = next(line for line in lines if line.startswith("gnc on point_mass"))
+    header = next(line for line in lines if line.startswith("gnc (β = 0.05) on point_mass"))
     assert f" {made} steps (--num_timesteps 170 down to whole epochs)" in header, header
     progress = [line for line in lines if line.startswith("[")]
     assert progress and progress[-1].startswith(f"[2/2] steps {made}/{made} "), progress
@@ -172,3 +172,12 @@ def test_the_steps_shown_are_the_steps_the_run_makes(tmp_path):
     gnc_brax.sweep("point_mass", seeds=2, out=str(tmp_path / "sweep"), print_fn=swept.append,
                    **tiny)
     assert any(f"8 envs and {made} steps per run" in line for line in swept), swept
+
+
+def test_the_header_of_a_beta_0_run_says_it_is_sacs_update():
+    """Issue 54: the README's ``sac`` run (gnc at β = 0) was headed "gnc on ...": the header
+    names β, and at 0 that the update is SAC's."""
+    from gnc_brax.run.runner import algo_label
+    assert algo_label("gnc", {"beta": 0.0}) == "gnc (β = 0: SAC's update)"
+    assert algo_label("gnc", {"beta": 0.05}) == "gnc (β = 0.05)"
+    assert algo_label("td3", {"beta": 0.0}) == "td3"  # β is gnc's alone

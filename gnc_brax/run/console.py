@@ -243,7 +243,7 @@ class Console:
 
 
 # --- never silent: a line at least every HEARTBEAT_S, whatever the phase ----------------------
-HEARTBEAT_S = float(os.environ.get("GNC_BRAX_HEARTBEAT_S", "30"))
+HEARTBEAT_S = float(os.environ.get("GNC_BRAX_HEARTBEAT_S", "25"))  # the 30 s promised, with slack
 _PHASE = {"what": None, "since": 0.0, "before": None, "last_line": time.monotonic()}
 _WATCHED: list = []  # the command's console, once ``watch`` started its heartbeat
 

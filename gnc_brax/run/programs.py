@@ -17,7 +17,8 @@ from gnc_brax.run import interrupts
 from gnc_brax.run.compile_times import CompileTimes, compile_counted
 
 NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
-HEARTBEAT_FIRST_S, HEARTBEAT_S = 20.0, 30.0  # "still compiling" after 20 s, then every 30 s
+HEARTBEAT_FIRST_S, HEARTBEAT_S = 20.0, 25.0  # "still compiling" after 20 s, then every 25 s
+# (25, not 30: the line promised within 30 s came 31-35 s apart under a loaded compile)
 # Init and prefill run once, so they compile with LLVM's level-1 optimization, which on a CPU is
 # faster to compile (a tiny offline init 22 s -> 2.4 s, humanoid's init and prefill 1.3x:
 # bench/init_compile.py) and barely slower to run. Its float results are the same maths but may

@@ -297,10 +297,19 @@ class SingleRun(RunKind):
         return closing_line(run_dir, record, wall_s)
 
 
+def algo_label(algo: str, hyper: dict) -> str:
+    """``gnc`` with its β (at 0 neither GNC term is there: SAC's update), else the name."""
+    beta = hyper.get("beta") if algo == "gnc" else None
+    if beta is None:
+        return algo
+    return "gnc (β = 0: SAC's update)" if float(beta) == 0 else f"gnc (β = {float(beta):g})"
+
+
 def run_header(config: TrainConfig, root_info: dict, total_steps: int, num_devices: int) -> str:
     """A single run's first line: what trains, how much, on what."""
     resolved = root_info["resolved"]
-    return (f"{config.algo} on {config.env}: {config.num_envs} envs, "
+    return (f"{algo_label(config.algo, root_info.get('hyper', {}))} on {config.env}: "
+            f"{config.num_envs} envs, "
             f"{runlog.format_count(total_steps)} steps"
             + ("" if total_steps == config.num_timesteps else
                f" (--num_timesteps {config.num_timesteps} down to whole epochs)")
