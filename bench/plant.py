@@ -12,6 +12,7 @@ then the file restored.
     python bench/plant.py no_op_flags [INDEX...] # flags that change nothing, refused (issue 54)
     python bench/plant.py damaged [INDEX...]     # damaged values and swapped files (issue 54)
     python bench/plant.py playground_config [INDEX...]  # a Playground env's own config (issue 54)
+    python bench/plant.py stopping [INDEX...]    # a long CPU epoch's progress and stop (issue 54)
 
 Prints the failing tests of each plant; a plant whose tests all pass is a test that cannot see it.
 """
@@ -336,10 +337,29 @@ PLAYGROUND_CONFIG = [
   "    if not all(k in keys and isinstance(v, PLAIN) for k, v in overrides.items()):",
   "    if False:", "tests/test_playground.py -k recorded_as_data"),
 ]
+STOPPING = [
+ ("the online epoch reports nothing (as before 2026-12-24)", "gnc_brax/loop.py",
+  "        self.reports_progress = epoch_progress.wanted(jax.default_backend())",
+  "        self.reports_progress = False", "tests/test_loop.py -k from_inside"),
+ ("the offline epoch reports nothing", "gnc_brax/offline/trainer.py",
+  "    reports = epoch_progress.wanted(jax.default_backend())", "    reports = False",
+  "tests/test_first_minutes.py -k offline_epoch_tells"),
+ ("a report one step early", "gnc_brax/run/epoch_progress.py",
+  "jax.lax.cond((i + 1) % n == 0,", "jax.lax.cond(i % n == 0,",
+  "tests/test_loop.py -k from_inside"),
+ ("the ETA from the epoch's start, the report's age not counted off",
+  "gnc_brax/run/epoch_progress.py", " / done - (now - at))", " / done)",
+  "tests/test_first_minutes.py -k heartbeat_speaks"),
+ ("a first signal waits for any epoch's end (as before 2026-12-24)", "gnc_brax/run/interrupts.py",
+  "(left is None or left <= STOP_WAIT_S)", "True", "tests/test_interrupts.py -k epochs_end"),
+ ("max for min: a first signal waits only for a far end", "gnc_brax/run/interrupts.py",
+  "(left is None or left <= STOP_WAIT_S)", "(left is None or left >= STOP_WAIT_S)",
+  "tests/test_interrupts.py -k epochs_end"),
+]
 GROUPS = {"mechanism": MECHANISM, "offline": OFFLINE, "warp": WARP, "layout": LAYOUT,
           "request": REQUEST, "folder_code": FOLDER_CODE, "user_files": USER_FILES,
           "no_op_flags": NO_OP_FLAGS, "damaged": DAMAGED,
-          "playground_config": PLAYGROUND_CONFIG}
+          "playground_config": PLAYGROUND_CONFIG, "stopping": STOPPING}
 
 if len(sys.argv) < 2 or sys.argv[1] not in GROUPS:
     sys.exit(f"usage: python bench/plant.py {{{'|'.join(GROUPS)}}} [INDEX...]")

@@ -26,6 +26,7 @@ from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve
                              resolve_impl, schedule)
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
+from gnc_brax.run import epoch_progress
 from gnc_brax.run.distributed import device_count
 
 EVAL_PHYSICS_STREAM = 0xE75E  # the evaluation envs' randomized physics: from the seed alone
@@ -176,6 +177,7 @@ class OnlineSteps:
         self.trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
         self.measures_mechanism = config.mechanism_metrics and agent.critics is not None
         self.eval_on_warp = warp.physics_of(eval_env) is not None
+        self.reports_progress = epoch_progress.wanted(jax.default_backend())
 
     def init(self, key, hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``; the agent's keys are the first two of its 4-way split."""
@@ -283,8 +285,8 @@ class OnlineSteps:
         the two compile side by side and training starts before the evaluation is ready)."""
         self.trace_counts["epoch"] += 1
         start = state
-        state, (metrics, finished) = jax.lax.scan(self.train_step, state, None,
-                                                  length=self.sched.steps_per_epoch)
+        state, (metrics, finished) = jax.lax.scan(*epoch_progress.scan_args(
+            self.train_step, state, self.sched.steps_per_epoch, self.reports_progress))
         state = freeze_diverged(start, state, LEARNED, self.agent.saved(state.agent),
                                 len(self.names) - 1, state.env_steps, stop=not self.skip)
         out = jax.tree_util.tree_map(jnp.nanmean, metrics)  # skipped NaN updates left out

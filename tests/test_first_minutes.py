@@ -230,6 +230,16 @@ def test_the_heartbeat_speaks_after_a_silence_in_any_phase(monkeypatch):
                                          "4m12s)"
     console._PHASE["last_line"] = start + 90.0  # a line came meanwhile
     assert console.due(start + 95.0) is None
+    # Issue 54: from inside a compiled CPU epoch, how far it is: 250 of 1000 steps in 60 s,
+    # the report 10 s old: 180 - 10 s left.
+    from gnc_brax.run import epoch_progress
+    monkeypatch.setattr(epoch_progress, "_NOW", dict(epoch_progress._NOW))
+    epoch_progress._NOW.update(since=start, done=250, total=1000, at=start + 60.0)
+    console._PHASE["last_line"] = start
+    assert console.due(start + 70.0) == (
+        "still training an epoch (1m10s so far; the last took 4m12s; 25% of its steps done, "
+        "about 2m50s left)")
+    epoch_progress.ended()
     console.doing(None)
     assert console.due(start + 1e4) is None
 
@@ -261,3 +271,29 @@ def test_the_heartbeat_names_the_epoch_while_its_results_are_awaited(monkeypatch
         for compiling in (True, False):
             driver.timed(lambda: (None, {"x": np.zeros(())}), compiling=compiling)
     assert seen == ["compiling and running the first epoch", "training an epoch"], seen
+
+
+def test_an_offline_epoch_tells_how_far_it_is_from_inside(monkeypatch):
+    """Issue 54: an offline epoch's updates report as the online epoch's steps do
+    (tests/test_loop.py), ``every`` updates with its own count."""
+    from envs import make as make_env
+    from gnc_brax.config import default_hyper, make_hyper
+    from gnc_brax.offline.config import OfflineConfig
+    from gnc_brax.offline.trainer import make_offline_train, to_device
+    from gnc_brax import datasets
+    from gnc_brax.run import epoch_progress
+    from tests.test_golden import tiny_dataset
+    import tempfile
+    told = []
+    monkeypatch.setattr(epoch_progress, "reached",
+                        lambda done, total: told.append((int(done), total)))
+    with tempfile.TemporaryDirectory() as tmp:
+        data = datasets.load(tiny_dataset(Path(tmp) / "tiny.hdf5"))
+    config = OfflineConfig(algo="td3-bc", env="point_mass", batch_size=8, hidden_size=16,
+                           num_eval_envs=2, episode_length=10, num_updates=120, eval_every=60)
+    trainer = make_offline_train(config, make_env("point_mass"), data.obs_size,
+                                 data.action_size)
+    state = trainer.init(jax.random.PRNGKey(0), make_hyper("td3-bc", default_hyper("td3-bc")))
+    jax.block_until_ready(jax.jit(trainer.epoch)(state, to_device(data, config.normalize_obs)))
+    jax.effects_barrier()
+    assert told == [(3 * k, 60) for k in range(1, 21)]

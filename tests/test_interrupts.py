@@ -301,3 +301,40 @@ def test_a_script_piped_to_a_reader_that_left_trains_to_the_end(tmp_path):
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
     assert (tmp_path / "run" / "params.msgpack").is_file()
     assert "done: eval return" in (tmp_path / "run" / "console.log").read_text()
+
+
+FAR_FROM_ITS_END = """
+import time
+from gnc_brax.run import epoch_progress, interrupts
+interrupts.install("probe")
+with interrupts.deferred(lambda signum: print("stop asked", flush=True), lambda: "epoch 5 kept"):
+    epoch_progress.started()
+    time.sleep(0.5)
+    epoch_progress.reached({done}, 1000)  # the compiled epoch's report
+    print("in the loop", flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_first_signal_far_from_the_epochs_end_stops_at_once():
+    """Issue 54: a CPU epoch can run for minutes; the first Ctrl-C does not wait for an end
+    more than STOP_WAIT_S away (its pace from the epoch's own reports): it stops now, keeping
+    the last checkpoint, and says why."""
+    c = Command([sys.executable, "-c", FAR_FROM_ITS_END.format(done=5)])  # 0.5% in 0.5 s
+    c.wait_for("in the loop")
+    c.send()
+    assert c.ended() == "probe: stopped by signal 2; epoch 5 kept"
+    shown = "\n".join(c.lines)
+    assert "too long to wait: stopping now" in shown and "stop asked" not in shown, shown
+
+
+def test_a_first_signal_near_the_epochs_end_waits_for_it_and_says_how_long():
+    c = Command([sys.executable, "-c", FAR_FROM_ITS_END.format(done=990)])  # 99% in 0.5 s
+    c.wait_for("in the loop")
+    c.send()
+    c.wait_for("stop asked")
+    shown = "\n".join(c.lines)
+    assert "end of this epoch, with a checkpoint (its end in about 0s)" in shown, shown
+    time.sleep(ECHO_S + 0.1)
+    c.send()
+    assert c.ended() == "probe: stopped by signal 2; epoch 5 kept"

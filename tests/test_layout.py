@@ -68,7 +68,7 @@ LAYERS = (
                                     "gnc_brax.acting", "gnc_brax.mechanism", "gnc_brax.loop",
                                     "gnc_brax.pbt", "gnc_brax.offline.config",
                                     "gnc_brax.offline.trainer", "gnc_brax.offline$",
-                                    "gnc_brax.run.distributed")),
+                                    "gnc_brax.run.distributed", "gnc_brax.run.epoch_progress")),
     ("records", ("gnc_brax.run$", "gnc_brax.run.records", "gnc_brax.run.resumed", "gnc_brax.run.manifest",
                  "gnc_brax.run.runlog", "gnc_brax.run.runfolder", "gnc_brax.run.checkpoint",
                  "gnc_brax.run.provenance", "gnc_brax.run.compile_times",

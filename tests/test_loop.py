@@ -151,3 +151,26 @@ def test_gnc_with_zero_beta_is_sac(gnc_trainer, sac_trainer):
     beta_state, _, _ = run(gnc_trainer, epochs=1, beta=0.5)
     assert not np.allclose(jax.tree_util.tree_leaves(beta_state.agent["policy"])[0],
                            jax.tree_util.tree_leaves(sac_state.agent["policy"])[0])
+
+
+@pytest.mark.parametrize("runs", [None, 2], ids=["one run", "a sweep's vmap"])
+def test_a_cpu_epoch_tells_how_far_it_is_from_inside(runs, monkeypatch):
+    """Issue 54: a long CPU epoch is one XLA call; it reports ``PARTS`` times, at ``every``
+    steps, with its own step count, and a sweep's vmap keeps the reports a branch (one call a
+    report for all runs), not a select run at every step."""
+    from gnc_brax.run import epoch_progress
+    told = []
+    monkeypatch.setattr(epoch_progress, "reached", lambda done, total: told.append((int(done), total)))
+    trainer = make_train(TrainConfig(**{**TINY, "num_envs": 4, "grad_updates_per_step": 1,
+                                        "batch_size": 16, "hidden_size": 16, "learning_starts": 64},
+                                     num_timesteps=64 + 2 * 4 * 45, num_evals=2))
+    total = trainer.schedule.steps_per_epoch
+    assert total == 45
+    hyper = make_hyper("gnc", {})
+    keys = jax.random.split(jax.random.PRNGKey(0), runs) if runs else jax.random.PRNGKey(0)
+    lift = (lambda f, **kw: jax.vmap(f, **kw)) if runs else (lambda f, **kw: f)
+    state = jax.jit(lift(trainer.prefill))(jax.jit(lift(trainer.init, in_axes=(0, None)))(keys, hyper))
+    jax.block_until_ready(jax.jit(lift(trainer.train_epoch))(state))
+    jax.effects_barrier()
+    every = epoch_progress.every(total)
+    assert told == [(every * k, total) for k in range(1, total // every + 1)]

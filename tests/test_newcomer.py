@@ -180,4 +180,5 @@ def test_the_header_of_a_beta_0_run_says_it_is_sacs_update():
     from gnc_brax.run.runner import algo_label
     assert algo_label("gnc", {"beta": 0.0}) == "gnc (β = 0: SAC's update)"
     assert algo_label("gnc", {"beta": 0.05}) == "gnc (β = 0.05)"
-    assert algo_label("td3", {"beta": 0.0}) == "td3"  # β is gnc's alone
+    assert algo_label("gnc-vp", {"beta": 0.0}) == "gnc-vp (β = 0: SAC's update)"
+    assert algo_label("td3", {"lr_actor": 3e-4}) == "td3"  # β is the gnc family's alone

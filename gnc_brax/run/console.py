@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional, TextIO
-from gnc_brax.run import manifest
+from gnc_brax.run import epoch_progress, manifest
 
 BAR_WIDTH = 20
 CLEAR = "\r\x1b[K"  # to the line's start, erase it
@@ -271,6 +271,8 @@ def due(now: float) -> Optional[str]:
             or now - _PHASE["last_line"] < HEARTBEAT_S):
         return None
     before = f"; {_PHASE['before']}" if _PHASE["before"] else ""
+    inside = epoch_progress.words(now)  # from inside a compiled epoch, where it tells
+    before += f"; {inside}" if inside else ""
     return f"still {_PHASE['what']} ({duration(now - _PHASE['since'])} so far{before})"
 
 

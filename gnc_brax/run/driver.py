@@ -24,7 +24,7 @@ from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
-from gnc_brax.run import checkpoint, console, distributed, interrupts, runlog
+from gnc_brax.run import checkpoint, console, distributed, epoch_progress, interrupts, runlog
 from gnc_brax.errors import ConfigError
 from gnc_brax.launch import LAUNCHED_AT
 
@@ -230,10 +230,14 @@ class RunDriver:
         console.doing("compiling and running the first epoch" if compiling else "training an epoch",
                       f"the last took {console.duration(self.interval_s)}"
                       if self.intervals else None)
-        with during_call or contextlib.nullcontext():
-            state, metrics = fn(*args)
-        # The call only dispatches: the epoch runs until its metrics reach the host.
-        metrics = distributed.to_host(metrics)
+        epoch_progress.started(float(np.mean(self.intervals[-3:])) if self.intervals else None)
+        try:
+            with during_call or contextlib.nullcontext():
+                state, metrics = fn(*args)
+            # The call only dispatches: the epoch runs until its metrics reach the host.
+            metrics = distributed.to_host(metrics)
+        finally:
+            epoch_progress.ended()
         console.doing("writing the records and the checkpoint")
         now = time.perf_counter()
         self.epoch_s, self.interval_s, self._mark = now - t, now - self._mark, now

@@ -9,8 +9,10 @@ interpreter under running compiler threads crashed (SIGSEGV), or waited for the 
 - its C-level handler writes the signal's number to a pipe (``signal.set_wakeup_fd``), even while
   the main thread is inside a long XLA call, and a watcher thread reads it;
 - inside a run's epoch loop (``deferred``, held by ``driver.RunDriver``) the first signal asks for
-  a stop at the epoch's end, with a checkpoint (the loop's own exit, 128 + N); a second one ends
-  the process at once, keeping the last checkpoint (the same signal again within ``ECHO_S`` is
+  a stop at the epoch's end, with a checkpoint (the loop's own exit, 128 + N), if that end is at
+  most ``STOP_WAIT_S`` away (``epoch_progress``: a CPU epoch can run for minutes), else ends the
+  process at once, keeping the last checkpoint; a second one ends the process at once, keeping
+  the last checkpoint (the same signal again within ``ECHO_S`` is
   the first delivered twice, as GNU timeout does: to the command, then to its process group);
 - anywhere else (imports, compiling, prefill, evaluation, making a dataset, between a sweep's
   batches) the process ends at once.
@@ -29,11 +31,14 @@ import threading
 import time
 from typing import Callable, Optional, Union
 
-from gnc_brax.run.console import (OUTPUT, bar_open, closed,  # stdlib only: cheap before the
-                                  left_with_the_signal, log_line, reader_gone)  # heavy imports
+from gnc_brax.run import epoch_progress  # stdlib only, as console: cheap before the heavy imports
+from gnc_brax.run.console import (OUTPUT, bar_open, closed, left_with_the_signal, log_line,
+                                  reader_gone)
+from gnc_brax.run.console import duration as console_duration
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 ECHO_S = 0.5  # a repeat of the first signal this soon is the same one, not "again"
+STOP_WAIT_S = 20.0  # a first signal waits for the epoch's end (and its checkpoint) this long at most
 GONE_WAIT_S = 0.3  # a terminal's Ctrl-C ends `| tee` too: how long it may take to go
 COMPILE_THREADS = "compile"  # the name prefix of the threads that compile (programs.py)
 
@@ -63,11 +68,16 @@ class _Guard:
         now = time.monotonic()
         if signum == signal.SIGINT and not closed() and reader_gone(2, wait_s=GONE_WAIT_S):
             left_with_the_signal()  # Ctrl-C through `| tee log`: the lines go to the terminal
-        if self.stop is not None and not self.asked:
+        left = epoch_progress.seconds_left()
+        if self.stop is not None and not self.asked and (left is None or left <= STOP_WAIT_S):
             self.asked, self.first = True, (signum, now)
-            say(f"{self.prog}: signal {signum}: {self.notice} (again to stop at once)")
+            soon = "" if left is None else f" (its end in about {console_duration(left)})"
+            say(f"{self.prog}: signal {signum}: {self.notice}{soon}; again to stop at once")
             self.stop(signum)
             return
+        if self.stop is not None and not self.asked:  # a long epoch: its end is too far to wait
+            say(f"{self.prog}: signal {signum}: this epoch ends in about "
+                f"{console_duration(left)}, too long to wait: stopping now, its steps dropped")
         if self.stop is not None and self.first[0] == signum and now - self.first[1] < ECHO_S:
             return  # the same signal delivered twice (GNU timeout: to the command, then its group)
         try:

@@ -298,11 +298,12 @@ class SingleRun(RunKind):
 
 
 def algo_label(algo: str, hyper: dict) -> str:
-    """``gnc`` with its β (at 0 neither GNC term is there: SAC's update), else the name."""
-    beta = hyper.get("beta") if algo == "gnc" else None
+    """An algorithm of β (gnc and its ablations) with its β (at 0 no GNC term is there: SAC's
+    update), else the name."""
+    beta = hyper.get("beta")
     if beta is None:
         return algo
-    return "gnc (β = 0: SAC's update)" if float(beta) == 0 else f"gnc (β = {float(beta):g})"
+    return f"{algo} (β = 0: SAC's update)" if float(beta) == 0 else f"{algo} (β = {float(beta):g})"
 
 
 def run_header(config: TrainConfig, root_info: dict, total_steps: int, num_devices: int) -> str:
