@@ -213,12 +213,13 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
-        result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
-                           eval_env=eval_env, randomization_fn=randomization_fn,
-                           checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
-                           print_fn=print_fn or (lambda *_: None),
-                           on_record=lambda record: (progress_fn or (lambda *_: None))(
-                               record["env_steps"], record))
+        with console.heard(print_fn):  # never silent for 30 s, as train.py
+            result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+                               eval_env=eval_env, randomization_fn=randomization_fn,
+                               checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
+                               print_fn=print_fn or (lambda *_: None),
+                               on_record=lambda record: (progress_fn or (lambda *_: None))(
+                                   record["env_steps"], record))
         params = result["trainer"].saved(result["state"])
         trainer = result["trainer"]
     finally:
@@ -281,12 +282,13 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
         root = Path(temporary.name) / "sweep" if temporary else Path(out)
-        result = run_sweep(
-            config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
-            runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
-            overwrite=overwrite, loggers=loggers, pbt_every=pbt_every,
-            trainer=make_train(config, env=env, eval_env=eval_env,
-                               randomization_fn=randomization_fn))
+        with console.heard(print_fn):  # never silent for 30 s, as train.py
+            result = run_sweep(
+                config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
+                runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
+                overwrite=overwrite, loggers=loggers, pbt_every=pbt_every,
+                trainer=make_train(config, env=env, eval_env=eval_env,
+                                   randomization_fn=randomization_fn))
         members = {}
         for d in sorted(p for p in (Path(result["root"]) / "runs").iterdir() if p.is_dir()):
             info = runlog.read_config(d)["sweep_run"]

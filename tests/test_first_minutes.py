@@ -5,6 +5,7 @@ import io
 import os
 import re
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -297,3 +298,22 @@ def test_an_offline_epoch_tells_how_far_it_is_from_inside(monkeypatch):
     jax.block_until_ready(jax.jit(trainer.epoch)(state, to_device(data, config.normalize_obs)))
     jax.effects_barrier()
     assert told == [(3 * k, 60) for k in range(1, 21)]
+
+
+def test_the_api_is_never_silent_either(monkeypatch, tmp_path):
+    """Issue 54: gnc_brax.train was silent for 76-102 s while it compiled and for a whole CPU
+    epoch (train.py's heartbeat was the command's alone): the caller's print_fn hears it, over
+    the call only."""
+    import gnc_brax
+    from gnc_brax.run import console
+    monkeypatch.setattr(console, "HEARTBEAT_S", 1.0)
+    lines = []
+    gnc_brax.train("point_mass", num_envs=4, num_timesteps=416, num_evals=2, hidden_size=16,
+                   out=str(tmp_path / "run"), print_fn=lines.append)
+    still = [line for line in lines if line.startswith("still ")]
+    assert still, lines
+    after = len(lines)
+    console.doing("something after the call")
+    time.sleep(2.5)
+    assert len(lines) == after, lines[after:]  # the call's print_fn, not the caller's later code
+    console.doing(None)

@@ -215,7 +215,9 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     (renamed / "checkpoints" / "2").rename(renamed / "checkpoints" / "26")
     refused(renamed, capsys, "checkpoints/26 is not a checkpoint gnc_brax wrote")  # no entry
     from gnc_brax.run import manifest
-    manifest.enter(renamed / "checkpoints", "26", "tree")  # its manifest edited to match too
+    edited = json.loads((renamed / "checkpoints" / manifest.NAME).read_text())
+    edited["entries"]["26"] = "tree"  # its manifest edited to match too
+    (renamed / "checkpoints" / manifest.NAME).write_text(json.dumps(edited))
     refused(renamed, capsys, "records epoch 2, not 26")
     # config.json edited: another algo of the same family, another beta, another algo family.
     for key, value, message in (("algo", "gnc-vp", "config.algo: 'gnc' in the checkpoint, "
@@ -557,3 +559,26 @@ def test_the_viewer_page_and_server_resist_hostile_names_and_hosts(monkeypatch):
     finally:
         server.shutdown()
         server.server_close()
+
+
+@pytest.mark.parametrize("theirs", ["params.msgpack", "checkpoints/4/notes.txt"])
+def test_a_file_put_in_a_run_while_it_trains_is_never_replaced(theirs, tmp_path):
+    """Issue 54: a path that appears in a live run's folder before the run writes there (the
+    final params, the last epoch's checkpoint) is the user's, since every path of ours is
+    entered before it exists: the run stops in one line and the file is as the user left it."""
+    import gnc_brax
+    run, epochs = tmp_path / "run", []
+
+    def put(step, metrics):
+        epochs.append(step)
+        if len(epochs) == 1:
+            (run / theirs).parent.mkdir(exist_ok=True)
+            (run / theirs).write_text("mine")
+    with pytest.raises((ConfigError, OSError), match="appeared while the run went on and is not "
+                                                     "gnc_brax's, so the run stopped") as error:
+        gnc_brax.train(TINY["env"], **{k: v for k, v in TINY.items() if k != "env"},
+                       out=str(run), progress_fn=put)
+    assert (run / theirs).read_text() == "mine"
+    assert str(run / theirs.split("/notes.txt")[0]) in str(error.value)
+    assert "epoch 4 is kept" not in str(error.value)  # the user's folder is no checkpoint
+    assert len(epochs) == TINY["num_evals"]  # it trained to the end, then refused

@@ -247,7 +247,10 @@ class Writer:
 
     def kept(self) -> str:
         """What a failed write leaves to resume from, in words."""
-        last = latest(self.run_dir)
+        try:
+            last = latest(self.run_dir)
+        except ConfigError:  # a user's folder of a checkpoint's name (its own error says so)
+            last = self.last_epoch
         return (f"the checkpoint of epoch {last} is kept" if last is not None else
                 "there is no earlier checkpoint: this run can't be resumed")
 
@@ -274,10 +277,11 @@ def latest(run_dir: Path) -> Optional[int]:
     folder = Path(run_dir) / FOLDER
     if not folder.is_dir():
         return None
-    table = manifest.entries(folder) or {}
-    if "tree" in table.values():  # older folders name none: orbax's steps are theirs
+    table = manifest.entries(folder)
+    if table is not None:  # a folder from before manifests: the steps it held then are ours
+        before = manifest.found(folder)
         theirs = sorted((p.name for p in folder.iterdir() if p.name.isdigit()
-                         and table.get(p.name) != "tree"), key=int)
+                         and table.get(p.name) != "tree" and p.name not in before), key=int)
         if theirs:
             raise ConfigError(f"{folder / theirs[0]} is not a checkpoint gnc_brax wrote (the "
                               f"folder's manifest does not name it), and the run writes its "

@@ -179,6 +179,7 @@ def guarded(print_fn: Callable[[str], None]) -> Callable[[str], None]:
         return print_fn
 
     def call(line: str) -> None:
+        _PHASE["last_line"] = time.monotonic()
         if _CLOSED:
             return log_line(line + "\n")
         try:
@@ -281,15 +282,40 @@ def watch(console: "Console") -> "Console":
     silent for HEARTBEAT_S (a daemon thread; the lines of any phase count)."""
     if not _WATCHED:
         _WATCHED.append(console)
-
-        def beat():
-            while True:
-                time.sleep(min(5.0, HEARTBEAT_S / 3))
-                line = due(time.monotonic())
-                if line is not None:
-                    console(line)
-        threading.Thread(target=beat, name="gnc_brax-heartbeat", daemon=True).start()
+        _beating()
     return _WATCHED[0]
+
+
+@contextlib.contextmanager
+def heard(print_fn: Optional[Callable[[str], None]]):
+    """The same for a Python caller's ``print_fn`` (``guarded``), over one call of the API:
+    ``gnc_brax.train`` is as never silent as ``train.py`` (None: a silent call stays so)."""
+    if print_fn is None or _WATCHED:  # silent, or a command's console speaks already
+        yield
+        return
+    _CALLERS.append(print_fn)
+    _beating()
+    try:
+        yield
+    finally:
+        _CALLERS.remove(print_fn)
+
+
+_CALLERS: list = []  # the API calls' print_fns, innermost last
+_BEAT: list = []  # the heartbeat's thread, once started
+
+
+def _beating() -> None:
+    def beat():
+        while True:
+            time.sleep(min(5.0, HEARTBEAT_S / 3))
+            sink = _WATCHED[0] if _WATCHED else (_CALLERS[-1] if _CALLERS else None)
+            line = due(time.monotonic()) if sink is not None else None
+            if line is not None:
+                sink(line)
+    if not _BEAT:
+        _BEAT.append(threading.Thread(target=beat, name="gnc_brax-heartbeat", daemon=True))
+        _BEAT[0].start()
 
 
 def show_progress(print_fn: Callable[[str], None], line: str, fraction: float) -> None:

@@ -60,20 +60,30 @@ def _trees(folder) -> Dict[str, List[str]]:
     return {} if read is None else read.get("trees", {})
 
 
+def found(folder) -> List[str]:
+    """What a folder from before manifests held when a resume started its manifest: written by
+    the run the old way, so a path of these names is not one that appeared later."""
+    read = _read(folder)
+    return [] if read is None else read.get("found", [])
+
+
 def _write(folder: Path, table: Dict[str, str],
-           trees: Optional[Dict[str, List[str]]] = None) -> None:
+           trees: Optional[Dict[str, List[str]]] = None,
+           before: Optional[List[str]] = None) -> None:
     """The manifest, atomically; ``trees`` (the seals) kept as they are unless given, and
-    only for the entries still there."""
+    only for the entries still there; ``before`` (``found``) kept as it is unless given."""
     from gnc_brax.run.distributed import is_primary  # lazy: jax
     if not is_primary():
         return
     trees = {k: v for k, v in (_trees(folder) if trees is None else trees).items()
              if table.get(k) == "tree"}
+    before = found(folder) if before is None else before
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{NAME}.")
     try:
         with os.fdopen(fd, "w") as f:
             json.dump({"gnc_brax_manifest": 1, "entries": table,
-                       **({"trees": trees} if trees else {})}, f, indent=1, sort_keys=True)
+                       **({"trees": trees} if trees else {}),
+                       **({"found": before} if before else {})}, f, indent=1, sort_keys=True)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -86,8 +96,8 @@ def _write(folder: Path, table: Dict[str, str],
 def start(folder) -> None:
     """A manifest for ``folder`` (made by us, empty but for what the caller enters next)."""
     folder = Path(folder)
-    if not kept(folder):
-        _write(folder, {})
+    if not kept(folder):  # a folder from before manifests: what it holds is ``found``
+        _write(folder, {}, before=sorted(p.name for p in folder.iterdir()))
 
 
 def enter(folder, name: str, kind: str = "file") -> None:
@@ -97,6 +107,13 @@ def enter(folder, name: str, kind: str = "file") -> None:
     with _LOCK:
         table = entries(folder)
         if table is not None and table.get(name) != kind:
+            if (name not in table and os.path.lexists(Path(folder) / name)
+                    and name not in found(folder)):
+                # Entered before we write, always: a path there without an entry is not ours
+                # (put there while the run went on).
+                raise ConfigError(f"{Path(folder) / name} appeared while the run went on and "
+                                  f"is not gnc_brax's, so the run stopped rather than replace "
+                                  f"it: move it out, then --resume where a checkpoint is kept")
             _write(Path(folder), {**table, name: kind})
 
 

@@ -175,6 +175,7 @@ class ManifestFile(_Record):  # gnc_brax/run/manifest.py
     gnc_brax_manifest: Literal[1]
     entries: Dict[str, Literal["file", "tree", "folder"]]
     trees: Dict[str, List[str]] = {}  # a sealed tree's files, as its library wrote them
+    found: List[str] = []  # a folder from before manifests: what it held at the manifest's start
 
 
 class DatasetAttrs(_Record):
