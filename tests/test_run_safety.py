@@ -189,6 +189,9 @@ def test_a_folder_from_before_manifests_resumes_but_is_not_overwritten(stopped, 
     assert train.main(["--resume", str(old), "--compile_cache", ""]) == 0
     assert [m["epoch"] for m in runlog.read_metrics(old)] == [1, 2, 3, 4]
     assert manifest.kept(old) and "config.json" in manifest.entries(old)
+    # Its old checkpoints, found when checkpoints/ got a manifest, stay ours (a later resume
+    # reads them), not a user's folders of a checkpoint's name.
+    assert checkpoint.latest(old) == 4 and "2" in manifest.found(old / "checkpoints")
 
 
 def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
