@@ -263,7 +263,7 @@ USER_FILES = [
  ("a live run's folder without a checkpoint: 'no checkpoint', not the process", "gnc_brax/run/resumed.py",
   "        if live:\n", "        if False:\n", "tests/test_run_safety.py -k cannot_do"),
  ("a file put in a live run replaced by the run's own (as before 2026-12-24)", "gnc_brax/run/manifest.py",
-  "            if (name not in table and os.path.lexists(Path(folder) / name)\n",
+  "            if (name not in table and not appeared and os.path.lexists(Path(folder) / name)\n",
   "            if (False and os.path.lexists(Path(folder) / name)\n",
   "tests/test_run_safety.py -k put_in_a_run"),
  ("a user's checkpoints/4/ made while the run trains taken for its checkpoint ('epoch 4 is kept')",

@@ -36,9 +36,9 @@ def write_run(path, env="point_mass", **extra):
     """A run folder's config.json as our runs write it (nothing trained; its manifest too):
     enough for every check that reads a folder before a run starts."""
     from gnc_brax.run import manifest, runlog
-    path.mkdir(parents=True)
     if manifest.kept(path.parent):  # a sweep's member: its runs/ entered as our runs do
-        manifest.enter(path.parent, path.name, "folder")
+        manifest.enter(path.parent, path.name, "folder")  # (before it exists, as ours are)
+    path.mkdir(parents=True)
     manifest.start(path)
     info = {"config": dataclasses.asdict(TrainConfig(env=env)), "hyper": default_hyper("gnc"),
             **extra}

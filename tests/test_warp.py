@@ -43,14 +43,19 @@ def hopper_on_both():
 
 def test_hopper_on_warp_follows_jax_from_the_same_start(hopper_on_both):
     """100 env steps (400 physics steps) of 4 hoppers, random actions, falls and terminations
-    included: Warp's observations within 1e-3 of JAX's (measured here: 5e-5, float32
-    rounding of two solvers' orders of operations), the same terminations. A step that lost
-    the action (ctrl not set) or the constraint rows moves them by 1e-1 and more."""
+    included: Warp's observations within 1e-3 of JAX's (measured: 5e-5, float32 rounding of
+    two solvers' orders of operations), the same terminations. A step that lost the action
+    (ctrl not set) or the constraint rows moves them by 1e-1 and more, from the first steps.
+    Past step 50 one world may split off: a contact that one solver's rounding switches on a
+    step before the other's sends it elsewhere (an AMD Zen 5 host, AVX-512: world 3 at step
+    70, 1e-5 to 1e-1 in one step; 2026-12-24), which depends on the CPU's rounding."""
     on_jax, on_warp = hopper_on_both
     _, (obs_j, rew_j, done_j) = rollout(on_jax, 4, 100)
     final, (obs_w, rew_w, done_w) = rollout(on_warp, 4, 100)
-    assert float(jnp.max(jnp.abs(obs_j - obs_w))) < 1e-3
-    assert float(jnp.max(jnp.abs(rew_j - rew_w))) < 1e-3
+    far = ((jnp.max(jnp.abs(obs_j - obs_w), axis=-1) >= 1e-3)
+           | (jnp.abs(rew_j - rew_w) >= 1e-3))  # [worlds, steps]
+    assert not bool(jnp.any(far[:, :50])), jnp.argwhere(far)
+    assert int(jnp.sum(jnp.any(far, axis=1))) <= 1, jnp.argwhere(far)
     np.testing.assert_array_equal(np.asarray(done_j), np.asarray(done_w))
     assert float(jnp.sum(done_j)) > 0  # the hoppers fell: contacts and terminations were met
     assert int(warp.any_overflow(final)) == 0

@@ -130,7 +130,7 @@ class WandbRun:
     def _enter_wandb_files(self) -> None:
         for name in sorted(set(os.listdir(self._wandb_dir)) - self._before):
             if not name.startswith(manifest.NAME):
-                manifest.enter(self._wandb_dir, name, "tree")
+                manifest.enter(self._wandb_dir, name, "tree", appeared=True)
 
     def close(self) -> None:
         self.run.finish()

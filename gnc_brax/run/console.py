@@ -290,7 +290,7 @@ def watch(console: "Console") -> "Console":
 def heard(print_fn: Optional[Callable[[str], None]]):
     """The same for a Python caller's ``print_fn`` (``guarded``), over one call of the API:
     ``gnc_brax.train`` is as never silent as ``train.py`` (None: a silent call stays so)."""
-    if print_fn is None or _WATCHED:  # silent, or a command's console speaks already
+    if print_fn is None:  # a silent call
         yield
         return
     _CALLERS.append(print_fn)
@@ -309,7 +309,7 @@ def _beating() -> None:
     def beat():
         while True:
             time.sleep(min(5.0, HEARTBEAT_S / 3))
-            sink = _WATCHED[0] if _WATCHED else (_CALLERS[-1] if _CALLERS else None)
+            sink = _CALLERS[-1] if _CALLERS else (_WATCHED[0] if _WATCHED else None)
             line = due(time.monotonic()) if sink is not None else None
             if line is not None:
                 sink(line)

@@ -100,14 +100,15 @@ def start(folder) -> None:
         _write(folder, {}, before=sorted(p.name for p in folder.iterdir()))
 
 
-def enter(folder, name: str, kind: str = "file") -> None:
+def enter(folder, name: str, kind: str = "file", appeared: bool = False) -> None:
     """``name`` entered in ``folder``'s manifest, before it is written (a no-op where the
-    folder keeps none: a user's folder, say an ``export_onnx`` target)."""
+    folder keeps none: a user's folder, say an ``export_onnx`` target); ``appeared``: after,
+    where a library wrote it itself (W&B's files in ``wandb/``)."""
     assert kind in KINDS and "/" not in name, (name, kind)
     with _LOCK:
         table = entries(folder)
         if table is not None and table.get(name) != kind:
-            if (name not in table and os.path.lexists(Path(folder) / name)
+            if (name not in table and not appeared and os.path.lexists(Path(folder) / name)
                     and name not in found(folder)):
                 # Entered before we write, always: a path there without an entry is not ours
                 # (put there while the run went on).
