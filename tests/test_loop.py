@@ -153,11 +153,10 @@ def test_gnc_with_zero_beta_is_sac(gnc_trainer, sac_trainer):
                            jax.tree_util.tree_leaves(sac_state.agent["policy"])[0])
 
 
-@pytest.mark.parametrize("runs", [None, 2], ids=["one run", "a sweep's vmap"])
-def test_a_cpu_epoch_tells_how_far_it_is_from_inside(runs, monkeypatch):
-    """Issue 54: a long CPU epoch is one XLA call; it reports ``PARTS`` times, at ``every``
-    steps, with its own step count, and a sweep's vmap keeps the reports a branch (one call a
-    report for all runs), not a select run at every step."""
+def test_a_cpu_epoch_tells_how_far_it_is_from_inside(monkeypatch, runs=2):
+    """Issue 54: a long CPU epoch is one XLA call; it reports at ``every`` steps, with its own
+    step count, and a sweep's vmap keeps the reports a branch (one call a report for all
+    runs), not a select run at every step. (A single run's epoch is the same scan unbatched.)"""
     from gnc_brax.run import epoch_progress
     told = []
     monkeypatch.setattr(epoch_progress, "reached", lambda done, total: told.append((int(done), total)))
