@@ -8,7 +8,8 @@ overwrite), ``manifest`` (what we wrote in a folder, entered before it is writte
 ever deleted), ``records`` (the schema of each file read back), ``runlog`` (config.json,
 metrics.jsonl and the run's identity), ``provenance``
 (versions, commit, devices), ``programs`` (the compiled programs and their timing),
-``distributed`` (devices and processes), ``interrupts`` (SIGINT/SIGTERM at any moment) and
+``distributed`` (devices and processes), ``epoch_progress`` (how far a compiled CPU epoch is,
+from inside it), ``interrupts`` (SIGINT/SIGTERM at any moment) and
 ``console`` (plain lines or a progress bar; a heartbeat; a closed output's lines kept in the run
 folder's console.log).
 """
