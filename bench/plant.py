@@ -353,10 +353,10 @@ PLAYGROUND_CONFIG = [
 ]
 STOPPING = [
  ("the online epoch reports nothing (as before 2026-12-24)", "gnc_brax/loop.py",
-  "        self.reports_progress = epoch_progress.wanted(jax.default_backend())",
+  "        self.reports_progress = epoch_progress.wanted(jax.default_backend(), jax.process_count())",
   "        self.reports_progress = False", "tests/test_loop.py -k from_inside"),
  ("the offline epoch reports nothing", "gnc_brax/offline/trainer.py",
-  "    reports = epoch_progress.wanted(jax.default_backend())", "    reports = False",
+  "    reports = epoch_progress.wanted(jax.default_backend(), jax.process_count())", "    reports = False",
   "tests/test_first_minutes.py -k offline_epoch_tells"),
  ("a report one step early", "gnc_brax/run/epoch_progress.py",
   "jax.lax.cond((i + 1) % n == 0,", "jax.lax.cond(i % n == 0,",

@@ -177,7 +177,7 @@ class OnlineSteps:
         self.trace_counts = {"epoch": 0, "prefill": 0, "init": 0, "evaluate": 0}
         self.measures_mechanism = config.mechanism_metrics and agent.critics is not None
         self.eval_on_warp = warp.physics_of(eval_env) is not None
-        self.reports_progress = epoch_progress.wanted(jax.default_backend())
+        self.reports_progress = epoch_progress.wanted(jax.default_backend(), jax.process_count())
 
     def init(self, key, hyper) -> TrainingState:
         """``key`` is ``PRNGKey(seed)``; the agent's keys are the first two of its 4-way split."""

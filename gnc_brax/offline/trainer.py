@@ -88,7 +88,7 @@ def make_offline_train(config: OfflineConfig, env, obs_size: int,
     names = health_names(*agent.health)
     skip = config.on_nonfinite == "skip"
     trace_counts = {"epoch": 0}
-    reports = epoch_progress.wanted(jax.default_backend())
+    reports = epoch_progress.wanted(jax.default_backend(), jax.process_count())
 
     def init(key, hyper):
         k_params, k_run = jax.random.split(key)

@@ -41,8 +41,10 @@ def every(total: int) -> int:
     return max(1, total // PARTS)
 
 
-def wanted(backend: str) -> bool:
-    return backend == "cpu"
+def wanted(backend: str, processes: int = 1) -> bool:
+    """On a CPU of one process (several processes' epochs are one SPMD program, and a host
+    callback there is untried: their runs are an accelerator's job)."""
+    return backend == "cpu" and processes == 1
 
 
 def started(expected_s: Optional[float] = None) -> None:

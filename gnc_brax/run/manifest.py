@@ -105,6 +105,12 @@ def enter(folder, name: str, kind: str = "file", appeared: bool = False) -> None
     folder keeps none: a user's folder, say an ``export_onnx`` target); ``appeared``: after,
     where a library wrote it itself (W&B's files in ``wandb/``)."""
     assert kind in KINDS and "/" not in name, (name, kind)
+    from gnc_brax.run.distributed import is_multiprocess, is_primary  # lazy: jax
+    if not is_primary():  # process 0 keeps the manifests
+        return
+    # Several processes make the run's folders and checkpoints together: one may make a path
+    # before process 0 enters it, so the check below holds for one process only.
+    appeared = appeared or is_multiprocess()
     with _LOCK:
         table = entries(folder)
         if table is not None and table.get(name) != kind:
