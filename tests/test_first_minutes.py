@@ -274,32 +274,6 @@ def test_the_heartbeat_names_the_epoch_while_its_results_are_awaited(monkeypatch
     assert seen == ["compiling and running the first epoch", "training an epoch"], seen
 
 
-def test_an_offline_epoch_tells_how_far_it_is_from_inside(monkeypatch):
-    """Issue 54: an offline epoch's updates report as the online epoch's steps do
-    (tests/test_loop.py), ``every`` updates with its own count."""
-    from envs import make as make_env
-    from gnc_brax.config import default_hyper, make_hyper
-    from gnc_brax.offline.config import OfflineConfig
-    from gnc_brax.offline.trainer import make_offline_train, to_device
-    from gnc_brax import datasets
-    from gnc_brax.run import epoch_progress
-    from tests.test_golden import tiny_dataset
-    import tempfile
-    told = []
-    monkeypatch.setattr(epoch_progress, "reached",
-                        lambda done, total: told.append((int(done), total)))
-    with tempfile.TemporaryDirectory() as tmp:
-        data = datasets.load(tiny_dataset(Path(tmp) / "tiny.hdf5"))
-    config = OfflineConfig(algo="td3-bc", env="point_mass", batch_size=8, hidden_size=16,
-                           num_eval_envs=2, episode_length=10, num_updates=120, eval_every=60)
-    trainer = make_offline_train(config, make_env("point_mass"), data.obs_size,
-                                 data.action_size)
-    state = trainer.init(jax.random.PRNGKey(0), make_hyper("td3-bc", default_hyper("td3-bc")))
-    jax.block_until_ready(jax.jit(trainer.epoch)(state, to_device(data, config.normalize_obs)))
-    jax.effects_barrier()
-    assert told == [(3 * k, 60) for k in range(1, 21)]
-
-
 def test_the_api_is_never_silent_either(monkeypatch, tmp_path):
     """Issue 54: gnc_brax.train was silent for 76-102 s while it compiled and for a whole CPU
     epoch (train.py's heartbeat was the command's alone): the caller's print_fn hears it, over

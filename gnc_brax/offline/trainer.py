@@ -18,7 +18,6 @@ from gnc_brax.acting import eval_key, evaluate
 from gnc_brax.agents.base import Agent
 from gnc_brax.offline.config import OfflineConfig
 from gnc_brax.types import Dataset, Transition
-from gnc_brax.run import epoch_progress
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
 
@@ -88,7 +87,6 @@ def make_offline_train(config: OfflineConfig, env, obs_size: int,
     names = health_names(*agent.health)
     skip = config.on_nonfinite == "skip"
     trace_counts = {"epoch": 0}
-    reports = epoch_progress.wanted(jax.default_backend(), jax.process_count())
 
     def init(key, hyper):
         k_params, k_run = jax.random.split(key)
@@ -119,8 +117,8 @@ def make_offline_train(config: OfflineConfig, env, obs_size: int,
     def epoch(state, data):
         trace_counts["epoch"] += 1
         start = state
-        state, metrics = jax.lax.scan(*epoch_progress.scan_args(
-            lambda s, _: update(s, data), state, config.eval_every, reports))
+        state, metrics = jax.lax.scan(lambda s, _: update(s, data), state, None,
+                                      length=config.eval_every)
         state = freeze_diverged(start, state, ("agent",), agent.saved(state.agent),
                                 len(names) - 1, state.updates, stop=not skip)
         out = jax.tree_util.tree_map(jnp.nanmean if skip else jnp.mean, metrics)

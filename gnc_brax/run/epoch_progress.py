@@ -1,11 +1,14 @@
 """How far the running epoch is, told from inside its compiled loop: on the CPU an epoch can
 run for minutes in one XLA call, and the host learns nothing of it until it returns.
 
-The compiled epoch (``loop``'s and the offline trainer's, through ``scan_args``) calls
+The compiled online epoch (``loop``, through ``scan_args``) calls
 ``reached(done, total)`` through ``jax.debug.callback`` every ``every(total)`` steps (``PARTS`` times an epoch; the callback's
 index is the scan's own, unbatched, so a sweep's vmap keeps it a branch, not a select). The host
 reads ``words()`` in its heartbeat and ``seconds_left()`` when asked to stop. Stdlib only: the
 signal watcher thread reads it.
+
+The offline epoch does not report: there the reports moved the last bits of td3-bc's and
+bcq's golden runs under XLA's default CPU flags (tests/test_golden.py, 2026-12-24).
 
 Measured on the CPU (BENCHMARKS.md, "The epoch's progress from inside it"): its cost is below
 the run-to-run noise. Only the CPU's epochs carry it (``wanted``): an accelerator's take
