@@ -272,8 +272,9 @@ def due(now: float) -> Optional[str]:
             or now - _PHASE["last_line"] < HEARTBEAT_S):
         return None
     before = f"; {_PHASE['before']}" if _PHASE["before"] else ""
-    inside = epoch_progress.words(now)  # from inside a compiled epoch, where it tells
-    before += f"; {inside}" if inside else ""
+    done, left = epoch_progress.fraction(), epoch_progress.seconds_left(now)
+    if done is not None and left is not None:  # from inside a compiled epoch, where it tells
+        before += f"; {round(100 * done)}% of its steps done, about {duration(left)} left"
     return f"still {_PHASE['what']} ({duration(now - _PHASE['since'])} so far{before})"
 
 

@@ -1,11 +1,11 @@
 """How far the running epoch is, told from inside its compiled loop: on the CPU an epoch can
 run for minutes in one XLA call, and the host learns nothing of it until it returns.
 
-The compiled online epoch (``loop``, through ``scan_args``) calls
-``reached(done, total)`` through ``jax.debug.callback`` every ``every(total)`` steps (``PARTS`` times an epoch; the callback's
-index is the scan's own, unbatched, so a sweep's vmap keeps it a branch, not a select). The host
-reads ``words()`` in its heartbeat and ``seconds_left()`` when asked to stop. Stdlib only: the
-signal watcher thread reads it.
+The compiled online epoch (``loop``, through ``scan_args``) calls ``reached(done, total)``
+through ``jax.debug.callback`` every ``every(total)`` steps (``PARTS`` times an epoch; the
+callback's index is the scan's own, unbatched, so a sweep's vmap keeps it a branch, not a
+select). The host reads ``fraction()`` and ``seconds_left()`` in its heartbeat
+(``console.due``) and when asked to stop. Stdlib only: the signal watcher thread reads it.
 
 The offline epoch does not report: there the reports moved the last bits of td3-bc's and
 bcq's golden runs under XLA's default CPU flags (tests/test_golden.py, 2026-12-24).
@@ -82,16 +82,8 @@ def seconds_left(now: Optional[float] = None) -> Optional[float]:
     return None if expected is None else max(0.0, expected - (now - since))
 
 
-def words(now: Optional[float] = None) -> Optional[str]:
-    """'45% of its steps done, about 1m40s left', or None before the epoch's first report."""
+def fraction() -> Optional[float]:
+    """The running epoch's part done at its last report, or None before one."""
     with _LOCK:
-        done, total = _NOW["done"], _NOW["total"]
-    if not total or _NOW["since"] is None:
-        return None
-    left = seconds_left(now)
-    return f"{round(100 * done / total)}% of its steps done, about {_duration(left)} left"
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    return f"{seconds}s" if seconds < 60 else f"{seconds // 60}m{seconds % 60:02d}s"
+        done, total, since = _NOW["done"], _NOW["total"], _NOW["since"]
+    return done / total if total and since is not None else None
