@@ -212,6 +212,13 @@ REQUEST = [
  ("a swept list dropped from the API's sweep", "gnc_brax/api.py",
   "**fixed), swept=swept, pbt=pbt)", "**fixed), swept={}, pbt=pbt)",
   "tests/test_api.py -k sweep_returns_every_member"),
+ ("a user's env object kept for the process (the registry it travelled through)",
+  "envs/registry.py", "    return spec\n\n\n@functools.lru_cache",
+  "    REGISTRY[name] = spec\n    return spec\n\n\n@functools.lru_cache",
+  "tests/test_api.py -k travels_in_the_request"),
+ ("the request's env the registry's, not the user's object", "gnc_brax/request.py",
+  "RunRequest(registry.spec_for(config.env, user),", "RunRequest(registry.spec_for(config.env),",
+  "tests/test_api.py -k travels_in_the_request"),
 ]
 FOLDER_CODE = [
  ("a factory a run folder names imported unnamed", "envs/registry.py",

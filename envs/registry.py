@@ -1,5 +1,6 @@
 """Name -> environment, with the per-env defaults that the paper and the loop need."""
 import dataclasses
+import functools
 from typing import Callable, Dict, Optional
 
 Env = "brax.envs.base.Env"  # brax is imported only when an env is built: errors stay fast
@@ -119,7 +120,6 @@ _SPECS += [EnvSpec(playground.PREFIX + task, _dmc(task), episode_length=length,
                    description=f"DM Control {task} (MuJoCo Playground {playground.VERSION})")
            for task, (obs, act, length) in playground.SIZES.items()]
 REGISTRY: Dict[str, EnvSpec] = {spec.name: spec for spec in _SPECS}
-USERS: Dict[str, EnvSpec] = {}  # envs of the user's, this process only (not listed)
 # The package.module:function names the user gave in this process (a flag, an argument). A
 # name read from a run folder's or a dataset's files alone is never imported: such a file may
 # come from someone else, and importing its name runs its code.
@@ -134,16 +134,30 @@ def named(name):
 
 
 PYTHON_PREFIX = "python:"  # an env object handed over in this process (gnc_brax.train)
-RECIPES: Dict[str, dict] = {}  # python: names a run folder read here says how to rebuild
 
 
-def recorded(info: dict) -> None:
-    """A run's config.json (``info``) read for --eval or --resume: its env, where it was a
-    Playground object the run recorded a recipe for (``env_build``), is rebuilt from that data
-    when asked for (``get_spec``), unless the object was handed over in this process."""
+def recorded_spec(info: dict) -> Optional[EnvSpec]:
+    """A run's config.json (``info``) read for --eval or --resume: where its env was a
+    Playground object the run recorded a recipe for (``env_build``), that env built again from
+    the data; else None (a name of the registry's, or an object only the user can hand over)."""
     name, build = (info.get("config") or {}).get("env"), info.get("env_build")
-    if isinstance(name, str) and name.startswith(PYTHON_PREFIX) and isinstance(build, dict):
-        RECIPES.setdefault(name, build)
+    if not (isinstance(name, str) and name.startswith(PYTHON_PREFIX) and isinstance(build, dict)):
+        return None
+    if not playground.installed():
+        raise UnknownEnvError(f"env {name} is a MuJoCo Playground task's, built again from the "
+                              f"run's recipe: install its extra with {playground.EXTRA}")
+    return user_spec(playground.rebuilt(build), name, rebuild=build)
+
+
+def spec_for(name: str, env=None) -> EnvSpec:
+    """The spec of the run's env ``name``: ``env`` where it is that env's ``EnvSpec`` (a user's
+    object travels with the request that names it: ``user_spec``) or, for a name of an object
+    handed over (``python:...``), the object itself; else the registry's."""
+    if isinstance(env, EnvSpec) and env.name == name:
+        return env
+    if env is not None and not isinstance(env, EnvSpec) and name.startswith(PYTHON_PREFIX):
+        return user_spec(env, name)
+    return get_spec(name)
 
 
 def adapt(env) -> Env:
@@ -161,12 +175,13 @@ def adapt(env) -> Env:
     return env
 
 
-def register(env, name: str, *, episode_length: Optional[int] = None, action_cube: bool = True,
-             description: str = "", rebuild: Optional[dict] = None) -> EnvSpec:
-    """Puts an env of the user's under ``name`` for this process: ``make(name)`` returns it
-    (``env`` an object) or calls it (a factory), and every check that reads the registry works.
-    Its episode length: ``episode_length``, else its own config's (a Playground env's), else
-    1000."""
+def user_spec(env, name: str, *, episode_length: Optional[int] = None,
+              action_cube: bool = True, description: str = "",
+              rebuild: Optional[dict] = None) -> EnvSpec:
+    """An env of the user's as a spec named ``name``, which is not registered anywhere: the
+    request that names it carries it (``spec_for``). ``make`` returns it (``env`` an object) or
+    calls it (a factory). Its episode length: ``episode_length``, else its own config's (a
+    Playground env's), else 1000."""
     factory = callable(env) and (isinstance(env, type) or not hasattr(env, "reset"))
     built = adapt(env() if factory else env)
     obs = built.observation_size
@@ -181,10 +196,10 @@ def register(env, name: str, *, episode_length: Optional[int] = None, action_cub
                    episode_length=episode_length or own.get("episode_length", 1000),
                    action_size=int(built.action_size), own=own, rebuild=rebuild,
                    description=description or f"{type(built).__name__} (the user's)")
-    USERS[name] = spec
     return spec
 
 
+@functools.lru_cache(maxsize=None)  # one build per name: its sizes are read from the env
 def _factory(name: str) -> EnvSpec:
     """``package.module:function``: the function is imported and called to build the env."""
     import importlib
@@ -197,7 +212,7 @@ def _factory(name: str) -> EnvSpec:
     if not callable(factory):
         raise UnknownEnvError(f"env {name!r}: {attr} is not callable")
     try:
-        return register(factory, name, description=f"{name}() (the user's factory)")
+        return user_spec(factory, name, description=f"{name}() (the user's factory)")
     except TypeError as e:
         raise UnknownEnvError(f"env {name!r}: {e}") from None
 
@@ -206,8 +221,6 @@ def get_spec(name: str) -> EnvSpec:
     if name.startswith(playground.PREFIX) and name in REGISTRY and not playground.installed():
         raise UnknownEnvError(f"env {name} is MuJoCo Playground's: install its extra with "
                               f"{playground.EXTRA}")
-    if name in USERS:
-        return USERS[name]
     if name not in REGISTRY and ":" in name and not name.startswith(
             (playground.PREFIX, PYTHON_PREFIX)):
         if name not in NAMED:
@@ -216,8 +229,6 @@ def get_spec(name: str) -> EnvSpec:
                 f"is imported only when you name it: --env {name} (from Python, the name as "
                 f"environment)")
         return _factory(name)
-    if name.startswith(PYTHON_PREFIX) and name in RECIPES:
-        return register(playground.rebuilt(RECIPES[name]), name, rebuild=RECIPES[name])
     if name.startswith(PYTHON_PREFIX):
         raise UnknownEnvError(f"env {name} was an env object handed to gnc_brax.train; pass it "
                               f"again: gnc_brax.train(env, resume=RUN_DIR) trains on, "
@@ -233,15 +244,17 @@ def get_spec(name: str) -> EnvSpec:
             f"package.module:function for an env of yours") from None
 
 
-def make(name: str, impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
-    """Builds the env on MJX's ``impl`` ("jax" or "warp"; ``worlds``: Warp's buffers are sized
-    for vmapped calls of that many) and checks its sizes against the registry's."""
-    spec = get_spec(name)
+def make(name, impl: str = "jax", worlds: int = 1, **kwargs) -> Env:
+    """Builds the env ``name`` (or of the ``EnvSpec`` ``name``) on MJX's ``impl`` ("jax" or
+    "warp"; ``worlds``: Warp's buffers are sized for vmapped calls of that many) and checks its
+    sizes against the spec's."""
+    spec = name if isinstance(name, EnvSpec) else get_spec(name)
+    name = spec.name
     if impl != "jax" and not spec.mjx:
         raise UnknownEnvError(f"env {name} has no MJX physics (its step is closed form), so "
                               f"--impl {impl} would change nothing")
-    env = (spec.make(impl=impl, worlds=worlds, **kwargs) if name in REGISTRY
-           else _user_impl(spec.make(**kwargs), name, impl, worlds))
+    env = (spec.make(impl=impl, worlds=worlds, **kwargs) if REGISTRY.get(name) is spec
+           else on_impl(spec.make(**kwargs), name, impl, worlds))
     if env.action_size != spec.action_size:
         raise RuntimeError(f"{name}: action size {env.action_size}, registry says "
                            f"{spec.action_size}")

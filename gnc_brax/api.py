@@ -25,15 +25,15 @@ from gnc_brax.run import console
 from gnc_brax.request import BRAX_NAMES
 from envs import registry
 
-def env_name(environment) -> tuple:
-    """-> (name recorded in config.json, env object or None). A string is a registry name or
-    ``package.module:function``; an object is registered for this process."""
+def env_of(environment) -> tuple:
+    """-> (name recorded in config.json, the ``EnvSpec`` of a user's object or None). A string
+    is a registry name or ``package.module:function``; an object becomes a spec that the
+    request carries (``registry.user_spec``): nothing is registered for the process."""
     if isinstance(environment, str):
         return registry.named(environment), None
     cls = type(environment)
     name = f"{registry.PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
-    registry.register(environment, name)
-    return name, registry.USERS[name].make()
+    return name, registry.user_spec(environment, name)
 
 
 def checked_given(eval_env, randomization_fn):
@@ -127,16 +127,17 @@ def in_keywords(fn):
 
 
 def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given: list,
-                     **same: Any):
-    """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints): the run's own; ``given``,
-    the keywords that would change it, refused; ``same`` (algo, seed), where given, its own."""
+                     user=None, **same: Any):
+    """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints, env spec): the run's own;
+    ``given``, the keywords that would change it, refused; ``user``: the spec of the env object
+    handed over again; ``same`` (algo, seed), where given, its own."""
     from gnc_brax.run.resumed import resumed  # lazy: jax
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
                           f"num_timesteps may raise its budget); drop {', '.join(given)}")
     r = resumed(resume, num_timesteps, refused={  # gnc_brax.sweep, train.py --resume do those
         kind: f"resume {resume}: a folder of a {kind}, not of one online run"
-        for kind in ("sweep", "offline")})
+        for kind in ("sweep", "offline")}, user=user)
     config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
     if config.env != name:
         raise ConfigError(f"resume {resume}: the run trained env {config.env}, not {name}")
@@ -144,7 +145,7 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
         if value is not None and value != getattr(config, key):
             raise ConfigError(f"resume {resume}: the run trained {key} "
                               f"{getattr(config, key)}, not {value!r}")
-    return config, hyper, checkpoints
+    return config, hyper, checkpoints, r.env
 
 
 @in_keywords
@@ -197,18 +198,18 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
                   min_replay_size=min_replay_size, max_replay_size=max_replay_size,
                   grad_updates_per_step=grad_updates_per_step, **fields)
     check_keywords(values, "gnc_brax.train")
-    name, env = env_name(environment)
+    name, user = env_of(environment)
     eval_env = checked_given(eval_env, randomization_fn)
     if resume is not None:
         given = sorted(k for k, v in values.items() if v is not None)
         given += (["out"] if out is not None else []) + (["overwrite"] if overwrite else [])
-        config, hyper, checkpoints = resumed_settings(resume, num_timesteps, name, given,
-                                                      algo=algo, seed=seed)
+        config, hyper, checkpoints, env = resumed_settings(
+            resume, num_timesteps, name, given, user, algo=algo, seed=seed)
         out, loggers = Path(resume), logs.DEFAULT  # (a resume keeps the run's own loggers)
     else:
-        request = from_keywords(name, dict(algo=algo, seed=seed, num_timesteps=num_timesteps,
-                                           **values))
-        config, hyper = request.config, request.hyper
+        request = from_keywords(user or name, dict(algo=algo, seed=seed,
+                                                   num_timesteps=num_timesteps, **values))
+        config, hyper, env = request.config, request.hyper, request.env
         checkpoints, loggers = request.checkpoints, request.loggers
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
@@ -259,25 +260,25 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                               or seeds < 1):
         raise ConfigError(f"seeds must be a positive integer (or None: one seed), got "
                           f"{seeds!r}")
-    name, env = env_name(environment)
+    name, user = env_of(environment)
     eval_env = checked_given(eval_env, randomization_fn)
     again = resume is not None
     if again:
         given = {**({"seeds": seeds} if seeds is not None else {}),
                  **({"overwrite": True} if overwrite else {}),
                  **({"pbt": pbt} if pbt is not False else {})}
-        config, hyper, axes, seeds, per_batch, checkpoints, pbt_every = resumed_sweep(
-            resume, name, {**values, **given}, out)
+        config, hyper, axes, seeds, per_batch, checkpoints, pbt_every, env = resumed_sweep(
+            resume, name, {**values, **given}, out, user)
         if algo is not None and algo != config.algo:
             raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
         out, loggers = resume, logs.DEFAULT  # (a resume keeps the sweep's own loggers)
     else:
         swept = {k: v for k, v in values.items() if isinstance(v, (list, tuple))}
         fixed = {k: v for k, v in values.items() if k not in swept}
-        r = from_keywords(name, dict(algo=algo, seeds=1 if seeds is None else int(seeds),
-                                     **fixed), swept=swept, pbt=pbt)
-        config, hyper, axes, seeds, per_batch, pbt_every = (
-            r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.pbt_every)
+        r = from_keywords(user or name, dict(algo=algo, seeds=1 if seeds is None else int(seeds),
+                                             **fixed), swept=swept, pbt=pbt)
+        config, hyper, axes, seeds, per_batch, pbt_every, env = (
+            r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.pbt_every, r.env)
         checkpoints, loggers = r.checkpoints, r.loggers
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_sweep_") if out is None else None
     try:
@@ -306,18 +307,20 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     return out
 
 
-def resumed_sweep(resume, name: str, values: dict, out) -> tuple:
-    """(config, hyper, axes, seeds, runs_per_batch, checkpoints) of the sweep in ``resume``."""
+def resumed_sweep(resume, name: str, values: dict, out, user=None) -> tuple:
+    """(config, hyper, axes, seeds, runs_per_batch, checkpoints, pbt_every, env spec) of the
+    sweep in ``resume``; ``user``: the spec of the env object handed over again."""
     from gnc_brax.run.resumed import resumed  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
         raise ConfigError(f"resume continues the sweep as it was configured; drop "
                           f"{', '.join(given)}")
     not_a_sweep = f"resume {resume}: not a sweep's folder (gnc_brax.train resumes a run)"
-    r = resumed(resume, refused={"run": not_a_sweep, "offline": not_a_sweep})
+    r = resumed(resume, refused={"run": not_a_sweep, "offline": not_a_sweep}, user=user)
     if r.config.env != name:
         raise ConfigError(f"resume {resume}: the sweep trained env {r.config.env}, not {name}")
-    return r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every
+    return (r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every,
+            r.env)
 
 
 def make_policy_fn(trainer, hyper_values: dict):
@@ -345,9 +348,9 @@ def load_policy(run_dir, environment=None):
     from gnc_brax.run import runlog  # lazy: jax
     from gnc_brax.config import default_hyper  # lazy: jax
     from gnc_brax.inspection.run import InspectError, load_params, open_run, restore  # lazy: jax
-    name = None if environment is None else env_name(environment)[0]  # (registered for this process: open_run's check knows it)
+    name, user = (None, None) if environment is None else env_of(environment)
     try:
-        run = open_run(run_dir)
+        run = open_run(run_dir, user=user)
         if name is not None and name != run.config.env:  # never ignored
             raise ConfigError(f"environment {name!r}: the run in {run.path} trained "
                               f"{run.config.env}; pass that env, or leave environment out for "
@@ -375,7 +378,7 @@ def _from_checkpoint(run, hyper_values: dict):
     from gnc_brax.config import make_hyper  # lazy: jax
     from gnc_brax.loop import make_train  # lazy: jax
     from gnc_brax.run.runner import run_identity  # lazy: jax
-    trainer = make_train(run.config)
+    trainer = make_train(run.config, env=run.spec)
     hyper = make_hyper(run.config.algo, hyper_values)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)
     state, _, _ = checkpoint.restore(run.path, template, run_identity(run.config, hyper_values))

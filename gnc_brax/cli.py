@@ -14,7 +14,7 @@ from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, che
                              default_hyper, hyper_fields, validate_config, validate_hyper)
 from envs.registry import REGISTRY, named
 from gnc_brax.brax_names import BRAX_NAMES
-from envs import UnknownEnvError, get_spec
+from envs import UnknownEnvError, spec_for
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -239,14 +239,15 @@ def given_flags(args: argparse.Namespace, config_cls, algos) -> dict:
     return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
 
 
-def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
+def resolve(args: argparse.Namespace, env=None) -> Tuple[TrainConfig, dict]:
     """Flags over the env's registry defaults over the algorithm's over the fields'; a flag the
-    algorithm does not read is refused; then everything is validated."""
+    algorithm does not read is refused; then everything is validated. ``env``: the ``EnvSpec``
+    of a user's object (``request.from_keywords``'s), else the registry's is read."""
     algo = args.algo or TrainConfig().algo
     if algo not in ALGOS:
         raise ConfigError(f"unknown algo {algo!r}; available: {', '.join(ALGOS)}")
     try:
-        spec = get_spec(named(args.env) or TrainConfig().env)
+        spec = spec_for(named(args.env) or TrainConfig().env, env)
     except UnknownEnvError as e:
         raise ConfigError(str(e)) from None
     given = given_flags(args, TrainConfig, ALGOS)
@@ -265,7 +266,7 @@ def resolve(args: argparse.Namespace) -> Tuple[TrainConfig, dict]:
     check_read(TrainConfig, algo, given, merged)
     config = TrainConfig(**{k: v for k, v in merged.items() if k in static})
     hyper = {**traced, **{k: v for k, v in merged.items() if k in traced}}
-    validate_config(config)
+    validate_config(config, spec)
     validate_hyper(algo, hyper)
     if getattr(config, "learn_alpha", False) and hyper["alpha"] <= 0:
         raise ConfigError("--learn_alpha needs an initial --alpha > 0")
@@ -350,10 +351,11 @@ def run_flags(args: argparse.Namespace, besides=()) -> List[str]:
     return given
 
 
-def checked(args: argparse.Namespace, sweep) -> tuple:
+def checked(args: argparse.Namespace, sweep, env=None) -> tuple:
     """A new run's flags, parsed from argv (``parse``) or set from Python values
-    (``request.from_keywords``), and ``sweep``'s (name, values) pairs -> (config, hyper, sweep
-    axes or None), every rule checked; ``args``' seeds, logger and pbt_every filled in."""
+    (``request.from_keywords``, with ``env`` the ``EnvSpec`` of a user's object), and
+    ``sweep``'s (name, values) pairs -> (config, hyper, sweep axes or None), every rule
+    checked; ``args``' seeds, logger and pbt_every filled in."""
     from gnc_brax.sweeps import checked_axes  # lazy: pydantic
     check_schedule_flags(args)
     rate = getattr(args, "learning_rate", None)
@@ -361,7 +363,7 @@ def checked(args: argparse.Namespace, sweep) -> tuple:
         raise ConfigError("--learning_rate sets --lr_actor and --lr_critic both; give it or them")
     args.logger = logs.DEFAULT if args.logger is None else logs.parse_loggers(args.logger)
     args.seeds = 1 if args.seeds is None else args.seeds
-    config, hyper = resolve(args)
+    config, hyper = resolve(args, env)
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
     if config.seed + args.seeds > 2 ** 32:

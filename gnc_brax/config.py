@@ -17,7 +17,7 @@ from gnc_brax import agents
 from gnc_brax.agents.base import (CLOSED_UNIT, NON_NEGATIVE, POSITIVE_INT, SEED, check_value,
                                   readers, setting)
 from gnc_brax.errors import ConfigError  # noqa: F401  (re-exported: the one bad-input error)
-from envs import get_spec, UnknownEnvError
+from envs import UnknownEnvError, spec_for
 from envs.registry import impl_available
 
 ALGOS = agents.ONLINE_ALGOS
@@ -188,9 +188,10 @@ def validate_fields(config) -> None:
         check_value(f, getattr(config, f.name))
 
 
-def validate_config(config) -> None:
+def validate_config(config, spec=None) -> None:
+    """``spec``: the run's env where it is the user's object (``envs.spec_for``)."""
     try:
-        get_spec(config.env)
+        spec = spec_for(config.env, spec)
     except UnknownEnvError as e:
         raise ConfigError(str(e)) from None
     if config.algo not in ALGOS:
@@ -210,7 +211,7 @@ def validate_config(config) -> None:
     if config.buffer_size < config.num_envs:
         raise ConfigError(f"--buffer_size {config.buffer_size} is smaller than --num_envs "
                           f"{config.num_envs}")
-    check_impl(config)
+    check_impl(config, spec)
     schedule(config)  # raises if the budget is too small
 
 
@@ -247,20 +248,20 @@ def schedule(config) -> Schedule:
     return Schedule(prefill, steps_per_epoch, capacity)
 
 
-def resolve_impl(config) -> str:
+def resolve_impl(config, spec=None) -> str:
     """``--impl`` as it applies here: auto is warp on a GPU for an MJX env of the registry
     where warp-lang is installed, else jax."""
     import jax
     if config.impl != "auto":
         return config.impl
     try:
-        mjx = get_spec(config.env).mjx
-    except UnknownEnvError:  # an env object handed over in this process: its own physics
+        mjx = spec_for(config.env, spec).mjx
+    except UnknownEnvError:  # an env object that is not in the request: its own physics
         return "jax"
     return "warp" if mjx and jax.default_backend() == "gpu" and impl_available("warp") else "jax"
 
 
-def check_impl(config) -> None:
+def check_impl(config, spec=None) -> None:
     """Refuses --impl warp where it can't run or would change nothing, in one line."""
     if config.impl != "warp":
         return
@@ -268,7 +269,7 @@ def check_impl(config) -> None:
         raise ConfigError("--impl warp needs warp-lang: pip install -c constraints.txt -e "
                           "'.[warp]'")
     try:
-        spec = get_spec(config.env)
+        spec = spec_for(config.env, spec)
     except UnknownEnvError:
         return  # an env object: make_train says whether it can go on Warp
     if not spec.mjx:
@@ -280,9 +281,10 @@ def check_impl(config) -> None:
                           "XLA does not split over devices; pass --devices 1 or --impl jax")
 
 
-def resolve_episode_length(config) -> int:
-    return config.episode_length or get_spec(config.env).episode_length
+def resolve_episode_length(config, spec=None) -> int:
+    return config.episode_length or spec_for(config.env, spec).episode_length
 
 
-def resolve_action_cube(config) -> bool:
-    return get_spec(config.env).action_cube if config.action_cube is None else config.action_cube
+def resolve_action_cube(config, spec=None) -> bool:
+    return (spec_for(config.env, spec).action_cube if config.action_cube is None
+            else config.action_cube)

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs import make as make_env, on_impl, warp
+from envs import EnvSpec, make as make_env, on_impl, spec_for, warp
 from envs.randomization import Physics
 from envs.wrappers import START_SLOTS, VecEnv, VecEnvState
 from gnc_brax import agents, mechanism, normalizer, replay
@@ -56,6 +56,7 @@ LEARNED = ("agent", "normalizer")
 @dataclasses.dataclass(frozen=True)
 class Trainer:
     config: TrainConfig
+    spec: Any  # the env's EnvSpec (envs.spec_for)
     schedule: Schedule
     agent: Agent
     networks: Any  # the agent's networks, where it has the shared ones (tests, tools)
@@ -114,17 +115,20 @@ def given_parts(eval_env, randomization_fn) -> Dict[str, str]:
 
 def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=None,
                runs: int = 1) -> Trainer:
-    """``eval_env``: the env the evaluations run in (default ``env``); ``randomization_fn(sys,
+    """``env``: the run's ``EnvSpec`` (a request's: a user's object travels in it), or an env
+    object built for ``config.env``, or None (the registry's ``config.env``). ``eval_env``: the
+    env the evaluations run in (default ``env``); ``randomization_fn(sys,
     rng) -> (sys, in_axes)``: each training and evaluation env its own physics, drawn from the
     seed (``envs.randomization``); ``runs``: how many runs a sweep vmaps this trainer over (Warp
     sizes its buffers for them; ``Trainer.for_runs``)."""
     schedule(config)  # its refusals come before the env is built
     given_env, given_eval_env = env, eval_env
-    impl = resolve_impl(config)
+    spec = spec_for(config.env, env)
+    impl = resolve_impl(config, spec)
     # Warp's shared buffers hold every world of the largest vmapped call: the reset of the
     # envs and their start slots (VecEnv), or the evaluation, times the runs of a sweep.
     worlds = runs * max(config.num_envs * (1 + START_SLOTS), config.num_eval_envs)
-    env = (make_env(config.env, impl=impl, worlds=worlds) if env is None
+    env = (make_env(spec, impl=impl, worlds=worlds) if env is None or isinstance(env, EnvSpec)
            else on_impl(env, config.env, impl, worlds))
     eval_env = env if eval_env is None else on_impl(eval_env, config.env, impl, worlds)
     physics = eval_physics = None
@@ -138,12 +142,13 @@ def make_train(config: TrainConfig, env=None, eval_env=None, randomization_fn=No
         raise ValueError(f"eval_env: observations {eval_obs} and actions "
                          f"{eval_env.action_size}, the training env's {obs_size} and "
                          f"{action_size}")
-    resolved = dataclasses.replace(config, action_cube=resolve_action_cube(config))
+    resolved = dataclasses.replace(config, action_cube=resolve_action_cube(config, spec))
     agent = agents.family(config.algo).make(config.algo, resolved, obs_size, action_size)
     steps = OnlineSteps(config, agent, VecEnv(env, config.num_envs,
-                                              resolve_episode_length(config), physics=physics),
+                                              resolve_episode_length(config, spec),
+                                              physics=physics),
                         eval_env, eval_physics, obs_size, action_size)
-    return Trainer(config=config, schedule=steps.sched, agent=agent,
+    return Trainer(config=config, spec=spec, schedule=steps.sched, agent=agent,
                    networks=agent.extra.get("networks"), env=env, venv=steps.venv,
                    episode_length=steps.episode_length, obs_size=obs_size,
                    action_size=action_size, health_names=steps.names, init=steps.init,

@@ -13,6 +13,7 @@ from typing import Any, Optional, Tuple
 
 from gnc_brax.brax_names import BRAX_NAMES, playground_keys  # noqa: F401 (api's, and its own)
 from gnc_brax.errors import ConfigError
+from envs import registry
 
 # Set by the entry point itself, not by a keyword of the run's settings.
 NOT_SETTINGS = ("env", "sweep", "resume", "out", "overwrite", "eval", "offline", "list_envs",
@@ -22,6 +23,7 @@ NOT_SETTINGS = ("env", "sweep", "resume", "out", "overwrite", "eval", "offline",
 @dataclasses.dataclass(frozen=True)
 class RunRequest:
     """A new run or sweep, every value checked: what the run kinds are given."""
+    env: Any  # the env's EnvSpec (named config.env): the registry's, or a user object's
     config: Any  # TrainConfig
     hyper: dict  # every traced value of the run (a sweep's: those it does not sweep)
     axes: Optional[list]  # a sweep's (name, values); None: one run
@@ -75,8 +77,8 @@ def typed(action, name: str, value):
     raise ConfigError(f"{name} must be {want}, got {value!r}")
 
 
-def from_keywords(env: str, values: dict, *, swept: dict = None, pbt=False) -> RunRequest:
-    """``env`` (a registry name), ``values`` (keywords: ours or Brax's names, None for not
+def from_keywords(env, values: dict, *, swept: dict = None, pbt=False) -> RunRequest:
+    """``env`` (a name, or the ``EnvSpec`` of a user's object: ``registry.user_spec``), ``values`` (keywords: ours or Brax's names, None for not
     given) and a sweep's ``swept`` lists -> the request; ``pbt``: False, True or the
     evaluations between exploits."""
     from gnc_brax import cli  # lazy: jax
@@ -90,7 +92,8 @@ def from_keywords(env: str, values: dict, *, swept: dict = None, pbt=False) -> R
             if name not in actions or name in NOT_SETTINGS:
                 raise ConfigError(f"unknown keyword {given}")
             setattr(args, name, typed(actions[name], given, value))
-    args.env = env
+    user = env if isinstance(env, registry.EnvSpec) else None
+    args.env = env.name if user else env
     if not (pbt is False or pbt is True or (isinstance(pbt, numbers.Integral) and pbt >= 1)):
         raise ConfigError(f"pbt must be True, False or a positive integer (evaluations between "
                           f"exploits), got {pbt!r}")
@@ -98,6 +101,6 @@ def from_keywords(env: str, values: dict, *, swept: dict = None, pbt=False) -> R
     if args.pbt and pbt is not True:
         args.pbt_every = int(pbt)
     sweep = [(name, list(v)) for name, v in (swept or {}).items()]
-    config, hyper, axes = cli.checked(args, sweep)
-    return RunRequest(config, hyper, axes, args.seeds, args.runs_per_batch, args.pbt_every,
+    config, hyper, axes = cli.checked(args, sweep, env=user)
+    return RunRequest(registry.spec_for(config.env, user), config, hyper, axes, args.seeds, args.runs_per_batch, args.pbt_every,
                       cli.checkpoint_schedule(args), tuple(args.logger))

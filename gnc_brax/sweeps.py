@@ -18,6 +18,7 @@ from gnc_brax.summary import summarize
 from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
                              validate_hyper)
 from gnc_brax.run.host_loop import drive
+from envs import spec_for
 from gnc_brax.run.kind import RunKind
 from gnc_brax.run.members import RunSpec
 from gnc_brax.run.programs import RUN_ONCE
@@ -106,9 +107,10 @@ def stack_hypers(algo: str, runs: Sequence[RunSpec]):
 
 
 def plan_batch(config: TrainConfig, num_runs: int, runs_per_batch: Optional[int],
-               num_devices: int) -> int:
-    """Runs per compiled batch: all of them if memory allows; a multiple of the devices."""
-    per_run = estimate_buffer_bytes(config)
+               num_devices: int, env=None) -> int:
+    """Runs per compiled batch: all of them if memory allows; a multiple of the devices.
+    ``env``: the run's ``EnvSpec`` where it is a user's object."""
+    per_run = estimate_buffer_bytes(config, env=env)
     free = device_memory_bytes()
     budget = None if free is None else MEMORY_FRACTION * free * num_devices
     fits = num_runs if budget is None else int(budget // max(per_run, 1))
@@ -135,7 +137,7 @@ def make_sweep_fns(trainer):
 
 def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
               out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
-              print_fn: Callable[[str], None] = print, trainer=None, fns=None,
+              print_fn: Callable[[str], None] = print, trainer=None, env=None, fns=None,
               resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT, pbt_every: Optional[int] = None) -> dict:
@@ -144,17 +146,19 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
     continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
     there, for tests. ``pbt_every``: population-based training (``gnc_brax.pbt``), an exploit
-    every that many evaluations."""
+    every that many evaluations. ``trainer``: one made for ``config`` (``loop.make_train``),
+    else one is made with ``env`` (the request's ``EnvSpec``, or None: the registry's)."""
     from gnc_brax.loop import make_train  # lazy: mujoco
+    env = trainer.spec if trainer is not None else spec_for(config.env, env)
     runs = expand(axes, num_seeds, config.seed, base_hyper)
     num_devices = distributed.device_count()
     pbt.check(pbt_every, axes, len(runs), config.num_evals, runs_per_batch, config.algo,
               dataclasses.asdict(config))
-    batch = plan_batch(config, len(runs), runs_per_batch, num_devices)
+    batch = plan_batch(config, len(runs), runs_per_batch, num_devices, env)
     if pbt_every is not None and batch < len(runs):
         raise ConfigError(f"--pbt trains its {len(runs)} members at once, but only {batch} "
                           f"fit in memory; lower --buffer_size or the population")
-    trainer = (trainer or make_train(config, runs=batch)).for_runs(batch)
+    trainer = (trainer or make_train(config, env=env, runs=batch)).for_runs(batch)
     config = dataclasses.replace(config, impl=trainer.impl)  # config.json: the one used
     init, prefill, epoch = fns or make_sweep_fns(trainer)
 
@@ -175,7 +179,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
              f"{config.num_envs} envs and "
              f"{runlog.format_count(trainer.schedule.total_env_steps(config))}"
              f" steps per run; folder {out}")
-    cpu_hint(config.env, print_fn, config.num_envs)
+    cpu_hint(trainer.spec, print_fn, config.num_envs)
     result = drive(kind, runs, Path(out), batch, root_info=root_info, checkpoints=checkpoints,
                    resume=resume, overwrite=overwrite, stop_after=stop_after_epochs,
                    print_fn=print_fn, loggers=loggers)

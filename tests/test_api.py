@@ -70,6 +70,26 @@ def test_an_env_of_the_test_file_trains(trained):
     assert {"policy", "critic", "normalizer"} <= set(params)
 
 
+def test_the_env_object_travels_in_the_request_and_nothing_keeps_it(trained):
+    """Issue 53 part 1: a user's env object is carried by the request (``RunRequest.env``, an
+    ``EnvSpec``) and registered nowhere: once ``gnc_brax.train`` has returned, nothing in the
+    process knows it (the next call is handed it again), and its name alone is refused."""
+    import envs
+    from gnc_brax.config import ConfigError
+    from gnc_brax.request import from_keywords
+    out, name = trained[0], f"python:{Drift.__module__}.Drift"
+    with pytest.raises(envs.UnknownEnvError, match="pass it again"):
+        envs.get_spec(name)
+    with pytest.raises(ValueError, match="pass it again"):
+        gnc_brax.load_policy(out)
+    with pytest.raises(ConfigError, match="pass it again"):
+        from_keywords(name, {"num_envs": 4})
+    named, spec = api.env_of(Drift())
+    request = from_keywords(spec, {"num_envs": 4})
+    assert named == name and request.env is spec and request.config.env == name
+    assert (spec.obs_size, spec.action_size, spec.episode_length) == (2, 1, 1000)
+
+
 def test_the_policy_is_the_one_the_run_saved_and_evaluated(trained):
     out, make_policy, params, _, _ = trained
     obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
@@ -81,7 +101,7 @@ def test_the_policy_is_the_one_the_run_saved_and_evaluated(trained):
     from gnc_brax.inspection.run import policy_of
     from gnc_brax.loop import make_train
     from gnc_brax.run.runner import resume_config
-    config, _, _ = resume_config(out, config_num_timesteps(out) * 2)
+    config, _, _ = resume_config(out, config_num_timesteps(out) * 2, api.env_of(Drift())[1])
     np.testing.assert_array_equal(policy_of(make_train(config, env=Drift()), loaded)(obs), action)
     # Sampling: the key decides, and differs from the mean.
     sample = make_policy(params, deterministic=False)
@@ -227,12 +247,12 @@ def test_a_stopped_runs_policy_is_read_from_its_checkpoint(tmp_path):
     from gnc_brax.request import from_keywords
     from gnc_brax.run.runner import train_run
     out = tmp_path / "run"
-    name, env = api.env_name(Drift())
+    _, spec = api.env_of(Drift())
     settings = {k: v for k, v in TINY.items() if k != "print_fn"}
-    r = from_keywords(name, settings)
+    r = from_keywords(spec, settings)
     config, hyper = r.config, r.hyper
     try:  # issue 42 part 4: a script's own `except KeyboardInterrupt` catches the stop
-        train_run(config, hyper, out, env=env, stop_after_epochs=1, print_fn=lambda _: None)
+        train_run(config, hyper, out, env=r.env, stop_after_epochs=1, print_fn=lambda _: None)
     except KeyboardInterrupt as stop:
         assert isinstance(stop, gnc_brax.Interrupted) and stop.code == 143  # as a SIGTERM
     else:

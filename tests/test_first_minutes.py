@@ -82,12 +82,13 @@ def test_an_offline_run_shows_its_normalized_score_or_says_why_not(tmp_path, cap
 
 
 def test_a_gpu_sized_env_on_a_cpu_gets_one_note(capsys):
+    from envs import get_spec
     from gnc_brax.run.runner import cpu_hint
     assert jax.default_backend() == "cpu"
     lines = []
-    cpu_hint("humanoid", lines.append)
-    cpu_hint("point_mass", lines.append)
-    cpu_hint("humanoid", lines.append, 16)  # a few envs, as the README's dmc example: no note
+    cpu_hint(get_spec("humanoid"), lines.append)
+    cpu_hint(get_spec("point_mass"), lines.append)
+    cpu_hint(get_spec("humanoid"), lines.append, 16)  # a few envs, as the README's dmc example
     assert len(lines) == 1
     assert "humanoid with 1024 envs is a GPU-sized job" in lines[0]
     assert "Very slow compile" in lines[0]

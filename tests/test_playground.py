@@ -146,10 +146,8 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
     # evaluates it and resumes it with a raised budget.
     assert info["env_build"] == {"suite": "CartpoleBalance",
                                  "config_overrides": {"episode_length": 20}}
-    from envs import registry as ours_registry
-    ours_registry.USERS.pop(info["config"]["env"])
+    # (Issue 53: nothing of the object outlives gnc_brax.train: this process is that one.)
     assert train.main(["--eval", str(tmp_path / "run"), "--episodes", "2"]) == 0
-    ours_registry.USERS.pop(info["config"]["env"]), ours_registry.RECIPES.clear()
     assert train.main(["--resume", str(tmp_path / "run"), "--num_timesteps", "768",
                        "--compile_cache", ""]) == 0
     assert [m["epoch"] for m in runlog.read_metrics(tmp_path / "run")] == [1, 2, 3]
@@ -161,19 +159,19 @@ def test_a_playground_objects_own_config_is_the_runs():
     episode length is the run's, recorded; a keyword that contradicts it is refused, and an
     ``action_repeat`` the run would not honour is refused too."""
     from mujoco_playground import registry
-    from gnc_brax.api import env_name
+    from gnc_brax.api import env_of
     from gnc_brax.config import ConfigError
     from gnc_brax.request import from_keywords
     env = registry.load("CartpoleBalance", config_overrides={"episode_length": 50})
-    name, _ = env_name(env)
-    assert from_keywords(name, dict(num_envs=4)).config.episode_length == 50
-    assert from_keywords(name, dict(num_envs=4, episode_length=50)).config.episode_length == 50
+    _, spec = env_of(env)
+    assert from_keywords(spec, dict(num_envs=4)).config.episode_length == 50
+    assert from_keywords(spec, dict(num_envs=4, episode_length=50)).config.episode_length == 50
     with pytest.raises(ConfigError, match="--episode_length 1000 contradicts .*own config "
                                           r"\(episode_length 50\)"):
-        from_keywords(name, dict(episode_length=1000))
+        from_keywords(spec, dict(episode_length=1000))
     repeated = registry.load("CartpoleBalance", config_overrides={"action_repeat": 2})
     with pytest.raises(ConfigError, match="action_repeat is 2"):
-        env_name(repeated)
+        env_of(repeated)
 
 
 def test_playgrounds_brax_sac_config_is_taken_under_its_names():
@@ -233,7 +231,7 @@ def test_a_playground_object_is_recorded_as_data_that_rebuilds_it():
     from mujoco_playground import registry
     from mujoco_playground._src.dm_control_suite import cartpole
     from envs import registry as ours
-    from gnc_brax.api import env_name
+    from gnc_brax.api import env_of
     from gnc_brax.config import ConfigError
     short = registry.load("CartpoleBalance", config_overrides={"episode_length": 50})
     sparse = registry.load("CartpoleBalanceSparse")  # the same class and config: a method differs
@@ -244,15 +242,11 @@ def test_a_playground_object_is_recorded_as_data_that_rebuilds_it():
     class Theirs(cartpole.Balance):  # a subclass of the user's: no task of the suite is it
         pass
     assert playground.recipe(Theirs(swing_up=False, sparse=False)) is None
-    name, _ = env_name(short)
-    recipe = ours.USERS.pop(name).rebuild
-    ours.recorded({"config": {"env": name}, "env_build": recipe})  # as a new process reads it
-    try:
-        spec = ours.get_spec(name)
-        assert spec.episode_length == 50 and spec.own == {"episode_length": 50}
-        assert playground.recipe(spec.make()._given) == recipe
-    finally:
-        ours.USERS.pop(name, None), ours.RECIPES.clear()
+    name, given = env_of(short)
+    recipe = given.rebuild
+    spec = ours.recorded_spec({"config": {"env": name}, "env_build": recipe})  # as a new process
+    assert spec.episode_length == 50 and spec.own == {"episode_length": 50}
+    assert playground.recipe(spec.make()._given) == recipe
     for bad, says in [({"suite": "os:system", "config_overrides": {}}, "not a DM Control task"),
                       ({"suite": "CartpoleBalance", "config_overrides": {"rm": 1}},
                        "not plain values of CartpoleBalance's config keys"),

@@ -304,10 +304,10 @@ def random_gear(model, rng):
 def test_a_playground_env_of_this_file_trains_with_a_gear_per_env(tmp_path):
     from gnc_brax.request import from_keywords
     from gnc_brax.run.runner import train_run
-    name, env = api.env_name(make_slider())
-    r = from_keywords(name, {k: v for k, v in TINY.items() if k != "print_fn"})
+    _, spec = api.env_of(make_slider())
+    r = from_keywords(spec, {k: v for k, v in TINY.items() if k != "print_fn"})
     config, hyper = r.config, r.hyper
-    result = train_run(config, hyper, tmp_path / "run", env=env, randomization_fn=random_gear,
+    result = train_run(config, hyper, tmp_path / "run", env=r.env, randomization_fn=random_gear,
                        print_fn=lambda _: None)
     state = result["state"]
     gears = np.asarray(state.env_state.physics[0][:, 0, 0])

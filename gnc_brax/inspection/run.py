@@ -7,7 +7,7 @@ import dataclasses
 import hashlib
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import Any, List, Optional
 
 import numpy as np
 
@@ -52,15 +52,17 @@ class Run:
     info: dict  # config.json
     config: TrainConfig
     metrics: List[dict]
+    spec: Any = None  # the env's EnvSpec where the registry does not know it (envs.spec_for)
 
     @property
     def last_epoch(self) -> int:
         return int(self.metrics[-1]["epoch"]) if self.metrics else self.config.num_evals
 
 
-def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
+def open_run(run_dir, env: Optional[str] = None, replayed: bool = False, user=None) -> Run:
     """Cheap checks and the run's config; nothing traced or compiled yet. ``env``: the run's
-    env as the user named it (``--env``), which makes a factory of theirs importable;
+    env as the user named it (``--env``), which makes a factory of theirs importable; ``user``:
+    the ``EnvSpec`` of the env object handed over (``gnc_brax.load_policy``);
     ``replayed``: its evaluations are to be replayed (``--eval``), which code handed over
     from Python (``given``) rules out, said before anything else of its env."""
     path = Path(run_dir)
@@ -77,7 +79,6 @@ def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
     try:
         info = runlog.read_config(path)
         values = dict(info["config"])
-        registry.recorded(info)  # a Playground object's run: rebuilt from its recipe
     except ConfigError as e:
         raise InspectError(str(e)) from None
     members = (info.get("sweep") or {}).get("runs") or []
@@ -102,14 +103,18 @@ def open_run(run_dir, env: Optional[str] = None, replayed: bool = False) -> Run:
     try:
         # A folder from before --impl stepped on MJX's JAX implementation.
         config = TrainConfig(**{"impl": "jax", **{k: v for k, v in values.items() if k in known}})
-        validate_config(config)
-    except (TypeError, ValueError) as e:  # ConfigError is a ValueError
+        # Its env where the registry can't name it: the object handed over again, or one
+        # built again from the run's recipe (a Playground object's).
+        spec = (user if user is not None and user.name == config.env
+                else registry.recorded_spec(info))
+        validate_config(config, spec)
+    except (TypeError, ValueError) as e:  # ConfigError and UnknownEnvError are ValueErrors
         raise InspectError(f"{config_path}: {e}")
     try:
         metrics = runlog.read_metrics(path)
     except (OSError, ValueError) as e:
         raise InspectError(f"{path / runlog.METRICS} is corrupt ({type(e).__name__}: {e})")
-    return Run(path=path, info=info, config=config, metrics=metrics)
+    return Run(path=path, info=info, config=config, metrics=metrics, spec=spec)
 
 
 def load_params(run: Run) -> dict:
@@ -147,7 +152,7 @@ def restore(run: Run, state_dict: dict):
     import jax
     from flax import serialization
     from gnc_brax.loop import make_train  # lazy: mujoco
-    trainer = make_train(run.config)
+    trainer = make_train(run.config, env=run.spec)
     own = default_hyper(run.config.algo)
     hyper = make_hyper(run.config.algo, {k: v for k, v in run.info.get("hyper", {}).items()
                                          if k in own and isinstance(v, (int, float))})

@@ -251,7 +251,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device  # lazy: mujoco
 
-    cpu_hint(config.env, print_fn)  # its evaluation steps the env, compiled whole
+    cpu_hint(get_spec(config.env), print_fn)  # its evaluation steps the env, compiled whole
     runs = expand(axes, num_seeds, config.seed, hyper)
     single = len(runs) == 1 and not axes
     trainer = trainer or make_offline_train(config, make_env(config.env), data.obs_size,

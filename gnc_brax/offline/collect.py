@@ -21,7 +21,7 @@ from typing import Dict, List, Optional
 import jax
 import numpy as np
 
-from envs import make as make_env
+from envs import get_spec, make as make_env
 from envs.wrappers import VecEnv
 from gnc_brax.acting import collect
 from gnc_brax.types import Transition
@@ -188,7 +188,7 @@ def make_datasets(config, hyper: dict, kinds: List[str], size: int, collect_envs
     """The datasets of ``kinds``, from one online run of ``config`` when a kind needs one.
     Each one's record names what remakes it: the command, the online run's settings, the
     versions and the device (bitwise only on the same machine and versions)."""
-    cpu_hint(config.env, print_fn, max(config.num_envs, collect_envs or 0))
+    cpu_hint(get_spec(config.env), print_fn, max(config.num_envs, collect_envs or 0))
     env = make_env(config.env)
     episode_length = resolve_episode_length(config)
     collect_envs = whole_episode_envs(size, episode_length, collect_envs, print_fn)

@@ -23,6 +23,8 @@ class Resumed:
     folder: Path
     kind: str  # one of KINDS
     info: dict  # the checked config.json
+    env: Any = None  # the env's EnvSpec where it is not the registry's (a user's object, or
+    # a Playground object built again from the run's recipe); None: config.env names it
     config: Any = None  # a TrainConfig (online runs and sweeps) or an OfflineConfig
     hyper: Optional[dict] = None
     checkpoints: Optional[checkpoint.Schedule] = None
@@ -33,13 +35,14 @@ class Resumed:
 
 
 def resumed(run_dir, num_timesteps: Optional[int] = None,
-            refused: Mapping[str, str] = {}, env: Optional[str] = None) -> Resumed:
+            refused: Mapping[str, str] = {}, env: Optional[str] = None,
+            user=None) -> Resumed:
     """``run_dir``'s own request, checked; ``num_timesteps`` raises a single run's budget;
     ``refused``: kind -> the one line for a folder of that kind, said before any other check;
-    ``env``: the run's env named again by the user (``--env``), nothing else."""
+    ``env``: the run's env named again by the user (``--env``), nothing else; ``user``: the
+    ``EnvSpec`` of the object handed over again (``gnc_brax.train(env, resume=)``)."""
     run_dir = Path(run_dir)
     info = runlog.read_run_config(run_dir)
-    registry.recorded(info)  # a Playground object's run: rebuilt from its recipe
     kind = "offline" if info.get("offline") else "sweep" if "sweep" in info else "run"
     if kind in refused:
         raise ConfigError(refused[kind])
@@ -52,13 +55,20 @@ def resumed(run_dir, num_timesteps: Optional[int] = None,
         return offline_resumed(run_dir, info)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
-    config, hyper, checkpoints = settings_of(run_dir, info, num_timesteps)
+    # The run's env where the registry can't name it: the object again, or one built again
+    # from the recipe the run recorded (a Playground object's).
+    try:
+        spec = (user if user is not None and user.name == trained
+                else registry.recorded_spec(info))
+    except registry.UnknownEnvError as e:
+        raise ConfigError(f"--resume {run_dir}: {e}") from None
+    config, hyper, checkpoints = settings_of(run_dir, info, num_timesteps, spec)
     if kind == "run":
-        return Resumed(run_dir, "run", info, config, hyper, checkpoints)
+        return Resumed(run_dir, "run", info, spec, config, hyper, checkpoints)
     if num_timesteps is not None:
         raise ConfigError("a sweep's budget can't be raised on --resume")
     sweep = info["sweep"]
-    return Resumed(run_dir, "sweep", info, config, hyper, checkpoints,
+    return Resumed(run_dir, "sweep", info, spec, config, hyper, checkpoints,
                    axes=[(a["name"], [float(v) for v in a["values"]]) for a in sweep["axes"]],
                    seeds=int(sweep["seeds"]), runs_per_batch=int(sweep["runs_per_batch"]),
                    pbt_every=(sweep.get("pbt") or {}).get("every"))
@@ -84,29 +94,31 @@ def offline_resumed(run_dir: Path, info: dict) -> Resumed:
     except (TypeError, ValueError) as e:
         raise ConfigError(f"--resume {run_dir}: config.json's run.checkpoint: {e}; refusing to "
                           f"resume") from None
-    return Resumed(run_dir, "offline", info, config, dict(info["hyper"]), schedule_,
+    return Resumed(run_dir, "offline", info, None, config, dict(info["hyper"]), schedule_,
                    axes=[(a["name"], [float(v) for v in a["values"]])
                          for a in sweep.get("axes", [])], seeds=int(sweep.get("seeds", 1)))
 
 
-def resume_config(run_dir: Path, num_timesteps: Optional[int] = None):
+def resume_config(run_dir: Path, num_timesteps: Optional[int] = None, spec=None):
     """The saved config of ``run_dir``, with a raised budget: the epoch length stays, so the
-    program and the steps done are the same; more epochs are added."""
+    program and the steps done are the same; more epochs are added. ``spec``: as
+    ``settings_of``'s."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ConfigError(f"--resume {run_dir}: no such folder")
-    return settings_of(run_dir, runlog.read_run_config(run_dir), num_timesteps)
+    return settings_of(run_dir, runlog.read_run_config(run_dir), num_timesteps, spec)
 
 
-def settings_of(run_dir: Path, info: dict, num_timesteps: Optional[int] = None):
-    """``resume_config`` of a config.json already read (``info``; {} where there is none)."""
+def settings_of(run_dir: Path, info: dict, num_timesteps: Optional[int] = None, spec=None):
+    """``resume_config`` of a config.json already read (``info``; {} where there is none);
+    ``spec``: the run's env where the registry does not know it (``Resumed.env``)."""
     try:
         if not info:  # none there: reading it says so in its one line
             info = runlog.read_config(run_dir)
         # A folder from before --impl stepped on MJX's JAX implementation: resume it there.
         config = TrainConfig(**{"impl": "jax", **info["config"]})
         hyper = dict(info["hyper"])
-        validate_config(config)
+        validate_config(config, spec)
         if set(hyper) != set(default_hyper(config.algo)):  # another algo's or version's
             raise ConfigError(f"--resume {run_dir}: its config.json's traced values "
                               f"({', '.join(sorted(hyper))}) are not those of its algo "

@@ -10,7 +10,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from envs import get_spec, registry
+from envs import spec_for
 from gnc_brax import logs, replay
 from gnc_brax.run import console, distributed, runlog, checkpoint
 from gnc_brax.run.provenance import code_version, device_description, versions
@@ -40,8 +40,9 @@ def device_memory_bytes() -> Optional[int]:
         return None
 
 
-def estimate_buffer_bytes(config: TrainConfig, num_runs: int = 1) -> int:
-    spec = get_spec(config.env)
+def estimate_buffer_bytes(config: TrainConfig, num_runs: int = 1, env=None) -> int:
+    """``env``: the run's ``EnvSpec`` where it is a user's object (``envs.spec_for``)."""
+    spec = spec_for(config.env, env)
     return num_runs * replay.buffer_bytes(schedule(config).buffer_capacity, spec.obs_size,
                                           spec.action_size)
 
@@ -51,11 +52,11 @@ def tree_bytes(tree) -> int:
                for x in jax.tree_util.tree_leaves(tree))
 
 
-def check_memory(config: TrainConfig, num_runs: int = 1, state_bytes: Optional[int] = None
-                 ) -> None:
+def check_memory(config: TrainConfig, num_runs: int = 1, state_bytes: Optional[int] = None,
+                 env=None) -> None:
     """The run's state (``state_bytes``: its replay buffer, networks, optimizer states, envs),
     or its replay buffer alone, against the device's free memory, before anything compiles."""
-    buffer = estimate_buffer_bytes(config, num_runs)
+    buffer = estimate_buffer_bytes(config, num_runs, env)
     need = state_bytes * num_runs if state_bytes else buffer  # the state holds the buffer
     have = device_memory_bytes()
     if have is not None and need > MEMORY_FRACTION * have:
@@ -124,7 +125,7 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
             "prefill_env_steps": sched.prefill_steps * config.num_envs,
             "env_steps_per_epoch": sched.steps_per_epoch * config.num_envs,
             "buffer_capacity": sched.buffer_capacity,
-            "buffer_bytes": estimate_buffer_bytes(config),
+            "buffer_bytes": estimate_buffer_bytes(config, env=trainer.spec),
             # The paper's Algorithm 1 makes one update per transition; with many envs it is a
             # choice, printed here.
             "updates_per_transition": config.grad_updates_per_step / config.num_envs,
@@ -134,21 +135,19 @@ def resolved_config(config: TrainConfig, hyper_values: dict, trainer) -> dict:
         "device": device_description(),
         "command": " ".join(sys.argv),
         **({"given": trainer.given} if trainer.given else {}),
-        **({"env_build": spec.rebuild} if (spec := registry.USERS.get(config.env)) is not None
-           and spec.rebuild else {}),
+        **({"env_build": trainer.spec.rebuild} if trainer.spec.rebuild else {}),
     }
 
 
 CPU_SIZED_ENVS = 64  # a MuJoCo env with more parallel envs than this is a GPU-sized job
 
 
-def cpu_hint(env: str, print_fn: Callable[[str], None], num_envs: int = 1024) -> None:
+def cpu_hint(spec, print_fn: Callable[[str], None], num_envs: int = 1024) -> None:
     """One line where a GPU-sized job (a MuJoCo env, many parallel envs) is about to compile
     on a CPU: what to expect (XLA's own 'Very slow compile?' alarm among it) and a job that
     suits this machine. A few envs of a small task (the README's dmc/CartpoleBalance) is not."""
-    if jax.default_backend() == "cpu" and not get_spec(env).cpu_sized and \
-            num_envs > CPU_SIZED_ENVS:
-        print_fn(f"note: {env} with {num_envs} envs is a GPU-sized job: on this CPU its "
+    if jax.default_backend() == "cpu" and not spec.cpu_sized and num_envs > CPU_SIZED_ENVS:
+        print_fn(f"note: {spec.name} with {num_envs} envs is a GPU-sized job: on this CPU its "
                  f"programs take minutes to compile (XLA may print 'Very slow compile?': that "
                  f"is this) and training is slow; to try the project here: python train.py "
                  f"--env point_mass")
@@ -170,17 +169,17 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
     one. ``checkpoints`` says when to write (default: every 10 minutes of wall clock, after the
     last epoch and on a stop). ``stop_after_epochs`` acts like a SIGTERM there (for tests).
     ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
-    ``on_record`` is called with each epoch's record once it is written. ``eval_env``,
-    ``randomization_fn``: as ``loop.make_train``'s."""
+    ``on_record`` is called with each epoch's record once it is written. ``env`` (the
+    request's ``EnvSpec``), ``eval_env``, ``randomization_fn``: as ``loop.make_train``'s."""
     from gnc_brax.loop import make_train  # lazy: mujoco
     clock = run_clock()  # (start, its words)
     num_devices = resolve_devices(config)
-    check_memory(config)  # the replay buffer alone: refused before the env is even built
+    check_memory(config, env=env)  # the replay buffer alone: refused before the env is built
     trainer = make_train(config, env=env, eval_env=eval_env, randomization_fn=randomization_fn)
     config = dataclasses.replace(config, impl=trainer.impl)  # config.json: the one used
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed),
                               make_hyper(config.algo, hyper_values))  # shapes, nothing allocated
-    check_memory(config, state_bytes=tree_bytes(template))
+    check_memory(config, state_bytes=tree_bytes(template), env=trainer.spec)
     kind = SingleRun(config, hyper_values, trainer, template, num_devices, clock, print_fn)
     run = RunSpec(name="run", seed=config.seed, hyper=hyper_values, swept={})
     result = drive(kind, [run], Path(out), 1, root_info=kind.root_info, checkpoints=checkpoints,
@@ -287,7 +286,7 @@ class SingleRun(RunKind):
         self.print_fn(run_header(self.config, self.root_info, self.total_steps,
                                  self.num_devices))
         self.print_fn(f"run folder: {run_dir}")
-        cpu_hint(self.config.env, self.print_fn, self.config.num_envs)
+        cpu_hint(self.trainer.spec, self.print_fn, self.config.num_envs)
 
     def progress(self, epoch, records, seconds_left):  # a diverged run stopped: one record
         return runlog.progress_line(epoch, self.config.num_evals, records[0], self.total_steps,
