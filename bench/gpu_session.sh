@@ -211,13 +211,15 @@ case "${1:-bench}" in
   ratio)
     # The folder lives under runs/ (ignored) so that a warm machine keeps it for the next call:
     # past one call's length (10^6 steps is ~17 min of hopper on an H100), RESUME=1 continues it.
-    # timeout's SIGTERM stops at the end of the epoch with a checkpoint; EACH_S + 150 s must hold
-    # that epoch (~2 min of hopper at 100K steps), or the kill loses it.
+    # A checkpoint after every epoch: timeout's SIGTERM, more than STOP_WAIT_S (20 s) before the
+    # epoch's end, stops at once with the last checkpoint (walker2d, 2026-12-25: epochs 3-4 lost
+    # under the 10-minute schedule); nearer, it waits for the end, which EACH_S + 150 s must hold.
     T=${TASK:-hopper}; D=runs/ratio_$T
     date -u +%FT%TZ | tee -a "$OUT/date.txt"
     if [ -n "${RESUME:-}" ]; then RUN="--resume $D"; else RUN="--env $T --algo gnc \
       --sweep beta=0,0.05 --seeds 5 --num_envs 32 --grad_updates_per_step 32 \
-      --num_timesteps ${STEPS:-300000} --num_evals ${EVALS:-6} --mechanism_metrics true --out $D --overwrite"; fi
+      --num_timesteps ${STEPS:-300000} --num_evals ${EVALS:-6} --mechanism_metrics true \
+      --checkpoint_every 1 --out $D --overwrite"; fi
     timeout -k 150 ${EACH_S:-400} python train.py $RUN 2>&1 | grep -v -E -i "warn|^Module " \
       | tee -a "$OUT/ratio_$T.log"
     python -m gnc_brax.mechanism_report $D --out $D > /dev/null

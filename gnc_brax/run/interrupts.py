@@ -77,7 +77,8 @@ class _Guard:
             return
         if self.stop is not None and not self.asked:  # a long epoch: its end is too far to wait
             say(f"{self.prog}: signal {signum}: this epoch ends in about "
-                f"{console_duration(left)}, too long to wait: stopping now, its steps dropped")
+                f"{console_duration(left)}, too long to wait: stopping now, what it and any "
+                f"epoch since the last checkpoint trained dropped")
         if self.stop is not None and self.first[0] == signum and now - self.first[1] < ECHO_S:
             return  # the same signal delivered twice (GNU timeout: to the command, then its group)
         try:
