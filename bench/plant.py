@@ -212,9 +212,11 @@ REQUEST = [
  ("a swept list dropped from the API's sweep", "gnc_brax/api.py",
   "**fixed), swept=swept, pbt=pbt)", "**fixed), swept={}, pbt=pbt)",
   "tests/test_api.py -k sweep_returns_every_member"),
- ("a user's env object kept for the process (the registry it travelled through)",
-  "envs/registry.py", "    return spec\n\n\n@functools.lru_cache",
-  "    REGISTRY[name] = spec\n    return spec\n\n\n@functools.lru_cache",
+ ("a user's env object found in the process after its call (as the registry it travelled "
+  "through kept it)", "envs/registry.py", "    if name.startswith(PYTHON_PREFIX):\n",
+  "    kept = [o for o in __import__('gc').get_objects() if isinstance(o, EnvSpec) and o.name == name]\n"
+  "    if name.startswith(PYTHON_PREFIX) and kept:\n        return kept[0]\n"
+  "    if name.startswith(PYTHON_PREFIX):\n",
   "tests/test_api.py -k travels_in_the_request"),
  ("the request's env the registry's, not the user's object", "gnc_brax/request.py",
   "RunRequest(registry.spec_for(config.env, user),", "RunRequest(registry.spec_for(config.env),",
