@@ -74,10 +74,10 @@ def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
             from gnc_brax.sweeps import run_sweep
             return diverged_exit(run_sweep(
                 r.config, r.hyper, r.axes, r.seeds, args.resume, runs_per_batch=r.runs_per_batch,
-                resume=True, checkpoints=r.checkpoints, print_fn=print_fn,
+                resume=r.info, checkpoints=r.checkpoints, print_fn=print_fn,
                 pbt_every=r.pbt_every, env=r.env))
         from gnc_brax.run.runner import train_run
-        train_run(r.config, r.hyper, args.resume, resume=True, checkpoints=r.checkpoints,
+        train_run(r.config, r.hyper, args.resume, resume=r.info, checkpoints=r.checkpoints,
                   print_fn=print_fn, env=r.env)
         return 0
     if axes is not None:

@@ -6,7 +6,7 @@ then the file restored.
     python bench/plant.py offline [INDEX...]     # the offline datasets' records and table
     python bench/plant.py warp [INDEX...]        # MuJoCo Warp (--impl warp)
     python bench/plant.py layout [INDEX...]      # the layers' import test (issue 53)
-    python bench/plant.py request [INDEX...]     # the API's typed request (issue 53 part 1)
+    python bench/plant.py request [INDEX...]     # the typed request, its env, resume read once (53)
     python bench/plant.py folder_code [INDEX...] # no code run from a run folder (issue 54)
     python bench/plant.py user_files [INDEX...]  # no user file replaced (issue 54)
     python bench/plant.py no_op_flags [INDEX...] # flags that change nothing, refused (issue 54)
@@ -221,6 +221,13 @@ REQUEST = [
  ("the request's env the registry's, not the user's object", "gnc_brax/request.py",
   "RunRequest(registry.spec_for(config.env, user),", "RunRequest(registry.spec_for(config.env),",
   "tests/test_api.py -k travels_in_the_request"),
+ ("the host loop's resume reading config.json again", "gnc_brax/run/host_loop.py",
+  "        kind, root = self.kind, self.root\n        # The eval_env",
+  "        kind, root = self.kind, self.root\n        recorded = runlog.read_config(root)\n"
+  "        # The eval_env", "tests/test_one_loop.py -k reads_each"),
+ ("a run's loggers reading its config.json back", "gnc_brax/run/host_loop.py",
+  "        info = self.configs.get(r.name, {}) if",
+  "        info = runlog.read_config(self.folder(r)) if", "tests/test_one_loop.py -k reads_each"),
 ]
 FOLDER_CODE = [
  ("a factory a run folder names imported unnamed", "envs/registry.py",

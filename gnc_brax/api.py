@@ -128,9 +128,9 @@ def in_keywords(fn):
 
 def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given: list,
                      user=None, **same: Any):
-    """``gnc_brax.train(resume=...)``'s (config, hyper, checkpoints, env spec): the run's own;
-    ``given``, the keywords that would change it, refused; ``user``: the spec of the env object
-    handed over again; ``same`` (algo, seed), where given, its own."""
+    """``gnc_brax.train(resume=...)``'s ``Resumed``: the run's own request; ``given``, the
+    keywords that would change it, refused; ``user``: the spec of the env object handed over
+    again; ``same`` (algo, seed), where given, its own."""
     from gnc_brax.run.resumed import resumed  # lazy: jax
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
@@ -145,7 +145,7 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
         if value is not None and value != getattr(config, key):
             raise ConfigError(f"resume {resume}: the run trained {key} "
                               f"{getattr(config, key)}, not {value!r}")
-    return config, hyper, checkpoints, r.env
+    return r
 
 
 @in_keywords
@@ -203,19 +203,19 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     if resume is not None:
         given = sorted(k for k, v in values.items() if v is not None)
         given += (["out"] if out is not None else []) + (["overwrite"] if overwrite else [])
-        config, hyper, checkpoints, env = resumed_settings(
-            resume, num_timesteps, name, given, user, algo=algo, seed=seed)
+        r = resumed_settings(resume, num_timesteps, name, given, user, algo=algo, seed=seed)
+        config, hyper, checkpoints, env, recorded = r.config, r.hyper, r.checkpoints, r.env, r.info
         out, loggers = Path(resume), logs.DEFAULT  # (a resume keeps the run's own loggers)
     else:
         request = from_keywords(user or name, dict(algo=algo, seed=seed,
                                                    num_timesteps=num_timesteps, **values))
-        config, hyper, env = request.config, request.hyper, request.env
+        config, hyper, env, recorded = request.config, request.hyper, request.env, None
         checkpoints, loggers = request.checkpoints, request.loggers
     temporary = tempfile.TemporaryDirectory(prefix="gnc_brax_run_") if out is None else None
     try:
         run_dir = Path(temporary.name) / "run" if temporary else Path(out)
         with console.heard(print_fn):  # never silent for 30 s, as train.py
-            result = train_run(config, hyper, run_dir, env=env, resume=resume is not None,
+            result = train_run(config, hyper, run_dir, env=env, resume=recorded,
                                eval_env=eval_env, randomization_fn=randomization_fn,
                                checkpoints=checkpoints, overwrite=overwrite, loggers=loggers,
                                print_fn=print_fn or (lambda *_: None),
@@ -262,13 +262,15 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                           f"{seeds!r}")
     name, user = env_of(environment)
     eval_env = checked_given(eval_env, randomization_fn)
-    again = resume is not None
-    if again:
+    recorded = None  # a resumed sweep's config.json, as run.resumed read it
+    if resume is not None:
         given = {**({"seeds": seeds} if seeds is not None else {}),
                  **({"overwrite": True} if overwrite else {}),
                  **({"pbt": pbt} if pbt is not False else {})}
-        config, hyper, axes, seeds, per_batch, checkpoints, pbt_every, env = resumed_sweep(
-            resume, name, {**values, **given}, out, user)
+        r = resumed_sweep(resume, name, {**values, **given}, out, user)
+        config, hyper, axes, seeds, per_batch, checkpoints, pbt_every, env, recorded = (
+            r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every,
+            r.env, r.info)
         if algo is not None and algo != config.algo:
             raise ConfigError(f"resume {resume}: the sweep trained {config.algo}, not {algo}")
         out, loggers = resume, logs.DEFAULT  # (a resume keeps the sweep's own loggers)
@@ -286,7 +288,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
         with console.heard(print_fn):  # never silent for 30 s, as train.py
             result = run_sweep(
                 config, hyper, axes or [], seeds, root, print_fn=print_fn or (lambda *_: None),
-                runs_per_batch=per_batch, resume=again, checkpoints=checkpoints,
+                runs_per_batch=per_batch, resume=recorded, checkpoints=checkpoints,
                 overwrite=overwrite, loggers=loggers, pbt_every=pbt_every,
                 trainer=make_train(config, env=env, eval_env=eval_env,
                                    randomization_fn=randomization_fn))
@@ -308,8 +310,8 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
 
 
 def resumed_sweep(resume, name: str, values: dict, out, user=None) -> tuple:
-    """(config, hyper, axes, seeds, runs_per_batch, checkpoints, pbt_every, env spec) of the
-    sweep in ``resume``; ``user``: the spec of the env object handed over again."""
+    """The ``Resumed`` of the sweep in ``resume``; ``user``: the spec of the env object handed
+    over again."""
     from gnc_brax.run.resumed import resumed  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
@@ -319,8 +321,7 @@ def resumed_sweep(resume, name: str, values: dict, out, user=None) -> tuple:
     r = resumed(resume, refused={"run": not_a_sweep, "offline": not_a_sweep}, user=user)
     if r.config.env != name:
         raise ConfigError(f"resume {resume}: the sweep trained env {r.config.env}, not {name}")
-    return (r.config, r.hyper, r.axes, r.seeds, r.runs_per_batch, r.checkpoints, r.pbt_every,
-            r.env)
+    return r
 
 
 def make_policy_fn(trainer, hyper_values: dict):

@@ -80,8 +80,8 @@ def run_cell(env: str, algo: str, args, cell_dir: Path, print_fn) -> None:
         config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
         axes, seeds, per_batch = r.axes, r.seeds, r.runs_per_batch
         print_fn(f"{env}/{algo}: resuming from its checkpoint")
-        run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch, resume=True,
-                  checkpoints=checkpoints, print_fn=print_fn)
+        run_sweep(config, hyper, axes, seeds, cell_dir, runs_per_batch=per_batch,
+                  resume=r.info, checkpoints=checkpoints, print_fn=print_fn)
         return
     parsed, config, hyper, axes = parse(cell_argv(env, algo, args))
     run_sweep(config, hyper, axes or [], parsed.seeds, cell_dir, overwrite=True, print_fn=print_fn,

@@ -138,13 +138,14 @@ def make_sweep_fns(trainer):
 def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds: int,
               out: Path, *, runs_per_batch: Optional[int] = None, overwrite: bool = False,
               print_fn: Callable[[str], None] = print, trainer=None, env=None, fns=None,
-              resume: bool = False, checkpoints: Optional["checkpoint.Schedule"] = None,
+              resume: Optional[dict] = None,
+              checkpoints: Optional["checkpoint.Schedule"] = None,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT, pbt_every: Optional[int] = None) -> dict:
     """All runs, batch by batch (``host_loop.drive``); the batch's vmapped state is
     checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
-    continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
+    (its config.json as ``run.resumed`` read it) continues a sweep as a whole. ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM
     there, for tests. ``pbt_every``: population-based training (``gnc_brax.pbt``), an exploit
     every that many evaluations. ``trainer``: one made for ``config`` (``loop.make_train``),
     else one is made with ``env`` (the request's ``EnvSpec``, or None: the registry's)."""

@@ -45,11 +45,12 @@ def main():
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         code = train.main(FLAGS + launch + ["--out", str(out / "run")])
-    from gnc_brax.run.runner import resume_config, train_run
+    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.run.runner import train_run
     from gnc_brax.sweeps import run_sweep
 
-    config, hyper, checkpoints = resume_config(out / "run", 200 + 3 * 5 * 8)
-    resumed = train_run(config, hyper, out / "run", resume=True, checkpoints=checkpoints,
+    r = resumed_request(out / "run", 200 + 3 * 5 * 8)
+    resumed = train_run(r.config, r.hyper, out / "run", resume=r.info, checkpoints=r.checkpoints,
                         print_fn=lambda _: None)
     state = resumed["state"]
     env_leaf = jax.tree_util.tree_leaves(state.env_state)[0]

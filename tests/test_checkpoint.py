@@ -17,6 +17,7 @@ import train
 from envs.tiny import PointMass
 from gnc_brax.run import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
+from gnc_brax.run.resumed import resumed
 from gnc_brax.run.runner import Interrupted, NonFiniteError, resume_config, train_run
 from tests.test_golden import LONG_ONLINE
 from tests.test_loggers import assert_events_match_metrics
@@ -52,9 +53,10 @@ def runs(tmp_path_factory):
     train_run(config, HYPER, base / "whole", **EVERY, **QUIET)
     with pytest.raises(Interrupted):
         train_run(config, HYPER, base / "split", stop_after_epochs=2, **EVERY, **QUIET)
-    resumed_config, hyper, checkpoints = resume_config(base / "split")
+    r = resumed(base / "split")
+    resumed_config, hyper, checkpoints = r.config, r.hyper, r.checkpoints
     assert checkpoints == EVERY["checkpoints"]  # the run's own schedule comes back
-    train_run(resumed_config, hyper, base / "split", resume=True, checkpoints=checkpoints,
+    train_run(resumed_config, hyper, base / "split", resume=r.info, checkpoints=checkpoints,
               **QUIET)
     return base
 
@@ -160,8 +162,8 @@ def test_a_signal_during_a_background_write_resumes_bit_exact(runs, tmp_path, mo
     monkeypatch.undo()
     assert in_flight == [True] and stopped.value.code == 128 + signal.SIGTERM
     assert checkpoint.latest(run) == 3 and [m["epoch"] for m in runlog.read_metrics(run)] == [1, 2, 3]
-    config, hyper, checkpoints = resume_config(run)
-    train_run(config, hyper, run, resume=True, checkpoints=checkpoints, **QUIET)
+    r = resumed(run)
+    train_run(r.config, r.hyper, run, resume=r.info, checkpoints=r.checkpoints, **QUIET)
     assert (run / "params.msgpack").read_bytes() == (runs / "whole" / "params.msgpack").read_bytes()
     metrics = runlog.read_metrics(run)
     assert all(m["sps"] <= m["compute_sps"] for m in metrics)  # wall clock holds the compute

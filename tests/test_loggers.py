@@ -102,7 +102,8 @@ def no_wandb_account(monkeypatch, tmp_path):
 def test_wandb_offline_and_tensorboard_hold_the_records_through_a_stop_and_a_crash(
         tmp_path, no_wandb_account, capsys):
     pytest.importorskip("wandb", reason="wandb is not installed (the wandb extra)")
-    from gnc_brax.run.runner import Interrupted, resume_config, train_run
+    from gnc_brax.run.resumed import resumed
+    from gnc_brax.run.runner import Interrupted, train_run
     from gnc_brax.config import TrainConfig, default_hyper
     from gnc_brax.logs.weights_biases import mode
     from tests.test_checkpoint import TINY
@@ -115,8 +116,8 @@ def test_wandb_offline_and_tensorboard_hold_the_records_through_a_stop_and_a_cra
                   checkpoints=checkpoint.Schedule(every=1), loggers=("tensorboard", "wandb"),
                   print_fn=print)
     assert "(upload with: wandb sync" in capsys.readouterr().out
-    config, hyper, schedule = resume_config(out)
-    train_run(config, hyper, out, resume=True, checkpoints=schedule, print_fn=print)
+    r = resumed(out)
+    train_run(r.config, r.hyper, out, resume=r.info, checkpoints=r.checkpoints, print_fn=print)
     assert_events_match_metrics(out)
     first = json.loads((out / "wandb_run.json").read_text())["id"]
     assert set(wandb_history(out)) == {first}  # the resume continued the same W&B run
@@ -126,8 +127,8 @@ def test_wandb_offline_and_tensorboard_hold_the_records_through_a_stop_and_a_cra
     shutil.rmtree(out / "checkpoints" / "4")
     (out / "status.json").write_text('{"finished": false}')
     before = tensorboard_scalars(out)["eval_return"]
-    config, hyper, schedule = resume_config(out)
-    train_run(config, hyper, out, resume=True, checkpoints=schedule, print_fn=print)
+    r = resumed(out)
+    train_run(r.config, r.hyper, out, resume=r.info, checkpoints=r.checkpoints, print_fn=print)
     assert "holds this run's history" in capsys.readouterr().out
     assert_events_match_metrics(out)  # epoch 4 once, as run again (the same numbers on CPU)
     assert tensorboard_scalars(out)["eval_return"] == before

@@ -72,3 +72,29 @@ def test_every_entry_point_reaches_the_one_host_loop(monkeypatch, tmp_path):
     drivers = [p.relative_to(ROOT) for p in (ROOT / "gnc_brax").rglob("*.py")
                if "RunDriver(" in p.read_text() and p.name != "driver.py"]
     assert drivers == [Path("gnc_brax/run/host_loop.py")], drivers
+
+
+def test_a_resume_reads_each_config_json_once(monkeypatch, tmp_path):
+    """Issue 53 part 3: ``train.py --resume`` reads the root's config.json once (``resumed``)
+    and each sweep member's once (its check); the host loop is handed what was read or
+    written, never reading one back. Seen to fail with the loop's own reads (before
+    2026-12-25: the root's three times, each member's twice)."""
+    import train
+    from gnc_brax.run import records
+    reads = []
+    load = records._load
+    monkeypatch.setattr(records, "_load", lambda path: (reads.append(Path(path)), load(path))[1])
+    single, sweep = tmp_path / "single", tmp_path / "sweep"
+    steps = ["--num_timesteps", "64", "--num_evals", "2", "--checkpoint_every", "1"]
+    assert train.main(TINY_ONLINE + steps + ["--out", str(single)]) == 0
+    assert train.main(TINY_ONLINE + steps + ["--sweep", "beta=0,0.1", "--out", str(sweep)]) == 0
+    for folder in (single, sweep / "runs" / "beta=0_seed=0", sweep / "runs" / "beta=0.1_seed=0"):
+        (folder / "status.json").write_text('{"finished": false}')  # as if stopped after epoch 2
+    (sweep / "status.json").write_text('{"finished": false}')
+    for folder in (single, sweep):
+        reads.clear()
+        assert train.main(["--resume", str(folder), "--compile_cache", ""]) == 0
+        configs = [p for p in reads if p.name == "config.json"]
+        assert len(configs) == len(set(configs)), configs  # each once
+        assert folder / "config.json" in configs
+    assert len(configs) == 3, configs  # the sweep's root and its two members

@@ -18,6 +18,7 @@ import train
 from gnc_brax import pbt, pbt_report
 from gnc_brax.agents.base import DISCOUNT, NON_NEGATIVE, POSITIVE, UNIT
 from gnc_brax.config import TrainConfig, default_hyper, make_hyper
+from gnc_brax.run.resumed import resumed
 from gnc_brax.loop import make_train
 from gnc_brax.run import runlog
 from gnc_brax.sweeps import make_sweep_fns, parse_axes, run_sweep
@@ -229,7 +230,7 @@ def test_a_stopped_population_resumes_bit_for_bit(trainer, fns, whole, tmp_path)
     split = tmp_path / "split"
     with pytest.raises(Interrupted):
         pbt_sweep(trainer, fns, split, stop_after_epochs=2)
-    pbt_sweep(trainer, fns, split, resume=True)
+    pbt_sweep(trainer, fns, split, resume=resumed(split).info)
     same_as_whole(whole[0], split)
 
 

@@ -13,6 +13,7 @@ import pytest
 from gnc_brax.run import programs, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
+from gnc_brax.run.resumed import resumed
 from gnc_brax.sweeps import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
 from tests.test_loggers import assert_events_match_metrics
 
@@ -205,7 +206,7 @@ def test_a_stopped_sweep_resumes_as_a_whole(trainer, fns, tmp_path):
         run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
                   fns=fns, print_fn=lambda _: None, stop_after_epochs=3)
     run_sweep(TrainConfig(**TINY), BASE, axes, 2, split, runs_per_batch=2, trainer=trainer,
-              fns=fns, print_fn=lambda _: None, resume=True)
+              fns=fns, print_fn=lambda _: None, resume=resumed(split).info)
     timing = {"wall_s", "epoch_s", "sps", "compute_sps"}
     for run in (p for p in (whole / "runs").iterdir() if p.is_dir()):
         a = runlog.read_metrics(run)
@@ -290,8 +291,8 @@ def test_a_sweep_with_a_diverged_member_resumes_as_a_whole(trainer, fns, tmp_pat
     with pytest.raises(Interrupted):
         run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "split", stop_after_epochs=1,
                   **quiet)
-    split = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "split", resume=True,
-                      **quiet)
+    split = run_sweep(TrainConfig(**TINY), BASE, axes, 2, tmp_path / "split",
+                      resume=resumed(tmp_path / "split").info, **quiet)
     assert whole["diverged"] == split["diverged"] == ["lr_critic=1e+09_seed=0",
                                                       "lr_critic=1e+09_seed=1"]
     timing = {"wall_s", "epoch_s", "sps", "compute_sps"}

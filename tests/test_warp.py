@@ -133,7 +133,8 @@ def runs(tmp_path_factory):
     """The tiny run on Warp whole, and the same stopped after 2 epochs and resumed."""
     from gnc_brax.config import TrainConfig, default_hyper
     from gnc_brax.run import checkpoint
-    from gnc_brax.run.runner import Interrupted, resume_config, train_run
+    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.run.runner import Interrupted, train_run
     base = tmp_path_factory.mktemp("warp")
     config, hyper = TrainConfig(**TINY), default_hyper("gnc")
     every = checkpoint.Schedule(every=1)
@@ -141,8 +142,9 @@ def runs(tmp_path_factory):
     with pytest.raises(Interrupted):
         train_run(config, hyper, base / "split", stop_after_epochs=2, checkpoints=every,
                   **QUIET)
-    resumed, hyper, schedule = resume_config(base / "split")
-    train_run(resumed, hyper, base / "split", resume=True, checkpoints=schedule, **QUIET)
+    r = resumed_request(base / "split")
+    train_run(r.config, r.hyper, base / "split", resume=r.info, checkpoints=r.checkpoints,
+              **QUIET)
     return base, whole
 
 
@@ -227,7 +229,8 @@ def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
     implementation: it resumes there, not on what auto would choose (Warp, on a GPU), whose
     state its checkpoint could not hold."""
     from gnc_brax.config import TrainConfig, default_hyper
-    from gnc_brax.run.runner import Interrupted, resume_config, train_run
+    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.run.runner import Interrupted, train_run
     config = TrainConfig(env="point_mass", num_envs=8, num_timesteps=64 + 2 * 8 * 4,
                          num_evals=2, batch_size=16, learning_starts=64, hidden_size=8,
                          num_eval_envs=4, buffer_size=512)
@@ -242,9 +245,10 @@ def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
     recorded = json.loads(progress.read_text())
     recorded["identity"]["config"].pop("impl", None)
     progress.write_text(json.dumps(recorded))
-    resumed, hyper, schedule = resume_config(tmp_path / "r")
-    assert resumed.impl == "jax"
-    result = train_run(resumed, hyper, tmp_path / "r", resume=True, checkpoints=schedule, **QUIET)
+    r = resumed_request(tmp_path / "r")
+    assert r.config.impl == "jax"
+    result = train_run(r.config, r.hyper, tmp_path / "r", resume=r.info,
+                       checkpoints=r.checkpoints, **QUIET)
     assert [m["epoch"] for m in result["metrics"]] == [1, 2]
 
 

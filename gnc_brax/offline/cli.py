@@ -242,12 +242,13 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   data: datasets.Dataset, out: Path, *, dataset_path: str = "",
                   random_return: Optional[float] = None, expert_return: Optional[float] = None,
                   overwrite: bool = False, print_fn: Callable[[str], None] = print,
-                  trainer=None, resume: bool = False,
+                  trainer=None, resume: Optional[dict] = None,
                   checkpoints: Optional[checkpoint.Schedule] = None,
                   stop_after_epochs: Optional[int] = None,
                   loggers: Sequence[str] = logs.DEFAULT) -> dict:
     """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
-    ``host_loop.drive`` (checkpoints, ``resume``, signals, non-finite stop, as online);
+    ``host_loop.drive`` (checkpoints, ``resume``: the config.json ``run.resumed`` read,
+    signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline.trainer import make_offline_train, to_device  # lazy: mujoco
 
@@ -297,5 +298,5 @@ def resume_offline(r, print_fn=print) -> dict:
                           f"run began ({len(data)} transitions now, {ds['transitions']} then)")
     return train_offline(r.config, r.hyper, r.axes, r.seeds, data, Path(r.folder),
                          dataset_path=ds["path"], random_return=ds["ref_random_return"],
-                         expert_return=ds["ref_expert_return"], resume=True,
+                         expert_return=ds["ref_expert_return"], resume=r.info,
                          checkpoints=r.checkpoints, print_fn=print_fn)

@@ -24,25 +24,29 @@ from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
 from gnc_brax.run.kind import RunKind
-from gnc_brax.run.members import (RunSpec, check_member, describe, member_folder, run_sharding,
-                                  run_status)
+from gnc_brax.run.members import (RunSpec, check_member, describe, lost_words, member_folder,
+                                  run_sharding, run_status)
 from gnc_brax.run.programs import still_compiling
 from envs import warp
 
 
 def drive(kind: RunKind, runs: Sequence[RunSpec], root: Path, batch: int, *,
             root_info: dict, checkpoints: Optional[checkpoint.Schedule] = None,
-            resume: bool = False, overwrite: bool = False, stop_after: Optional[int] = None,
+            resume: Optional[dict] = None, overwrite: bool = False,
+            stop_after: Optional[int] = None,
             print_fn: Callable[[str], None] = print, loggers: Sequence[str] = logs.DEFAULT,
             on_record: Optional[Callable[[dict], None]] = None, clock=None) -> dict:
     """The runs of ``kind`` (a run kind) in batches of ``batch`` into ``root``, which is claimed
     (``runfolder``) for its life. ``loggers``: where each run's records go beside its metrics.jsonl (a
     resume keeps the kind's own); ``on_record``: called with each record once it is written;
-    ``clock``: ``driver.run_clock()``'s (start, words), taken by the caller before its set-up."""
+    ``clock``: ``driver.run_clock()``'s (start, words), taken by the caller before its set-up;
+    ``resume``: the folder's config.json as ``run.resumed`` read it (``Resumed.info``), to go on
+    from its checkpoint; None: a fresh run."""
     created = not Path(root).exists()  # a fresh run stopped untrained removes what it made
-    with runfolder.claim(root, fresh=not resume, overwrite=overwrite) as root, \
+    with runfolder.claim(root, fresh=resume is None, overwrite=overwrite) as root, \
             console.holding(root):
-        interrupts.keeping((lambda: runfolder.discard_untrained(root, created)) if not resume
+        interrupts.keeping((lambda: runfolder.discard_untrained(root, created))
+                           if resume is None
                            else f"{root} is as it was: the same --resume continues it")
         loop = HostLoop(kind, runs, root, batch, root_info, checkpoints or checkpoint.Schedule(),
                         print_fn, tuple(loggers), on_record, clock or run_clock())
@@ -50,12 +54,6 @@ def drive(kind: RunKind, runs: Sequence[RunSpec], root: Path, batch: int, *,
             return loop.run(resume, stop_after)
         finally:
             loop.close_logs()
-
-
-def lost_words(status: dict) -> str:
-    if status.get("replaced"):
-        return f"in epoch {status['epoch']}, replaced at the next exploit"
-    return describe(status)
 
 
 class HostLoop:
@@ -76,10 +74,11 @@ class HostLoop:
         self.open_logs: Dict[str, logs.RunLogs] = {}
         self.step_key = kind.step_field[:-1]  # where a divergence happened: "env_step", "update"
         self.compiled = False
+        self.configs: Dict[str, dict] = {}  # run name -> its config.json, as written or read
 
-    def run(self, resume: bool, stop_after: Optional[int]) -> dict:
+    def run(self, resume: Optional[dict], stop_after: Optional[int]) -> dict:
         kind = self.kind
-        self.resume() if resume else self.fresh()
+        self.fresh() if resume is None else self.resume(resume)
         kind.announce(self.root)
         self.driver = RunDriver(self.root, self.checkpoints, wall_offset=self.wall_offset,
                                 stop_after=stop_after, start=self.start, identity=self.identity,
@@ -118,7 +117,7 @@ class HostLoop:
                 else (keys, hypers))
 
     def open_log(self, r, kept=()):
-        info = runlog.read_config(self.folder(r)) if distributed.is_primary() else {}
+        info = self.configs.get(r.name, {}) if distributed.is_primary() else {}
         self.open_logs[r.name] = logs.RunLogs(self.loggers, self.folder(r), info,
                                               self.kind.step_field, kept, self.print_fn)
 
@@ -128,14 +127,15 @@ class HostLoop:
         self.open_logs.clear()
 
     def fresh(self) -> None:
-        runlog.write_json(self.root / runlog.CONFIG, {**self.root_info, "run": {
+        written = runlog.write_config(self.root, {**self.root_info, "run": {
             "checkpoint": self.checkpoints.as_dict(), "loggers": list(self.loggers)}})
+        self.configs.update({self.runs[0].name: written} if self.kind.lone else {})  # its own
         runlog.write_json(self.root / runlog.STATUS, {"finished": False})
 
-    def resume(self) -> None:
-        """The checkpoint and every record checked, then the records cut back to it."""
+    def resume(self, recorded: dict) -> None:
+        """The checkpoint and every record checked, then the records cut back to it;
+        ``recorded``: the root's config.json, read once (``run.resumed``)."""
         kind, root = self.kind, self.root
-        recorded = runlog.read_config(root)
         # The eval_env and randomization_fn the run had, by name, before its state is read.
         runlog.check_given(recorded.get("given", {}), self.root_info.get("given", {}), root,
                            call=kind.resume_call)
@@ -155,9 +155,9 @@ class HostLoop:
         if not kind.lone:  # each member as a single run's resume checks its folder
             for c, chunk in enumerate(self.chunks[:c_done + 1]):
                 for r in chunk:
-                    check_member(kind, r, self.folder(r), recorded["config"],
-                                 kind.num_epochs if c < c_done else e_done + 1,
-                                 finished=c < c_done)
+                    self.configs[r.name] = check_member(
+                        kind, r, self.folder(r), recorded["config"],
+                        kind.num_epochs if c < c_done else e_done + 1, finished=c < c_done)
         steps = np.asarray(distributed.to_host(state.nonfinite_step))
         chunk = self.chunks[c_done]
         kept = [kept_metrics(self.folder(r), e_done + 1, complete=kind.stop_on_diverged)
@@ -166,8 +166,8 @@ class HostLoop:
         jax.block_until_ready(state)
         restore_s = time.perf_counter() - t
         if kind.lone:  # a raised budget is the run's from now on
-            runlog.write_json(root / runlog.CONFIG, {**recorded,
-                                                     "config": self.root_info["config"]})
+            self.configs[chunk[0].name] = runlog.write_config(
+                root, {**recorded, "config": self.root_info["config"]})
         for j, r in enumerate(chunk):  # every check above, before these writes
             truncate_metrics(self.folder(r), e_done + 1, kept[j])
             self.open_log(r, kept[j])
@@ -209,7 +209,8 @@ class HostLoop:
             for r in chunk:
                 if not kind.lone:
                     member_folder(self.folder(r))
-                    runlog.write_json(self.folder(r) / runlog.CONFIG, kind.run_info(r))
+                    self.configs[r.name] = runlog.write_config(self.folder(r),
+                                                               kind.run_info(r))
                 self.open_log(r)
         self.state = kind.start(*self.inputs(chunk), self.state, self.wall_offset, self.print_fn,
                                tag, first=not self.compiled)

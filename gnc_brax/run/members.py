@@ -42,6 +42,13 @@ def describe(info: dict) -> str:
     return f"non-finite {info['quantity']} at {where} (epoch {info['epoch']})"
 
 
+def lost_words(status: dict) -> str:
+    """How a run was lost: diverged (``describe``), or replaced at a PBT exploit."""
+    if status.get("replaced"):
+        return f"in epoch {status['epoch']}, replaced at the next exploit"
+    return describe(status)
+
+
 def root_identity(root_info: dict) -> dict:
     """What a run kind's checkpoints record of it (``checkpoint.py``): its config and values,
     its sweep (the device count aside, which a resume may change), its dataset."""
@@ -55,11 +62,11 @@ def plain_json(value):
 
 
 def check_member(kind, r: RunSpec, path: Path, root_config: dict, epochs: int,
-                 finished: bool) -> None:
+                 finished: bool) -> dict:
     """Before a resume writes anything: ``path`` holds member ``r`` of this kind of run (the root's
     recorded config with the member's seed, its traced values) and nothing else, with its
     records of epochs 1 to ``epochs`` in order (fewer where it diverged). ``kind``: the
-    ``kind.RunKind`` whose member it is."""
+    ``kind.RunKind`` whose member it is. -> the member's config.json, as read."""
     what = f"member {r.name} of {path.parent.parent}"
     if not path.is_dir():
         raise ConfigError(f"{what} is missing ({path}); it can't be resumed: start the runs "
@@ -88,6 +95,7 @@ def check_member(kind, r: RunSpec, path: Path, root_config: dict, epochs: int,
                           f"order; refusing to resume")
     if finished and not (path / runlog.PARAMS).is_file():
         raise ConfigError(f"{what} finished but has no {runlog.PARAMS}; refusing to resume")
+    return info
 
 
 def member_folder(path: Path) -> Path:

@@ -221,7 +221,16 @@ def read_file(path, schema) -> dict:
 def read_config(path, settings: bool = True) -> dict:
     """config.json: its sections by ``ConfigFile``, and with ``settings`` its ``config`` by the
     run's own config dataclass (each field's type, range and choices)."""
-    value = _load(Path(path))
+    return checked_config(_load(Path(path)), path, settings)
+
+
+def written_config(text: str, path) -> dict:
+    """``read_config`` of the text just written to config.json at ``path``, from the text."""
+    return checked_config(json.loads(text), path)
+
+
+def checked_config(value, path, settings: bool = True) -> dict:
+    """``read_config`` of config.json's parsed text ``value`` (the file at ``path``)."""
     if isinstance(value, dict) and "config" not in value:  # another tool's config.json
         raise ConfigError(one_line(f"{path}: not a run folder's config.json (it has no field "
                                    f"config)"))

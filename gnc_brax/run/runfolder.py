@@ -246,7 +246,9 @@ def claim(out, fresh: bool, overwrite: bool = False):
             lock_ours = not (out / LOCK).exists() or _lock_is_ours(out)
             if not fresh and manifest.kept(out):
                 check_resumable(out)
-            if fresh or _has_our_config(out):  # a resume of a folder from before manifests
+            # A resume of a folder from before manifests starts one (its config.json is read
+            # for that alone: a folder with a manifest is known ours without it).
+            if fresh or manifest.kept(out) or _has_our_config(out):
                 manifest.start(out)
             fd = _lock(out, lock_ours, fresh)
             if fresh and _contents(out):

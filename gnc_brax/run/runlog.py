@@ -75,6 +75,15 @@ def write_json(path: Path, obj: Dict[str, Any]) -> None:
     atomic_write(path, (json.dumps(plain(obj), indent=2, sort_keys=True) + "\n").encode())
 
 
+def write_config(run_dir, obj: Dict[str, Any]) -> Dict[str, Any]:
+    """Writes ``run_dir``'s config.json -> what ``read_config`` reads back from it (the text
+    written, parsed through the same schema), without reading the file."""
+    text = json.dumps(plain(obj), indent=2, sort_keys=True) + "\n"
+    path = Path(run_dir) / CONFIG
+    atomic_write(path, text.encode())
+    return records.written_config(text, path)
+
+
 def read_config(run_dir) -> Dict[str, Any]:
     """``run_dir``'s config.json, checked (``records.read_config``)."""
     return records.read_config(Path(run_dir) / CONFIG)

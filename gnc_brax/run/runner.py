@@ -159,13 +159,14 @@ def run_identity(config: TrainConfig, hyper_values: dict) -> dict:
 
 def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: bool = False,
               print_fn: Callable[[str], None] = print, env=None,
-              checkpoints: Optional["checkpoint.Schedule"] = None, resume: bool = False,
+              checkpoints: Optional["checkpoint.Schedule"] = None,
+              resume: Optional[dict] = None,
               stop_after_epochs: Optional[int] = None,
               loggers: Sequence[str] = logs.DEFAULT,
               on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
               randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume``, through the one host loop (``host_loop.drive``) as a batch of
+    checkpoint with ``resume`` (its config.json as ``run.resumed`` read it), through the one host loop (``host_loop.drive``) as a batch of
     one. ``checkpoints`` says when to write (default: every 10 minutes of wall clock, after the
     last epoch and on a stop). ``stop_after_epochs`` acts like a SIGTERM there (for tests).
     ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
