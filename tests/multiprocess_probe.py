@@ -50,7 +50,8 @@ def main():
     from gnc_brax.sweeps import run_sweep
 
     r = resumed_request(out / "run", 200 + 3 * 5 * 8)
-    resumed = train_run(r.config, r.hyper, out / "run", resume=r.info, checkpoints=r.checkpoints,
+    config, hyper = r.config, r.hyper
+    resumed = train_run(config, hyper, out / "run", resume=r.info, checkpoints=r.checkpoints,
                         print_fn=lambda _: None)
     state = resumed["state"]
     env_leaf = jax.tree_util.tree_leaves(state.env_state)[0]
