@@ -78,9 +78,9 @@ def typed(action, name: str, value):
 
 
 def from_keywords(env, values: dict, *, swept: dict = None, pbt=False) -> RunRequest:
-    """``env`` (a name, or the ``EnvSpec`` of a user's object: ``registry.user_spec``), ``values`` (keywords: ours or Brax's names, None for not
-    given) and a sweep's ``swept`` lists -> the request; ``pbt``: False, True or the
-    evaluations between exploits."""
+    """``env`` (a name, or the ``EnvSpec`` of a user's object: ``registry.user_spec``),
+    ``values`` (keywords: ours or Brax's names, None for not given) and a sweep's ``swept``
+    lists -> the request; ``pbt``: False, True or the evaluations between exploits."""
     from gnc_brax import cli  # lazy: jax
     parser = cli.build_parser()
     args = parser.parse_args([])
@@ -102,5 +102,6 @@ def from_keywords(env, values: dict, *, swept: dict = None, pbt=False) -> RunReq
         args.pbt_every = int(pbt)
     sweep = [(name, list(v)) for name, v in (swept or {}).items()]
     config, hyper, axes = cli.checked(args, sweep, env=user)
-    return RunRequest(registry.spec_for(config.env, user), config, hyper, axes, args.seeds, args.runs_per_batch, args.pbt_every,
-                      cli.checkpoint_schedule(args), tuple(args.logger))
+    return RunRequest(registry.spec_for(config.env, user), config, hyper, axes, args.seeds,
+                      args.runs_per_batch, args.pbt_every, cli.checkpoint_schedule(args),
+                      tuple(args.logger))

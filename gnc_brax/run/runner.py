@@ -166,9 +166,10 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
               randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume`` (its config.json as ``run.resumed`` read it), through the one host loop (``host_loop.drive``) as a batch of
-    one. ``checkpoints`` says when to write (default: every 10 minutes of wall clock, after the
-    last epoch and on a stop). ``stop_after_epochs`` acts like a SIGTERM there (for tests).
+    checkpoint with ``resume`` (its config.json as ``run.resumed`` read it), through the one
+    host loop (``host_loop.drive``) as a batch of one. ``checkpoints`` says when to write
+    (default: every 10 minutes of wall clock, after the last epoch and on a stop).
+    ``stop_after_epochs`` acts like a SIGTERM there (for tests).
     ``loggers``: where the records go beside metrics.jsonl (a resume keeps the run's own);
     ``on_record`` is called with each epoch's record once it is written. ``env`` (the
     request's ``EnvSpec``), ``eval_env``, ``randomization_fn``: as ``loop.make_train``'s."""
