@@ -21,7 +21,8 @@ def main(argv=None) -> int:
         if any(a == "--offline" or a.startswith("--offline=") for a in argv):
             from gnc_brax.offline.cli import main as offline_main
             return offline_main(argv)
-        from gnc_brax.entry import diverged_exit, run_entry, use_compile_cache
+        from gnc_brax.compile_cache import use_compile_cache
+        from gnc_brax.run.entry import diverged_exit, run_entry
         return run_entry("train.py", lambda: train(argv, diverged_exit, use_compile_cache))
     finally:
         console.doing(None)  # done: nothing more to say (an in-process caller goes on quietly)
@@ -41,7 +42,7 @@ def other_process(argv) -> bool:
 def train(argv, diverged_exit, use_compile_cache) -> int:
     from gnc_brax.cli import parse
     args, config, hyper, axes = parse(argv)
-    from gnc_brax.run import distributed
+    from gnc_brax import distributed
     distributed.initialize(distributed.launch_settings(
         args.coordinator, args.num_processes, args.process_id))
     if args.list_envs:
@@ -65,7 +66,7 @@ def train(argv, diverged_exit, use_compile_cache) -> int:
 def train_or_resume(args, config, hyper, axes, print_fn, diverged_exit) -> int:
     from gnc_brax.cli import checkpoint_schedule, default_out
     if args.resume is not None:
-        from gnc_brax.run.resumed import resumed
+        from gnc_brax.records.resumed import resumed
         r = resumed(args.resume, args.num_timesteps, env=args.env)  # --env: named again
         if r.kind == "offline":
             from gnc_brax.offline.cli import resume_offline

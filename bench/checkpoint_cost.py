@@ -33,7 +33,7 @@ def main():
     import jax
     import jax.numpy as jnp
     from gnc_brax import replay
-    from gnc_brax.run import checkpoint
+    from gnc_brax.records import checkpoint
 
     buf = replay.init(args.capacity, args.obs_size, args.action_size)
     keys = iter(jax.random.split(jax.random.PRNGKey(0), 16))

@@ -14,7 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gnc_brax import stats  # noqa: E402
-from gnc_brax.run import runlog  # noqa: E402
+from gnc_brax.records import runlog  # noqa: E402
 from gnc_brax.verdict import compare_pair  # noqa: E402
 
 

@@ -26,7 +26,7 @@ def main():
     import jax
     from gnc_brax.config import make_hyper
     from gnc_brax.loop import make_train
-    from gnc_brax.run import epoch_progress
+    from gnc_brax import epoch_progress
 
     config = epoch_job.config_of(args)
     trainer = make_train(config)

@@ -44,7 +44,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", required=True)
     args = p.parse_args()
-    from gnc_brax.run.runlog import atomic_write
+    from gnc_brax.records.runlog import atomic_write
     path = Path(args.json)
     out = json.loads(path.read_text()) if path.exists() else {}
     for env in args.envs:

@@ -18,7 +18,7 @@ def main() -> int:
     import numpy as np
     from gnc_brax import stats, verdict
     from gnc_brax.mechanism_report import run_folders
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     p = argparse.ArgumentParser(prog="python bench/ratio_figure.py",
                                 description=__doc__.splitlines()[0])
     p.add_argument("folders", nargs="+")
@@ -38,7 +38,7 @@ def main() -> int:
             label = f"gnc beta={beta:g}" + (" (SAC)" if beta == 0 else "")
             groups.setdefault(label, {}).setdefault(ratio, []).append(
                 stats.run_score(runlog.read_metrics(run)))
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     out, png = Path(args.out), f"ratio_{env.replace('/', '_')}.png"
     manifest.claim_outputs(out, ["ratio.md", png])  # a user's file of those names: refused
     stats.plot_final_vs_param(out / png,

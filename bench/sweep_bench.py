@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def timed_sweep(config, hyper, runs: int, out: Path) -> dict:
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     from gnc_brax.sweeps import run_sweep
     start = time.perf_counter()
     run_sweep(config, hyper, [], runs, out, print_fn=lambda line: print(line, flush=True))

@@ -20,7 +20,7 @@ GOAL = 3.0  # 10 runs in at most 3x the wall time of one
 
 
 def timing(run_dir: Path) -> dict:
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     metrics = runlog.read_metrics(run_dir)
     if not metrics:
         raise SystemExit(f"sweep_cost: error: {run_dir} has no epochs recorded")

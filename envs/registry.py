@@ -302,3 +302,14 @@ def list_envs() -> str:
     if not playground.installed():
         lines.append(f"(the {playground.PREFIX} envs need MuJoCo Playground: {playground.EXTRA})")
     return "\n".join(lines)
+
+
+def env_of(environment) -> tuple:
+    """-> (name recorded in config.json, the ``EnvSpec`` of a user's object or None). A string
+    is a registry name or ``package.module:function``; an object becomes a spec that the
+    request carries (``user_spec``): nothing is registered for the process."""
+    if isinstance(environment, str):
+        return named(environment), None
+    cls = type(environment)
+    name = f"{PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
+    return name, user_spec(environment, name)

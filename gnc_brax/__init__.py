@@ -26,7 +26,7 @@ def __getattr__(name):  # imported on first use, so that importing the package s
         from gnc_brax.run.driver import Interrupted  # lazy: jax
         return Interrupted
     if name == "export_onnx":
-        from gnc_brax import export  # lazy: jax
+        from gnc_brax.inspection import export  # lazy: jax
         return export.export_onnx
     if name in __all__:
         from gnc_brax import api  # lazy: api's modules import this package first

@@ -24,17 +24,7 @@ from gnc_brax.errors import ConfigError
 from gnc_brax.run import console
 from gnc_brax.request import BRAX_NAMES
 from envs import registry
-
-def env_of(environment) -> tuple:
-    """-> (name recorded in config.json, the ``EnvSpec`` of a user's object or None). A string
-    is a registry name or ``package.module:function``; an object becomes a spec that the
-    request carries (``registry.user_spec``): nothing is registered for the process."""
-    if isinstance(environment, str):
-        return registry.named(environment), None
-    cls = type(environment)
-    name = f"{registry.PYTHON_PREFIX}{cls.__module__}.{cls.__qualname__}"
-    return name, registry.user_spec(environment, name)
-
+from envs.registry import env_of
 
 def checked_given(eval_env, randomization_fn):
     """-> ``eval_env`` adapted as ``environment`` is; a TypeError naming the argument."""
@@ -131,7 +121,7 @@ def resumed_settings(resume: str, num_timesteps: Optional[int], name: str, given
     """``gnc_brax.train(resume=...)``'s ``Resumed``: the run's own request; ``given``, the
     keywords that would change it, refused; ``user``: the spec of the env object handed over
     again; ``same`` (algo, seed), where given, its own."""
-    from gnc_brax.run.resumed import resumed  # lazy: jax
+    from gnc_brax.records.resumed import resumed  # lazy: jax
     if given:
         raise ConfigError(f"resume continues the run as it was configured (only "
                           f"num_timesteps may raise its budget); drop {', '.join(given)}")
@@ -186,8 +176,9 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     a jittable ``policy(obs, key) -> (action, {})`` with the normalizer inside.
     """
     from gnc_brax import logs  # lazy: jax
-    from gnc_brax.run import runlog  # lazy: jax
+    from gnc_brax.records import runlog  # lazy: jax
     from gnc_brax.request import from_keywords  # lazy: jax
+    from gnc_brax.inspection.policy import make_policy_fn  # lazy: jax
     from gnc_brax.run.runner import train_run  # lazy: jax
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
     print_fn = console.guarded(print_fn)  # a script piped to grep: a closed stdout costs nothing
@@ -247,8 +238,8 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     setting: seeds, diverged, mean, std, 95% CI], "diverged": [names]}``: a diverged member is
     counted and scored by its last finite evaluation, never dropped."""
     from gnc_brax import logs, pbt_report  # lazy: jax
-    from gnc_brax.run import runlog  # lazy: jax
-    from gnc_brax.run.members import run_status  # lazy: jax
+    from gnc_brax.records import runlog  # lazy: jax
+    from gnc_brax.records.members import run_status  # lazy: jax
     from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.loop import make_train  # lazy: jax
     from gnc_brax.sweeps import run_sweep  # lazy: jax
@@ -312,7 +303,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
 def resumed_sweep(resume, name: str, values: dict, out, user=None) -> tuple:
     """The ``Resumed`` of the sweep in ``resume``; ``user``: the spec of the env object handed
     over again."""
-    from gnc_brax.run.resumed import resumed  # lazy: jax
+    from gnc_brax.records.resumed import resumed  # lazy: jax
     if values or out is not None:
         given = sorted(values) + (["out"] if out is not None else [])
         raise ConfigError(f"resume continues the sweep as it was configured; drop "
@@ -324,66 +315,14 @@ def resumed_sweep(resume, name: str, values: dict, out, user=None) -> tuple:
     return r
 
 
-def make_policy_fn(trainer, hyper_values: dict):
-    """Brax's ``make_policy``: ``(params, deterministic=True) -> policy(obs, key)``."""
-    from gnc_brax import normalizer  # lazy: jax
-    from gnc_brax.config import make_hyper  # lazy: jax
-    hyper = make_hyper(trainer.config.algo, hyper_values)
-    norm_on = trainer.config.normalize_obs
-
-    def make_policy(params, deterministic: bool = True):
-        def policy(obs, key=None):
-            x = normalizer.apply(params["normalizer"], obs, norm_on)
-            if deterministic:
-                return trainer.agent.act(params, hyper, x, None), {}
-            return trainer.agent.explore(params, hyper, x, key), {}
-        return policy
-    return make_policy
-
-
 def load_policy(run_dir, environment=None):
     """A run's ``(make_policy, params)``, read from its folder: a finished run's final
     parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
     running run). ``environment``: for an env the registry does not know, the object that
-    ``gnc_brax.train`` was given; a name or object of another env than the run's is refused."""
-    from gnc_brax.run import runlog  # lazy: jax
-    from gnc_brax.config import default_hyper  # lazy: jax
-    from gnc_brax.inspection.run import InspectError, load_params, open_run, restore  # lazy: jax
-    name, user = (None, None) if environment is None else env_of(environment)
-    try:
-        run = open_run(run_dir, user=user)
-        if name is not None and name != run.config.env:  # never ignored
-            raise ConfigError(f"environment {name!r}: the run in {run.path} trained "
-                              f"{run.config.env}; pass that env, or leave environment out for "
-                              f"an env the registry knows")
-        own = default_hyper(run.config.algo)
-        hyper = {k: v for k, v in run.info.get("hyper", {}).items() if k in own}
-        if (run.path / runlog.PARAMS).exists() or not _has_checkpoint(run.path):
-            trainer, params = restore(run, load_params(run))
-        else:
-            trainer, params = _from_checkpoint(run, hyper)
-    except InspectError as e:
-        raise ValueError(str(e)) from None
-    return make_policy_fn(trainer, hyper), params
+    ``gnc_brax.train`` was given; a name or object of another env than the run's is refused.
+    (``gnc_brax.inspection.policy`` reads it.)"""
+    from gnc_brax.inspection.policy import load_policy  # lazy: jax
+    return load_policy(run_dir, environment)
 
 
-def _has_checkpoint(run_dir: Path) -> bool:
-    from gnc_brax.run import checkpoint  # lazy: jax
-    return checkpoint.latest(run_dir) is not None
-
-
-def _from_checkpoint(run, hyper_values: dict):
-    """(trainer, saved parts) of the run's latest checkpoint, verified as a resume verifies it."""
-    import jax
-    from gnc_brax.run import checkpoint  # lazy: jax
-    from gnc_brax.config import make_hyper  # lazy: jax
-    from gnc_brax.loop import make_train  # lazy: jax
-    from gnc_brax.run.runner import run_identity  # lazy: jax
-    trainer = make_train(run.config, env=run.spec)
-    hyper = make_hyper(run.config.algo, hyper_values)
-    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)
-    state, _, _ = checkpoint.restore(run.path, template, run_identity(run.config, hyper_values))
-    return trainer, trainer.saved(state)
-
-
-__all__ = ["train", "sweep", "load_policy", "BRAX_NAMES"]  # export_onnx: gnc_brax/export.py
+__all__ = ["train", "sweep", "load_policy", "BRAX_NAMES"]  # export_onnx: gnc_brax/inspection/export.py

@@ -9,7 +9,8 @@ from typing import List, Optional, Tuple
 import numpy as np
 
 from gnc_brax import logs, pbt
-from gnc_brax.run.checkpoint import DEFAULT_INTERVAL_S, Schedule
+from gnc_brax.compile_cache import COMPILE_CACHE_HELP, default_compile_cache
+from gnc_brax.records.checkpoint import DEFAULT_INTERVAL_S, Schedule
 from gnc_brax.config import (ALGOS, ConfigError, TrainConfig, algo_defaults, check_read,
                              default_hyper, hyper_fields, validate_config, validate_hyper)
 from envs.registry import REGISTRY, named
@@ -220,14 +221,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--list_envs", action="store_true",
                         help="print the available envs and exit")
     launch = parser.add_argument_group(
-        "multi-process launch (one command per process; see gnc_brax/run/distributed.py)")
+        "multi-process launch (one command per process; see gnc_brax/distributed.py)")
     launch.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                         help="address of process 0's coordinator [env GNC_COORDINATOR]")
     launch.add_argument("--num_processes", type=parse_int, default=None, metavar="N",
                         help="processes in the run [env GNC_NUM_PROCESSES]")
     launch.add_argument("--process_id", type=parse_int, default=None, metavar="I",
                         help="this process's index, 0 to N-1 [env GNC_PROCESS_ID]")
-    from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache  # lazy: pydantic
     parser.add_argument("--compile_cache", default=default_compile_cache(), help=COMPILE_CACHE_HELP)
     parser.argument_default = None
     return parser
@@ -316,7 +316,7 @@ def check_schedule_flags(args: argparse.Namespace) -> None:
 
 def parse(argv: Optional[List[str]] = None):
     """-> (args, config, hyper, sweep axes or None)."""
-    from gnc_brax.sweeps import sweep_pairs  # lazy: pydantic
+    from gnc_brax.axes import sweep_pairs  # lazy: pydantic
     args = build_parser().parse_args(argv)
     if args.list_envs:
         given = run_flags(args, besides=())
@@ -356,7 +356,7 @@ def checked(args: argparse.Namespace, sweep, env=None) -> tuple:
     (``request.from_keywords``, with ``env`` the ``EnvSpec`` of a user's object), and
     ``sweep``'s (name, values) pairs -> (config, hyper, sweep axes or None), every rule
     checked; ``args``' seeds, logger and pbt_every filled in."""
-    from gnc_brax.sweeps import checked_axes  # lazy: pydantic
+    from gnc_brax.axes import checked_axes  # lazy: pydantic
     check_schedule_flags(args)
     rate = getattr(args, "learning_rate", None)
     if rate is not None and not args.lr_actor == args.lr_critic == rate:

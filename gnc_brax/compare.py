@@ -21,14 +21,15 @@ from typing import Dict, List
 import numpy as np
 
 from gnc_brax import stats, verdict
-from gnc_brax.run import manifest, runlog, checkpoint, records
+from gnc_brax.records import manifest, runlog, checkpoint, schemas
 from gnc_brax.config import ALGOS, ConfigError, default_hyper
 from gnc_brax.errors import one_line
 from gnc_brax.run.driver import Interrupted
 from gnc_brax.cli import OneLineParser, parse_int, parse
-from gnc_brax.sweeps import run_sweep, exact_text
-from gnc_brax.run.members import run_status
-from gnc_brax.run.resumed import resumed
+from gnc_brax.axes import exact_text
+from gnc_brax.sweeps import run_sweep
+from gnc_brax.records.members import run_status
+from gnc_brax.records.resumed import resumed
 from envs import get_spec, UnknownEnvError
 from envs.registry import named
 
@@ -224,7 +225,7 @@ def check_ours(out: Path) -> None:
 
 
 def read_compare(out: Path) -> dict:
-    return records.read_file(out / "compare.json", records.CompareFile)
+    return schemas.read_file(out / "compare.json", schemas.CompareFile)
 
 
 def check_settings(out: Path, args) -> None:

@@ -82,8 +82,7 @@ def score_matrix(normalized, row: str, envs: List[str]) -> np.ndarray:
 def view(normalized, reps: int = REPS) -> dict:
     import warnings
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
-    from rliable import library as rly
-    from rliable import metrics
+    from rliable import library as rly, metrics
     envs = sorted(normalized)
     common = sorted(set.intersection(*(set(normalized[e]["rows"]) for e in envs)))
     left_out = sorted(set.union(*(set(normalized[e]["rows"]) for e in envs)) - set(common))
@@ -185,10 +184,10 @@ def figure(path: Path, result) -> None:
 def report(folders: List[Path], references: Path, out: Path, reps: int = REPS) -> str:
     """cross_task.{md,json,png} in ``out`` (made if missing) -> the tables. ``references``:
     bench/random_scores.py's file."""
-    from gnc_brax.run import records  # lazy: pydantic
-    refs = records.read_file(references, records.ReferencesFile)
+    from gnc_brax.records import schemas  # lazy: pydantic
+    refs = schemas.read_file(references, schemas.ReferencesFile)
     normalized = normalize(read_tasks(folders), refs)
-    from gnc_brax.run import manifest, runlog  # lazy: jax
+    from gnc_brax.records import manifest, runlog  # lazy: jax
     manifest.claim_outputs(out, list(OUTPUTS))
     print(f"cross_task: {len(normalized)} tasks, rliable's stratified bootstrap, {reps} draws "
           f"(a minute or two on a CPU at the default)", file=sys.stderr, flush=True)

@@ -26,8 +26,8 @@ from gnc_brax.config import (Schedule, TrainConfig, resolve_action_cube, resolve
                              resolve_impl, schedule)
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)
-from gnc_brax.run import epoch_progress
-from gnc_brax.run.distributed import device_count
+from gnc_brax import epoch_progress
+from gnc_brax.distributed import device_count
 
 EVAL_PHYSICS_STREAM = 0xE75E  # the evaluation envs' randomized physics: from the seed alone
 

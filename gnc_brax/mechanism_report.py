@@ -23,7 +23,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from gnc_brax.errors import one_line
-from gnc_brax.run import runlog, manifest
+from gnc_brax.records import runlog, manifest
 from gnc_brax.stats import mean_ci, MIN_SEEDS_FOR_BAND, curve_band, spread_words, run_score
 from gnc_brax.verdict import compare_pair
 

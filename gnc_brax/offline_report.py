@@ -33,7 +33,7 @@ import numpy as np
 from gnc_brax.errors import ConfigError, one_line
 from gnc_brax.stats import padded_curve, run_score, mean_ci, curve_band
 from gnc_brax import verdict
-from gnc_brax.run import manifest
+from gnc_brax.records import manifest
 
 CLAIMED = "gnc-bc"
 BASELINES = ("td3-bc", "iql", "bcq")
@@ -52,7 +52,7 @@ class ReportError(ConfigError):
 
 def read_cell(folder: Path) -> dict:
     """One cell: each seed's final normalized score, curve, and whether it diverged."""
-    from gnc_brax.run import runlog  # lazy: jax
+    from gnc_brax.records import runlog  # lazy: jax
     runs = sorted((folder / "runs").glob("*/metrics.jsonl")) if (folder / "runs").is_dir() \
         else ([folder / "metrics.jsonl"] if (folder / "metrics.jsonl").is_file() else [])
     if not runs:
@@ -142,8 +142,7 @@ def aggregate(setting_cells: Dict[str, Dict[str, dict]], reps: int) -> dict:
     """rliable over datasets: IQM and its CI per algorithm, P(GNC-BC > X)."""
     import warnings
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
-    from rliable import library as rly
-    from rliable import metrics
+    from rliable import library as rly, metrics
     datasets_ = sorted(setting_cells)
     algos = sorted(set.intersection(*(set(a) for a in setting_cells.values())))
     seeds = {a: {len(setting_cells[d][a]["final"]) for d in datasets_} for a in algos}
@@ -237,7 +236,7 @@ def setting_text(setting: str, rows: List[dict], agg: dict) -> str:
 
 
 def task_of(dataset: str) -> str:
-    from gnc_brax.datasets import KINDS  # lazy: jax
+    from gnc_brax.records.datasets import KINDS  # lazy: jax
     for kind in sorted(KINDS, key=len, reverse=True):
         if dataset.endswith(f"-{kind}"):
             return dataset[:-len(kind) - 1]

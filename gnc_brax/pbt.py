@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import distributed
+from gnc_brax import distributed
 
 FACTORS = (0.8, 1.25)
 STREAM = 0x9B7  # the draws' own stream beside the seed and the exploit index

@@ -10,13 +10,13 @@ import numpy as np
 
 from gnc_brax import stats
 from gnc_brax.pbt import ranking
-from gnc_brax.run import runlog, records
-from gnc_brax.run.members import run_status
+from gnc_brax.records import runlog, schemas
+from gnc_brax.records.members import run_status
 
 
 def read(root: Path) -> dict:
     """pbt.json, through its schema."""
-    return records.read_file(Path(root) / "pbt.json", records.PbtFile)
+    return schemas.read_file(Path(root) / "pbt.json", schemas.PbtFile)
 
 
 def lineage(records: Dict[str, List[dict]], best: str) -> List[dict]:

@@ -13,7 +13,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from gnc_brax.run import manifest, runlog
+from gnc_brax.records import manifest, runlog
 from gnc_brax.errors import one_line
 
 FIGSIZE = (12.0, 4.5)  # inches; at DPI the PNG is 1200 x 450 pixels

@@ -7,8 +7,8 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from gnc_brax import stats
-from gnc_brax.run import runlog
-from gnc_brax.run.members import run_status
+from gnc_brax.records import runlog
+from gnc_brax.records.members import run_status
 
 LABELS = {"eval_return": "eval return", "normalized_score": "normalized score"}
 PREFIX = {"eval_return": "", "normalized_score": "score_"}  # summary.csv's column names

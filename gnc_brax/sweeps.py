@@ -4,100 +4,24 @@ devices, sharded) run axis of the same jitted loop.
     python train.py --env hopper --algo gnc --sweep beta=0,0.01,0.05,0.1,0.2 --seeds 5
 """
 import dataclasses
-import itertools
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from gnc_brax import logs, pbt, pbt_report
-from gnc_brax.run import distributed, runlog
+from gnc_brax import distributed, logs, pbt, pbt_report
+from gnc_brax.axes import expand
+from gnc_brax.records import runlog
 from gnc_brax.summary import summarize
-from gnc_brax.config import (ConfigError, TrainConfig, check_read, default_hyper, make_hyper,
-                             validate_hyper)
+from gnc_brax.config import ConfigError, TrainConfig, make_hyper
 from gnc_brax.run.host_loop import drive
 from envs import spec_for
 from gnc_brax.run.kind import RunKind
-from gnc_brax.run.members import RunSpec
+from gnc_brax.records.members import RunSpec
 from gnc_brax.run.programs import RUN_ONCE
 from gnc_brax.run.runner import (MEMORY_FRACTION, cpu_hint, device_memory_bytes,
                              estimate_buffer_bytes, resolved_config)
-
-def sweep_pairs(items: Sequence[str]) -> List[Tuple[str, List[str]]]:
-    """``["beta=0,0.1"]`` -> ``[("beta", ["0", "0.1"])]``: --sweep's text split, not checked."""
-    pairs = []
-    for item in items:
-        name, sep, values = item.partition("=")
-        if not sep or not values.strip():
-            raise ConfigError(f"--sweep {item!r}: write NAME=V1,V2,... (e.g. beta=0,0.05,0.1)")
-        pairs.append((name.strip().lstrip("-"), values.split(",")))
-    return pairs
-
-
-def parse_axes(items: Sequence[str], algo: str, config_cls=TrainConfig,
-               settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
-    """``["beta=0,0.1", "alpha=0.1,0.2"]`` -> ``[("beta", [0, .1]), ("alpha", [.1, .2])]``."""
-    return checked_axes(sweep_pairs(items), algo, config_cls, settings)
-
-
-def checked_axes(pairs, algo: str, config_cls=TrainConfig,
-                 settings: Optional[dict] = None) -> List[Tuple[str, List[float]]]:
-    """(name, values) pairs, each value a number or its text -> the sweep's axes; only traced
-    hyperparameters that ``algo`` reads with ``settings`` (the run's config)."""
-    static = {f.name for f in dataclasses.fields(config_cls)}
-    sweepable = ", ".join(default_hyper(algo))
-    axes, seen = [], set()
-    for name, values in pairs:
-        if name in static:
-            raise ConfigError(
-                f"--sweep {name}: can't be swept, it is static (it fixes array shapes or the "
-                f"program, which all runs of a sweep share); sweepable: {sweepable}")
-        check_read(config_cls, algo, [name], settings or {})
-        if name not in default_hyper(algo):
-            raise ConfigError(f"--sweep {name}: unknown hyperparameter; sweepable: {sweepable}")
-        if name in seen:
-            raise ConfigError(f"--sweep {name} given twice")
-        seen.add(name)
-        parsed = []
-        for given in values:
-            try:
-                if isinstance(given, bool):  # float(True) is 1.0: a slip, not a value
-                    raise ValueError
-                value = float(given)
-            except (TypeError, ValueError):
-                raise ConfigError(f"--sweep {name}: not a number: {given!r}") from None
-            validate_hyper(algo, {name: value})
-            twin = [v for v in parsed if np.float32(v) == np.float32(value)]
-            if twin:
-                same = "the same value" if twin[0] == value else \
-                    "the same value in float32, the precision runs use"
-                raise ConfigError(f"--sweep {name}: {twin[0]!r} and {value!r} are {same}; "
-                                  f"each value once")
-            parsed.append(value)
-        axes.append((name, parsed))
-    return axes
-
-
-def exact_text(value: float) -> str:
-    """'0.1', '1e+09', '0.1000001': short where that reads back as the value, else repr (which
-    always does), so that two values never share a run name."""
-    short = f"{value:g}"
-    return short if float(short) == value else repr(float(value))
-
-
-def expand(axes, num_seeds: int, first_seed: int, base_hyper: Dict[str, float]) -> List[RunSpec]:
-    names = [name for name, _ in axes]
-    runs = []
-    for values in itertools.product(*[v for _, v in axes]):
-        swept = dict(zip(names, values))
-        for seed in range(first_seed, first_seed + num_seeds):
-            label = "_".join(f"{k}={exact_text(v)}" for k, v in swept.items())
-            name = f"{label}_seed={seed}" if label else f"seed={seed}"
-            runs.append(RunSpec(name, seed, {**base_hyper, **swept}, swept))
-    return runs
-
 
 def stack_hypers(algo: str, runs: Sequence[RunSpec]):
     """Every run's full ``Hyper`` (the fields the algorithm does not read too), stacked: each

@@ -48,7 +48,7 @@ import pytest  # noqa: E402
 @pytest.fixture(autouse=True)
 def _jax_cache_config_restored():
     """An in-process ``train.main`` sets jax's cache folder for the whole worker
-    (``entry.use_compile_cache``): the next test must not inherit it (a relative one, drawn by
+    (``compile_cache.use_compile_cache``): the next test must not inherit it (a relative one, drawn by
     test_entry_points, put this machine's compile times in the repository's ``x.png/``)."""
     import jax
     names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")

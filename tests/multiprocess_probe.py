@@ -17,7 +17,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import train  # noqa: E402
-from gnc_brax.run import distributed  # noqa: E402
+from gnc_brax import distributed  # noqa: E402
 
 FLAGS = ["--env", "point_mass", "--num_envs", "8", "--batch_size", "64",
          "--grad_updates_per_step", "4", "--hidden_size", "32", "--num_eval_envs", "8",
@@ -45,7 +45,7 @@ def main():
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         code = train.main(FLAGS + launch + ["--out", str(out / "run")])
-    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.records.resumed import resumed as resumed_request
     from gnc_brax.run.runner import train_run
     from gnc_brax.sweeps import run_sweep
 

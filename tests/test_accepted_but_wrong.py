@@ -22,7 +22,7 @@ import pytest
 
 import gnc_brax
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.run import checkpoint, runfolder, runlog
+from gnc_brax.records import checkpoint, runfolder, runlog
 from tests.test_api import TINY, Drift
 
 CLI_TINY = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "--num_evals", "2",
@@ -35,7 +35,7 @@ CLI_TINY = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", "96", "
 def write_run(path, env="point_mass", **extra):
     """A run folder's config.json as our runs write it (nothing trained; its manifest too):
     enough for every check that reads a folder before a run starts."""
-    from gnc_brax.run import manifest, runlog
+    from gnc_brax.records import manifest, runlog
     if manifest.kept(path.parent):  # a sweep's member: its runs/ entered as our runs do
         manifest.enter(path.parent, path.name, "folder")  # (before it exists, as ours are)
     path.mkdir(parents=True)
@@ -50,7 +50,7 @@ def write_sweep(root):
     """A sweep's root and its one member, as host_loop.drive writes them."""
     write_run(root, sweep={"axes": [{"name": "beta", "values": [0.0]}], "seeds": 1,
                            "runs": ["beta=0_seed=0"], "runs_per_batch": 1, "devices": 1})
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     manifest.subfolder(root, "runs")
     write_run(root / "runs" / "beta=0_seed=0",
               sweep_run={"swept": {"beta": 0.0}, "seed": 0})
@@ -286,7 +286,7 @@ def test_resume_with_its_own_budget_is_refused(tmp_path, no_start, capsys):
     """``--resume RUN --num_timesteps N`` where N makes the run's own epochs changes nothing,
     as ``--beta`` at its own value would: refused, as every other flag beside --resume."""
     import train
-    from gnc_brax.run import checkpoint as ckpt
+    from gnc_brax.records import checkpoint as ckpt
     run = write_run(tmp_path / "run", run={"checkpoint": ckpt.Schedule().as_dict()})
     (run / "checkpoints" / "1").mkdir(parents=True)  # a step folder: "has a checkpoint"
     own = runlog.read_config(run)["config"]["num_timesteps"]

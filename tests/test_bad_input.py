@@ -148,7 +148,7 @@ def test_datasets_make_refuses_a_bad_out_or_size_in_one_line(tmp_path, monkeypat
 
 def test_two_makes_into_one_folder_and_a_full_disk(tmp_path, monkeypatch):
     import fcntl
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     (tmp_path / "data").mkdir()
     manifest.start(tmp_path / "data")  # as the other make did before it took its lock
     manifest.enter(tmp_path / "data", ".point_mass.make.lock")

@@ -26,7 +26,7 @@ import pytest
 
 from gnc_brax import agents, replay
 from gnc_brax.config import TrainConfig, algo_defaults, make_hyper
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.offline_config import OfflineConfig
 from gnc_brax.types import Transition
 from gnc_brax.updates import target_update
 from tests.test_agents_reference import _batch, _transition  # four transitions, as there

@@ -15,9 +15,9 @@ from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 import train
 from envs.tiny import PointMass
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.records import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
-from gnc_brax.run.resumed import resumed
+from gnc_brax.records.resumed import resumed
 from gnc_brax.run.runner import Interrupted, NonFiniteError, resume_config, train_run
 from tests.test_golden import LONG_ONLINE
 from tests.test_loggers import assert_events_match_metrics

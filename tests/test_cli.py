@@ -9,7 +9,7 @@ import pytest
 
 import train
 from envs import REGISTRY
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gnc_brax import compare, verdict
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 
 
 TINY = ("--num_evals 2 --num_envs 4 --batch_size 16 --grad_updates_per_step 2 "
@@ -87,7 +87,7 @@ def test_a_cell_cut_short_continues_from_its_checkpoint(tmp_path):
     cell = out / "cells" / "point_mass" / "sac"
     args = compare.parse_args(argv)
     parsed, config, hyper, axes = parse(compare.cell_argv("point_mass", "sac", args))
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     from gnc_brax.run.driver import Interrupted
     out.mkdir()
     manifest.start(out)  # the folders as compare.main makes them
@@ -166,7 +166,7 @@ def test_a_non_finite_evaluation_mid_run_is_a_gap_not_a_crash(tmp_path):
     at 82K steps while its parameters stayed finite): the sweep's summary and the comparison
     plot it as a gap, keep the seed, and score it by its last evaluation."""
     from gnc_brax import stats, summary
-    from gnc_brax.run.members import RunSpec
+    from gnc_brax.records.members import RunSpec
     returns = {"seed=0": [10.0, None, 30.0], "seed=1": [12.0, 20.0, 28.0]}
     for name, ys in returns.items():
         d = tmp_path / "cells" / "point_mass" / "sac" / "runs" / name

@@ -87,9 +87,9 @@ def no_run_folders(stubbed, monkeypatch, tmp_path):  # noqa: F811 (the fixture a
     """Beyond ``stubbed``: no process group is joined, no dataset or run folder is read, no
     plot drawn and no comparison cell run."""
     from envs import get_spec
-    from gnc_brax import compare, datasets, plot
+    from gnc_brax import compare, plot, distributed
+    from gnc_brax.records import datasets
     from gnc_brax.offline import cli as offline_cli
-    from gnc_brax.run import distributed
 
     def dataset_for(path, env):
         spec = get_spec(env or "hopper")

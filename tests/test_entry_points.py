@@ -4,8 +4,7 @@ one line on stderr, never a traceback: ``train.py`` (training, ``--eval``, ``--o
 ``gnc_brax.inspection``. What would train, collect or compile is stubbed: the parsing and
 every check before it run for real (issue 29)."""
 import pytest
-from hypothesis import HealthCheck, example, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 VALUES = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "1e15", "abc", "", " ", "point_mass",
                                     "gnc", "gnc-bc", "sac", "beta=0,0.1", "all", "true",
@@ -65,8 +64,7 @@ def stubbed(monkeypatch, tmp_path):
     import gnc_brax.offline.collect as collect
     import gnc_brax.run.runner as runner
     import gnc_brax.sweeps as sweeps
-    from gnc_brax import export
-    from gnc_brax.inspection import cli as inspection_cli
+    from gnc_brax.inspection import export, cli as inspection_cli
     monkeypatch.setattr(runner, "train_run", lambda *a, **k: None)
     monkeypatch.setattr(sweeps, "run_sweep", lambda *a, **k: {"table": [], "diverged": []})
     monkeypatch.setattr(offline_cli, "train_offline", lambda *a, **k: {"diverged": []})

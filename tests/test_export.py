@@ -1,4 +1,4 @@
-"""The ONNX export (gnc_brax/export.py): for every online algorithm the file's actions in
+"""The ONNX export (gnc_brax/inspection/export.py): for every online algorithm the file's actions in
 onnxruntime equal JAX's deterministic policy on 1,000 random observations (within 1e-5), with a
 normalizer far from the identity so that leaving it out fails; bad paths are one line."""
 import numpy as np
@@ -28,10 +28,10 @@ def random_obs(n, size, seed=0):
 def test_the_onnx_policy_acts_as_jax_does(algo):
     import jax
     import jax.numpy as jnp
-    from gnc_brax.api import make_policy_fn
+    from gnc_brax.inspection.policy import make_policy_fn
     from gnc_brax.cli import parse
     from gnc_brax.config import make_hyper
-    from gnc_brax.export import policy_onnx
+    from gnc_brax.inspection.export import policy_onnx
     from gnc_brax.loop import make_train
     _, config, hyper_values, _ = parse(["--env", "point_mass", "--algo", algo,
                                         "--normalize_obs", "true", "--hidden_size", "32",

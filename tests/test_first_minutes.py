@@ -190,9 +190,9 @@ def test_an_offline_run_times_its_first_updates_on_a_copy():
     from envs import make as make_env
     from gnc_brax.config import default_hyper, make_hyper
     from gnc_brax.offline.cli import PROBE_FROM, PROBE_UPDATES, OfflineRuns
-    from gnc_brax.offline.config import OfflineConfig
-    from gnc_brax.offline.trainer import make_offline_train, to_device
-    from gnc_brax import datasets
+    from gnc_brax.offline_config import OfflineConfig
+    from gnc_brax.offline_loop import make_offline_train, to_device
+    from gnc_brax.records import datasets
     from tests.test_golden import tiny_dataset
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
@@ -234,7 +234,7 @@ def test_the_heartbeat_speaks_after_a_silence_in_any_phase(monkeypatch):
     assert console.due(start + 95.0) is None
     # Issue 54: from inside a compiled CPU epoch, how far it is: 250 of 1000 steps in 60 s,
     # the report 10 s old: 180 - 10 s left.
-    from gnc_brax.run import epoch_progress
+    from gnc_brax import epoch_progress
     monkeypatch.setattr(epoch_progress, "_NOW", dict(epoch_progress._NOW))
     epoch_progress._NOW.update(since=start, done=250, total=1000, at=start + 60.0)
     console._PHASE["last_line"] = start
@@ -263,7 +263,9 @@ def test_the_heartbeat_names_the_epoch_while_its_results_are_awaited(monkeypatch
     """An epoch's call only dispatches: the run trains while its metrics are fetched. The
     heartbeat says so then, not "writing the records" (seen in a CPU sweep's first epoch: six
     minutes of "still writing the records and the checkpoint" while it trained)."""
-    from gnc_brax.run import checkpoint, console, distributed
+    from gnc_brax.records import checkpoint
+    from gnc_brax.run import console
+    from gnc_brax import distributed
     from gnc_brax.run.driver import RunDriver
     seen = []
     real = distributed.to_host

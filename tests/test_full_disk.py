@@ -12,7 +12,7 @@ import os
 import pytest
 
 import train
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.records import checkpoint, runlog
 
 pytestmark = pytest.mark.slow
 TINY = ["--env", "point_mass", "--num_envs", "4", "--num_timesteps", str(32 + 3 * 4 * 8),

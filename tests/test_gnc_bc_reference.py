@@ -30,7 +30,7 @@ import pytest
 
 from gnc_brax import agents
 from gnc_brax.config import algo_defaults, make_hyper
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.offline_config import OfflineConfig
 from gnc_brax.types import Transition
 from gnc_brax.updates import adam_init
 

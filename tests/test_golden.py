@@ -144,7 +144,7 @@ def run(name: str, workdir: Path) -> dict:
     else:
         argv = ONLINE + argv
     assert train.main(argv) == 0, name
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     metrics = [{k: v for k, v in m.items() if k not in CLOCK} for m in runlog.read_metrics(out)]
     leaves = params_leaves(out / runlog.PARAMS, online=not name.startswith("offline:"))
     result = {"metrics": metrics, "params_sha256": params_checksum(leaves),

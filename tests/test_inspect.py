@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from gnc_brax import plot
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 from gnc_brax.inspection import main as inspect_main, render, viewer
 from gnc_brax.inspection.run import InspectError, code_changed
 
@@ -200,7 +200,7 @@ def test_plot_never_replaces_a_curves_png_it_did_not_write(run_dir, tmp_path, ca
     manifest), and the default ./curves.png of several runs was replaced silently. Ours is
     replaced; theirs refused in one line; a file the user names with --out outside a run's
     folder is theirs to replace."""
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
     manifest._write(run, {k: v for k, v in manifest.entries(run).items() if k != "curves.png"})
@@ -278,7 +278,7 @@ def test_no_opengl_is_one_line_not_a_traceback(monkeypatch):
 
 
 def test_a_differing_reevaluation_names_the_commits():
-    from gnc_brax.run.provenance import code_version
+    from gnc_brax.records.provenance import code_version
     now = code_version()
     other = {"code": {"git_commit": "0123456789abcdef", "dirty": False}}
     assert "trained at commit 0123456789ab" in code_changed(other)

@@ -305,7 +305,8 @@ def test_a_script_piped_to_a_reader_that_left_trains_to_the_end(tmp_path):
 
 FAR_FROM_ITS_END = """
 import time
-from gnc_brax.run import epoch_progress, interrupts
+from gnc_brax import epoch_progress
+from gnc_brax.run import interrupts
 interrupts.install("probe")
 with interrupts.deferred(lambda signum: print("stop asked", flush=True), lambda: "epoch 5 kept"):
     epoch_progress.started()

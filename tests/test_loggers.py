@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import train
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.records import checkpoint, runlog
 
 BLOCK = 32768  # W&B's .wandb files are LevelDB-style logs of 32 KiB blocks
 
@@ -102,7 +102,7 @@ def no_wandb_account(monkeypatch, tmp_path):
 def test_wandb_offline_and_tensorboard_hold_the_records_through_a_stop_and_a_crash(
         tmp_path, no_wandb_account, capsys):
     pytest.importorskip("wandb", reason="wandb is not installed (the wandb extra)")
-    from gnc_brax.run.resumed import resumed
+    from gnc_brax.records.resumed import resumed
     from gnc_brax.run.runner import Interrupted, train_run
     from gnc_brax.config import TrainConfig, default_hyper
     from gnc_brax.logs.weights_biases import mode

@@ -157,7 +157,7 @@ def test_a_cpu_epoch_tells_how_far_it_is_from_inside(monkeypatch, runs=2):
     """Issue 54: a long CPU epoch is one XLA call; it reports at ``every`` steps, with its own
     step count, and a sweep's vmap keeps the reports a branch (one call a report for all
     runs), not a select run at every step. (A single run's epoch is the same scan unbatched.)"""
-    from gnc_brax.run import epoch_progress
+    from gnc_brax import epoch_progress
     told = []
     monkeypatch.setattr(epoch_progress, "reached", lambda done, total: told.append((int(done), total)))
     trainer = make_train(TrainConfig(**{**TINY, "num_envs": 4, "grad_updates_per_step": 1,

@@ -1,4 +1,4 @@
-"""Issue 40 part 1: what we delete is what a folder's manifest names (gnc_brax/run/manifest.py),
+"""Issue 40 part 1: what we delete is what a folder's manifest names (gnc_brax/records/manifest.py),
 never what a name looks like. No training here: the manifest, a comparison's folder and a
 dataset maker's, each refused before anything compiles. A run folder's own cases (--overwrite,
 the lock, folders from before manifests) are in test_run_safety.py."""
@@ -8,7 +8,7 @@ import os
 import pytest
 
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import manifest, runlog
+from gnc_brax.records import manifest, runlog
 
 
 def _ours(folder, *names):

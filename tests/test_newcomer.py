@@ -10,7 +10,8 @@ import jax
 import pytest
 
 from gnc_brax import stats
-from gnc_brax.run import compile_times, programs, runfolder, runlog
+from gnc_brax.records import compile_times, runfolder, runlog
+from gnc_brax.run import programs
 
 
 class SlowLowered:

@@ -16,8 +16,7 @@ from flax import serialization
 
 from envs import make as make_env
 from envs.wrappers import VecEnv
-from gnc_brax import datasets
-from gnc_brax.run import runlog
+from gnc_brax.records import datasets, runlog
 from gnc_brax.networks import make_networks
 from gnc_brax.offline import cli
 from gnc_brax.offline.collect import as_dataset, collect
@@ -131,8 +130,8 @@ def test_gnc_bc_targets_are_hard_copies():
     they become the online networks exactly. Copying every update, or at another period or
     phase, fails."""
     from gnc_brax.config import algo_defaults, make_hyper
-    from gnc_brax.offline.config import OfflineConfig
-    from gnc_brax.offline.trainer import OfflineData, make_offline_train
+    from gnc_brax.offline_config import OfflineConfig
+    from gnc_brax.offline_loop import OfflineData, make_offline_train
     from gnc_brax.types import Transition
     from gnc_brax.updates import adam_init
     rng = np.random.default_rng(0)
@@ -210,7 +209,7 @@ def test_iql_actor_learning_rate_follows_the_cosine_schedule():
     import optax
     from gnc_brax import agents
     from gnc_brax.config import make_hyper
-    from gnc_brax.offline.config import OfflineConfig
+    from gnc_brax.offline_config import OfflineConfig
     from gnc_brax.types import Transition
     config = OfflineConfig(algo="iql", env="point_mass", num_updates=1000, hidden_size=8)
     agent = agents.family("iql").make("iql", config, 4, 2)

@@ -12,9 +12,9 @@ import pytest
 
 from envs import make as make_env
 from envs.wrappers import VecEnv
-from gnc_brax import datasets
+from gnc_brax.records import datasets
 from gnc_brax.config import ConfigError
-from gnc_brax.datasets import Dataset, DatasetError
+from gnc_brax.records.datasets import Dataset, DatasetError
 from gnc_brax.datasets.__main__ import main as datasets_main
 from gnc_brax.types import Transition
 from gnc_brax.offline import cli

@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import train  # noqa: E402
-from gnc_brax.run import runlog  # noqa: E402
+from gnc_brax.records import runlog  # noqa: E402
 from tests.test_loggers import assert_events_match_metrics  # noqa: E402
 
 CLOCK = {"wall_s", "epoch_s", "sps", "compute_sps", "checkpoint_s", "updates_per_s"}

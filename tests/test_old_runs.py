@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 OLD = Path(__file__).parent / "golden" / "old_runs"
 sys.path.insert(0, str(ROOT))
 import train  # noqa: E402
-from gnc_brax.run import runlog  # noqa: E402
+from gnc_brax.records import runlog  # noqa: E402
 
 
 @pytest.mark.parametrize("algo", ["gnc", "td3"])

@@ -80,9 +80,9 @@ def test_a_resume_reads_each_config_json_once(monkeypatch, tmp_path):
     written, never reading one back. Seen to fail with the loop's own reads (before
     2026-12-25: the root's three times, each member's twice)."""
     import train
-    from gnc_brax.run import records
+    from gnc_brax.records import schemas
     reads = []
-    load = records._load
+    load = schemas._load
     monkeypatch.setattr(records, "_load", lambda path: (reads.append(Path(path)), load(path))[1])
     single, sweep = tmp_path / "single", tmp_path / "sweep"
     steps = ["--num_timesteps", "64", "--num_evals", "2", "--checkpoint_every", "1"]

@@ -18,10 +18,11 @@ import train
 from gnc_brax import pbt, pbt_report
 from gnc_brax.agents.base import DISCOUNT, NON_NEGATIVE, POSITIVE, UNIT
 from gnc_brax.config import TrainConfig, default_hyper, make_hyper
-from gnc_brax.run.resumed import resumed
+from gnc_brax.records.resumed import resumed
 from gnc_brax.loop import make_train
-from gnc_brax.run import runlog
-from gnc_brax.sweeps import make_sweep_fns, parse_axes, run_sweep
+from gnc_brax.records import runlog
+from gnc_brax.axes import parse_axes
+from gnc_brax.sweeps import make_sweep_fns, run_sweep
 
 pytestmark = pytest.mark.xdist_group("test_pbt")
 
@@ -221,7 +222,7 @@ def test_each_exploit_is_in_the_records_and_the_summary(whole):
     assert any(line.startswith("the best member's lineage:") for line in printed)
     assert (out / "pbt_values.png").stat().st_size > 5000
     assert result["diverged"] == []
-    from gnc_brax.run import manifest  # ours: --overwrite removes them, and nothing else
+    from gnc_brax.records import manifest  # ours: --overwrite removes them, and nothing else
     assert {"pbt.json", "pbt_values.png", "summary.csv"} <= set(manifest.entries(out))
 
 

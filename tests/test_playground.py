@@ -138,7 +138,7 @@ def test_a_playground_object_built_as_its_users_build_it_trains(tmp_path):
                                         num_eval_envs=2, learning_starts=64, buffer_size=1024,
                                         out=str(tmp_path / "run"), print_fn=None)
     assert np.isfinite(metrics["eval_return"])
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     info = runlog.read_config(tmp_path / "run")
     assert info["config"]["episode_length"] == 20
     # Issue 54: such a run could not be evaluated or resumed from the CLI. Its folder says how

@@ -1,4 +1,4 @@
-"""Issue 40 part 2: every file we read back goes through one schema (gnc_brax/run/records.py),
+"""Issue 40 part 2: every file we read back goes through one schema (gnc_brax/records/schemas.py),
 and whatever JSON a user or a tool puts in any field is a result or one ConfigError naming the
 file and the field, never another exception. No training here: the readers alone."""
 import dataclasses
@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from gnc_brax.config import TrainConfig, default_hyper
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import records, runlog
+from gnc_brax.records import schemas, runlog
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,7 +33,7 @@ def _sweep_root() -> dict:
 
 
 def _offline() -> dict:
-    from gnc_brax.offline.config import OfflineConfig
+    from gnc_brax.offline_config import OfflineConfig
     return {"config": dataclasses.asdict(OfflineConfig(env="point_mass")), "offline": True,
             "hyper": {"beta": 0.1}, "dataset": {"path": "d.hdf5", "transitions": 10,
                                                 "sha256": "ab", "obs_size": 4,
@@ -72,12 +72,12 @@ def _with(doc, path, value):
 def _read_config(tmp_path, doc):
     path = tmp_path / "config.json"
     path.write_text(json.dumps(doc))
-    return records.read_config(path)
+    return schemas.read_config(path)
 
 
 def _read_metrics(tmp_path, doc):
     lines = [json.dumps(METRICS), json.dumps(doc), json.dumps({**METRICS, "epoch": 2})]
-    first, middle, last = records.parse_metrics("\n".join(lines), "metrics.jsonl")
+    first, middle, last = schemas.parse_metrics("\n".join(lines), "metrics.jsonl")
     return middle
 
 
@@ -85,21 +85,21 @@ def _read(schema):
     def read(tmp_path, doc):
         path = tmp_path / "f.json"
         path.write_text(json.dumps(doc))
-        return records.read_file(path, schema)
+        return schemas.read_file(path, schema)
     return read
 
 
 def _read_attrs(tmp_path, doc):
-    return records.check(records.DatasetAttrs, doc, "dataset d.hdf5: attribute")
+    return schemas.check(schemas.DatasetAttrs, doc, "dataset d.hdf5: attribute")
 
 
 READERS = {  # name: (a valid document, its reader)
     "config.json (a sweep member)": (_sweep_root(), _read_config),
     "config.json (offline)": (_offline(), _read_config),
     "metrics.jsonl": (METRICS, _read_metrics),
-    "status.json": (STATUS, _read(records.StatusFile)),
-    "compare.json": (COMPARE, _read(records.CompareFile)),
-    "wandb_run.json": ({"id": "abc", "epoch": 3}, _read(records.WandbState)),
+    "status.json": (STATUS, _read(schemas.StatusFile)),
+    "compare.json": (COMPARE, _read(schemas.CompareFile)),
+    "wandb_run.json": ({"id": "abc", "epoch": 3}, _read(schemas.WandbState)),
     "dataset attributes": ({"env": "hopper", "ref_random_return": -1.0,
                             "ref_expert_return": 10.0, "kind": "random", "size": 4},
                            _read_attrs),
@@ -175,7 +175,7 @@ def test_each_wrong_field_is_named(tmp_path, path, value, says):
 def test_a_bad_metrics_line_is_named_by_its_number(line, says):
     text = "\n".join([json.dumps(METRICS), line, json.dumps({**METRICS, "epoch": 3})])
     with pytest.raises(ConfigError, match=re.escape(f"metrics.jsonl: {says}")):
-        records.parse_metrics(text, "metrics.jsonl")
+        schemas.parse_metrics(text, "metrics.jsonl")
 
 
 @pytest.mark.parametrize("status, says", [
@@ -186,11 +186,11 @@ def test_a_bad_metrics_line_is_named_by_its_number(line, says):
 def test_a_damaged_status_file_is_named(tmp_path, status, says):
     (tmp_path / "status.json").write_text(json.dumps(status))
     with pytest.raises(ConfigError, match=re.escape(says)):
-        records.read_file(tmp_path / "status.json", records.StatusFile)
+        schemas.read_file(tmp_path / "status.json", schemas.StatusFile)
 
 
 def test_a_count_edited_backwards_is_refused_on_resume(tmp_path):
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     from gnc_brax.run.driver import kept_metrics
     lines = [{"epoch": e, "env_steps": 100 * e} for e in (1, 2, 3)]
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
@@ -204,7 +204,7 @@ def test_a_count_edited_backwards_is_refused_on_resume(tmp_path):
 
 def test_a_torn_last_metrics_line_is_left_out():
     text = json.dumps(METRICS) + '\n{"epoch": 2, "eval_ret'
-    assert records.parse_metrics(text, "m") == [METRICS]
+    assert schemas.parse_metrics(text, "m") == [METRICS]
 
 
 @pytest.mark.parametrize("attrs, says", [
@@ -214,18 +214,18 @@ def test_a_torn_last_metrics_line_is_left_out():
 ])
 def test_a_dataset_attribute_of_the_wrong_type_is_named(attrs, says):
     with pytest.raises(ConfigError, match=re.escape(says)):
-        records.check(records.DatasetAttrs, attrs, "dataset d.hdf5: attribute")
-    assert records.check(records.DatasetAttrs, {"env": ""}, "d") == {"env": None}  # HDF5's None
+        schemas.check(schemas.DatasetAttrs, attrs, "dataset d.hdf5: attribute")
+    assert schemas.check(schemas.DatasetAttrs, {"env": ""}, "d") == {"env": None}  # HDF5's None
 
 
 # The json.load calls outside records.py, each a file that is not one of a run folder's kinds.
 NOT_A_RECORD = {
-    "gnc_brax/run/compile_times.py": "the compile-time table in the XLA cache folder",
-    "gnc_brax/run/checkpoint.py": "a JSON round trip of the identity, no file",
-    "gnc_brax/run/members.py": "a JSON round trip of a value, no file",
-    "gnc_brax/datasets/__init__.py": "the JSON of an HDF5 attribute save wrote: checked as the "
+    "gnc_brax/records/compile_times.py": "the compile-time table in the XLA cache folder",
+    "gnc_brax/records/checkpoint.py": "a JSON round trip of the identity, no file",
+    "gnc_brax/records/members.py": "a JSON round trip of a value, no file",
+    "gnc_brax/records/datasets.py": "the JSON of an HDF5 attribute save wrote: checked as the "
                                      "dataset's attributes right after",
-    "gnc_brax/datasets/minari.py": "Minari's metadata.json and env_spec: checked as the "
+    "gnc_brax/records/minari.py": "Minari's metadata.json and env_spec: checked as the "
                                    "dataset's attributes right after",
 }
 
@@ -234,7 +234,7 @@ def test_no_other_code_reads_the_files_records_reads():
     found = {}
     for path in sorted((ROOT / "gnc_brax").rglob("*.py")) + [ROOT / "train.py"]:
         rel = str(path.relative_to(ROOT))
-        if rel != "gnc_brax/run/records.py" and re.search(r"json\.loads?\(", path.read_text()):
+        if rel != "gnc_brax/records/schemas.py" and re.search(r"json\.loads?\(", path.read_text()):
             found[rel] = True
     assert set(found) == set(NOT_A_RECORD), sorted(found)
     assert not hasattr(runlog, "read_json")  # the unchecked reader is gone
@@ -254,7 +254,7 @@ def test_a_comparison_s_damaged_file_or_flags_are_one_line(tmp_path, capsys, tex
     """Before any cell runs (these end before anything compiles)."""
     from gnc_brax import compare
     if text is not None:  # a comparison's folder (its manifest names compare.json), edited
-        from gnc_brax.run import manifest
+        from gnc_brax.records import manifest
         manifest.start(tmp_path)
         manifest.enter(tmp_path, "compare.json")
         (tmp_path / "compare.json").write_text(text)
@@ -269,7 +269,7 @@ def test_a_dataset_whose_env_attribute_is_not_a_name_is_one_line(tmp_path, env):
     """The adversarial pass's case, through the loader (HDF5 attributes as h5py reads them)."""
     import h5py
     import numpy as np
-    from gnc_brax import datasets
+    from gnc_brax.records import datasets
     n = 8
     data = datasets.Dataset(
         observations=np.zeros((n, 4), np.float32), actions=np.zeros((n, 2), np.float32),

@@ -8,7 +8,7 @@ import pytest
 from scipy import stats as sps
 
 from gnc_brax import cross_task, mechanism_report
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 
 
 def write_run(folder, env, algo, swept, seed, records, status="finished"):

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import train
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.records import checkpoint, runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper
 from gnc_brax.run.runner import Interrupted, train_run
 
@@ -115,7 +115,7 @@ def test_overwrite_removes_everything_a_run_or_sweep_wrote(stopped, tmp_path):
     """What our runs wrote, by their manifests (records, checkpoints, loggers' files, a sweep's
     members, summary and plots, a torn temporary of an atomic write), is removed; a member of
     runs/ that no manifest names is the user's."""
-    from gnc_brax.run import manifest, runfolder
+    from gnc_brax.records import manifest, runfolder
     root = tmp_path / "sweep"
     root.mkdir()
     manifest.start(root)
@@ -167,7 +167,7 @@ def test_a_users_lock_file_is_neither_taken_nor_deleted(tmp_path, capsys):
 def test_a_users_lock_file_in_a_run_to_resume_is_refused_in_its_words(stopped, tmp_path,
                                                                      capsys):
     """Issue 54: the refusal told a --resume to "pick another --out"; its folder is its own."""
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     run = copy(stopped, tmp_path / "run")
     manifest._write(run, {k: v for k, v in manifest.entries(run).items() if k != ".lock"})
     (run / ".lock").write_text("my lock")
@@ -179,7 +179,7 @@ def test_a_folder_from_before_manifests_resumes_but_is_not_overwritten(stopped, 
                                                                          capsys):
     """The rule for folders written before 2026-12-21: a resume starts a manifest (it deletes
     nothing); --overwrite refuses them, saying how to clear it."""
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     old = copy(stopped, tmp_path / "old")
     for p in old.rglob(manifest.NAME):
         p.unlink()
@@ -217,7 +217,7 @@ def test_a_checkpoint_is_verified_against_its_run(stopped, tmp_path, capsys):
     renamed = copy(stopped, tmp_path / "renamed")
     (renamed / "checkpoints" / "2").rename(renamed / "checkpoints" / "26")
     refused(renamed, capsys, "checkpoints/26 is not a checkpoint gnc_brax wrote")  # no entry
-    from gnc_brax.run import manifest
+    from gnc_brax.records import manifest
     edited = json.loads((renamed / "checkpoints" / manifest.NAME).read_text())
     edited["entries"]["26"] = "tree"  # its manifest edited to match too
     (renamed / "checkpoints" / manifest.NAME).write_text(json.dumps(edited))
@@ -366,7 +366,7 @@ def test_a_resume_never_replaces_a_user_file_of_a_name_it_writes(stopped, tmp_pa
     run = copy(stopped, tmp_path / "run")
     (run / runlog.PARAMS).write_bytes(b"mine")
     refused(run, capsys, "params.msgpack", "did not write")
-    from gnc_brax.run import manifest, runfolder
+    from gnc_brax.records import manifest, runfolder
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     manifest.start(sweep)
@@ -396,7 +396,7 @@ def test_a_resume_it_cannot_do_says_why_and_the_way_out(stopped, tmp_path, capsy
     shutil.rmtree(early / "checkpoints")
     refused(early, capsys, "no checkpoint to resume from (the run stopped before its first",
             "--overwrite")
-    from gnc_brax.run import runfolder
+    from gnc_brax.records import runfolder
     with runfolder.claim(early, fresh=False):  # a live run, before its first checkpoint
         assert train.main(["--resume", str(early), "--compile_cache", ""]) == 2
         err = capsys.readouterr().err
@@ -404,7 +404,7 @@ def test_a_resume_it_cannot_do_says_why_and_the_way_out(stopped, tmp_path, capsy
 
 
 def test_a_run_folder_is_locked_for_the_life_of_its_run(stopped, tmp_path, capsys):
-    from gnc_brax.run import runfolder
+    from gnc_brax.records import runfolder
     run = copy(stopped, tmp_path / "run")
     before = digest(run)
     with runfolder.claim(run, fresh=False):  # another run holds it
@@ -446,7 +446,7 @@ def test_a_count_edited_upward_is_refused_on_resume(stopped, tmp_path, capsys, f
 
 
 def test_sweep_names_are_exact_and_duplicates_refused(capsys):
-    from gnc_brax.sweeps import exact_text, expand, parse_axes
+    from gnc_brax.axes import exact_text, expand, parse_axes
     for axis, message in (("beta=0.1,0.1", "0.1 and 0.1 are the same value"),
                           ("beta=0.1,0.1000000001", "the same value in float32")):
         with pytest.raises(ConfigError, match=message):

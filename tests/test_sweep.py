@@ -10,11 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from gnc_brax.run import programs, runlog
+from gnc_brax.run import programs
+from gnc_brax.records import runlog
 from gnc_brax.config import ConfigError, TrainConfig, default_hyper, make_hyper
 from gnc_brax.loop import make_train
-from gnc_brax.run.resumed import resumed
-from gnc_brax.sweeps import expand, make_sweep_fns, parse_axes, plan_batch, run_sweep
+from gnc_brax.records.resumed import resumed
+from gnc_brax.axes import expand, parse_axes
+from gnc_brax.sweeps import make_sweep_fns, plan_batch, run_sweep
 from tests.test_loggers import assert_events_match_metrics
 
 # Its module fixtures (runs, compiled trainers) are made once per xdist worker: keep it on one.
@@ -359,7 +361,7 @@ def test_a_sweeps_folder_resumes_by_its_own_request_and_nothing_else(stopped_swe
     raised and a single run's resume is refused for it, in one line, nothing changed."""
     import gnc_brax
     import train
-    from gnc_brax.run.resumed import resumed
+    from gnc_brax.records.resumed import resumed
     from tests.test_run_safety import digest
     root = tmp_path / "sweep"
     shutil.copytree(stopped_sweep, root)
@@ -382,7 +384,7 @@ def test_no_single_run_writes_into_a_sweep(stopped_sweep, tmp_path, capsys):
     """Into a member's folder, idle or not, and under a folder another run holds: refused
     before anything is written."""
     import train
-    from gnc_brax.run import runfolder
+    from gnc_brax.records import runfolder
     from tests.test_run_safety import digest
     root = tmp_path / "sweep"
     shutil.copytree(stopped_sweep, root)

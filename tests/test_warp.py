@@ -132,8 +132,8 @@ TINY = dict(env="point_mass_mjx", impl="warp", num_envs=16, num_timesteps=8000,
 def runs(tmp_path_factory):
     """The tiny run on Warp whole, and the same stopped after 2 epochs and resumed."""
     from gnc_brax.config import TrainConfig, default_hyper
-    from gnc_brax.run import checkpoint
-    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.records import checkpoint
+    from gnc_brax.records.resumed import resumed as resumed_request
     from gnc_brax.run.runner import Interrupted, train_run
     base = tmp_path_factory.mktemp("warp")
     config, hyper = TrainConfig(**TINY), default_hyper("gnc")
@@ -167,7 +167,7 @@ def test_a_warp_run_learns_compiles_once_and_says_its_impl(runs):
 
 @pytest.mark.slow
 def test_a_warp_run_resumes_bit_for_bit(runs):
-    from gnc_brax.run import runlog
+    from gnc_brax.records import runlog
     base, _ = runs
     whole, split = base / "whole", base / "split"
     assert (whole / "params.msgpack").read_bytes() == (split / "params.msgpack").read_bytes()
@@ -229,7 +229,7 @@ def test_a_run_from_before_impl_resumes_on_jax(tmp_path):
     implementation: it resumes there, not on what auto would choose (Warp, on a GPU), whose
     state its checkpoint could not hold."""
     from gnc_brax.config import TrainConfig, default_hyper
-    from gnc_brax.run.resumed import resumed as resumed_request
+    from gnc_brax.records.resumed import resumed as resumed_request
     from gnc_brax.run.runner import Interrupted, train_run
     config = TrainConfig(env="point_mass", num_envs=8, num_timesteps=64 + 2 * 8 * 4,
                          num_evals=2, batch_size=16, learning_starts=64, hidden_size=8,

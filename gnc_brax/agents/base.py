@@ -9,7 +9,7 @@ A family module (``sac``, ``td3``, ``td3_bc``, ``iql``, ``bcq``) defines
 * ``DEFAULTS``: per-algorithm defaults over the fields' own;
 * ``make(algo, config, obs_size, action_size) -> Agent``.
 
-The trainers (``gnc_brax.loop``, ``gnc_brax.offline.trainer``) drive an ``Agent`` and know no
+The trainers (``gnc_brax.loop``, ``gnc_brax.offline_loop``) drive an ``Agent`` and know no
 algorithm by name.
 """
 import dataclasses

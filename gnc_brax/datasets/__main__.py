@@ -3,7 +3,7 @@
 import sys
 from typing import List, Optional
 
-from gnc_brax import datasets
+from gnc_brax.records import datasets
 from gnc_brax.errors import ConfigError, one_line
 
 

@@ -20,7 +20,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 from gnc_brax.cli import OneLineParser, parse_int
 from gnc_brax.config import ConfigError
 from gnc_brax.inspection.episodes import evaluate_policy, record_episode
@@ -28,8 +28,9 @@ from gnc_brax.inspection.render import choose_gl_backend, render_frames, write_m
 from gnc_brax.inspection.run import PROG, InspectError, code_changed, load_params, open_run, restore
 from gnc_brax.inspection.scene import frame_episode, geom_poses
 from gnc_brax.inspection.viewer import serve_page, viewer_page, viewer_scene
-from gnc_brax.entry import COMPILE_CACHE_HELP, default_compile_cache, use_compile_cache, run_entry
-from gnc_brax.export import export_onnx
+from gnc_brax.compile_cache import COMPILE_CACHE_HELP, default_compile_cache, use_compile_cache
+from gnc_brax.run.entry import run_entry
+from gnc_brax.inspection.export import export_onnx
 
 DEFAULT_PORT = 8000
 

@@ -11,14 +11,14 @@ from typing import Any, List, Optional
 
 import numpy as np
 
-from gnc_brax.run import runlog
+from gnc_brax.records import runlog
 from gnc_brax.config import TrainConfig, validate_config, default_hyper, make_hyper
 
 PROG = "train.py --eval"
 
 
 from gnc_brax.errors import ConfigError
-from gnc_brax.run.provenance import code_version
+from gnc_brax.records.provenance import code_version
 from gnc_brax import normalizer
 from envs import registry
 from envs.registry import named

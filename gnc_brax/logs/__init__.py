@@ -5,7 +5,7 @@ them back to the records its checkpoint keeps."""
 from pathlib import Path
 from typing import Callable, Iterable, Sequence, Tuple
 
-from gnc_brax.run.distributed import is_primary
+from gnc_brax.distributed import is_primary
 from gnc_brax.errors import ConfigError
 
 CHOICES = ("tensorboard", "wandb")

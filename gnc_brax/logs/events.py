@@ -19,7 +19,7 @@ from tensorboardX.proto import event_pb2, summary_pb2
 from tensorboardX.record_writer import masked_crc32c
 from tensorboardX.summary import hparams, text
 
-from gnc_brax.run import manifest
+from gnc_brax.records import manifest
 
 PREFIX = "events.out.tfevents."
 TEXT_TAG = "config"

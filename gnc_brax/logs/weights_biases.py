@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 from urllib.parse import urlparse
 
-from gnc_brax.run import manifest, runlog, records
+from gnc_brax.records import manifest, runlog, schemas
 from gnc_brax.errors import ConfigError
 from gnc_brax.logs.events import scalars
 
@@ -114,7 +114,7 @@ class WandbRun:
 
     def _read_state(self) -> Optional[dict]:
         try:  # damaged: a new W&B run, as with none
-            return records.read_file(self._state_path, records.WandbState)
+            return schemas.read_file(self._state_path, schemas.WandbState)
         except ValueError:
             return None
 

@@ -21,21 +21,21 @@ import numpy as np
 
 from envs import UnknownEnvError, get_spec, make as make_env
 from envs.registry import named
-from gnc_brax import datasets, logs
-from gnc_brax.run import checkpoint, runlog
+from gnc_brax.records import datasets, checkpoint, runlog
+from gnc_brax import logs
 from gnc_brax.run.console import Console, watch
 from gnc_brax.run.programs import RUN_ONCE, still_compiling
-from gnc_brax.entry import (diverged_exit, run_entry, use_compile_cache, COMPILE_CACHE_HELP,
-                            default_compile_cache)
+from gnc_brax.compile_cache import COMPILE_CACHE_HELP, default_compile_cache, use_compile_cache
+from gnc_brax.run.entry import diverged_exit, run_entry
 from gnc_brax.cli import OneLineParser, add_config_flags, given_flags, parse_float, parse_int
 from gnc_brax.config import (ConfigError, algo_defaults, check_read, default_hyper, make_hyper,
                              validate_hyper)
-from gnc_brax.offline.config import ALGOS, AUTO, OfflineConfig, validate_config
-from gnc_brax.run.provenance import device_description, versions
+from gnc_brax.offline_config import ALGOS, AUTO, OfflineConfig, validate_config
+from gnc_brax.records.provenance import device_description, versions
 from gnc_brax.run.host_loop import drive
 from gnc_brax.run.kind import RunKind
 from gnc_brax.summary import summarize
-from gnc_brax.sweeps import expand, parse_axes
+from gnc_brax.axes import expand, parse_axes
 from gnc_brax.run.runner import cpu_hint
 
 PROG = "train.py"
@@ -250,7 +250,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
     ``host_loop.drive`` (checkpoints, ``resume``: the config.json ``run.resumed`` read,
     signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
-    from gnc_brax.offline.trainer import make_offline_train, to_device  # lazy: mujoco
+    from gnc_brax.offline_loop import make_offline_train, to_device  # lazy: mujoco
 
     cpu_hint(get_spec(config.env), print_fn)  # its evaluation steps the env, compiled whole
     runs = expand(axes, num_seeds, config.seed, hyper)

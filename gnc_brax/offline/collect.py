@@ -25,11 +25,12 @@ from envs import get_spec, make as make_env
 from envs.wrappers import VecEnv
 from gnc_brax.acting import collect
 from gnc_brax.types import Transition
-from gnc_brax import datasets, normalizer
+from gnc_brax.records import datasets
+from gnc_brax import normalizer
 from gnc_brax.config import ConfigError, make_hyper, resolve_episode_length
-from gnc_brax.datasets import Dataset
+from gnc_brax.records.datasets import Dataset
 from gnc_brax.loop import make_train
-from gnc_brax.run.provenance import device_description, versions
+from gnc_brax.records.provenance import device_description, versions
 from gnc_brax.run.runner import cpu_hint
 
 TRAINED_KINDS = ("medium", "medium-replay", "expert", "medium-expert")

@@ -9,13 +9,13 @@ import shlex
 from pathlib import Path
 from typing import List
 
-from gnc_brax import datasets, cli as online_cli
+from gnc_brax.records import datasets, manifest
+from gnc_brax import cli as online_cli
 from gnc_brax.cli import OneLineParser, parse_float, parse_int
 from gnc_brax.config import ConfigError
-from gnc_brax.datasets import KINDS
+from gnc_brax.records.datasets import KINDS
 from gnc_brax.offline import collect
 from gnc_brax.offline.collect import COLLECT_ENVS, TRAINED_KINDS, policy_words
-from gnc_brax.run import manifest
 from envs import get_spec
 from envs.registry import named
 from gnc_brax.run.runner import MEMORY_FRACTION, device_memory_bytes

@@ -1,15 +1,11 @@
-"""The host side of a run: what happens between the compiled programs.
+"""The host side of a run: what happens between the compiled programs, over the records
+(``gnc_brax.records``) beneath it.
 
-``host_loop`` (the one host loop: every run, a single one as a batch of one), ``runner`` (one
-online run's job: unvmapped, data parallel), ``driver`` (the loop's clock, checkpoints, signals
-and non-finite stop), ``checkpoint``
-(written in the background, verified on restore), ``runfolder`` (the folder claimed: lock,
-overwrite), ``manifest`` (what we wrote in a folder, entered before it is written: all that is
-ever deleted), ``records`` (the schema of each file read back), ``runlog`` (config.json,
-metrics.jsonl and the run's identity), ``provenance``
-(versions, commit, devices), ``programs`` (the compiled programs and their timing),
-``distributed`` (devices and processes), ``epoch_progress`` (how far a compiled CPU epoch is,
-from inside it), ``interrupts`` (SIGINT/SIGTERM at any moment) and
+``host_loop`` (the one host loop: every run, a single one as a batch of one), ``kind`` (what a
+run kind says between epochs), ``runner`` (one online run's kind: unvmapped, data parallel),
+``driver`` (the loop's clock, checkpoints, signals and non-finite stop), ``programs`` (the
+compiled programs and their timing), ``interrupts`` (SIGINT/SIGTERM at any moment),
 ``console`` (plain lines or a progress bar; a heartbeat; a closed output's lines kept in the run
-folder's console.log).
+folder's console.log) and ``entry`` (what every entry point does with an error: one line, its
+exit code).
 """

@@ -18,7 +18,8 @@ import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional, TextIO
-from gnc_brax.run import epoch_progress, manifest
+from gnc_brax import epoch_progress
+from gnc_brax.records import manifest
 
 BAR_WIDTH = 20
 CLEAR = "\r\x1b[K"  # to the line's start, erase it

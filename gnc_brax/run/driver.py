@@ -24,7 +24,9 @@ from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
-from gnc_brax.run import checkpoint, console, distributed, epoch_progress, interrupts, runlog
+from gnc_brax.records import checkpoint, runlog
+from gnc_brax.run import console, interrupts
+from gnc_brax import distributed, epoch_progress
 from gnc_brax.errors import ConfigError
 from gnc_brax.launch import LAUNCHED_AT
 

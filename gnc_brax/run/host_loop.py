@@ -17,14 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from gnc_brax import logs
+from gnc_brax import logs, distributed
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import checkpoint, console, distributed, interrupts, runfolder, runlog
+from gnc_brax.records import checkpoint, runfolder, runlog
+from gnc_brax.run import console, interrupts
 from gnc_brax.run.console import show_progress
 from gnc_brax.run.driver import (RunDriver, kept_metrics, run_clock, too_many_skipped,
                                  truncate_metrics)
 from gnc_brax.run.kind import RunKind
-from gnc_brax.run.members import (RunSpec, check_member, describe, lost_words, member_folder,
+from gnc_brax.records.members import (RunSpec, check_member, describe, lost_words, member_folder,
                                   run_sharding, run_status)
 from gnc_brax.run.programs import still_compiling
 from envs import warp

@@ -31,7 +31,7 @@ import threading
 import time
 from typing import Callable, Optional, Union
 
-from gnc_brax.run import epoch_progress  # stdlib only, as console: cheap before the heavy imports
+from gnc_brax import epoch_progress  # stdlib only, as console: cheap before the heavy imports
 from gnc_brax.run.console import (OUTPUT, bar_open, closed, left_with_the_signal, log_line,
                                   reader_gone)
 from gnc_brax.run.console import duration as console_duration

@@ -21,7 +21,7 @@ from typing import List, Optional, Tuple
 import jax
 
 from gnc_brax.run import console
-from gnc_brax.run.members import RunSpec, root_identity, run_index
+from gnc_brax.records.members import RunSpec, root_identity, run_index
 from gnc_brax.run.programs import still_compiling
 
 

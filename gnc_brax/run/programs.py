@@ -14,7 +14,7 @@ from typing import Callable, Dict, Optional, Sequence
 import jax
 
 from gnc_brax.run import interrupts
-from gnc_brax.run.compile_times import CompileTimes, compile_counted
+from gnc_brax.records.compile_times import CompileTimes, compile_counted
 
 NAMES = ("init", "prefill", "redraw_starts", "train_epoch", "evaluate")
 HEARTBEAT_FIRST_S, HEARTBEAT_S = 20.0, 25.0  # "still compiling" after 20 s, then every 25 s

@@ -11,16 +11,17 @@ import jax
 import numpy as np
 
 from envs import spec_for
-from gnc_brax import logs, replay
-from gnc_brax.run import console, distributed, runlog, checkpoint
-from gnc_brax.run.provenance import code_version, device_description, versions
+from gnc_brax import logs, replay, distributed
+from gnc_brax.run import console
+from gnc_brax.records import runlog, checkpoint
+from gnc_brax.records.provenance import code_version, device_description, versions
 from gnc_brax.config import ConfigError, TrainConfig, make_hyper, schedule
 from gnc_brax.run.driver import Interrupted, NonFiniteError, run_clock  # noqa: F401 (re-exported)
 from gnc_brax.run.host_loop import drive
 from gnc_brax.run.kind import RunKind
-from gnc_brax.run.members import RunSpec
+from gnc_brax.records.members import RunSpec
 from gnc_brax.run.programs import NAMES, Programs
-from gnc_brax.run.resumed import resume_config  # noqa: F401  (re-exported: its old home)
+from gnc_brax.records.resumed import resume_config  # noqa: F401  (re-exported: its old home)
 
 MEMORY_FRACTION = 0.8  # of the device's free memory that the replay buffers may take
 

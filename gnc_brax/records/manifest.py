@@ -49,10 +49,10 @@ def entries(folder) -> Optional[Dict[str, str]]:
 
 
 def _read(folder) -> Optional[dict]:
-    from gnc_brax.run import records  # lazy: pydantic
+    from gnc_brax.records import schemas  # lazy: pydantic
     if not kept(folder):
         return None
-    return records.read_file(_path(folder), records.ManifestFile)
+    return schemas.read_file(_path(folder), schemas.ManifestFile)
 
 
 def _trees(folder) -> Dict[str, List[str]]:
@@ -72,7 +72,7 @@ def _write(folder: Path, table: Dict[str, str],
            before: Optional[List[str]] = None) -> None:
     """The manifest, atomically; ``trees`` (the seals) kept as they are unless given, and
     only for the entries still there; ``before`` (``found``) kept as it is unless given."""
-    from gnc_brax.run.distributed import is_primary  # lazy: jax
+    from gnc_brax.distributed import is_primary  # lazy: jax
     if not is_primary():
         return
     trees = {k: v for k, v in (_trees(folder) if trees is None else trees).items()
@@ -105,7 +105,7 @@ def enter(folder, name: str, kind: str = "file", appeared: bool = False) -> None
     folder keeps none: a user's folder, say an ``export_onnx`` target); ``appeared``: after,
     where a library wrote it itself (W&B's files in ``wandb/``)."""
     assert kind in KINDS and "/" not in name, (name, kind)
-    from gnc_brax.run.distributed import is_multiprocess, is_primary  # lazy: jax
+    from gnc_brax.distributed import is_multiprocess, is_primary  # lazy: jax
     if not is_primary():  # process 0 keeps the manifests
         return
     # Several processes make the run's folders and checkpoints together: one may make a path

@@ -1,12 +1,11 @@
 """What the three entry points (``train.py``, ``train.py --offline``, ``train.py --eval``) share:
-one error line and its exit code, Ctrl-C, and the compile cache.
+one error line and its exit code, and Ctrl-C (the compile cache: ``gnc_brax.compile_cache``).
 
 Exit codes: 0 done; 2 bad input (one line, before anything long starts), or the system
 refused a write (a full disk, say: one line); 3 a run stopped on a
 NaN/inf, or runs of a sweep diverged; 128 + N stopped by signal N after a checkpoint; 130
 Ctrl-C before the loop could stop cleanly.
 """
-import os
 import sys
 from typing import Callable
 
@@ -41,24 +40,6 @@ def run_entry(prog: str, body: Callable[[], int]) -> int:
         text = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
         _say(f"{prog}: error: {one_line(text + where)}")
         return 2
-
-
-def default_compile_cache() -> str:
-    """GNC_BRAX_COMPILE_CACHE if set ('' turns the cache off), else ~/.cache/gnc_brax/xla."""
-    return os.environ.get("GNC_BRAX_COMPILE_CACHE", "~/.cache/gnc_brax/xla")
-
-
-COMPILE_CACHE_HELP = ("persistent XLA compilation cache folder, shared by every run of this user "
-                      "(it grows by a few MB per distinct program; delete it freely); '' turns "
-                      "it off [default: $GNC_BRAX_COMPILE_CACHE, else ~/.cache/gnc_brax/xla]")
-
-
-def use_compile_cache(folder: str) -> None:
-    """XLA's persistent compilation cache in ``folder`` ('' turns it off)."""
-    if folder:
-        import jax
-        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(folder))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def diverged_exit(result, prog: str = "train.py") -> int:

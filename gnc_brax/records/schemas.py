@@ -171,7 +171,7 @@ class WandbState(_Record):  # wandb_run.json: the W&B run a resume continues
     epoch: Count
 
 
-class ManifestFile(_Record):  # gnc_brax/run/manifest.py
+class ManifestFile(_Record):  # gnc_brax/records/manifest.py
     gnc_brax_manifest: Literal[1]
     entries: Dict[str, Literal["file", "tree", "folder"]]
     trees: Dict[str, List[str]] = {}  # a sealed tree's files, as its library wrote them
@@ -239,7 +239,7 @@ def checked_config(value, path, settings: bool = True) -> dict:
         return info
     where = f"{path}: field config"
     if info.get("offline"):
-        from gnc_brax.offline.config import OfflineConfig as cls  # lazy: jax
+        from gnc_brax.offline_config import OfflineConfig as cls  # lazy: jax
     else:
         from gnc_brax.config import TrainConfig as cls  # lazy: jax
     _settings_schema(cls)(info["config"], where)

@@ -9,8 +9,8 @@ from typing import Any, List, Mapping, Optional, Tuple
 
 from gnc_brax.config import (ConfigError, TrainConfig, default_hyper, schedule, validate_config,
                              validate_hyper)
-from gnc_brax.offline.config import OfflineConfig, validate_config as validate_offline
-from gnc_brax.run import checkpoint, runfolder, runlog
+from gnc_brax.offline_config import OfflineConfig, validate_config as validate_offline
+from gnc_brax.records import checkpoint, runfolder, runlog
 from envs import registry
 
 KINDS = ("run", "sweep", "offline")

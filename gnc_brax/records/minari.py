@@ -13,9 +13,11 @@ from typing import Optional
 
 import numpy as np
 
-from gnc_brax.datasets import (FLAG_FIELDS, FLOAT_FIELDS, Dataset, DatasetError, _first_line,
-                               _open, _plain, _read_array, _umask, checksum, validate)
-from gnc_brax.run import manifest, records
+from gnc_brax.records.dataset_arrays import (FLAG_FIELDS, FLOAT_FIELDS, DatasetError, _first_line,
+                                             _open, _plain, _read_array, _umask, checksum,
+                                             validate)
+from gnc_brax.types import Dataset
+from gnc_brax.records import manifest, schemas
 
 
 def read_minari(main: Path, f=None) -> Dataset:
@@ -64,7 +66,7 @@ def read_minari(main: Path, f=None) -> Dataset:
         if metadata.get(theirs) is not None:
             metadata.setdefault(ours, metadata[theirs])
     metadata.setdefault("env", minari_env_name(metadata))
-    metadata = records.check(records.DatasetAttrs, metadata, f"{where}: attribute", DatasetError)
+    metadata = schemas.check(schemas.DatasetAttrs, metadata, f"{where}: attribute", DatasetError)
     try:
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
     except ValueError as e:

@@ -9,7 +9,8 @@ import jax
 import numpy as np
 
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import checkpoint, distributed, manifest, runlog
+from gnc_brax.records import checkpoint, manifest, runlog
+from gnc_brax import distributed
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,8 +12,8 @@ from typing import Any, Dict
 
 import numpy as np
 
-from gnc_brax.run import manifest, records
-from gnc_brax.run.distributed import is_primary
+from gnc_brax.records import manifest, schemas
+from gnc_brax.distributed import is_primary
 from gnc_brax.errors import ConfigError
 from envs.registry import PYTHON_PREFIX
 
@@ -81,16 +81,16 @@ def write_config(run_dir, obj: Dict[str, Any]) -> Dict[str, Any]:
     text = json.dumps(plain(obj), indent=2, sort_keys=True) + "\n"
     path = Path(run_dir) / CONFIG
     atomic_write(path, text.encode())
-    return records.written_config(text, path)
+    return schemas.written_config(text, path)
 
 
 def read_config(run_dir) -> Dict[str, Any]:
-    """``run_dir``'s config.json, checked (``records.read_config``)."""
-    return records.read_config(Path(run_dir) / CONFIG)
+    """``run_dir``'s config.json, checked (``schemas.read_config``)."""
+    return schemas.read_config(Path(run_dir) / CONFIG)
 
 
 def read_status(run_dir) -> Dict[str, Any]:
-    return records.read_file(Path(run_dir) / STATUS, records.StatusFile)
+    return schemas.read_file(Path(run_dir) / STATUS, schemas.StatusFile)
 
 
 def csv_bytes(rows) -> bytes:
@@ -113,11 +113,11 @@ def append_metrics(run_dir: Path, record: Dict[str, Any]) -> None:
 
 
 def read_metrics(run_dir: Path):
-    """The records of metrics.jsonl, checked line by line (``records.parse_metrics``)."""
+    """The records of metrics.jsonl, checked line by line (``schemas.parse_metrics``)."""
     path = Path(run_dir) / METRICS
     if not path.exists():
         return []
-    return records.parse_metrics(path.read_text(errors="replace"), str(path))
+    return schemas.parse_metrics(path.read_text(errors="replace"), str(path))
 
 
 def is_finished(run_dir: Path) -> bool:

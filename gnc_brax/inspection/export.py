@@ -9,9 +9,9 @@ constants (jax2onnx traces the same function ``make_policy(params)`` gives JAX).
 import logging
 from pathlib import Path
 
-from gnc_brax.api import load_policy
+from gnc_brax.inspection.policy import load_policy
 from gnc_brax.errors import ConfigError
-from gnc_brax.run.runlog import atomic_write
+from gnc_brax.records.runlog import atomic_write
 
 EXTRA = 'pip install -e ".[onnx]"'
 

@@ -26,7 +26,8 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from gnc_brax.run import distributed, manifest
+from gnc_brax import distributed
+from gnc_brax.records import manifest
 from gnc_brax.errors import ConfigError
 
 LOCK = ".lock"
@@ -74,9 +75,9 @@ def check_resumable(out: Path) -> None:
 def _our_config(path: Path):
     """The folder's config.json if it is one of our runs' (its sections checked; its settings
     may be another version's), else None."""
-    from gnc_brax.run import records  # lazy: pydantic
+    from gnc_brax.records import schemas  # lazy: pydantic
     try:
-        info = records.read_config(path / "config.json", settings=False)
+        info = schemas.read_config(path / "config.json", settings=False)
     except ConfigError:
         return None
     return info if "hyper" in info else None
@@ -107,7 +108,7 @@ def _clear(path: Path) -> None:
 def _check_replaceable(out: Path, overwrite: bool) -> None:
     if not _contents(out):
         return
-    from gnc_brax.run import runlog  # lazy: pydantic
+    from gnc_brax.records import runlog  # lazy: pydantic
     if not overwrite and (_has_our_config(out) or runlog.is_finished(out)):
         what = "a finished run" if runlog.is_finished(out) else "files of another run"
         raise ConfigError(f"--out {out} already holds {what}; pass --overwrite to replace it")

@@ -16,7 +16,7 @@ from envs import get_spec
 from gnc_brax import agents
 from gnc_brax.acting import eval_key, evaluate
 from gnc_brax.agents.base import Agent
-from gnc_brax.offline.config import OfflineConfig
+from gnc_brax.offline_config import OfflineConfig
 from gnc_brax.types import Dataset, Transition
 from gnc_brax.updates import (describe_nonfinite, freeze_diverged, guard, health_names,
                               record_nonfinite)

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from gnc_brax.errors import ConfigError
-from gnc_brax.run import manifest
+from gnc_brax.records import manifest
 
 FOLDER = "checkpoints"
 DEFAULT_INTERVAL_S = 600.0
@@ -123,7 +123,7 @@ def checksums(payload: dict) -> dict:
 
 def plain_identity(identity: dict) -> dict:
     """The identity as JSON gives it back (tuples as lists, floats as written)."""
-    from gnc_brax.run.runlog import plain  # lazy: pydantic
+    from gnc_brax.records.runlog import plain  # lazy: pydantic
     return json.loads(json.dumps(plain(identity), sort_keys=True))
 
 
