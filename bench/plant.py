@@ -168,8 +168,8 @@ WARP = [
 ]
 LAYOUT = [
  ("a record imports the console (runfolder -> console, issue 53)", "gnc_brax/records/runfolder.py",
-  "from gnc_brax.run import distributed, manifest\n",
-  "from gnc_brax.run import console, distributed, manifest\n",
+  "from gnc_brax.records import manifest\n",
+  "from gnc_brax.records import manifest\nfrom gnc_brax.run import console\n",
   "tests/test_layout.py -k back_up"),
  ("the offline trainer (the compiled loop) imports the datasets module (records)",
   "gnc_brax/offline_loop.py", "from gnc_brax.types import Dataset, Transition\n",
@@ -184,15 +184,16 @@ LAYOUT = [
   "    def epoch(self, state: TrainingState):\n        from gnc_brax.run import runner  # noqa\n",
   "tests/test_layout.py"),
  ("an import kept in a function without its reason", "gnc_brax/__init__.py",
-  "        from gnc_brax import export  # lazy: jax\n", "        from gnc_brax import export\n",
+  "        from gnc_brax.inspection import export  # lazy: jax\n",
+  "        from gnc_brax.inspection import export\n",
   "tests/test_layout.py -k says_why"),
- ("a sweep's budget raised on --resume (the rule dropped from run/resumed.py)",
+ ("a sweep's budget raised on --resume (the rule dropped from records/resumed.py)",
   "gnc_brax/records/resumed.py",
   "    if num_timesteps is not None:\n        raise ConfigError(\"a sweep's budget",
   "    if False:\n        raise ConfigError(\"a sweep's budget",
   "tests/test_sweep.py -k own_request"),
  ("a single run's resume of a sweep's folder let through", "gnc_brax/api.py",
-  '        for kind in ("sweep", "offline")})', '        for kind in ()})',
+  '        for kind in ("sweep", "offline")}, user=user)', '        for kind in ()}, user=user)',
   "tests/test_sweep.py -k own_request"),
 ]
 REQUEST = [
@@ -242,8 +243,8 @@ FOLDER_CODE = [
  ("--resume --env not naming the factory", "gnc_brax/cli.py",
   "        given = run_flags(args, besides=(\"num_timesteps\", \"env\"))\n        named(args.env)",
   "        given = run_flags(args, besides=(\"num_timesteps\", \"env\"))", "tests/test_run_folder_code.py -k named_again"),
- ("the API's string env not named", "gnc_brax/api.py",
-  "        return registry.named(environment), None", "        return environment, None",
+ ("the API's string env not named", "envs/registry.py",
+  "        return named(environment), None", "        return environment, None",
   "tests/test_run_folder_code.py -k load_policy"),
 ]
 USER_FILES = [

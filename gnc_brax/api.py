@@ -253,7 +253,7 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
                           f"{seeds!r}")
     name, user = env_of(environment)
     eval_env = checked_given(eval_env, randomization_fn)
-    recorded = None  # a resumed sweep's config.json, as run.resumed read it
+    recorded = None  # a resumed sweep's config.json, as records.resumed read it
     if resume is not None:
         given = {**({"seeds": seeds} if seeds is not None else {}),
                  **({"overwrite": True} if overwrite else {}),

@@ -69,7 +69,7 @@ def run_sweep(config: TrainConfig, base_hyper: Dict[str, float], axes, num_seeds
     """All runs, batch by batch (``host_loop.drive``); the batch's vmapped state is
     checkpointed as ``checkpoints`` says (by default every 10 minutes, at the end of every
     batch and on a stop; checkpoint step = epochs done over the whole sweep), so ``resume``
-    (its config.json as ``run.resumed`` read it) continues a sweep as a whole.
+    (its config.json as ``records.resumed`` read it) continues a sweep as a whole.
     ``stop_after_epochs`` (sweep-wide epochs) acts like a SIGTERM there, for tests.
     ``pbt_every``: population-based training (``gnc_brax.pbt``), an exploit every that many
     evaluations. ``trainer``: one made for ``config`` (``loop.make_train``),

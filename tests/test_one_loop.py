@@ -83,7 +83,7 @@ def test_a_resume_reads_each_config_json_once(monkeypatch, tmp_path):
     from gnc_brax.records import schemas
     reads = []
     load = schemas._load
-    monkeypatch.setattr(records, "_load", lambda path: (reads.append(Path(path)), load(path))[1])
+    monkeypatch.setattr(schemas, "_load", lambda path: (reads.append(Path(path)), load(path))[1])
     single, sweep = tmp_path / "single", tmp_path / "sweep"
     steps = ["--num_timesteps", "64", "--num_evals", "2", "--checkpoint_every", "1"]
     assert train.main(TINY_ONLINE + steps + ["--out", str(single)]) == 0

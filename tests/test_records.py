@@ -218,7 +218,7 @@ def test_a_dataset_attribute_of_the_wrong_type_is_named(attrs, says):
     assert schemas.check(schemas.DatasetAttrs, {"env": ""}, "d") == {"env": None}  # HDF5's None
 
 
-# The json.load calls outside records.py, each a file that is not one of a run folder's kinds.
+# The json.load calls outside records/schemas.py, each a file that is not one of a run folder's kinds.
 NOT_A_RECORD = {
     "gnc_brax/records/compile_times.py": "the compile-time table in the XLA cache folder",
     "gnc_brax/records/checkpoint.py": "a JSON round trip of the identity, no file",

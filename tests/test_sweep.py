@@ -356,7 +356,7 @@ def test_a_resume_checks_every_member_as_a_single_run_is_checked(stopped_sweep, 
 
 def test_a_sweeps_folder_resumes_by_its_own_request_and_nothing_else(stopped_sweep, tmp_path,
                                                                      capsys):
-    """Issue 53 part 3: ``run.resumed`` reads a folder's config.json once into what continuing
+    """Issue 53 part 3: ``records.resumed`` reads a folder's config.json once into what continuing
     it needs (its kind, axes, seeds, batches), for every entry point; a sweep's budget is not
     raised and a single run's resume is refused for it, in one line, nothing changed."""
     import gnc_brax

@@ -247,7 +247,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
                   stop_after_epochs: Optional[int] = None,
                   loggers: Sequence[str] = logs.DEFAULT) -> dict:
     """All runs of (axes × seeds) as one vmapped program sharing the dataset, driven by
-    ``host_loop.drive`` (checkpoints, ``resume``: the config.json ``run.resumed`` read,
+    ``host_loop.drive`` (checkpoints, ``resume``: the config.json ``records.resumed`` read,
     signals, non-finite stop, as online);
     returns the run folders, the final state and each run's last metrics."""
     from gnc_brax.offline_loop import make_offline_train, to_device  # lazy: mujoco
@@ -289,7 +289,7 @@ def train_offline(config: OfflineConfig, hyper: Dict[str, float], axes, num_seed
 
 
 def resume_offline(r, print_fn=print) -> dict:
-    """``train.py --resume RUN_DIR`` of an offline run or sweep, as ``run.resumed`` read and
+    """``train.py --resume RUN_DIR`` of an offline run or sweep, as ``records.resumed`` read and
     checked it (``r``): its dataset read again from the path it names (refused if it changed)."""
     ds = r.info["dataset"]
     data, _ = load_for_env(ds["path"], r.config.env)

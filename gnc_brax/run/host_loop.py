@@ -41,7 +41,7 @@ def drive(kind: RunKind, runs: Sequence[RunSpec], root: Path, batch: int, *,
     (``runfolder``) for its life. ``loggers``: where each run's records go beside its metrics.jsonl (a
     resume keeps the kind's own); ``on_record``: called with each record once it is written;
     ``clock``: ``driver.run_clock()``'s (start, words), taken by the caller before its set-up;
-    ``resume``: the folder's config.json as ``run.resumed`` read it (``Resumed.info``), to go on
+    ``resume``: the folder's config.json as ``records.resumed`` read it (``Resumed.info``), to go on
     from its checkpoint; None: a fresh run."""
     created = not Path(root).exists()  # a fresh run stopped untrained removes what it made
     with runfolder.claim(root, fresh=resume is None, overwrite=overwrite) as root, \
@@ -135,7 +135,7 @@ class HostLoop:
 
     def resume(self, recorded: dict) -> None:
         """The checkpoint and every record checked, then the records cut back to it;
-        ``recorded``: the root's config.json, read once (``run.resumed``)."""
+        ``recorded``: the root's config.json, read once (``records.resumed``)."""
         kind, root = self.kind, self.root
         # The eval_env and randomization_fn the run had, by name, before its state is read.
         runlog.check_given(recorded.get("given", {}), self.root_info.get("given", {}), root,

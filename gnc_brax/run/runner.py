@@ -167,7 +167,7 @@ def train_run(config: TrainConfig, hyper_values: dict, out: Path, *, overwrite: 
               on_record: Optional[Callable[[dict], None]] = None, eval_env=None,
               randomization_fn: Optional[Callable] = None) -> dict:
     """One run from the resolved settings to a finished run folder, or from its latest
-    checkpoint with ``resume`` (its config.json as ``run.resumed`` read it), through the one
+    checkpoint with ``resume`` (its config.json as ``records.resumed`` read it), through the one
     host loop (``host_loop.drive``) as a batch of one. ``checkpoints`` says when to write
     (default: every 10 minutes of wall clock, after the last epoch and on a stop).
     ``stop_after_epochs`` acts like a SIGTERM there (for tests).
