@@ -22,7 +22,7 @@ from typing import Any, Callable, Optional, Union
 
 from gnc_brax.errors import ConfigError
 from gnc_brax.run import console
-from gnc_brax.request import BRAX_NAMES
+from gnc_brax.request import BRAX_NAMES, from_keywords
 from envs import registry
 from envs.registry import env_of
 
@@ -177,7 +177,6 @@ def train(environment, *, algo: Optional[str] = None, num_timesteps: Optional[in
     """
     from gnc_brax import logs  # lazy: jax
     from gnc_brax.records import runlog  # lazy: jax
-    from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.inspection.policy import make_policy_fn  # lazy: jax
     from gnc_brax.run.runner import train_run  # lazy: jax
     check_callables(progress_fn=progress_fn, print_fn=print_fn)
@@ -240,7 +239,6 @@ def sweep(environment, *, algo: Optional[str] = None, seeds: Optional[int] = Non
     from gnc_brax import logs, pbt_report  # lazy: jax
     from gnc_brax.records import runlog  # lazy: jax
     from gnc_brax.records.members import run_status  # lazy: jax
-    from gnc_brax.request import from_keywords  # lazy: jax
     from gnc_brax.loop import make_train  # lazy: jax
     from gnc_brax.sweeps import run_sweep  # lazy: jax
     check_callables(print_fn=print_fn)

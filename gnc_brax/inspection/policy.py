@@ -3,18 +3,19 @@
 parameters, else its latest checkpoint's, verified as a resume verifies it."""
 from pathlib import Path
 
-from envs.registry import env_of
-from gnc_brax.errors import ConfigError
-from gnc_brax.records import runlog
+import jax
 
-# The rest is imported where it is used: mujoco must wait until ``--render`` has chosen an
-# OpenGL backend (``inspection.cli`` imports this module through ``export``).
+from envs.registry import env_of
+from gnc_brax import normalizer
+from gnc_brax.config import default_hyper, make_hyper
+from gnc_brax.errors import ConfigError
+from gnc_brax.inspection.run import InspectError, load_params, open_run, restore
+from gnc_brax.records import checkpoint, runlog
+from gnc_brax.run.runner import run_identity
 
 
 def make_policy_fn(trainer, hyper_values: dict):
     """Brax's ``make_policy``: ``(params, deterministic=True) -> policy(obs, key)``."""
-    from gnc_brax import normalizer  # lazy: jax
-    from gnc_brax.config import make_hyper  # lazy: jax
     hyper = make_hyper(trainer.config.algo, hyper_values)
     norm_on = trainer.config.normalize_obs
 
@@ -33,8 +34,6 @@ def load_policy(run_dir, environment=None):
     parameters (params.msgpack), else those of its latest checkpoint (a stopped or still
     running run). ``environment``: for an env the registry does not know, the object that
     ``gnc_brax.train`` was given; a name or object of another env than the run's is refused."""
-    from gnc_brax.config import default_hyper  # lazy: jax
-    from gnc_brax.inspection.run import InspectError, load_params, open_run, restore  # lazy: mujoco
     name, user = (None, None) if environment is None else env_of(environment)
     try:
         run = open_run(run_dir, user=user)
@@ -54,17 +53,12 @@ def load_policy(run_dir, environment=None):
 
 
 def _has_checkpoint(run_dir: Path) -> bool:
-    from gnc_brax.records import checkpoint  # lazy: jax
     return checkpoint.latest(run_dir) is not None
 
 
 def _from_checkpoint(run, hyper_values: dict):
     """(trainer, saved parts) of the run's latest checkpoint, verified as a resume verifies it."""
-    import jax
-    from gnc_brax.config import make_hyper  # lazy: jax
-    from gnc_brax.loop import make_train  # lazy: mujoco
-    from gnc_brax.records import checkpoint  # lazy: jax
-    from gnc_brax.run.runner import run_identity  # lazy: mujoco
+    from gnc_brax.loop import make_train  # lazy: mujoco (after --render chose its OpenGL)
     trainer = make_train(run.config, env=run.spec)
     hyper = make_hyper(run.config.algo, hyper_values)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(run.config.seed), hyper)
