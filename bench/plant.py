@@ -195,6 +195,13 @@ LAYOUT = [
  ("a single run's resume of a sweep's folder let through", "gnc_brax/api.py",
   '        for kind in ("sweep", "offline")}, user=user)', '        for kind in ()}, user=user)',
   "tests/test_sweep.py -k own_request"),
+ ("Minari's reader built on the datasets module again (datasets <-> minari, a cycle)",
+  "gnc_brax/records/minari.py", "from gnc_brax.types import Dataset\n",
+  "from gnc_brax.types import Dataset\nfrom gnc_brax.records.datasets import KINDS  # noqa\n",
+  "tests/test_layout.py -k cycle"),
+ ("the ONNX export reading the policy through the API again (api -> inspection -> export -> api)",
+  "gnc_brax/inspection/export.py", "from gnc_brax.inspection.policy import load_policy\n",
+  "from gnc_brax.api import load_policy\n", "tests/test_layout.py -k cycle"),
 ]
 REQUEST = [
  ("a string taken for a bool (bool('false') is True)", "gnc_brax/request.py",
