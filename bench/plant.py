@@ -201,7 +201,7 @@ LAYOUT = [
   "tests/test_layout.py -k cycle"),
  ("the ONNX export reading the policy through the API again (api -> inspection -> export -> api)",
   "gnc_brax/inspection/export.py", "from gnc_brax.inspection.policy import load_policy\n",
-  "from gnc_brax.api import load_policy\n", "tests/test_layout.py -k cycle"),
+  "from gnc_brax.api import load_policy\n", "tests/test_layout.py -k 'cycle or folders'"),
 ]
 REQUEST = [
  ("a string taken for a bool (bool('false') is True)", "gnc_brax/request.py",

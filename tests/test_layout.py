@@ -56,6 +56,40 @@ def test_no_import_cycle(inside_functions):
         visit(m)
 
 
+def box(module: str) -> str:
+    """The room a module sits in, as a reader of the tree sees it: a sub-package of
+    ``gnc_brax`` (``gnc_brax.records``) or one top-level module (``gnc_brax.loop``)."""
+    parts = module.split(".")
+    return ".".join(parts[:2])
+
+
+def test_no_cycle_between_folders():
+    """Issue 53: drawn folder by folder (each sub-package one box), no two boxes import each
+    other, through a function's imports too: inspection/ -> export -> api -> inspection/ was one
+    while no module-level cycle showed it."""
+    found = dict(modules())
+    graph = {}
+    for name, path in found.items():
+        if name.startswith("gnc_brax"):
+            graph.setdefault(box(name), set()).update(
+                box(d) for d in imported_modules(path, set(found))
+                if d.startswith("gnc_brax") and box(d) != box(name))
+    done, path = set(), []
+
+    def visit(b):
+        assert b not in path, "folders in a cycle: " + " -> ".join(path[path.index(b):] + [b])
+        if b in done:
+            return
+        path.append(b)
+        for d in sorted(graph.get(b, ())):
+            visit(d)
+        path.pop()
+        done.add(b)
+
+    for b in sorted(graph):
+        visit(b)
+
+
 # Issue 53 part 4, lowest first: a module imports only from its own layer and those below it,
 # through a function's imports too. A new module must be placed here (the first pattern that
 # matches it); ARCHITECTURE.md draws the same layers.
