@@ -72,6 +72,10 @@ MECHANISM = [
  ("normalized by the best alone (random dropped)", "gnc_brax/cross_task.py",
   "                    \"rows\": {n: [(x - ref[\"random\"]) / scale for x in v]",
   "                    \"rows\": {n: [x / best for x in v]", "tests/test_reports.py -k normalizes"),
+ ("a sweep's folder read as a gnc sweep whatever its algo (cross_task)", "gnc_brax/cross_task.py",
+  '            found = {config["env"]: collect_runs(folder, config["algo"])}',
+  '            found = {config["env"]: collect_runs(folder, "gnc")}',
+  "tests/test_reports.py -k reads_comparisons"),
 ]
 OFFLINE = [
  ("a dataset's record not checked on load", "gnc_brax/records/datasets.py",

@@ -105,22 +105,29 @@ def collect(out: Path, envs, algos):
             if not (root / "runs").is_dir():  # a cell copied without its runs (a GPU call's)
                 raise ConfigError(f"cell {root} is finished but holds no runs/ folder, so its "
                                   f"table can't be made; delete the cell to run it again")
-            for d in sorted(p for p in (root / "runs").iterdir() if p.is_dir()):
-                info = runlog.read_run_config(d)
-                swept = info.get("sweep_run", {}).get("swept", {})
-                own = info.get("hyper") == default_hyper(algo) if info else not swept
-                row = rows.setdefault(variant(algo, swept), {
-                    "algo": algo, "claimed": algo == CLAIMED and own, "metrics": [],
-                    "diverged": 0})
-                row["metrics"].append(runlog.read_metrics(d))
-                row["diverged"] += run_status(d).get("status") == "diverged"
-        for row in rows.values():
-            longest = max(row["metrics"], key=len)
-            row["final"] = [stats.run_score(m) for m in row["metrics"]]
-            row["x"] = [line["env_steps"] for line in longest]
-            row["curves"] = [stats.padded_curve(m, len(longest)) for m in row.pop("metrics")]
+            rows.update(collect_runs(root, algo))
         cells[env] = rows
     return cells
+
+
+def collect_runs(root: Path, algo: str) -> dict:
+    """The rows of one sweep of ``algo`` (a comparison's cell, or any ``--sweep`` folder), as
+    ``collect`` scores them, by its members in ``root/runs``."""
+    rows = {}
+    for d in sorted(p for p in (root / "runs").iterdir() if p.is_dir()):
+        info = runlog.read_run_config(d)
+        swept = info.get("sweep_run", {}).get("swept", {})
+        own = info.get("hyper") == default_hyper(algo) if info else not swept
+        row = rows.setdefault(variant(algo, swept), {
+            "algo": algo, "claimed": algo == CLAIMED and own, "metrics": [], "diverged": 0})
+        row["metrics"].append(runlog.read_metrics(d))
+        row["diverged"] += run_status(d).get("status") == "diverged"
+    for row in rows.values():
+        longest = max(row["metrics"], key=len)
+        row["final"] = [stats.run_score(m) for m in row["metrics"]]
+        row["x"] = [line["env_steps"] for line in longest]
+        row["curves"] = [stats.padded_curve(m, len(longest)) for m in row.pop("metrics")]
+    return rows
 
 
 def claim_pairs(rows: dict):

@@ -1,7 +1,8 @@
 """One verdict across tasks, as RL papers now give it (Agarwal et al. 2021, the rliable package):
 ``python -m gnc_brax.cross_task COMPARE_DIR... --references FILE --out DIR``.
 
-A COMPARE_DIR is ``gnc_brax.compare``'s ``--out`` (one or more tasks). Every seed's final
+A COMPARE_DIR is ``gnc_brax.compare``'s ``--out`` (one or more tasks) or a sweep's folder
+(``train.py --sweep beta=0,0.05 --out DIR``: one task, a row per swept value). Every seed's final
 return (a diverged seed scored as the comparison scores it, never dropped) is normalized per
 task as ``(R - random) / (best - random)``: ``random`` a uniform random policy's return
 (``bench/random_scores.py``, the FILE), ``best`` the task's known optimum where the FILE gives
@@ -40,16 +41,24 @@ class CrossTaskError(Exception):
 
 
 def read_tasks(folders: List[Path]) -> Dict[str, Dict[str, List[float]]]:
-    """tasks[env][row] = every seed's final return, from each comparison's cells."""
-    from gnc_brax.compare import collect, read_compare  # lazy: jax
+    """tasks[env][row] = every seed's final return, from each comparison's cells, or from a
+    sweep's folder (``train.py --sweep``: its members' rows, scored as a comparison's)."""
+    from gnc_brax.compare import collect, collect_runs, read_compare  # lazy: jax
+    from gnc_brax.records import runlog  # lazy: jax
     tasks: Dict[str, Dict[str, List[float]]] = {}
     for folder in folders:
-        if not (folder / "compare.json").is_file():
-            raise CrossTaskError(f"{folder} is not a comparison folder (no compare.json)")
-        known = read_compare(folder)
-        algos = [a for a in known.get("algos", [])
-                 if all((folder / "cells" / e / a / "runs").is_dir() for e in known["envs"])]
-        for env, rows in collect(folder, known["envs"], algos).items():
+        if (folder / "compare.json").is_file():
+            known = read_compare(folder)
+            algos = [a for a in known.get("algos", [])
+                     if all((folder / "cells" / e / a / "runs").is_dir() for e in known["envs"])]
+            found = collect(folder, known["envs"], algos)
+        elif (folder / runlog.CONFIG).is_file() and (folder / "runs").is_dir():
+            config = runlog.read_config(folder)["config"]
+            found = {config["env"]: collect_runs(folder, config["algo"])}
+        else:
+            raise CrossTaskError(f"{folder} is neither a comparison's folder (no compare.json) "
+                                 f"nor a sweep's (config.json and runs/)")
+        for env, rows in found.items():
             tasks.setdefault(env, {}).update({name: r["final"] for name, r in rows.items()})
     return tasks
 

@@ -129,6 +129,16 @@ def test_cross_task_reads_comparisons_and_refuses_what_it_cannot_use(tmp_path, c
     assert (tmp_path / "cross_task.png").stat().st_size > 10000
     saved = json.loads((tmp_path / "cross_task.json").read_text())
     assert saved["rows"] == sorted(TASKS["a"])
+    # A sweep's own folder (train.py --sweep: config.json and runs/) is one task, its rows as
+    # the comparison reads the same members: the diverged seed too.
+    sweeps = [out / "cells" / env / algo for env in ("a", "b") for algo in ("gnc", "td3")]
+    for folder in sweeps:
+        runlog.write_json(folder / runlog.CONFIG,
+                          {"config": {"env": folder.parent.name, "algo": folder.name}})
+    assert cross_task.read_tasks(sweeps) == tasks
+    assert cross_task.main([str(out / "cells"), "--references", str(refs), "--out",
+                            str(tmp_path), "--reps", "200"]) == 2
+    assert "neither a comparison's folder" in capsys.readouterr().err
 
 
 def test_a_users_file_in_out_is_never_replaced(tmp_path, capsys):
