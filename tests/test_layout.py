@@ -40,14 +40,19 @@ def test_no_import_cycle(inside_functions):
              for name, path in found.items()}
     # A package importing its own submodules (a registry) is no cycle: drop parent -> child.
     graph = {m: {d for d in deps if not d.startswith(m + ".")} for m, deps in graph.items()}
+    assert_acyclic(graph, "import cycle")
+
+
+def assert_acyclic(graph: dict, what: str) -> None:
+    """Depth first over ``graph`` (node -> nodes it imports); a cycle fails, named in order."""
     done, path = set(), []
 
     def visit(m):
-        assert m not in path, "import cycle: " + " -> ".join(path[path.index(m):] + [m])
+        assert m not in path, f"{what}: " + " -> ".join(path[path.index(m):] + [m])
         if m in done:
             return
         path.append(m)
-        for d in sorted(graph[m]):
+        for d in sorted(graph.get(m, ())):
             visit(d)
         path.pop()
         done.add(m)
@@ -74,20 +79,7 @@ def test_no_cycle_between_folders():
             graph.setdefault(box(name), set()).update(
                 box(d) for d in imported_modules(path, set(found))
                 if d.startswith("gnc_brax") and box(d) != box(name))
-    done, path = set(), []
-
-    def visit(b):
-        assert b not in path, "folders in a cycle: " + " -> ".join(path[path.index(b):] + [b])
-        if b in done:
-            return
-        path.append(b)
-        for d in sorted(graph.get(b, ())):
-            visit(d)
-        path.pop()
-        done.add(b)
-
-    for b in sorted(graph):
-        visit(b)
+    assert_acyclic(graph, "folders in a cycle")
 
 
 # Issue 53 part 4, lowest first: a module imports only from its own layer and those below it,
