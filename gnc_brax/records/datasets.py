@@ -25,9 +25,8 @@ import numpy as np
 from gnc_brax.types import Dataset  # noqa: F401  (datasets.Dataset: the type lives below the loop)
 from gnc_brax.records import manifest, minari, schemas
 from gnc_brax.records.minari import save_minari  # noqa: F401  (datasets.save_minari)
-from gnc_brax.records.dataset_arrays import (FLAG_FIELDS, FLOAT_FIELDS, MEMORY_FRACTION,  # noqa: F401
-                                             DatasetError, _first_line, _open, _plain,
-                                             _read_array, _umask, check_declared_size,
+from gnc_brax.records.dataset_arrays import (FLAG_FIELDS, FLOAT_FIELDS, DatasetError,
+                                             _first_line, _open, _plain, _read_array, _umask,
                                              checksum, validate)
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")  # older D4RL files lack the rest
